@@ -1,0 +1,241 @@
+"""Observed (topocentric apparent) places with ERFA, time and Earth orientation.
+
+The chain for catalog stars at one site and one UTC instant:
+
+1. space motion from the catalog epoch to the date (``erfa.pmsafe``: proper
+   motion and parallax, radial velocity taken as 0);
+2. star-independent parameters (``erfa.apco13``): precession-nutation, Earth
+   position and velocity (annual aberration, parallax), light deflection, Earth
+   rotation with UT1-UTC, polar motion, diurnal aberration; no refraction
+   (pressure 0);
+3. ``erfa.atciq`` (ICRS -> CIRS) and ``erfa.atioq`` (CIRS -> observed).
+
+Earth orientation (UT1-UTC, polar motion) comes from astropy's bundled IERS
+tables (``astropy-iers-data``); nothing is downloaded.
+
+Local frame: ENU unit vectors, x east, y north, z up (the plumb line of the
+given astronomical latitude and longitude).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
+
+import erfa
+import numpy as np
+
+from .units import ARCSEC, MAS
+
+
+class TimeError(ValueError):
+    """A time string could not be understood or lies outside the IERS tables."""
+
+
+@dataclass(frozen=True)
+class Site:
+    """A station: astronomical (or trial) latitude and longitude, height.
+
+    Attributes
+    ----------
+    lat_rad, lon_rad : float
+        Latitude north positive, longitude east positive (radians).
+    height_m : float
+        Height above the ellipsoid (metres).
+    """
+
+    lat_rad: float
+    lon_rad: float
+    height_m: float = 0.0
+
+    @classmethod
+    def from_deg(cls, lat_deg: float, lon_deg: float, height_m: float = 0.0) -> "Site":
+        return cls(float(np.deg2rad(lat_deg)), float(np.deg2rad(lon_deg)), float(height_m))
+
+    @property
+    def lat_deg(self) -> float:
+        return float(np.rad2deg(self.lat_rad))
+
+    @property
+    def lon_deg(self) -> float:
+        return float(np.rad2deg(self.lon_rad))
+
+
+@dataclass(frozen=True)
+class Instant:
+    """A UTC instant as an ERFA two-part quasi-JD with its Earth orientation.
+
+    Attributes
+    ----------
+    utc1, utc2 : float
+        Two-part UTC quasi Julian date (ERFA convention).
+    dut1_s : float
+        UT1 - UTC in seconds.
+    xp_rad, yp_rad : float
+        Polar motion (radians).
+    jyear : float
+        Julian epoch (TT) of the instant, for proper motion.
+    """
+
+    utc1: float
+    utc2: float
+    dut1_s: float
+    xp_rad: float
+    yp_rad: float
+    jyear: float
+
+
+def _astropy_iers():
+    from astropy.utils import iers
+
+    iers.conf.auto_download = False
+    iers.conf.auto_max_age = None
+    return iers
+
+
+@lru_cache(maxsize=256)
+def instant_from_iso(time_utc: str, use_polar_motion: bool = True, use_dut1: bool = True) -> Instant:
+    """Parse an ISO 8601 UTC string and look up its Earth orientation offline.
+
+    Raises
+    ------
+    TimeError
+        For an unparsable string or an instant outside the bundled IERS tables.
+    """
+    iers = _astropy_iers()
+    from astropy.time import Time
+
+    try:
+        t = Time(str(time_utc).replace("Z", ""), format="isot", scale="utc")
+    except ValueError as exc:
+        raise TimeError(f"time_utc {time_utc!r} is not ISO 8601 UTC ({exc})") from None
+    table = iers.earth_orientation_table.get()
+    try:
+        dut1 = float(table.ut1_utc(t).to_value("s"))
+        xp, yp = table.pm_xy(t)
+        xp_rad, yp_rad = float(xp.to_value("rad")), float(yp.to_value("rad"))
+    except (IndexError, ValueError) as exc:
+        raise TimeError(f"time_utc {time_utc!r} lies outside the bundled IERS tables ({exc})") from None
+    if not np.isfinite(dut1):
+        raise TimeError(f"time_utc {time_utc!r}: no UT1-UTC in the bundled IERS tables")
+    utc1, utc2 = erfa.dtf2d("UTC", *_calendar(t))
+    tai1, tai2 = erfa.utctai(utc1, utc2)
+    tt1, tt2 = erfa.taitt(tai1, tai2)
+    jyear = float(erfa.epj(tt1, tt2))
+    return Instant(
+        utc1=float(utc1),
+        utc2=float(utc2),
+        dut1_s=dut1 if use_dut1 else 0.0,
+        xp_rad=xp_rad if use_polar_motion else 0.0,
+        yp_rad=yp_rad if use_polar_motion else 0.0,
+        jyear=jyear,
+    )
+
+
+def _calendar(t) -> tuple[int, int, int, int, int, float]:
+    ymdhms = t.ymdhms
+    return (
+        int(ymdhms["year"]),
+        int(ymdhms["month"]),
+        int(ymdhms["day"]),
+        int(ymdhms["hour"]),
+        int(ymdhms["minute"]),
+        float(ymdhms["second"]),
+    )
+
+
+def seconds_between(time_a_utc: str, time_b_utc: str) -> float:
+    """Elapsed SI seconds from ``time_a_utc`` to ``time_b_utc`` (leap seconds honoured)."""
+    a, b = instant_from_iso(time_a_utc), instant_from_iso(time_b_utc)
+    ta = erfa.utctai(a.utc1, a.utc2)
+    tb = erfa.utctai(b.utc1, b.utc2)
+    return float(((tb[0] - ta[0]) + (tb[1] - ta[1])) * 86400.0)
+
+
+@dataclass(frozen=True)
+class Corrections:
+    """Switches for the terms of the observed-place chain (all on by default).
+
+    Turning one off is how tests pin the sign of each correction.
+    """
+
+    polar_motion: bool = True
+    diurnal_aberration: bool = True
+    dut1: bool = True
+
+
+def astrom_for(instant: Instant, site: Site, corrections: Corrections = Corrections()):
+    """Star-independent ERFA parameters (``eraASTROM``) for a site and instant, no refraction."""
+    xp = instant.xp_rad if corrections.polar_motion else 0.0
+    yp = instant.yp_rad if corrections.polar_motion else 0.0
+    dut1 = instant.dut1_s if corrections.dut1 else 0.0
+    astrom, _eo = erfa.apco13(
+        instant.utc1, instant.utc2, dut1, site.lon_rad, site.lat_rad, site.height_m,
+        xp, yp, 0.0, 0.0, 0.0, 0.55,
+    )
+    if not corrections.diurnal_aberration:
+        astrom = astrom.copy()
+        astrom["diurab"] = 0.0
+    return astrom
+
+
+def propagate(stars: np.ndarray, epoch_jyear: float, to_jyear: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Space motion of catalog rows (``catalog.STAR_DTYPE``) from ``epoch_jyear`` to ``to_jyear``.
+
+    Returns ICRS ``ra_rad``, ``dec_rad`` at the new epoch and the parallax (arcsec).
+    """
+    ra = np.asarray(stars["ra_rad"], float)
+    dec = np.asarray(stars["dec_rad"], float)
+    pmr = np.asarray(stars["pm_ra_cosdec_mas_yr"], float) * MAS / np.cos(dec)
+    pmd = np.asarray(stars["pm_dec_mas_yr"], float) * MAS
+    px_arcsec = np.clip(np.asarray(stars["parallax_mas"], float), 0.0, None) / 1000.0
+    ep1a, ep1b = erfa.epj2jd(epoch_jyear)
+    ep2a, ep2b = erfa.epj2jd(to_jyear)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", erfa.ErfaWarning)  # "distance overridden" for parallax 0
+        ra2, dec2, _pmr2, _pmd2, px2, _rv2 = erfa.pmsafe(ra, dec, pmr, pmd, px_arcsec, 0.0, ep1a, ep1b, ep2a, ep2b)
+    return ra2, dec2, px2
+
+
+def observed_enu(
+    stars: np.ndarray,
+    epoch_jyear: float,
+    instant: Instant,
+    site: Site,
+    corrections: Corrections = Corrections(),
+) -> np.ndarray:
+    """Observed places of catalog rows as local ENU unit vectors (N, 3).
+
+    Proper motion and parallax from ``epoch_jyear``, precession-nutation,
+    annual and diurnal aberration, light deflection, UT1-UTC and polar motion;
+    no refraction.
+    """
+    ra, dec, px = propagate(stars, epoch_jyear, instant.jyear)
+    astrom = astrom_for(instant, site, corrections)
+    zeros = np.zeros_like(ra)
+    ri, di = erfa.atciq(ra, dec, zeros, zeros, px, zeros, astrom)
+    az, zd, _ha, _dec, _ra = erfa.atioq(ri, di, astrom)
+    sz = np.sin(zd)
+    return np.stack([sz * np.sin(az), sz * np.cos(az), np.cos(zd)], axis=-1)
+
+
+def enu_to_azzd(enu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Azimuth (from north through east) and zenith distance, radians, of ENU vectors."""
+    enu = np.asarray(enu, float)
+    az = np.mod(np.arctan2(enu[..., 0], enu[..., 1]), 2 * np.pi)
+    zd = np.arctan2(np.hypot(enu[..., 0], enu[..., 1]), enu[..., 2])
+    return az, zd
+
+
+def zenith_icrs(instant: Instant, site: Site, corrections: Corrections = Corrections()) -> np.ndarray:
+    """ICRS unit vector (astrometric place) of the site's zenith: the prior pointing of a DZC."""
+    astrom = astrom_for(instant, site, corrections)
+    ri, di = erfa.atoiq("A", 0.0, 0.0, astrom)
+    rc, dc = erfa.aticq(ri, di, astrom)
+    cd = np.cos(dc)
+    return np.array([cd * np.cos(rc), cd * np.sin(rc), np.sin(dc)])
+
+
+#: A safe margin for cone searches: annual aberration + proper motion + deflection.
+CONE_MARGIN_RAD = 60.0 * ARCSEC

@@ -1,0 +1,236 @@
+"""Camera model, gnomonic projection and tilt correction.
+
+Pixel convention: 0-based, (0, 0) is the centre of the first pixel, x = column,
+y = row (``img[y, x]``); the sensor centre is ((width-1)/2, (height-1)/2).
+
+Camera frame: z points to the sky along the optical axis; the vector from the
+projection centre to an image point is (x - x0, y - y0, -f), so the image is
+inverted: a star of camera-frame direction s lands at
+``(x0, y0) - f * (s_x, s_y) / s_z``.
+
+Tangent-plane ("theoretical CCD") coordinates: standard coordinates
+``xi`` (east), ``eta`` (north) about the trial zenith, times the focal length
+in pixels (seed eq. 2, corrected).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .units import ARCSEC
+
+
+class CameraError(ValueError):
+    """Impossible camera parameters."""
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Nominal camera geometry.
+
+    Attributes
+    ----------
+    focal_length_mm, pixel_size_um : float
+    width_px, height_px : int
+    principal_point_px : (float, float) or None
+        Where the optical axis meets the sensor; the sensor centre when None.
+    inclinometer_angle_deg : float
+        phi of seed eq. 8, the angle of the inclinometer m axis from the CCD x axis.
+    """
+
+    focal_length_mm: float
+    pixel_size_um: float
+    width_px: int
+    height_px: int
+    principal_point_px: tuple[float, float] | None = None
+    inclinometer_angle_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        checks = {
+            "focal_length_mm": (self.focal_length_mm, 1.0, 1e5),
+            "pixel_size_um": (self.pixel_size_um, 0.1, 1e3),
+            "width_px": (self.width_px, 16, 1e6),
+            "height_px": (self.height_px, 16, 1e6),
+        }
+        for name, (value, lo, hi) in checks.items():
+            if not isinstance(value, (int, float)) or not np.isfinite(value) or not lo <= value <= hi:
+                raise CameraError(f"camera {name} = {value!r} is impossible (expected {lo:g} to {hi:g})")
+        if self.principal_point_px is not None:
+            pp = np.asarray(self.principal_point_px, float)
+            if pp.shape != (2,) or not np.all(np.isfinite(pp)):
+                raise CameraError(f"camera principal_point_px = {self.principal_point_px!r} must be two finite numbers")
+        if not np.isfinite(self.inclinometer_angle_deg):
+            raise CameraError(f"camera inclinometer_angle_deg = {self.inclinometer_angle_deg!r} must be finite")
+
+    @property
+    def focal_length_px(self) -> float:
+        return self.focal_length_mm * 1000.0 / self.pixel_size_um
+
+    @property
+    def center_px(self) -> np.ndarray:
+        return np.array([(self.width_px - 1) / 2.0, (self.height_px - 1) / 2.0])
+
+    @property
+    def principal_px(self) -> np.ndarray:
+        if self.principal_point_px is None:
+            return self.center_px
+        return np.asarray(self.principal_point_px, float)
+
+    @property
+    def half_diagonal_rad(self) -> float:
+        return float(np.arctan(0.5 * np.hypot(self.width_px, self.height_px) / self.focal_length_px))
+
+    @property
+    def scale_arcsec_per_px(self) -> float:
+        return 1.0 / self.focal_length_px / ARCSEC
+
+
+# --------------------------------------------------------------------------- projection
+def gnomonic(ra_rad, dec_rad, ra0_rad: float, dec0_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Standard coordinates (xi, eta) of (ra, dec) about the tangent point (ra0, dec0).
+
+    The seed's eq. 1 is garbled; this is the standard gnomonic (TAN) projection::
+
+        D   = sin d0 sin d + cos d0 cos d cos(a - a0)
+        xi  = cos d sin(a - a0) / D
+        eta = (cos d0 sin d - sin d0 cos d cos(a - a0)) / D
+    """
+    ra = np.asarray(ra_rad, float)
+    dec = np.asarray(dec_rad, float)
+    dra = ra - ra0_rad
+    cd, sd = np.cos(dec), np.sin(dec)
+    denom = np.sin(dec0_rad) * sd + np.cos(dec0_rad) * cd * np.cos(dra)
+    xi = cd * np.sin(dra) / denom
+    eta = (np.cos(dec0_rad) * sd - np.sin(dec0_rad) * cd * np.cos(dra)) / denom
+    return xi, eta
+
+
+def tangent_from_enu(enu: np.ndarray) -> np.ndarray:
+    """Standard coordinates (N, 2) = (east, north) / up of ENU vectors about the zenith."""
+    enu = np.asarray(enu, float)
+    return enu[..., :2] / enu[..., 2:3]
+
+
+def enu_from_tangent(xi_eta: np.ndarray) -> np.ndarray:
+    """ENU unit vectors of standard coordinates about the zenith."""
+    xi_eta = np.asarray(xi_eta, float)
+    v = np.concatenate([xi_eta, np.ones(xi_eta.shape[:-1] + (1,))], axis=-1)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def project_camera(direction_cam: np.ndarray, focal_length_px: float, principal_px) -> np.ndarray:
+    """Pixel positions (N, 2) of camera-frame directions (inverted image: ``p0 - f (s_x, s_y) / s_z``)."""
+    d = np.asarray(direction_cam, float)
+    return np.asarray(principal_px, float) - focal_length_px * d[..., :2] / d[..., 2:3]
+
+
+def camera_ray(xy_px: np.ndarray, focal_length_px: float, principal_px) -> np.ndarray:
+    """Unit sky directions (camera frame) of pixel positions: the inverse of :func:`project_camera`."""
+    d = np.asarray(xy_px, float) - np.asarray(principal_px, float)
+    v = np.concatenate([-d, np.full(d.shape[:-1] + (1,), focal_length_px)], axis=-1)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+# --------------------------------------------------------------------------- rotations
+def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """Right-handed rotation matrix (Rodrigues) turning vectors by ``angle_rad`` about ``axis``."""
+    k = np.asarray(axis, float)
+    k = k / np.linalg.norm(k)
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle_rad) * kx + (1.0 - np.cos(angle_rad)) * (kx @ kx)
+
+
+def rot2(angle_rad: float) -> np.ndarray:
+    """2-D counterclockwise rotation (from +x toward +y)."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s], [s, c]])
+
+
+# --------------------------------------------------------------------------- tilt
+def inclinometer_to_tilt(m_arcsec, n_arcsec, inclinometer_angle_deg: float) -> tuple[float, float]:
+    """CCD axis elevations (theta1, theta2) in radians from inclinometer outputs (seed eq. 8).
+
+    ``theta1 = m cos(phi) + n sin(phi)``, ``theta2 = m sin(phi) - n cos(phi)``.
+    """
+    phi = np.deg2rad(inclinometer_angle_deg)
+    theta1 = m_arcsec * np.cos(phi) + n_arcsec * np.sin(phi)
+    theta2 = m_arcsec * np.sin(phi) - n_arcsec * np.cos(phi)
+    return float(theta1 * ARCSEC), float(theta2 * ARCSEC)
+
+
+def tilt_to_inclinometer(theta1_rad: float, theta2_rad: float, inclinometer_angle_deg: float) -> tuple[float, float]:
+    """Inverse of :func:`inclinometer_to_tilt` (the matrix of eq. 8 is its own inverse); arcsec."""
+    phi = np.deg2rad(inclinometer_angle_deg)
+    t1, t2 = theta1_rad / ARCSEC, theta2_rad / ARCSEC
+    return float(t1 * np.cos(phi) + t2 * np.sin(phi)), float(t1 * np.sin(phi) - t2 * np.cos(phi))
+
+
+def leveling_rotation(theta1_rad: float, theta2_rad: float) -> np.ndarray:
+    """Rotation taking camera-frame vectors of a tilted CCD to those of the level CCD.
+
+    ``theta1``, ``theta2`` are the elevations of the CCD +x and +y axes above the
+    horizontal plane (positive raised). The vertical seen from the tilted camera
+    is ``u = (sin theta1, sin theta2, cos theta)`` with
+    ``sin theta = sqrt(sin^2 theta1 + sin^2 theta2)`` (seed eq. 9, errata of eq. 10).
+    The level frame is reached by the smallest rotation, about the line where the
+    CCD plane meets the horizontal plane (seed's y_F axis, eqs. 11-12), that
+    carries ``u`` to +z.
+    """
+    s1, s2 = np.sin(theta1_rad), np.sin(theta2_rad)
+    sin_theta = np.hypot(s1, s2)
+    if sin_theta == 0.0:
+        return np.eye(3)
+    if sin_theta >= 1.0:
+        raise CameraError(f"tilt of {np.rad2deg(np.arcsin(min(sin_theta, 1)))} deg is impossible")
+    up_cam = np.array([s1, s2, np.sqrt(1.0 - sin_theta**2)])
+    axis = np.cross(up_cam, [0.0, 0.0, 1.0])
+    return rotation_about(axis, float(np.arcsin(sin_theta)))
+
+
+def level_pixels(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_length_px: float, principal_px) -> np.ndarray:
+    """Tilt correction (seed eq. 14, corrected): measured pixels -> pixels of the level CCD.
+
+    Turns each ray about the projection centre with :func:`leveling_rotation`.
+    """
+    xy = np.asarray(xy_px, float)
+    if theta1_rad == 0.0 and theta2_rad == 0.0:
+        return xy.copy()
+    rays = camera_ray(xy, focal_length_px, principal_px)
+    return project_camera(rays @ leveling_rotation(theta1_rad, theta2_rad).T, focal_length_px, principal_px)
+
+
+def unlevel_pixels(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_length_px: float, principal_px) -> np.ndarray:
+    """Inverse of :func:`level_pixels`: level-CCD pixels -> pixels of the tilted CCD."""
+    xy = np.asarray(xy_px, float)
+    if theta1_rad == 0.0 and theta2_rad == 0.0:
+        return xy.copy()
+    rays = camera_ray(xy, focal_length_px, principal_px)
+    return project_camera(rays @ leveling_rotation(theta1_rad, theta2_rad), focal_length_px, principal_px)
+
+
+def seed_tilt_correction(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_length_px: float, principal_px) -> np.ndarray:
+    """Seed eqs. 9-14 as printed, with the errata fixed (eq. 10 denominator, eq. 14 y_S, atan2).
+
+    Kept as an independent formula to test :func:`level_pixels` against.
+    ``alpha`` is the angle from the CCD x axis to the steepest-ascent axis x_F.
+    """
+    xy = np.asarray(xy_px, float) - np.asarray(principal_px, float)
+    s1, s2 = np.sin(theta1_rad), np.sin(theta2_rad)
+    sin_theta = np.hypot(s1, s2)
+    if sin_theta == 0.0:
+        return np.asarray(xy_px, float).copy()
+    theta = np.arcsin(sin_theta)
+    alpha = np.arctan2(s2, s1)  # steepest ascent direction in the CCD plane
+    ca, sa = np.cos(alpha), np.sin(alpha)
+    x_f = ca * xy[:, 0] + sa * xy[:, 1]  # eq. 11
+    y_f = -sa * xy[:, 0] + ca * xy[:, 1]
+    f = focal_length_px
+    # The steepest-ascent axis is raised by theta: the level frame sees the image
+    # vector (x_F, y_F, -f) turned down about y_F (eqs. 12-14).
+    denom = x_f * np.sin(theta) - f * np.cos(theta)
+    x_s = -f * (x_f * np.cos(theta) + f * np.sin(theta)) / denom
+    y_s = -f * y_f / denom
+    out = np.stack([ca * x_s - sa * y_s, sa * x_s + ca * y_s], axis=-1)
+    return out + np.asarray(principal_px, float)

@@ -1,0 +1,212 @@
+"""Sky background and noise maps from a coarse mesh of sigma-clipped boxes.
+
+Pixel convention: 0-based, (0, 0) is the centre of the first pixel, x = column,
+y = row (``img[y, x]``).
+
+The statistics are computed on the 2x2-binned image (sum of four pixels, see
+:func:`bin2x2`): binned pixel ``(u, v)`` covers full-resolution pixels
+``x = 2u, 2u+1`` and ``y = 2v, 2v+1``, so its centre is at full-resolution
+``(2u + 0.5, 2v + 0.5)``.  The binned image is cut into boxes of about
+``box_px`` full-resolution pixels; in each box a subsample of ~1000 binned
+pixels is sorted once and the median and IQR-based sigma are iterated with
+3-sigma clipping (stars and hot pixels fall in the upper tail).  Empty or
+invalid boxes are filled from their nearest valid neighbour, the mesh is
+median-filtered over 3x3 boxes (so a bright star cannot bias a box) and
+interpolated bilinearly between box centres (constant beyond the outer
+centres).  Because bilinear interpolation is separable, the full map is two
+small matrix products, and a stamp's background is ``Wy @ mesh @ Wx.T``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["BackgroundMesh", "bin2x2", "estimate_background", "interpolation_matrix"]
+
+_IQR_TO_SIGMA = 1.0 / 1.3489795
+_MIN_SAMPLES = 16
+
+
+def bin2x2(image: np.ndarray) -> np.ndarray:
+    """Sum 2x2 pixel blocks (float32); an odd last row/column is dropped.
+
+    Binned pixel ``[v, u]`` = ``image[2v:2v+2, 2u:2u+2].sum()``.
+    """
+    h2, w2 = image.shape[0] // 2, image.shape[1] // 2
+    if h2 == 0 or w2 == 0:
+        raise ValueError(f"image of shape {image.shape} is too small to bin 2x2")
+    a = image[0 : 2 * h2 : 2, 0 : 2 * w2 : 2].astype(np.float32, copy=True)
+    a += image[1 : 2 * h2 : 2, 0 : 2 * w2 : 2]
+    a += image[0 : 2 * h2 : 2, 1 : 2 * w2 : 2]
+    a += image[1 : 2 * h2 : 2, 1 : 2 * w2 : 2]
+    return a
+
+
+def interpolation_matrix(coord: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Linear-interpolation weights (len(coord), len(centres)), constant outside.
+
+    ``values_at_coord = W @ values_at_centres``.
+    """
+    coord = np.asarray(coord, dtype=float)
+    n = len(centres)
+    if n == 1:
+        return np.ones((coord.size, 1))
+    t = np.interp(coord, centres, np.arange(n, dtype=float))
+    i0 = np.clip(np.floor(t).astype(int), 0, n - 2)
+    f = t - i0
+    w = np.zeros((coord.size, n))
+    rows = np.arange(coord.size)
+    w[rows, i0] = 1.0 - f
+    w[rows, i0 + 1] += f
+    return w
+
+
+@dataclass(frozen=True)
+class BackgroundMesh:
+    """Background and noise on a mesh of boxes of the 2x2-binned image.
+
+    Attributes
+    ----------
+    level_binned : numpy.ndarray
+        (ny, nx) background of a binned pixel (sum of 4 pixels), ADU.
+    sigma_binned : numpy.ndarray
+        (ny, nx) noise (rms) of a binned pixel, ADU.
+    centres_u, centres_v : numpy.ndarray
+        Box centres in binned pixel coordinates (x and y).
+    shape_binned : tuple
+        Shape of the binned image.
+    """
+
+    level_binned: np.ndarray
+    sigma_binned: np.ndarray
+    centres_u: np.ndarray
+    centres_v: np.ndarray
+    shape_binned: tuple[int, int]
+
+    # -- binned resolution ---------------------------------------------------
+    def map_binned(self, mesh: np.ndarray) -> np.ndarray:
+        """Interpolate a mesh-shaped array to the whole binned image (float32)."""
+        wy = interpolation_matrix(np.arange(self.shape_binned[0]), self.centres_v).astype(np.float32)
+        wx = interpolation_matrix(np.arange(self.shape_binned[1]), self.centres_u).astype(np.float32)
+        return (wy @ mesh.astype(np.float32)) @ wx.T
+
+    # -- full resolution -----------------------------------------------------
+    def _weights_full(self, x_px: np.ndarray, y_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        wx = interpolation_matrix((np.asarray(x_px, float) - 0.5) / 2.0, self.centres_u)
+        wy = interpolation_matrix((np.asarray(y_px, float) - 0.5) / 2.0, self.centres_v)
+        return wx, wy
+
+    def level_grid(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+        """Per-pixel background (ADU) on the grid ``y_px`` x ``x_px`` (full resolution)."""
+        wx, wy = self._weights_full(x_px, y_px)
+        return (wy @ self.level_binned @ wx.T) * 0.25
+
+    def sigma_grid(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+        """Per-pixel noise (ADU rms) on a grid, white-noise scaling of the binned noise."""
+        wx, wy = self._weights_full(x_px, y_px)
+        return (wy @ self.sigma_binned @ wx.T) * 0.5
+
+    def sigma_at(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+        """Per-pixel noise (ADU rms) at points ``(x_px[i], y_px[i])``."""
+        wx, wy = self._weights_full(x_px, y_px)
+        return np.einsum("ij,jk,ik->i", wy, self.sigma_binned, wx) * 0.5
+
+    @property
+    def level_adu(self) -> float:
+        """Median per-pixel background over the mesh, ADU."""
+        return float(np.median(self.level_binned) * 0.25)
+
+    @property
+    def noise_adu(self) -> float:
+        """Median per-pixel noise over the mesh, ADU rms."""
+        return float(np.median(self.sigma_binned) * 0.5)
+
+
+def _clipped_stats(samples: np.ndarray, n_iter: int = 4, clip_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Row-wise clipped median and sigma of ``samples`` (rows = boxes); NaN-aware."""
+    s = np.sort(samples, axis=1)  # NaN sorts to the end
+    nrow, ncol = s.shape
+    rows = np.arange(nrow)
+    lo = np.zeros(nrow, dtype=np.int64)
+    hi = np.count_nonzero(np.isfinite(s), axis=1).astype(np.int64)
+    for _ in range(n_iter):
+        n = np.maximum(hi - lo, 1)
+        med = s[rows, np.minimum(lo + n // 2, ncol - 1)]
+        q1 = s[rows, np.minimum(lo + n // 4, ncol - 1)]
+        q3 = s[rows, np.minimum(lo + (3 * n) // 4, ncol - 1)]
+        sig = (q3 - q1) * _IQR_TO_SIGMA
+        new_lo = np.count_nonzero(s < (med - clip_sigma * sig)[:, None], axis=1)
+        new_hi = np.count_nonzero(s <= (med + clip_sigma * sig)[:, None], axis=1)
+        if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
+            break
+        lo, hi = new_lo, new_hi
+    n = hi - lo
+    med = s[rows, np.clip(lo + n // 2, 0, ncol - 1)].astype(float)
+    q1 = s[rows, np.clip(lo + n // 4, 0, ncol - 1)]
+    q3 = s[rows, np.clip(lo + (3 * n) // 4, 0, ncol - 1)]
+    sig = ((q3 - q1) * _IQR_TO_SIGMA).astype(float)
+    # quantised, almost noise-free data: IQR can be 0; fall back to the clipped rms
+    zero = (sig <= 0) & (n >= _MIN_SAMPLES)
+    if np.any(zero):
+        for r in np.flatnonzero(zero):
+            seg = s[r, lo[r] : hi[r]].astype(float)
+            sig[r] = seg.std()
+    bad = n < _MIN_SAMPLES
+    med[bad] = np.nan
+    sig[bad] = np.nan
+    return med, sig
+
+
+def _fill_nearest(mesh: np.ndarray) -> np.ndarray:
+    bad = ~np.isfinite(mesh)
+    if not bad.any():
+        return mesh
+    idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
+    return mesh[tuple(idx)]
+
+
+def estimate_background(binned: np.ndarray, box_px: int = 128, filter_size: int = 3) -> BackgroundMesh:
+    """Background and noise mesh of a 2x2-binned image.
+
+    Parameters
+    ----------
+    binned : numpy.ndarray
+        Output of :func:`bin2x2` (NaN allowed: ignored).
+    box_px : int
+        Box size in full-resolution pixels (the binned box is ``box_px // 2``);
+        the box count per axis is rounded so boxes tile the image.
+    filter_size : int
+        Median-filter size over the mesh (boxes).
+
+    Returns
+    -------
+    BackgroundMesh
+
+    Raises
+    ------
+    ValueError
+        ``box_px`` < 8, or no box has enough finite pixels.
+    """
+    if box_px < 8:
+        raise ValueError(f"box_px must be >= 8, got {box_px!r}")
+    hb, wb = binned.shape
+    box_b = box_px // 2
+    ny, nx = max(1, int(round(hb / box_b))), max(1, int(round(wb / box_b)))
+    bh, bw = hb // ny, wb // nx
+    step = max(1, int(np.sqrt(bh * bw / 1024.0)))
+    blocks = binned[: ny * bh, : nx * bw].reshape(ny, bh, nx, bw)[:, ::step, :, ::step]
+    samples = blocks.transpose(0, 2, 1, 3).reshape(ny * nx, -1)
+    med, sig = _clipped_stats(samples)
+    if not np.isfinite(med).any():
+        raise ValueError("no background box has enough finite pixels")
+    level = _fill_nearest(med.reshape(ny, nx))
+    sigma = _fill_nearest(sig.reshape(ny, nx))
+    if filter_size > 1 and (ny > 1 or nx > 1):
+        level = ndimage.median_filter(level, size=filter_size, mode="nearest")
+        sigma = ndimage.median_filter(sigma, size=filter_size, mode="nearest")
+    centres_v = np.arange(ny) * bh + (bh - 1) / 2.0
+    centres_u = np.arange(nx) * bw + (bw - 1) / 2.0
+    return BackgroundMesh(level, sigma, centres_u, centres_v, (hb, wb))

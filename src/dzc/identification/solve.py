@@ -1,0 +1,299 @@
+"""Single-frame star identification (seed section 2): triangles, affine fit, eq. 7, verification."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .field import FieldStars, tangent_basis
+from .matching import match_unique
+from .transform import AffineTransform, FitFailure, fit_affine, fit_similarity, similarity_batch
+from .triangles import TriangleIndex, build_triangles
+from .verify import log10_false_alarm
+
+
+@dataclass(frozen=True)
+class IdentifyConfig:
+    """Tuning of the identification, fixed for all frames (no per-case tuning).
+
+    Attributes
+    ----------
+    triangle_tiers : (detections, catalog stars) used for triangles, brightest
+        first; a frame that fails with one tier is tried with the next (false
+        detections can be bright)
+    focal_tolerance : fractional focal-length uncertainty accepted (1 % + margin)
+    centroid_sigma_px : largest centroid noise expected (1-sigma per axis)
+    min_side_px : shortest triangle side used (short sides carry little shape)
+    min_matches : fewest matched stars accepted for a solution
+    max_log10_false_alarm : largest accepted log10 chance-match probability
+    """
+
+    triangle_tiers: tuple[tuple[int, int], ...] = ((12, 36), (20, 48), (32, 64))
+    focal_tolerance: float = 0.015
+    centroid_sigma_px: float = 0.3
+    min_side_px: float = 120.0
+    min_matches: int = 7
+    max_log10_false_alarm: float = -6.0
+    max_hypotheses: int = 600
+
+    @property
+    def match_radius_px(self) -> float:
+        """eq. 7 tolerance: 5 sigma per axis, at least 1 px."""
+        return max(1.0, 5.0 * self.centroid_sigma_px)
+
+
+@dataclass
+class IdentifyStats:
+    """Counters of one identification, for comparing methods."""
+
+    triangles_built: int = 0
+    triangle_comparisons: int = 0
+    hypotheses: int = 0
+
+    def add(self, other: "IdentifyStats") -> None:
+        self.triangles_built += other.triangles_built
+        self.triangle_comparisons += other.triangle_comparisons
+        self.hypotheses += other.hypotheses
+
+
+@dataclass(frozen=True)
+class FrameSolution:
+    """A verified identification of one frame.
+
+    Attributes
+    ----------
+    transform : affine map theoretical CCD coordinates (``field.XY``) -> pixels
+    field : the catalog field, tangent point as used by ``transform``
+    det_index, field_index : matched detections and field stars (same length)
+    residual_px : (n, 2) measured minus predicted pixels of the matches
+    n_predicted : field stars predicted inside the sensor
+    log10_false_alarm : chance probability of a match this good (log10)
+    stats : counters
+    """
+
+    transform: AffineTransform
+    field: FieldStars
+    det_index: np.ndarray
+    field_index: np.ndarray
+    residual_px: np.ndarray
+    n_predicted: int
+    log10_false_alarm: float
+    stats: IdentifyStats = field(default_factory=IdentifyStats)
+
+    def __bool__(self) -> bool:
+        return True
+
+    @property
+    def ids(self) -> np.ndarray:
+        return self.field.ids[self.field_index]
+
+    @property
+    def n_matched(self) -> int:
+        return len(self.det_index)
+
+    @property
+    def rms_px(self) -> float:
+        return float(np.sqrt(np.mean(np.sum(self.residual_px**2, axis=1)))) if self.n_matched else float("nan")
+
+    @property
+    def azimuth_deg(self) -> float:
+        return float(np.rad2deg(self.transform.azimuth_rad))
+
+
+@dataclass(frozen=True)
+class IdentificationFailure:
+    """Falsy: the frame was not identified, and why."""
+
+    reason: str
+    stats: IdentifyStats = field(default_factory=IdentifyStats)
+    diagnostics: dict = field(default_factory=dict)
+
+    def __bool__(self) -> bool:
+        return False
+
+
+def _inside(xy: np.ndarray, shape_px: tuple[int, int], margin_px: float = 0.0) -> np.ndarray:
+    w, h = shape_px
+    return (xy[:, 0] >= -margin_px) & (xy[:, 0] <= w - 1 + margin_px) & (xy[:, 1] >= -margin_px) & (xy[:, 1] <= h - 1 + margin_px)
+
+
+def refine_solution(
+    transform: AffineTransform,
+    det_xy: np.ndarray,
+    field: FieldStars,
+    shape_px: tuple[int, int],
+    config: IdentifyConfig,
+    det_tree: cKDTree | None = None,
+    coarse_radius_px: float | None = None,
+    n_trials: int = 1,
+    stats: IdentifyStats | None = None,
+) -> FrameSolution | IdentificationFailure:
+    """From a rough transform: predict every field star (eq. 7), match, refit, re-centre, verify."""
+    stats = stats or IdentifyStats()
+    tree = det_tree if det_tree is not None else cKDTree(det_xy)
+    radius = config.match_radius_px
+    radii = ([coarse_radius_px] if coarse_radius_px else []) + [radius, radius]
+    current_field = field
+    matches = None
+    for step, r in enumerate(radii):
+        pred = transform.apply(current_field.XY)
+        pi, di, _d = match_unique(pred, det_xy, r, tree)
+        if len(pi) < 4:
+            return IdentificationFailure(
+                f"only {len(pi)} stars match the predicted field within {r:.1f} px", stats,
+                {"n_matched": int(len(pi))})
+        fit = fit_affine(current_field.XY[pi], det_xy[di])
+        if not fit:
+            return IdentificationFailure(fit.reason, stats)
+        transform = fit
+        matches = (pi, di)
+        if step == len(radii) - 2:
+            # re-centre the tangent plane on the frame centre: a prior pointing
+            # off by 0.5 deg would otherwise leave ~0.5 px of projective error
+            centre_xy = np.array([(shape_px[0] - 1) / 2.0, (shape_px[1] - 1) / 2.0])
+            c_tan = transform.inverse_apply(centre_xy[None])[0] / current_field.focal_length_px
+            new_center = tangent_basis(current_field.center_enu).T @ np.array([c_tan[0], c_tan[1], 1.0])
+            current_field = current_field.about(new_center)
+            transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
+    pi, di = matches
+    pred = transform.apply(current_field.XY)
+    inside = _inside(pred, shape_px)
+    n_pred = int(inside.sum())
+    residual = det_xy[di] - pred[pi]
+    n = len(pi)
+    area = float(shape_px[0] * shape_px[1])
+    lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, n_trials)
+    rms = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
+    diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa}
+    if n < config.min_matches:
+        return IdentificationFailure(f"only {n} stars identified (need {config.min_matches})", stats, diag)
+    if rms > 2.5 * config.centroid_sigma_px * np.sqrt(2.0):
+        return IdentificationFailure(f"residual rms {rms:.2f} px is inconsistent with centroid noise "
+                                     f"{config.centroid_sigma_px} px", stats, diag)
+    if lfa > config.max_log10_false_alarm:
+        return IdentificationFailure(f"chance-match probability 10^{lfa:.1f} is too high", stats, diag)
+    return FrameSolution(transform, current_field, di, pi, residual, n_pred, lfa, stats)
+
+
+def identify_frame(
+    det_xy: np.ndarray,
+    field: FieldStars,
+    shape_px: tuple[int, int],
+    config: IdentifyConfig = IdentifyConfig(),
+) -> FrameSolution | IdentificationFailure:
+    """Identify the stars of one frame on its own (seed section 2).
+
+    Parameters
+    ----------
+    det_xy : (N, 2) detections in pixels, brightest first (pixel convention of
+        :mod:`dzc.camera`)
+    field : catalog stars around the prior pointing, brightest first
+    shape_px : (width, height) of the sensor
+    config : tuning, the same for every frame
+
+    Returns
+    -------
+    FrameSolution or a falsy IdentificationFailure with the reason
+    """
+    det_xy = np.asarray(det_xy, float)
+    stats = IdentifyStats()
+    if len(det_xy) < 3:
+        return IdentificationFailure(f"{len(det_xy)} detections are too few to identify", stats)
+    if len(field) < 3:
+        return IdentificationFailure(f"{len(field)} catalog stars in the field are too few", stats)
+    failure: IdentificationFailure | None = None
+    for n_det, n_cat in config.triangle_tiers:
+        result = _identify_with(det_xy, field, shape_px, config, n_det, n_cat, stats)
+        if result:
+            return result
+        failure = result
+        if n_det >= len(det_xy) and n_cat >= len(field):
+            break
+    return failure
+
+
+def _identify_with(det_xy, field, shape_px, config, n_det, n_cat, stats):
+    eps = 2.0 * config.match_radius_px
+    diag_px = float(np.hypot(*shape_px))
+    obs = build_triangles(det_xy[:n_det], config.min_side_px, diag_px)
+    cat_xy = field.XY[:n_cat]
+    cat = build_triangles(cat_xy, config.min_side_px * (1 - config.focal_tolerance),
+                          diag_px * (1 + config.focal_tolerance))
+    index = TriangleIndex.build(cat)
+    stats.triangles_built += len(obs) + len(cat)
+    oi, ci = index.candidates(obs, config.focal_tolerance, eps)
+    stats.triangle_comparisons += len(oi)
+    if len(oi) == 0:
+        return IdentificationFailure("no catalog triangle matches the observed ones", stats)
+
+    det_pts = det_xy[obs.vertices[oi]]
+    cat_pts = cat_xy[cat.vertices[ci]]
+    best = None
+    for parity in (1, -1):
+        params, rms = similarity_batch(cat_pts, det_pts, parity)
+        scale = np.hypot(params[:, 0], params[:, 1])
+        ok = (rms <= eps) & (np.abs(scale - 1.0) <= config.focal_tolerance)
+        if not ok.any():
+            continue
+        idx = np.nonzero(ok)[0]
+        if len(idx) > config.max_hypotheses:
+            idx = idx[np.argsort(rms[idx])[: config.max_hypotheses]]
+        votes, members = _cluster(params[idx], parity, shape_px)
+        if best is None or votes > best[0]:
+            best = (votes, parity, idx[members])
+    if best is None:
+        return IdentificationFailure("no triangle pair is consistent with a similarity transform", stats)
+    votes, parity, members = best
+    stats.hypotheses += votes
+    det_ids = obs.vertices[oi[members]].ravel()
+    cat_ids = cat.vertices[ci[members]].ravel()
+    pairs, counts = np.unique(np.column_stack([det_ids, cat_ids]), axis=0, return_counts=True)
+    # keep, for each detection, its most voted catalog star, and one detection per star
+    order = np.argsort(-counts, kind="stable")
+    used_d, used_c, keep = set(), set(), []
+    for k in order:
+        d, c = pairs[k]
+        if d not in used_d and c not in used_c:
+            used_d.add(d)
+            used_c.add(c)
+            keep.append(k)
+    pairs = pairs[keep]
+    start = fit_similarity(cat_xy[pairs[:, 1]], det_xy[pairs[:, 0]], parity)
+    if not start:
+        return IdentificationFailure(start.reason, stats)
+    coarse = max(4.0 * config.match_radius_px, 6.0)
+    return refine_solution(start, det_xy, field, shape_px, config, coarse_radius_px=coarse,
+                           n_trials=max(1, stats.triangle_comparisons), stats=stats)
+
+
+def _cluster(params: np.ndarray, parity: int, shape_px: tuple[int, int]) -> tuple[int, np.ndarray]:
+    """Largest group of mutually consistent similarity hypotheses.
+
+    Each hypothesis is represented by where it sends three reference points
+    spread over the field; two agree when those land within 15 px.
+    """
+    w, h = shape_px
+    ref = np.array([[0.0, 0.0], [0.5 * w, 0.0], [0.0, 0.5 * h]])
+    a, b, tx, ty = params.T
+    yref = parity * ref[:, 1]
+    px = a[:, None] * ref[None, :, 0] - b[:, None] * yref[None, :] + tx[:, None]
+    py = b[:, None] * ref[None, :, 0] + a[:, None] * yref[None, :] + ty[:, None]
+    feats = np.concatenate([px, py], axis=1)
+    tree = cKDTree(feats)
+    neighbours = tree.query_ball_point(feats, 15.0, p=np.inf, return_sorted=False)
+    counts = np.fromiter((len(n) for n in neighbours), dtype=np.intp, count=len(neighbours))
+    best = int(np.argmax(counts))
+    return int(counts[best]), np.asarray(neighbours[best], np.intp)
+
+
+__all__ = [
+    "FitFailure",
+    "FrameSolution",
+    "IdentificationFailure",
+    "IdentifyConfig",
+    "IdentifyStats",
+    "identify_frame",
+    "refine_solution",
+]

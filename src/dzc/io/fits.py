@@ -1,0 +1,280 @@
+"""Read DZC frames from FITS files and write simulated frames.
+
+Pixel convention: the returned ``data`` is indexed ``data[y, x]`` with
+0-based x = column and y = row, (0, 0) the centre of the first pixel.  FITS
+pixel (1, 1) (``NAXIS1`` counts x) is our (0, 0); WCS keywords in the header
+(CRPIX etc.) stay 1-based and must be converted where they are used, once
+(subtract 1).
+
+Data are read memory-mapped with the raw values and scaled here
+(``value = BZERO + BSCALE * raw``, integer ``BLANK`` -> NaN), so only the
+selected image (or cube plane) is read and converted, once, to float32.
+
+Time: ``time_utc`` is ISO 8601 UTC at mid-exposure (``YYYY-MM-DDThh:mm:ss.ssssss``).
+Priority: ``DATE-MID`` (ISO), then ``MJD-MID``, then ``DATE-OBS`` (or
+``MJD-OBS``): when ``EXPTIME`` (or ``EXPOSURE``) is present DATE-OBS is taken
+as the exposure start and EXPTIME/2 is added; without it DATE-OBS is used as
+is.  ``TIMESYS`` (default UTC) gives the scale of these keywords.
+``time_note`` says which rule applied.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from astropy.io import fits
+
+__all__ = ["FitsError", "FitsFrame", "read_fits_image", "write_fits_image", "frame_time_utc"]
+
+_IMAGE_HDUS = (fits.PrimaryHDU, fits.ImageHDU, fits.CompImageHDU)
+_TIME_SCALES = {"UTC": "utc", "TT": "tt", "TAI": "tai", "TDB": "tdb", "TCG": "tcg", "TCB": "tcb", "UT1": "ut1"}
+
+
+class FitsError(ValueError):
+    """A FITS file cannot be used as a frame; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class FitsFrame:
+    """One image read from a FITS file.
+
+    Attributes
+    ----------
+    data : numpy.ndarray
+        2-D float32 array in physical units (BZERO/BSCALE applied), ``data[y, x]``.
+    header : astropy.io.fits.Header
+        Header of the HDU the image came from.
+    time_utc : str or None
+        Mid-exposure time, ISO 8601 UTC, or None when the header has no usable time.
+    time_note : str
+        How ``time_utc`` was obtained (or why it is None).
+    """
+
+    data: np.ndarray
+    header: fits.Header
+    time_utc: str | None
+    time_note: str
+
+
+def _select_hdu(hdul: fits.HDUList, hdu: int | str | None, name: str) -> fits.hdu.base._BaseHDU:
+    if hdu is not None:
+        try:
+            chosen = hdul[hdu]
+        except (KeyError, IndexError) as exc:
+            raise FitsError(f"{name}: no HDU {hdu!r} ({len(hdul)} HDUs in file)") from exc
+        if not isinstance(chosen, _IMAGE_HDUS) or chosen.header.get("NAXIS", 0) < 2:
+            raise FitsError(f"{name}: HDU {hdu!r} holds no image of 2 or more dimensions")
+        return chosen
+    for candidate in hdul:
+        if isinstance(candidate, _IMAGE_HDUS) and _naxis(candidate) >= 2:
+            return candidate
+    raise FitsError(f"{name}: no image HDU with 2-D data")
+
+
+def _naxis(h: fits.hdu.base._BaseHDU) -> int:
+    if isinstance(h, fits.CompImageHDU):
+        return int(h.header.get("NAXIS", 0))
+    shape = [int(h.header.get(f"NAXIS{i}", 0)) for i in range(1, int(h.header.get("NAXIS", 0)) + 1)]
+    return len(shape) if shape and all(n > 0 for n in shape) else 0
+
+
+def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane: int | None = None) -> FitsFrame:
+    """Read one 2-D image (or one plane of a cube) from a FITS file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        FITS file (``.fits``, ``.fit``, ``.fz`` compressed, ...).
+    hdu : int or str, optional
+        HDU index or EXTNAME; default: the first image HDU with >= 2-D data.
+    plane : int, optional
+        Plane index for a 3-D cube (``data[plane]``, i.e. FITS NAXIS3 = plane + 1);
+        required for cubes.  ``0`` is accepted for 2-D images.
+
+    Returns
+    -------
+    FitsFrame
+        ``data`` float32 ``[y, x]`` with 0-based pixel indices, header, time.
+
+    Raises
+    ------
+    FitsError
+        Missing, empty, truncated or non-FITS file; no image HDU; cube
+        without ``plane`` or plane out of range; all pixels zero or NaN.
+    """
+    name = os.fspath(path)
+    if not os.path.isfile(name):
+        raise FitsError(f"{name}: no such file")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with fits.open(name, memmap=True, do_not_scale_image_data=True, mode="readonly") as hdul:
+                chosen = _select_hdu(hdul, hdu, name)
+                header = chosen.header.copy()
+                raw = chosen.data
+                if raw is None:
+                    raise FitsError(f"{name}: selected HDU has no data")
+                data = _plane(np.asarray(raw), plane, name)
+                data = _scale(data, header)
+    except FitsError:
+        raise
+    except Exception as exc:  # astropy raises OSError, TypeError, ValueError for broken files
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise FitsError(f"{name}: not a readable FITS image (truncated or corrupt?): {msg}") from exc
+    finite = np.isfinite(data)
+    if not finite.any():
+        raise FitsError(f"{name}: all pixels are NaN (or infinite)")
+    if not np.any(data[finite] != 0):
+        raise FitsError(f"{name}: all pixels are zero")
+    time_utc, note = frame_time_utc(header)
+    return FitsFrame(data=data, header=header, time_utc=time_utc, time_note=note)
+
+
+def _plane(raw: np.ndarray, plane: int | None, name: str) -> np.ndarray:
+    # drop degenerate leading axes (e.g. NAXIS3 = 1)
+    while raw.ndim > 2 and raw.shape[0] == 1 and plane is None:
+        raw = raw[0]
+    if raw.ndim == 2:
+        if plane not in (None, 0):
+            raise FitsError(f"{name}: plane={plane!r} requested but the image is 2-D")
+        return raw
+    if raw.ndim == 3:
+        if plane is None:
+            raise FitsError(f"{name}: data is a 3-D cube of {raw.shape[0]} planes; pass plane=0..{raw.shape[0] - 1}")
+        if not (isinstance(plane, (int, np.integer)) and 0 <= plane < raw.shape[0]):
+            raise FitsError(f"{name}: plane={plane!r} out of range 0..{raw.shape[0] - 1}")
+        return raw[plane]
+    raise FitsError(f"{name}: data has {raw.ndim} dimensions {raw.shape}; expected 2-D or a 3-D cube")
+
+
+def _scale(raw: np.ndarray, header: fits.Header) -> np.ndarray:
+    bscale = float(header.get("BSCALE", 1.0))
+    bzero = float(header.get("BZERO", 0.0))
+    blank = header.get("BLANK") if raw.dtype.kind in "iu" else None
+    data = raw.astype(np.float32)  # the one copy out of the memory map
+    if bscale != 1.0:
+        data *= np.float32(bscale)
+    if bzero != 0.0:
+        data += np.float32(bzero)
+    if blank is not None:
+        data[raw == int(blank)] = np.nan
+    return data
+
+
+def frame_time_utc(header: Mapping[str, Any]) -> tuple[str | None, str]:
+    """Mid-exposure UTC from FITS time keywords.
+
+    Parameters
+    ----------
+    header : Mapping
+        FITS header (or dict) with DATE-MID / MJD-MID / DATE-OBS (+ TIME-OBS)
+        / MJD-OBS, EXPTIME or EXPOSURE, TIMESYS.
+
+    Returns
+    -------
+    (str or None, str)
+        ISO 8601 UTC time with microseconds, and a note on the rule used.
+    """
+    from astropy.time import Time, TimeDelta
+
+    timesys = str(header.get("TIMESYS", "UTC")).strip().upper() or "UTC"
+    scale = _TIME_SCALES.get(timesys)
+    sys_note = ""
+    if scale is None:
+        scale, sys_note = "utc", f"; unknown TIMESYS {timesys!r} taken as UTC"
+
+    def fmt(t: Time) -> str:
+        t = t.utc
+        t.precision = 6
+        return t.isot
+
+    try:
+        if "DATE-MID" in header and str(header["DATE-MID"]).strip():
+            return fmt(Time(_iso(str(header["DATE-MID"])), format="isot", scale=scale)), "DATE-MID (mid-exposure)" + sys_note
+        if "MJD-MID" in header:
+            return fmt(Time(float(header["MJD-MID"]), format="mjd", scale=scale)), "MJD-MID (mid-exposure)" + sys_note
+        start, key = None, None
+        if "DATE-OBS" in header and str(header["DATE-OBS"]).strip():
+            value = _iso(str(header["DATE-OBS"]))
+            if "T" not in value:
+                for tkey in ("TIME-OBS", "UTC-OBS", "UT", "UTSTART"):
+                    if tkey in header and str(header[tkey]).strip():
+                        value = f"{value}T{str(header[tkey]).strip()}"
+                        key = f"DATE-OBS + {tkey}"
+                        break
+                else:
+                    return None, f"DATE-OBS {header['DATE-OBS']!r} has no time of day" + sys_note
+            start, key = Time(value, format="isot", scale=scale), key or "DATE-OBS"
+        elif "MJD-OBS" in header:
+            start, key = Time(float(header["MJD-OBS"]), format="mjd", scale=scale), "MJD-OBS"
+        if start is None:
+            return None, "no time keyword (DATE-MID, MJD-MID, DATE-OBS, MJD-OBS)"
+        for ekey in ("EXPTIME", "EXPOSURE"):
+            if ekey in header:
+                exptime_s = float(header[ekey])
+                if np.isfinite(exptime_s) and exptime_s >= 0:
+                    mid = start + TimeDelta(exptime_s / 2.0, format="sec")
+                    return fmt(mid), f"{key} taken as exposure start, + {ekey}/2 = {exptime_s / 2.0:g} s" + sys_note
+        return fmt(start), f"{key} used as mid-exposure (no EXPTIME)" + sys_note
+    except (ValueError, TypeError) as exc:
+        return None, f"unparseable time keywords: {exc}".splitlines()[0]
+
+
+def _iso(value: str) -> str:
+    """Normalise FITS date strings ('YYYY-MM-DD[Thh:mm:ss]' or old 'DD/MM/YY')."""
+    value = value.strip().rstrip("Z")
+    if "/" in value and len(value) == 8:
+        dd, mm, yy = value.split("/")
+        value = f"19{yy}-{mm}-{dd}"
+    return value.replace(" ", "T")
+
+
+def write_fits_image(path: str | os.PathLike, data_uint16: np.ndarray, header_dict: Mapping[str, Any] | None = None) -> Path:
+    """Write a uint16 image atomically (temporary file, then ``os.replace``).
+
+    The data are stored as BITPIX 16 with BZERO = 32768 (the FITS convention
+    for unsigned 16-bit), ``data_uint16[y, x]`` becoming FITS pixel (x+1, y+1).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Output file; its directory must exist.
+    data_uint16 : numpy.ndarray
+        2-D (or 3-D cube) array of uint16, or integers within 0..65535.
+    header_dict : Mapping, optional
+        Keyword -> value, or keyword -> (value, comment).
+
+    Returns
+    -------
+    pathlib.Path
+        The written path.
+    """
+    arr = np.asarray(data_uint16)
+    if arr.ndim not in (2, 3):
+        raise FitsError(f"{os.fspath(path)}: data must be 2-D or 3-D, got shape {arr.shape}")
+    if arr.dtype != np.uint16:
+        if arr.dtype.kind not in "iu" or (arr.size and (arr.min() < 0 or arr.max() > 65535)):
+            raise FitsError(f"{os.fspath(path)}: data must be uint16 (or integers in 0..65535), got {arr.dtype}")
+        arr = arr.astype(np.uint16)
+    out = Path(path)
+    header = fits.Header()
+    for key, value in (header_dict or {}).items():
+        header[key] = tuple(value) if isinstance(value, (tuple, list)) else value
+    hdu = fits.PrimaryHDU(data=arr, header=header)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent if str(out.parent) else ".")
+    os.close(fd)
+    try:
+        hdu.writeto(tmp, overwrite=True, checksum=False)
+        os.replace(tmp, out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return out
