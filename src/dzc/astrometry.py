@@ -212,6 +212,19 @@ def observed_enu(
     no refraction.
     """
     ra, dec, px = propagate(stars, epoch_jyear, instant.jyear)
+    return observed_enu_propagated(ra, dec, px, instant, site, corrections)
+
+
+def observed_enu_propagated(
+    ra_rad: np.ndarray,
+    dec_rad: np.ndarray,
+    parallax_arcsec: np.ndarray,
+    instant: Instant,
+    site: Site,
+    corrections: Corrections = Corrections(),
+) -> np.ndarray:
+    """Observed places (ENU unit vectors) of ICRS positions already moved to the date."""
+    ra, dec, px = ra_rad, dec_rad, parallax_arcsec
     astrom = astrom_for(instant, site, corrections)
     zeros = np.zeros_like(ra)
     ri, di = erfa.atciq(ra, dec, zeros, zeros, px, zeros, astrom)

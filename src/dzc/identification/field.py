@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import erfa
 import numpy as np
 
-from ..astrometry import CONE_MARGIN_RAD, Corrections, Instant, Site, observed_enu, zenith_icrs
+from ..astrometry import CONE_MARGIN_RAD, Corrections, Instant, Site, astrom_for, propagate, zenith_icrs
 from ..camera import CameraModel
 from ..catalog import Catalog
 from ..units import DEG
@@ -51,14 +52,96 @@ def tangent_basis(center_enu: np.ndarray) -> np.ndarray:
     """Rows east', north', centre: east' is ENU east made perpendicular to the centre."""
     c = np.asarray(center_enu, float)
     east = np.array([1.0, 0.0, 0.0]) - c[0] * c
-    east /= np.linalg.norm(east)
-    return np.vstack([east, np.cross(c, east), c])
+    east /= np.sqrt(east @ east)
+    north = np.array([c[1] * east[2] - c[2] * east[1], c[2] * east[0] - c[0] * east[2], c[0] * east[1] - c[1] * east[0]])
+    return np.array([east, north, c])
 
 
 def tangent_about(enu: np.ndarray, center_enu: np.ndarray) -> np.ndarray:
     """Gnomonic standard coordinates (N, 2) of unit vectors about ``center_enu``."""
     local = np.asarray(enu, float) @ tangent_basis(center_enu).T
     return local[:, :2] / local[:, 2:3]
+
+
+@dataclass(frozen=True)
+class SkyPatch:
+    """Catalog stars around a site's zenith during a cycle, moved to the cycle's epoch once.
+
+    Proper motion over a cycle (minutes) is far below a milliarcsecond, so the
+    space motion is applied once; each frame then needs only the ERFA
+    star-independent parameters and two vectorised calls (:meth:`field`).
+    """
+
+    catalog_index: np.ndarray
+    ids: np.ndarray
+    mag: np.ndarray
+    ra_rad: np.ndarray
+    dec_rad: np.ndarray
+    parallax_arcsec: np.ndarray
+    site: Site
+    radius_rad: float
+    corrections: Corrections
+    astrom: np.ndarray  # ERFA star-independent parameters at the first instant
+
+    @property
+    def _zeros(self) -> np.ndarray:
+        return np.zeros_like(self.ra_rad)
+
+    def field(self, instant: Instant, camera: CameraModel) -> FieldStars:
+        """The stars of this patch within ``radius_rad`` of the zenith at ``instant``.
+
+        The ERFA star-independent parameters are computed once for the patch and
+        only the Earth rotation angle is updated per frame (``erfa.aper13``):
+        over +-15 min the neglected change of annual aberration and
+        precession-nutation stays below 5 mas, 0.002 px, far inside the
+        identification tolerances. Positioning recomputes exact places.
+        """
+        astrom = self.astrom.copy()
+        ut1 = instant.utc2 + instant.dut1_s / 86400.0 if self.corrections.dut1 else instant.utc2
+        astrom = erfa.aper13(instant.utc1, ut1, astrom)
+        ri, di = erfa.atciq(self.ra_rad, self.dec_rad, self._zeros, self._zeros, self.parallax_arcsec, self._zeros, astrom)
+        az, zd, _ha, _dec, _ra = erfa.atioq(ri, di, astrom)
+        sz = np.sin(zd)
+        enu = np.stack([sz * np.sin(az), sz * np.cos(az), np.cos(zd)], axis=-1)
+        keep = enu[:, 2] >= np.cos(self.radius_rad)
+        enu = enu[keep]
+        f = camera.focal_length_px
+        return FieldStars(
+            catalog_index=self.catalog_index[keep],
+            ids=self.ids[keep],
+            mag=self.mag[keep],
+            enu=enu,
+            center_enu=np.array([0.0, 0.0, 1.0]),
+            XY=enu[:, :2] / enu[:, 2:3] * f,
+            focal_length_px=f,
+        )
+
+
+def sky_patch(
+    catalog: Catalog,
+    camera: CameraModel,
+    instants: list[Instant],
+    site: Site,
+    *,
+    prior_error_rad: float = 0.5 * DEG,
+    mag_limit: float | None = None,
+    corrections: Corrections = Corrections(),
+) -> SkyPatch:
+    """Catalog stars that any frame of ``instants`` can see (pointing up to ``prior_error_rad`` off)."""
+    radius = camera.half_diagonal_rad + prior_error_rad + CONE_MARGIN_RAD
+    # the zenith moves along a small circle: its ends bound the whole path
+    ends = sorted(instants, key=lambda i: i.utc1 + i.utc2)
+    zeniths = np.array([zenith_icrs(i, site, corrections) for i in (ends[0], ends[-1])])
+    mid = zeniths.mean(axis=0)
+    mid /= np.linalg.norm(mid)
+    spread = float(np.max(np.arccos(np.clip(zeniths @ mid, -1, 1))))
+    idx = catalog.cone(mid, radius + spread, mag_limit=mag_limit)
+    stars = catalog.stars[idx]
+    jyear = float(np.mean([i.jyear for i in instants]))
+    ra, dec, px = propagate(stars, catalog.epoch_jyear, jyear)
+    middle = sorted(instants, key=lambda i: i.utc1 + i.utc2)[len(instants) // 2]
+    return SkyPatch(idx, np.asarray(stars["id"], np.int64), np.asarray(stars["mag"], float), ra, dec, px, site,
+                    radius, corrections, astrom_for(middle, site, corrections))
 
 
 def field_stars(
@@ -71,19 +154,7 @@ def field_stars(
     mag_limit: float | None = None,
     corrections: Corrections = Corrections(),
 ) -> FieldStars:
-    """Catalog stars within the field of a frame pointed at the site's zenith (up to ``prior_error_rad`` off)."""
-    radius = camera.half_diagonal_rad + prior_error_rad + CONE_MARGIN_RAD
-    idx = catalog.cone(zenith_icrs(instant, site, corrections), radius, mag_limit=mag_limit)
-    stars = catalog.stars[idx]
-    enu = observed_enu(stars, catalog.epoch_jyear, instant, site, corrections)
-    zenith = np.array([0.0, 0.0, 1.0])
-    f = camera.focal_length_px
-    return FieldStars(
-        catalog_index=idx,
-        ids=np.asarray(stars["id"], np.int64),
-        mag=np.asarray(stars["mag"], float),
-        enu=enu,
-        center_enu=zenith,
-        XY=enu[:, :2] / enu[:, 2:3] * f,
-        focal_length_px=f,
-    )
+    """Catalog stars within the field of one frame pointed at the site's zenith (up to ``prior_error_rad`` off)."""
+    patch = sky_patch(catalog, camera, [instant], site, prior_error_rad=prior_error_rad, mag_limit=mag_limit,
+                      corrections=corrections)
+    return patch.field(instant, camera)

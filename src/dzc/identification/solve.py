@@ -129,12 +129,18 @@ def refine_solution(
     coarse_radius_px: float | None = None,
     n_trials: int = 1,
     stats: IdentifyStats | None = None,
+    recenter: bool = True,
 ) -> FrameSolution | IdentificationFailure:
-    """From a rough transform: predict every field star (eq. 7), match, refit, re-centre, verify."""
+    """From a rough transform: predict every field star (eq. 7), match, refit, verify.
+
+    With ``recenter`` the tangent plane is moved to the frame centre before the
+    last refit (needed when the prior pointing is far off); without it, one
+    match-and-refit at the eq. 7 radius follows the given transform.
+    """
     stats = stats or IdentifyStats()
     tree = det_tree if det_tree is not None else cKDTree(det_xy)
     radius = config.match_radius_px
-    radii = ([coarse_radius_px] if coarse_radius_px else []) + [radius, radius]
+    radii = ([coarse_radius_px] if coarse_radius_px else []) + [radius] + ([radius] if recenter else [])
     current_field = field
     matches = None
     for step, r in enumerate(radii):
@@ -149,7 +155,7 @@ def refine_solution(
             return IdentificationFailure(fit.reason, stats)
         transform = fit
         matches = (pi, di)
-        if step == len(radii) - 2:
+        if recenter and step == len(radii) - 2:
             # re-centre the tangent plane on the frame centre: a prior pointing
             # off by 0.5 deg would otherwise leave ~0.5 px of projective error
             centre_xy = np.array([(shape_px[0] - 1) / 2.0, (shape_px[1] - 1) / 2.0])

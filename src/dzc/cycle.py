@@ -1,0 +1,406 @@
+"""The pipeline of one positioning cycle: tilt correction, anchors, common stars, new stars.
+
+Pure: takes star lists already read (``CycleInput``) and returns a
+``CycleResult``; files, clocks for the user and printing live in ``io``/``cli``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .astrometry import Corrections, Site, instant_from_iso, seconds_between
+from .camera import CameraModel, inclinometer_to_tilt, level_pixels
+from .catalog import load_catalog
+from .identification import (
+    FrameSolution,
+    IdentificationFailure,
+    IdentifyConfig,
+    IdentifyStats,
+    fit_affine,
+    fit_similarity,
+    identify_frame,
+    match_unique,
+    refine_solution,
+)
+from .identification.field import sky_patch
+from .reduction import ReductionModel, psi_from_matrix, rotation_pixel_from_anchors
+from .units import EARTH_ROTATION_RAD_S
+
+MODES = ("common", "independent")
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    """One frame's measurements: detections (pixel convention of :mod:`dzc.camera`), brightest first."""
+
+    position: int
+    time_utc: str
+    rotation_deg: float
+    xy_px: np.ndarray
+    flux: np.ndarray
+    tilt_arcsec: tuple[float, float] | None = None
+    failure: str | None = None  # set when the frame's data could not be read or detected
+
+
+@dataclass(frozen=True)
+class CycleInput:
+    site: Site
+    camera: CameraModel
+    frames: tuple[FrameInput, ...]
+    catalog: str = "hip2"
+    anchors: tuple[int, ...] | None = None
+    mag_limit: float | None = None
+
+
+@dataclass(frozen=True)
+class CycleConfig:
+    """Explicit settings of the cycle solver."""
+
+    identify: IdentifyConfig = IdentifyConfig()
+    common_radius_px: float = 3.0  # eq. 25 threshold
+    coarse_radius_px: float = 25.0
+    min_common: int = 5
+    trust_site_latitude: bool = True
+    prior_error_deg: float = 0.5
+    corrections: Corrections = Corrections()
+
+
+@dataclass
+class FrameResult:
+    """What the cycle found in one frame (arrays are per detection, in input order)."""
+
+    position: int
+    status: str  # "identified" | "failed"
+    reason: str | None
+    ids: np.ndarray  # catalog id, 0 where unidentified
+    methods: np.ndarray  # "anchor" | "common" | "new" | "independent" | ""
+    residual_px: np.ndarray  # |measured - predicted| of identified stars, NaN otherwise
+    level_xy_px: np.ndarray
+    solution: FrameSolution | None
+    stats: dict = field(default_factory=dict)
+    anchor: int | None = None
+    common_residual_px: np.ndarray | None = None  # (n_common, 2) after refit
+
+    @property
+    def azimuth_deg(self) -> float | None:
+        return self.solution.azimuth_deg if self.solution else None
+
+
+@dataclass
+class CycleResult:
+    mode: str
+    frames: list[FrameResult]
+    anchors: tuple[int, ...]
+    anchors_chosen: bool
+    stats: dict
+    model: ReductionModel | None = None
+
+
+def _tilt(frame: FrameInput, camera: CameraModel) -> tuple[float, float]:
+    if frame.tilt_arcsec is None:
+        return 0.0, 0.0
+    return inclinometer_to_tilt(frame.tilt_arcsec[0], frame.tilt_arcsec[1], camera.inclinometer_angle_deg)
+
+
+def _level(frame: FrameInput, camera: CameraModel) -> np.ndarray:
+    t1, t2 = _tilt(frame, camera)
+    if len(frame.xy_px) == 0:
+        return np.empty((0, 2))
+    return level_pixels(frame.xy_px, t1, t2, camera.focal_length_px, camera.principal_px)
+
+
+def _empty_result(frame: FrameInput, level_xy: np.ndarray, reason: str, stats: dict | None = None) -> FrameResult:
+    n = len(frame.xy_px)
+    return FrameResult(frame.position, "failed", reason, np.zeros(n, np.int64), np.full(n, "", dtype=object),
+                       np.full(n, np.nan), level_xy, None, stats or {})
+
+
+def _result_from_solution(frame, level_xy, sol: FrameSolution, method: str, stats: dict) -> FrameResult:
+    n = len(frame.xy_px)
+    ids = np.zeros(n, np.int64)
+    methods = np.full(n, "", dtype=object)
+    resid = np.full(n, np.nan)
+    ids[sol.det_index] = sol.ids
+    methods[sol.det_index] = method
+    resid[sol.det_index] = np.hypot(*sol.residual_px.T)
+    return FrameResult(frame.position, "identified", None, ids, methods, resid, level_xy, sol, stats)
+
+
+def _choose_anchors(frames: list[FrameInput], requested: tuple[int, ...] | None) -> tuple[list[int], bool]:
+    """Anchor positions in order of preference: requested, else 9 and 10, else the two best frames."""
+    positions = [f.position for f in frames if f.failure is None]
+    if requested:
+        return [p for p in requested if p in positions], False
+    if 9 in positions and 10 in positions:
+        return [9, 10], False
+    by_count = sorted((f for f in frames if f.failure is None), key=lambda f: -len(f.xy_px))
+    if not by_count:
+        return [], True
+    first = by_count[0]
+    # the second anchor: as many stars as possible, far in rotation (the rotation pixel needs it)
+    def score(f):
+        d = abs((f.rotation_deg - first.rotation_deg + 180) % 360 - 180)
+        return len(f.xy_px) * (0.5 + 0.5 * np.sin(np.deg2rad(d / 2)))
+    rest = sorted((f for f in by_count[1:]), key=lambda f: -score(f))
+    return [first.position] + [f.position for f in rest[:1]], True
+
+
+def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = CycleConfig()) -> CycleResult:
+    """Identify the stars of every frame of a cycle.
+
+    ``mode="independent"`` identifies each frame on its own (seed section 2);
+    ``mode="common"`` identifies the anchors on their own, predicts their stars
+    into the other frames with the reduction model, finds the common stars and
+    identifies only the new ones (seed sections 3-4).
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    t_start = time.perf_counter()
+    catalog = load_catalog(cycle.catalog)
+    camera = cycle.camera
+    shape = (camera.width_px, camera.height_px)
+    frames = list(cycle.frames)
+    usable = [f for f in frames if f.failure is None]
+    instants = {f.position: instant_from_iso(f.time_utc) for f in usable}
+    patch = sky_patch(catalog, camera, list(instants.values()), cycle.site,
+                      prior_error_rad=np.deg2rad(config.prior_error_deg), mag_limit=cycle.mag_limit,
+                      corrections=config.corrections) if usable else None
+
+    levels = {f.position: _level(f, camera) for f in frames}
+    fields = {}
+
+    def field_of(pos):
+        if pos not in fields:
+            fields[pos] = patch.field(instants[pos], camera)
+        return fields[pos]
+
+    results: dict[int, FrameResult] = {}
+    frame_ms: dict[int, float] = {}
+
+    def independent(frame: FrameInput, method: str, why: str | None = None) -> FrameResult:
+        t0 = time.perf_counter()
+        sol = identify_frame(levels[frame.position], field_of(frame.position), shape, config.identify)
+        st = _stats_dict(sol.stats)
+        if why:
+            st["fallback_reason"] = why
+        if sol:
+            res = _result_from_solution(frame, levels[frame.position], sol, method, st)
+        else:
+            res = _empty_result(frame, levels[frame.position], sol.reason, st)
+        frame_ms[frame.position] = (time.perf_counter() - t0) * 1000
+        return res
+
+    for f in frames:
+        if f.failure is not None:
+            results[f.position] = _empty_result(f, levels[f.position], f.failure)
+
+    anchors: list[int] = []
+    anchors_chosen = False
+    model = None
+    if mode == "independent":
+        for f in usable:
+            results[f.position] = independent(f, "new")
+    else:
+        candidates, anchors_chosen = _choose_anchors(usable, cycle.anchors)
+        by_pos = {f.position: f for f in usable}
+        # identify anchors on their own; a failed anchor is replaced by the next best frame
+        tried = set()
+        queue = list(candidates)
+        while len(anchors) < 2 and (queue or len(tried) < len(usable)):
+            if not queue:
+                rest = sorted((f for f in usable if f.position not in tried), key=lambda f: -len(f.xy_px))
+                if not rest:
+                    break
+                queue.append(rest[0].position)
+                anchors_chosen = True
+            pos = queue.pop(0)
+            if pos in tried:
+                continue
+            tried.add(pos)
+            res = independent(by_pos[pos], "anchor")
+            results[pos] = res
+            if res.status == "identified":
+                anchors.append(pos)
+        if anchors:
+            model = _reduction_model(anchors, results, by_pos, camera, cycle.site, config)
+            for f in usable:
+                if f.position in results:
+                    continue
+                t0 = time.perf_counter()
+                results[f.position] = _solve_by_common_stars(
+                    f, anchors, results, by_pos, levels, field_of(f.position), model, shape, config, independent)
+                frame_ms.setdefault(f.position, (time.perf_counter() - t0) * 1000)
+        else:
+            for f in usable:
+                if f.position not in results:
+                    results[f.position] = independent(f, "new", "no anchor frame could be identified")
+
+    ordered = [results[f.position] for f in frames]
+    for r in ordered:
+        r.stats.setdefault("identify_ms", frame_ms.get(r.position, 0.0))
+    totals = {
+        "identify_ms": (time.perf_counter() - t_start) * 1000,
+        "triangles_built": int(sum(r.stats.get("triangles_built", 0) for r in ordered)),
+        "triangle_comparisons": int(sum(r.stats.get("triangle_comparisons", 0) for r in ordered)),
+        "n_common": int(sum(r.stats.get("n_common", 0) for r in ordered)),
+        "n_new": int(sum(r.stats.get("n_new", 0) for r in ordered)),
+        "n_identified_stars": int(sum(int((r.ids != 0).sum()) for r in ordered)),
+        "n_frames_identified": int(sum(r.status == "identified" for r in ordered)),
+        "n_frames": len(ordered),
+        "n_fallbacks": int(sum("fallback_reason" in r.stats for r in ordered)),
+    }
+    return CycleResult(mode, ordered, tuple(anchors), anchors_chosen, totals, model)
+
+
+def _stats_dict(st: IdentifyStats) -> dict:
+    return {"triangles_built": st.triangles_built, "triangle_comparisons": st.triangle_comparisons,
+            "hypotheses": st.hypotheses}
+
+
+def _reduction_model(anchors, results, by_pos, camera, site, config) -> ReductionModel:
+    sols = [results[a].solution for a in anchors]
+    f_fit = float(np.mean([s.transform.scale for s in sols])) * camera.focal_length_px
+    parity = sols[0].transform.parity
+    z = None
+    if len(sols) == 2:
+        z = rotation_pixel_from_anchors(sols[0].transform, sols[0].field.center_enu, sols[1].transform,
+                                        sols[1].field.center_enu, camera.focal_length_px)
+    if z is None:
+        z = camera.principal_px
+    lat = site.lat_rad
+    if not config.trust_site_latitude and len(anchors) == 2:
+        from .reduction import estimate_latitude
+
+        a, b = anchors
+        ra, rb = results[a], results[b]
+        common, ia, ib = np.intersect1d(ra.ids[ra.ids != 0], rb.ids[rb.ids != 0], return_indices=True)
+        if len(common) >= 3:
+            xa = ra.level_xy_px[np.nonzero(ra.ids)[0][ia]]
+            xb = rb.level_xy_px[np.nonzero(rb.ids)[0][ib]]
+            m0 = ReductionModel(f_fit, z, lat, parity)
+            lat = estimate_latitude(xa, xb, m0, psi_from_matrix(ra.solution.transform.matrix, parity),
+                                    seconds_between(by_pos[a].time_utc, by_pos[b].time_utc),
+                                    by_pos[b].rotation_deg - by_pos[a].rotation_deg, lat)
+    return ReductionModel(f_fit, np.asarray(z, float), lat, parity)
+
+
+def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, shape, config, independent):
+    """Common stars from the nearest anchor, then the new stars by eq. 7; fall back to independent."""
+    anchor = min(anchors, key=lambda a: _anchor_cost(frame, by_pos[a], model))
+    ares = results[anchor]
+    asol = ares.solution
+    src = np.nonzero(ares.ids)[0]
+    src_xy = ares.level_xy_px[src]
+    src_ids = ares.ids[src]
+    psi = psi_from_matrix(asol.transform.matrix, model.parity)
+    dt = seconds_between(by_pos[anchor].time_utc, frame.time_utc)
+    drot = frame.rotation_deg - by_pos[anchor].rotation_deg
+    pred = model.predict(src_xy, psi, dt, drot)
+    det = levels[frame.position]
+    stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
+    found = _match_prediction(pred, det, shape, config)
+    if not found:
+        return independent(frame, "new", f"the common-star prediction from frame {anchor} did not fit: {found.reason}")
+    pi, di, common_resid, raw_resid, det_tree = found
+    # the frame transform from the common stars' catalog places, then eq. 7 for all field stars
+    id_to_field = {int(i): k for k, i in enumerate(fld.ids)}
+    fidx = np.array([id_to_field.get(int(i), -1) for i in src_ids[pi]])
+    ok = fidx >= 0
+    if ok.sum() < config.min_common:
+        return independent(frame, "new", f"only {int(ok.sum())} common stars are in the frame's catalog field")
+    start = fit_affine(fld.XY[fidx[ok]], det[di[ok]])
+    if not start:
+        return independent(frame, "new", f"common stars: {start.reason}")
+    st = IdentifyStats()
+    sol = refine_solution(start, det, fld, shape, config.identify, det_tree=det_tree, n_trials=1, stats=st,
+                          recenter=False)
+    if not sol:
+        return independent(frame, "new", f"common stars did not verify: {sol.reason}")
+    # a common star keeps its id only where eq. 7 agrees with the prediction
+    common_det = {int(d): int(i) for d, i in zip(di[ok], src_ids[pi][ok])}
+    res = _result_from_solution(frame, det, sol, "new", stats)
+    n_common = 0
+    for d in np.nonzero(res.ids)[0]:
+        if common_det.get(int(d)) == int(res.ids[d]):
+            res.methods[d] = "common"
+            n_common += 1
+    res.anchor = anchor
+    res.common_residual_px = common_resid
+    abs_r = np.abs(common_resid)
+    res.stats.update({
+        "anchor": anchor,
+        "n_common": n_common,
+        "n_new": int((res.methods == "new").sum()),
+        "common_residual_max_px": float(abs_r.max()) if len(abs_r) else 0.0,
+        "common_residual_rms_px": float(np.sqrt(np.mean(np.sum(common_resid**2, axis=1)))) if len(abs_r) else 0.0,
+        "prediction_offset_px": float(np.median(np.hypot(*raw_resid.T))) if len(raw_resid) else 0.0,
+    })
+    return res
+
+
+def _anchor_cost(frame, anchor_frame, model) -> float:
+    """Expected mean displacement (px) between a frame and an anchor: Earth rotation plus the turn."""
+    dt = abs(seconds_between(anchor_frame.time_utc, frame.time_utc))
+    drot = abs((frame.rotation_deg - anchor_frame.rotation_deg + 180) % 360 - 180)
+    shift_px = EARTH_ROTATION_RAD_S * dt * abs(np.cos(model.lat_rad)) * model.focal_length_px
+    return shift_px + np.deg2rad(drot) * 1500.0
+
+
+@dataclass(frozen=True)
+class _PredictionFailure:
+    reason: str
+
+    def __bool__(self) -> bool:
+        return False
+
+
+def _match_prediction(pred, det, shape, config):
+    """Coarse shift by voting, match, refit a similarity, then the eq. 25 test.
+
+    Returns (pred_index, det_index, residual_after_refit (n, 2), residual_before (n, 2)) or a falsy failure.
+    """
+    w, h = shape
+    margin = 150.0
+    inside = (pred[:, 0] > -margin) & (pred[:, 0] < w - 1 + margin) & (pred[:, 1] > -margin) & (pred[:, 1] < h - 1 + margin)
+    cand = np.nonzero(inside)[0]
+    if len(cand) < config.min_common or len(det) < config.min_common:
+        return _PredictionFailure(f"{len(cand)} predicted stars fall on the sensor")
+    # 1. coarse shift: the densest cell of detection-minus-prediction vectors,
+    # counted on two grids offset by half a cell so a cluster is never split
+    diffs = (det[None, :, :] - pred[cand][:, None, :]).reshape(-1, 2)
+    cell = 2.0 * config.coarse_radius_px
+    best_count, shift = 0, None
+    for offset in (0.0, 0.5 * cell):
+        keys = np.floor((diffs + offset) / cell).astype(np.int64)
+        flat = keys[:, 0] * 1_000_003 + keys[:, 1]
+        uniq, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best_count = int(counts[k])
+            shift = np.median(diffs[inverse.ravel() == k], axis=0)
+    if best_count < config.min_common:
+        return _PredictionFailure(f"no consistent shift (best cluster {best_count} stars)")
+    det_tree = cKDTree(det)
+    moved = pred[cand] + shift
+    # 2. refit a similarity on the coarse matches, then tighten
+    # the errors left (rotation-axis pixel, rotation angle) make a similarity: one refit removes them
+    pi, di, _ = match_unique(moved, det, config.coarse_radius_px, det_tree)
+    if len(pi) < config.min_common:
+        return _PredictionFailure(f"only {len(pi)} common stars within {config.coarse_radius_px:.0f} px")
+    transform = fit_similarity(pred[cand][pi], det[di], 1)
+    if not transform:
+        return _PredictionFailure(transform.reason)
+    # 3. eq. 25: |dx| <= eps and |dy| <= eps after the refit
+    refined = transform.apply(pred[cand])
+    pi, di, _ = match_unique(refined, det, config.common_radius_px * np.sqrt(2.0), det_tree)
+    resid = det[di] - refined[pi]
+    box = np.all(np.abs(resid) <= config.common_radius_px, axis=1)
+    pi, di, resid = pi[box], di[box], resid[box]
+    if len(pi) < config.min_common:
+        return _PredictionFailure(f"only {len(pi)} common stars pass the {config.common_radius_px} px test")
+    raw = det[di] - pred[cand][pi]
+    return cand[pi], di, resid, raw, det_tree

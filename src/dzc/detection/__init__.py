@@ -1,0 +1,27 @@
+"""Star detection in DZC frames: background, segmentation, PSF-fit centroids, artefact rejection.
+
+Pixel convention: 0-based, (0, 0) is the centre of the first pixel, x = column,
+y = row (``img[y, x]``); ``Detections.xy_px[i] = (x, y)``.
+
+Main entry: :func:`detect_stars` -> :class:`Detections` (brightest first,
+flag bits :data:`SATURATED`, :data:`EDGE`, :data:`BLENDED`).
+"""
+
+from .background import BackgroundMesh, bin2x2, estimate_background
+from .centroid import PsfFit, fit_gaussians
+from .detect import detect_stars
+from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
+
+__all__ = [
+    "BLENDED",
+    "EDGE",
+    "SATURATED",
+    "BackgroundMesh",
+    "DetectionError",
+    "Detections",
+    "PsfFit",
+    "bin2x2",
+    "detect_stars",
+    "estimate_background",
+    "fit_gaussians",
+]

@@ -1,0 +1,241 @@
+"""Sub-pixel centroids: batched Levenberg-Marquardt fit of pixel-integrated Gaussians.
+
+Pixel convention: 0-based, (0, 0) is the centre of the first pixel, x = column,
+y = row (``img[y, x]``); pixel i covers [i - 0.5, i + 0.5].
+
+Model of a stamp holding K stars (K >= 1, fitted jointly for blends)::
+
+    m(x, y) = B + sum_k A_k * Px_k(x) * Py_k(y)
+    Px_k(x) = 0.5 * (erf((x + 0.5 - x_k) / (sqrt2 s)) - erf((x - 0.5 - x_k) / (sqrt2 s)))
+
+i.e. a circular Gaussian of sigma ``s`` (shared by the K stars) integrated
+exactly over each pixel, so ``A_k`` is the star's total flux.  Parameters per
+stamp: (A_k, x_k, y_k) for each star, s and B.  Pixels of weight 0 (NaN,
+saturated, dead or outside the image) do not enter the fit, so saturated stars
+are centred on their wings.  All stamps of one batch share K and the stamp
+shape and are solved together with numpy (no Python loop over stamps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import erf
+
+__all__ = ["PsfFit", "fit_gaussians"]
+
+_SQRT2 = np.sqrt(2.0)
+_INV_SQRT2PI = 1.0 / np.sqrt(2.0 * np.pi)
+
+
+@dataclass(frozen=True)
+class PsfFit:
+    """Result of :func:`fit_gaussians` for a batch of B stamps with K stars each.
+
+    Attributes
+    ----------
+    flux : (B, K) fitted total fluxes A_k.
+    x_px, y_px : (B, K) fitted centres, absolute pixel coordinates.
+    sigma_px : (B,) fitted PSF sigma.
+    background : (B,) fitted constant background offset.
+    var_unit : (B, P) diagonal of the covariance for unit pixel noise, parameter
+        order [A_1, x_1, y_1, ..., A_K, x_K, y_K, s, B].
+    sum_p2 : (B, K) ``sum(weight * (Px Py)^2)``: the fixed-shape flux variance is
+        ``noise^2 / sum_p2``.
+    model : (B, K, H, W) each star's fitted model (without background).
+    residual : (B, H, W) ``weight * (data - model_total)``.
+    ok : (B,) the fit converged to finite values with a regular normal matrix.
+    """
+
+    flux: np.ndarray
+    x_px: np.ndarray
+    y_px: np.ndarray
+    sigma_px: np.ndarray
+    background: np.ndarray
+    var_unit: np.ndarray
+    sum_p2: np.ndarray
+    model: np.ndarray
+    residual: np.ndarray
+    ok: np.ndarray
+
+
+def _profiles(coord: np.ndarray, centre: np.ndarray, sigma: np.ndarray):
+    """Pixel-integrated 1-D profile and its derivatives; shapes (B, K, n)."""
+    s = sigma[:, None, None]
+    u = coord[:, None, :] - centre[:, :, None]
+    a_hi = u + 0.5
+    a_lo = u - 0.5
+    inv = 1.0 / (_SQRT2 * s)
+    p = 0.5 * (erf(a_hi * inv) - erf(a_lo * inv))
+    g_hi = np.exp(-0.5 * (a_hi / s) ** 2) * (_INV_SQRT2PI / s)
+    g_lo = np.exp(-0.5 * (a_lo / s) ** 2) * (_INV_SQRT2PI / s)
+    dp_dc = g_lo - g_hi
+    dp_ds = -(a_hi * g_hi - a_lo * g_lo) / s
+    return p, dp_dc, dp_ds
+
+
+def _model(params, sigma, bkg, xs, ys):
+    amp = params[:, :, 0]
+    px, _, _ = _profiles(xs, params[:, :, 1], sigma)
+    py, _, _ = _profiles(ys, params[:, :, 2], sigma)
+    comps = amp[:, :, None, None] * py[:, :, :, None] * px[:, :, None, :]
+    return comps, comps.sum(axis=1) + bkg[:, None, None]
+
+
+def _jacobian(params, sigma, bkg, xs, ys):
+    b, k, _ = params.shape
+    h, w = ys.shape[1], xs.shape[1]
+    amp = params[:, :, 0]
+    px, dpx, dpxs = _profiles(xs, params[:, :, 1], sigma)
+    py, dpy, dpys = _profiles(ys, params[:, :, 2], sigma)
+    pxy = py[:, :, :, None] * px[:, :, None, :]  # (B, K, H, W)
+    jac = np.empty((b, 3 * k + 2, h, w))
+    a4 = amp[:, :, None, None]
+    jac[:, 0 : 3 * k : 3] = pxy
+    jac[:, 1 : 3 * k : 3] = a4 * py[:, :, :, None] * dpx[:, :, None, :]
+    jac[:, 2 : 3 * k : 3] = a4 * dpy[:, :, :, None] * px[:, :, None, :]
+    jac[:, 3 * k] = (a4 * (dpys[:, :, :, None] * px[:, :, None, :] + py[:, :, :, None] * dpxs[:, :, None, :])).sum(axis=1)
+    jac[:, 3 * k + 1] = 1.0
+    model = (a4 * pxy).sum(axis=1) + bkg[:, None, None]
+    return jac, model, pxy
+
+
+def fit_gaussians(
+    data: np.ndarray,
+    weight: np.ndarray,
+    origin_xy_px: np.ndarray,
+    init_flux: np.ndarray,
+    init_xy_px: np.ndarray,
+    init_sigma_px: np.ndarray,
+    *,
+    fit_sigma: bool = True,
+    sigma_bounds_px: tuple[float, float] = (0.3, 12.0),
+    max_iter: int = 30,
+    tol_px: float = 1e-4,
+) -> PsfFit:
+    """Jointly fit K pixel-integrated Gaussians plus a constant to each stamp.
+
+    Parameters
+    ----------
+    data : (B, H, W) array
+        Background-subtracted stamps (values at weight-0 pixels are ignored).
+    weight : (B, H, W) array
+        0/1 pixel weights.
+    origin_xy_px : (B, 2) int array
+        Absolute (x, y) of stamp pixel [0, 0].
+    init_flux : (B, K) array
+    init_xy_px : (B, K, 2) array
+        Initial centres, absolute pixel coordinates.
+    init_sigma_px : (B,) array
+    fit_sigma : bool
+        Fit the PSF sigma (else keep ``init_sigma_px``).
+    sigma_bounds_px : (float, float)
+        Sigma is clamped to this range.
+    max_iter : int
+        Levenberg-Marquardt iterations at most.
+    tol_px : float
+        Converged when every centre moves less than this in an accepted step.
+
+    Returns
+    -------
+    PsfFit
+    """
+    data = np.asarray(data, dtype=float)
+    weight = np.asarray(weight, dtype=float)
+    nb, h, w = data.shape
+    k = init_flux.shape[1]
+    npar = 3 * k + 2
+    xs = origin_xy_px[:, 0:1].astype(float) + np.arange(w)[None, :]
+    ys = origin_xy_px[:, 1:2].astype(float) + np.arange(h)[None, :]
+    params = np.empty((nb, k, 3))
+    params[:, :, 0] = init_flux
+    params[:, :, 1:] = init_xy_px
+    sigma = np.clip(np.asarray(init_sigma_px, dtype=float), *sigma_bounds_px)
+    bkg = np.zeros(nb)
+    lam = np.full(nb, 1e-3)
+    frozen = np.zeros(npar, dtype=bool)
+    if not fit_sigma:
+        frozen[3 * k] = True
+    lo_xy = np.stack([xs[:, 0] - 1.0, ys[:, 0] - 1.0], axis=1)[:, None, :]
+    hi_xy = np.stack([xs[:, -1] + 1.0, ys[:, -1] + 1.0], axis=1)[:, None, :]
+    done = np.zeros(nb, dtype=bool)
+    eye = np.eye(npar)
+
+    jac, model, _ = _jacobian(params, sigma, bkg, xs, ys)
+    resid = data - model
+    chi2 = np.einsum("bhw,bhw->b", weight * resid, resid)
+    for _ in range(max_iter):
+        jf = jac.reshape(nb, npar, h * w)
+        jw = jf * weight.reshape(nb, 1, h * w)
+        hess = jw @ jf.transpose(0, 2, 1)
+        grad = jw @ resid.reshape(nb, h * w, 1)
+        hess[:, frozen, :] = 0.0
+        hess[:, :, frozen] = 0.0
+        grad[:, frozen] = 0.0
+        dg = np.diagonal(hess, axis1=1, axis2=2).copy()
+        dg[:, frozen] = 1.0
+        dg = np.where(dg > 0, dg, 1.0)
+        a = hess + (lam[:, None] * dg)[:, :, None] * eye + frozen * eye
+        try:
+            step = np.linalg.solve(a, grad)[:, :, 0]
+        except np.linalg.LinAlgError:
+            step = np.zeros((nb, npar))
+            for i in range(nb):
+                try:
+                    step[i] = np.linalg.lstsq(a[i], grad[i, :, 0], rcond=None)[0]
+                except np.linalg.LinAlgError:
+                    pass
+        step[done] = 0.0
+        p_new = params + step[:, : 3 * k].reshape(nb, k, 3)
+        p_new[:, :, 1:] = np.clip(p_new[:, :, 1:], lo_xy, hi_xy)
+        s_new = np.clip(sigma + step[:, 3 * k], *sigma_bounds_px)
+        b_new = bkg + step[:, 3 * k + 1]
+        _, m_new = _model(p_new, s_new, b_new, xs, ys)
+        r_new = data - m_new
+        chi2_new = np.einsum("bhw,bhw->b", weight * r_new, r_new)
+        better = (chi2_new <= chi2) & np.isfinite(chi2_new) & ~done
+        move = np.abs(step[:, 1 : 3 * k : 3]).max(axis=1)
+        move = np.maximum(move, np.abs(step[:, 2 : 3 * k : 3]).max(axis=1))
+        params[better] = p_new[better]
+        sigma[better] = s_new[better]
+        bkg[better] = b_new[better]
+        lam = np.where(better, lam * 0.3, lam * 5.0)
+        done |= (better & (move < tol_px)) | (lam > 1e8)
+        if better.any():
+            jac_b, model_b, _ = _jacobian(params[better], sigma[better], bkg[better], xs[better], ys[better])
+            jac[better] = jac_b
+            resid[better] = data[better] - model_b
+            chi2[better] = chi2_new[better]
+        if done.all():
+            break
+
+    jac, model, pxy = _jacobian(params, sigma, bkg, xs, ys)
+    jf = jac.reshape(nb, npar, h * w)
+    jw = jf * weight.reshape(nb, 1, h * w)
+    hess = jw @ jf.transpose(0, 2, 1)
+    hess[:, frozen, :] = 0.0
+    hess[:, :, frozen] = 0.0
+    hess = hess + frozen * eye
+    ok = np.all(np.isfinite(params.reshape(nb, -1)), axis=1) & np.isfinite(sigma) & np.isfinite(bkg)
+    var_unit = np.full((nb, npar), np.nan)
+    cond_ok = np.linalg.cond(hess) < 1e14
+    good = ok & cond_ok
+    if good.any():
+        inv = np.linalg.inv(hess[good])
+        var_unit[good] = np.diagonal(inv, axis1=1, axis2=2)
+    ok = good & np.all(var_unit[:, :-1] > 0, axis=1)
+    comps = params[:, :, 0][:, :, None, None] * pxy
+    sum_p2 = np.einsum("bkhw,bhw->bk", pxy * pxy, weight)
+    return PsfFit(
+        flux=params[:, :, 0].copy(),
+        x_px=params[:, :, 1].copy(),
+        y_px=params[:, :, 2].copy(),
+        sigma_px=sigma,
+        background=bkg,
+        var_unit=var_unit,
+        sum_p2=sum_p2,
+        model=comps,
+        residual=weight * (data - model),
+        ok=ok,
+    )

@@ -1,0 +1,217 @@
+"""Cycle manifests (JSON or TOML); paths inside are relative to the manifest.
+
+::
+
+    {"site": {"lat_deg", "lon_deg", "height_m"},
+     "camera": {"focal_length_mm", "pixel_size_um", "width_px", "height_px",
+                "inclinometer_angle_deg"?, "principal_point_px"?},
+     "catalog": "hip2" | "gaia-dr3",
+     "mag_limit"?: float,
+     "frames": [{"position", "time_utc", "rotation_deg", "tilt_arcsec"?: [m, n],
+                 "stars": "file.csv" | "image": "file.fits", "hdu"?, "plane"?}],
+     "anchors"?: [positions]}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..astrometry import Site, TimeError, instant_from_iso
+from ..camera import CameraError, CameraModel
+from ..catalog import CATALOG_NAMES
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class FrameEntry:
+    """One frame of a manifest."""
+
+    position: int
+    time_utc: str | None
+    rotation_deg: float
+    tilt_arcsec: tuple[float, float] | None
+    stars_path: Path | None
+    image_path: Path | None
+    image_hdu: str | int | None = None
+    image_plane: int | None = None
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """A parsed, validated cycle manifest."""
+
+    path: Path
+    site: Site
+    camera: CameraModel
+    catalog: str
+    frames: tuple[FrameEntry, ...]
+    anchors: tuple[int, ...] | None
+    mag_limit: float | None = None
+
+
+def _number(path, obj: dict, key: str, where: str, required: bool = True, default=None) -> float | None:
+    if key not in obj:
+        if required:
+            raise InputError(path, "missing", f"{where}.{key}")
+        return default
+    value = obj[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(path, f"{value!r} is not a number", f"{where}.{key}")
+    if not math.isfinite(value):
+        raise InputError(path, f"{value!r} is not finite", f"{where}.{key}")
+    return float(value)
+
+
+def _load_document(path: Path) -> dict:
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "manifest not found") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read manifest ({exc.strerror or exc})") from None
+    if path.suffix.lower() == ".toml":
+        import tomllib
+
+        try:
+            doc = tomllib.loads(raw.decode("utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(path, f"not valid TOML ({str(exc).splitlines()[0]})") from None
+    else:
+        try:
+            doc = json.loads(raw.decode("utf-8"), parse_constant=lambda c: float("nan"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(path, f"not valid JSON ({str(exc).splitlines()[0]})") from None
+    if not isinstance(doc, dict):
+        raise InputError(path, f"expected a JSON object at the top, got {type(doc).__name__}")
+    return doc
+
+
+def _section(path, doc: dict, key: str) -> dict:
+    if key not in doc:
+        raise InputError(path, "missing", key)
+    if not isinstance(doc[key], dict):
+        raise InputError(path, f"expected an object, got {type(doc[key]).__name__}", key)
+    return doc[key]
+
+
+def load_manifest(path: str | Path) -> Manifest:
+    """Read and validate a manifest.
+
+    Raises
+    ------
+    InputError
+        With the file, the field and the problem, for anything malformed.
+    """
+    path = Path(path)
+    doc = _load_document(path)
+    base = path.parent
+
+    s = _section(path, doc, "site")
+    lat = _number(path, s, "lat_deg", "site")
+    lon = _number(path, s, "lon_deg", "site")
+    height = _number(path, s, "height_m", "site", required=False, default=0.0)
+    if not -90 < lat < 90:
+        raise InputError(path, f"{lat} is outside (-90, 90)", "site.lat_deg")
+    if not -360 <= lon <= 360:
+        raise InputError(path, f"{lon} is outside [-360, 360]", "site.lon_deg")
+    if not -1000 <= height <= 10000:
+        raise InputError(path, f"{height} m is impossible", "site.height_m")
+    site = Site.from_deg(lat, lon, height)
+
+    c = _section(path, doc, "camera")
+    pp = c.get("principal_point_px")
+    if pp is not None:
+        if not (isinstance(pp, list) and len(pp) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pp)):
+            raise InputError(path, f"{pp!r} must be [x, y]", "camera.principal_point_px")
+        pp = (float(pp[0]), float(pp[1]))
+    width = _number(path, c, "width_px", "camera")
+    height_px = _number(path, c, "height_px", "camera")
+    for key, val in (("width_px", width), ("height_px", height_px)):
+        if val != int(val):
+            raise InputError(path, f"{val} is not a whole number of pixels", f"camera.{key}")
+    try:
+        camera = CameraModel(
+            focal_length_mm=_number(path, c, "focal_length_mm", "camera"),
+            pixel_size_um=_number(path, c, "pixel_size_um", "camera"),
+            width_px=int(width),
+            height_px=int(height_px),
+            principal_point_px=pp,
+            inclinometer_angle_deg=_number(path, c, "inclinometer_angle_deg", "camera", required=False, default=0.0),
+        )
+    except CameraError as exc:
+        raise InputError(path, str(exc).replace("camera ", "", 1), "camera") from None
+
+    catalog = doc.get("catalog", "hip2")
+    if catalog not in CATALOG_NAMES:
+        raise InputError(path, f"unknown catalog {catalog!r} (choose {', '.join(CATALOG_NAMES)})", "catalog")
+    mag_limit = _number(path, doc, "mag_limit", "manifest", required=False)
+
+    frames_doc = doc.get("frames")
+    if not isinstance(frames_doc, list) or not frames_doc:
+        raise InputError(path, "expected a non-empty list of frames", "frames")
+    frames = []
+    seen = set()
+    for i, fd in enumerate(frames_doc):
+        where = f"frames[{i}]"
+        if not isinstance(fd, dict):
+            raise InputError(path, f"expected an object, got {type(fd).__name__}", where)
+        pos = fd.get("position")
+        if isinstance(pos, bool) or not isinstance(pos, int):
+            raise InputError(path, f"{pos!r} is not an integer", f"{where}.position")
+        if pos in seen:
+            raise InputError(path, f"position {pos} appears twice", f"{where}.position")
+        seen.add(pos)
+        time_utc = fd.get("time_utc")
+        if time_utc is not None:
+            if not isinstance(time_utc, str):
+                raise InputError(path, f"{time_utc!r} is not an ISO 8601 string", f"{where}.time_utc")
+            try:
+                instant_from_iso(time_utc)
+            except TimeError as exc:
+                raise InputError(path, str(exc), f"{where}.time_utc") from None
+        rot = _number(path, fd, "rotation_deg", where)
+        tilt = fd.get("tilt_arcsec")
+        if tilt is not None:
+            if not (isinstance(tilt, list) and len(tilt) == 2):
+                raise InputError(path, f"{tilt!r} must be [m, n] in arcsec", f"{where}.tilt_arcsec")
+            for v in tilt:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise InputError(path, f"{v!r} is not a finite number", f"{where}.tilt_arcsec")
+                if abs(v) > 3600:
+                    raise InputError(path, f"{v} arcsec is beyond an inclinometer's range", f"{where}.tilt_arcsec")
+            tilt = (float(tilt[0]), float(tilt[1]))
+        stars, image = fd.get("stars"), fd.get("image")
+        if stars is None and image is None:
+            raise InputError(path, "needs \"stars\" (CSV) or \"image\" (FITS)", where)
+        for key, val in (("stars", stars), ("image", image)):
+            if val is not None and not isinstance(val, str):
+                raise InputError(path, f"{val!r} is not a file name", f"{where}.{key}")
+        if time_utc is None and image is None:
+            raise InputError(path, "missing (needed for a star list)", f"{where}.time_utc")
+        plane = fd.get("plane")
+        if plane is not None and (isinstance(plane, bool) or not isinstance(plane, int)):
+            raise InputError(path, f"{plane!r} is not an integer", f"{where}.plane")
+        frames.append(
+            FrameEntry(
+                position=pos,
+                time_utc=time_utc,
+                rotation_deg=rot,
+                tilt_arcsec=tilt,
+                stars_path=(base / stars) if stars is not None else None,
+                image_path=(base / image) if image is not None else None,
+                image_hdu=fd.get("hdu"),
+                image_plane=plane,
+            )
+        )
+    anchors = doc.get("anchors")
+    if anchors is not None:
+        if not (isinstance(anchors, list) and 1 <= len(anchors) <= 2 and all(isinstance(a, int) and not isinstance(a, bool) for a in anchors)):
+            raise InputError(path, f"{anchors!r} must be a list of one or two frame positions", "anchors")
+        unknown = [a for a in anchors if a not in seen]
+        if unknown:
+            raise InputError(path, f"position(s) {unknown} are not frames of this manifest", "anchors")
+        anchors = tuple(anchors)
+    return Manifest(path, site, camera, catalog, tuple(sorted(frames, key=lambda f: f.position)), anchors, mag_limit)

@@ -1,0 +1,128 @@
+"""Star reduction model (seed eqs. 15-24): predict identified stars from one frame into another.
+
+Everything here works on tilt-corrected ("level") pixels. A star imaged at
+level pixel ``p`` of the source frame has, in that frame's level camera
+coordinates, the image vector ``r = (p - z, -f)`` (z: the pixel where the
+rotation axis, i.e. the vertical, meets the sensor; mirrored readouts are first
+turned right-handed by flipping y). Then
+
+1. ``r_N = Rz(psi_a) r`` (eqs. 15-16): ``psi`` is the angle of the CCD +x axis
+   from east toward north, taken from the source frame's affine fit (eq. 17);
+2. ``r_N' = Rot(u, -w t) r_N`` (eqs. 18-22): the Earth turns about
+   ``u = (0, cos lat, sin lat)`` in the ENU frame; a fixed star's ENU direction
+   turns by ``-w t`` (it moves west), ``w = 7.292115e-5 rad/s``;
+3. the instrument turns: ``psi_k = psi_a - parity * (D_k - D_a)`` so that the
+   image turns by +D in pixel coordinates (conventions.md; eq. 24);
+4. ``p' = z - f (r'_x, r'_y) / r'_z`` in the target frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from .camera import rotation_about
+from .units import DEG, EARTH_ROTATION_RAD_S
+
+
+@dataclass(frozen=True)
+class ReductionModel:
+    """Geometry shared by the frames of a cycle.
+
+    Attributes
+    ----------
+    focal_length_px : fitted focal length (pixels)
+    rotation_pixel_px : (2,) level pixel of the rotation axis
+    lat_rad : latitude of the Earth rotation axis in the ENU frame
+    parity : +1, or -1 for a mirrored readout
+    """
+
+    focal_length_px: float
+    rotation_pixel_px: np.ndarray
+    lat_rad: float
+    parity: int = 1
+
+    def predict(self, xy_px: np.ndarray, psi_source_rad: float, dt_s: float, d_rotation_deg: float) -> np.ndarray:
+        """Level pixels in the target frame of stars at level pixels ``xy_px`` of the source frame."""
+        flip = np.array([1.0, float(self.parity)])
+        d = (np.asarray(xy_px, float) - self.rotation_pixel_px) * flip
+        r = np.column_stack([d, np.full(len(d), -self.focal_length_px)])
+        psi_target = psi_source_rad - self.parity * d_rotation_deg * DEG
+        earth = rotation_about(np.array([0.0, np.cos(self.lat_rad), np.sin(self.lat_rad)]), -EARTH_ROTATION_RAD_S * dt_s)
+        total = _rz(psi_target).T @ earth @ _rz(psi_source_rad)
+        rp = r @ total.T
+        out = -self.focal_length_px * rp[:, :2] / rp[:, 2:3]
+        return out * flip + self.rotation_pixel_px
+
+
+def _rz(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def psi_from_matrix(matrix: np.ndarray, parity: int) -> float:
+    """Angle of the CCD +x axis from east toward north, from an affine (east, north) -> pixel matrix."""
+    m = np.diag([1.0, float(parity)]) @ np.asarray(matrix, float)
+    a1, b1 = m[0]
+    return float(np.arctan2(-b1, -a1))
+
+
+def estimate_latitude(
+    xy_a_px: np.ndarray,
+    xy_b_px: np.ndarray,
+    model: ReductionModel,
+    psi_a_rad: float,
+    dt_s: float,
+    d_rotation_deg: float,
+    lat_guess_rad: float,
+) -> float:
+    """Latitude that best predicts the common stars of two identified frames (seed eq. 21).
+
+    Only useful when the frames are far apart in time; searched within
+    +-10 deg of the guess.
+    """
+
+    def cost(lat: float) -> float:
+        m = ReductionModel(model.focal_length_px, model.rotation_pixel_px, lat, model.parity)
+        return float(np.sum((m.predict(xy_a_px, psi_a_rad, dt_s, d_rotation_deg) - xy_b_px) ** 2))
+
+    res = minimize_scalar(cost, bounds=(lat_guess_rad - 10 * DEG, lat_guess_rad + 10 * DEG), method="bounded",
+                          options={"xatol": 1e-7})
+    return float(res.x)
+
+
+def rotation_pixel_from_anchors(
+    transform_a, center_a: np.ndarray, transform_b, center_b: np.ndarray, focal_length_px: float
+) -> np.ndarray | None:
+    """Level pixel of the vertical seen by two identified frames of different rotation.
+
+    The vertical is one ENU direction for every frame; each frame's affine
+    sends it to the same pixel (the image turns about it). Solves for that
+    direction (Gauss-Newton on its tangent coordinates about the zenith) and
+    returns its pixel, or None when the two frames' rotations are too close for
+    the pixel to be determined (|rotation difference| < 30 deg).
+    """
+    from .identification.field import tangent_about
+
+    def pixel(transform, center, v_tan):
+        v = np.array([v_tan[0], v_tan[1], 1.0])
+        v /= np.linalg.norm(v)
+        return transform.apply(tangent_about(v[None], center) * focal_length_px)[0]
+
+    ang = abs(transform_a.rotation_rad - transform_b.rotation_rad)
+    ang = min(ang, 2 * np.pi - ang)
+    if ang < 30 * DEG:
+        return None
+    t = np.zeros(2)
+    for _ in range(4):
+        r = pixel(transform_a, center_a, t) - pixel(transform_b, center_b, t)
+        jac = np.empty((2, 2))
+        h = 1e-6
+        for j in range(2):
+            dt = np.zeros(2)
+            dt[j] = h
+            jac[:, j] = (pixel(transform_a, center_a, t + dt) - pixel(transform_b, center_b, t + dt) - r) / h
+        t = t - np.linalg.solve(jac, r)
+    return 0.5 * (pixel(transform_a, center_a, t) + pixel(transform_b, center_b, t))
