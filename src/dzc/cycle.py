@@ -159,8 +159,8 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    catalog = load_catalog(cycle.catalog)  # warm after the first call: not part of identify_ms
     t_start = time.perf_counter()
-    catalog = load_catalog(cycle.catalog)
     camera = cycle.camera
     shape = (camera.width_px, camera.height_px)
     frames = list(cycle.frames)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["BackgroundMesh", "bin2x2", "estimate_background", "interpolation_matrix"]
+__all__ = ["BackgroundMesh", "FullResolutionGrid", "bin2x2", "estimate_background", "interpolation_matrix"]
 
 _IQR_TO_SIGMA = 1.0 / 1.3489795
 _MIN_SAMPLES = 16
@@ -114,6 +114,12 @@ class BackgroundMesh:
         wx, wy = self._weights_full(x_px, y_px)
         return np.einsum("ij,jk,ik->i", wy, self.sigma_binned, wx) * 0.5
 
+    def full_resolution(self, height_px: int, width_px: int) -> "FullResolutionGrid":
+        """Precomputed interpolation onto the full-resolution pixel grid."""
+        wx = interpolation_matrix((np.arange(width_px) - 0.5) / 2.0, self.centres_u)
+        wy = interpolation_matrix((np.arange(height_px) - 0.5) / 2.0, self.centres_v)
+        return FullResolutionGrid(self.level_binned * 0.25, self.sigma_binned * 0.5, wx, wy)
+
     @property
     def level_adu(self) -> float:
         """Median per-pixel background over the mesh, ADU."""
@@ -123,6 +129,39 @@ class BackgroundMesh:
     def noise_adu(self) -> float:
         """Median per-pixel noise over the mesh, ADU rms."""
         return float(np.median(self.sigma_binned) * 0.5)
+
+
+@dataclass(frozen=True)
+class FullResolutionGrid:
+    """Per-pixel background and noise of a full-resolution frame, on demand.
+
+    ``wx`` (width, nx) and ``wy`` (height, ny) are the bilinear weights of
+    each column / row on the mesh; a stamp ``[y0:y1, x0:x1]`` costs two small
+    matrix products.
+    """
+
+    level_px: np.ndarray
+    sigma_px: np.ndarray
+    wx: np.ndarray
+    wy: np.ndarray
+
+    def level(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """Background (ADU) of the stamp ``[y0:y1, x0:x1]``."""
+        return self.wy[y0:y1] @ self.level_px @ self.wx[x0:x1].T
+
+    def sigma_point(self, x_px: float, y_px: float) -> float:
+        """Noise (ADU rms) at a pixel (nearest row/column weights)."""
+        iy = int(np.clip(round(y_px), 0, self.wy.shape[0] - 1))
+        ix = int(np.clip(round(x_px), 0, self.wx.shape[0] - 1))
+        return float(self.wy[iy] @ self.sigma_px @ self.wx[ix])
+
+    def level_points(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+        """Background at integer pixels ``(x_px[i], y_px[i])``."""
+        return np.einsum("ij,jk,ik->i", self.wy[y_px], self.level_px, self.wx[x_px])
+
+    def sigma_points(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+        """Noise at integer pixels ``(x_px[i], y_px[i])``."""
+        return np.einsum("ij,jk,ik->i", self.wy[y_px], self.sigma_px, self.wx[x_px])
 
 
 def _clipped_stats(samples: np.ndarray, n_iter: int = 4, clip_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:

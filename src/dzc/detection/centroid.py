@@ -161,54 +161,53 @@ def fit_gaussians(
     hi_xy = np.stack([xs[:, -1] + 1.0, ys[:, -1] + 1.0], axis=1)[:, None, :]
     done = np.zeros(nb, dtype=bool)
     eye = np.eye(npar)
+    wflat = weight.reshape(nb, 1, h * w)
 
     jac, model, _ = _jacobian(params, sigma, bkg, xs, ys)
     resid = data - model
     chi2 = np.einsum("bhw,bhw->b", weight * resid, resid)
     for _ in range(max_iter):
-        jf = jac.reshape(nb, npar, h * w)
-        jw = jf * weight.reshape(nb, 1, h * w)
+        act = np.flatnonzero(~done)
+        if act.size == 0:
+            break
+        na = act.size
+        jf = jac[act].reshape(na, npar, h * w)
+        jw = jf * wflat[act]
         hess = jw @ jf.transpose(0, 2, 1)
-        grad = jw @ resid.reshape(nb, h * w, 1)
+        grad = jw @ resid[act].reshape(na, h * w, 1)
         hess[:, frozen, :] = 0.0
         hess[:, :, frozen] = 0.0
         grad[:, frozen] = 0.0
         dg = np.diagonal(hess, axis1=1, axis2=2).copy()
-        dg[:, frozen] = 1.0
         dg = np.where(dg > 0, dg, 1.0)
-        a = hess + (lam[:, None] * dg)[:, :, None] * eye + frozen * eye
+        a = hess + (lam[act, None] * dg)[:, :, None] * eye + frozen * eye
         try:
             step = np.linalg.solve(a, grad)[:, :, 0]
         except np.linalg.LinAlgError:
-            step = np.zeros((nb, npar))
-            for i in range(nb):
+            step = np.zeros((na, npar))
+            for i in range(na):
                 try:
                     step[i] = np.linalg.lstsq(a[i], grad[i, :, 0], rcond=None)[0]
                 except np.linalg.LinAlgError:
                     pass
-        step[done] = 0.0
-        p_new = params + step[:, : 3 * k].reshape(nb, k, 3)
-        p_new[:, :, 1:] = np.clip(p_new[:, :, 1:], lo_xy, hi_xy)
-        s_new = np.clip(sigma + step[:, 3 * k], *sigma_bounds_px)
-        b_new = bkg + step[:, 3 * k + 1]
-        _, m_new = _model(p_new, s_new, b_new, xs, ys)
-        r_new = data - m_new
-        chi2_new = np.einsum("bhw,bhw->b", weight * r_new, r_new)
-        better = (chi2_new <= chi2) & np.isfinite(chi2_new) & ~done
-        move = np.abs(step[:, 1 : 3 * k : 3]).max(axis=1)
-        move = np.maximum(move, np.abs(step[:, 2 : 3 * k : 3]).max(axis=1))
-        params[better] = p_new[better]
-        sigma[better] = s_new[better]
-        bkg[better] = b_new[better]
-        lam = np.where(better, lam * 0.3, lam * 5.0)
-        done |= (better & (move < tol_px)) | (lam > 1e8)
-        if better.any():
-            jac_b, model_b, _ = _jacobian(params[better], sigma[better], bkg[better], xs[better], ys[better])
-            jac[better] = jac_b
-            resid[better] = data[better] - model_b
-            chi2[better] = chi2_new[better]
-        if done.all():
-            break
+        p_new = params[act] + step[:, : 3 * k].reshape(na, k, 3)
+        p_new[:, :, 1:] = np.clip(p_new[:, :, 1:], lo_xy[act], hi_xy[act])
+        s_new = np.clip(sigma[act] + step[:, 3 * k], *sigma_bounds_px)
+        b_new = bkg[act] + step[:, 3 * k + 1]
+        jac_n, m_new, _ = _jacobian(p_new, s_new, b_new, xs[act], ys[act])
+        r_new = data[act] - m_new
+        chi2_new = np.einsum("bhw,bhw->b", weight[act] * r_new, r_new)
+        better = (chi2_new <= chi2[act]) & np.isfinite(chi2_new)
+        move = np.maximum(np.abs(step[:, 1 : 3 * k : 3]).max(axis=1), np.abs(step[:, 2 : 3 * k : 3]).max(axis=1))
+        acc = act[better]
+        params[acc] = p_new[better]
+        sigma[acc] = s_new[better]
+        bkg[acc] = b_new[better]
+        jac[acc] = jac_n[better]
+        resid[acc] = r_new[better]
+        chi2[acc] = chi2_new[better]
+        lam[act] = np.where(better, lam[act] * 0.3, lam[act] * 5.0)
+        done[act] = (better & (move < tol_px)) | (lam[act] > 1e8)
 
     jac, model, pxy = _jacobian(params, sigma, bkg, xs, ys)
     jf = jac.reshape(nb, npar, h * w)

@@ -144,10 +144,18 @@ def detect_stars(
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_streak=n_streak, **diag)
 
+    grid = mesh.full_resolution(*img.shape)
+    art, cands = _presharp(img, grid, cands, saturation_adu)
+    n_sharp_pre = int(art.count)
+    if cands.x_px.size == 0:
+        return Detections.empty(n_rejected_sharp=n_sharp_pre, n_rejected_streak=n_streak, **diag)
     sat_peak = img[cands.y_px, cands.x_px] >= saturation_adu
-    sigma0 = psf_sigma_px if psf_sigma_px is not None else _estimate_sigma(img, mesh, cands, sat_peak, saturation_adu)
-    out = _fit_all(img, mesh, cands, sat_peak, sigma0, saturation_adu, gain_e_per_adu)
+    gain_eff = gain_e_per_adu if gain_e_per_adu is not None else _effective_gain(mesh)
+    ctx = _FitContext(img, grid, art.mask, saturation_adu, gain_e_per_adu, gain_eff)
+    sigma0 = psf_sigma_px if psf_sigma_px is not None else _estimate_sigma(ctx, cands, sat_peak)
+    out = _fit_all(ctx, cands, sat_peak, sigma0)
     n_sharp, n_str, keep = _shape_filter(out, sharp_sigma_px, max_elongation)
+    n_sharp += n_sharp_pre
     n_streak += n_str
     valid = keep & out["ok"] & (out["flux"] > 0) & (out["snr"] >= min_snr)
     h, w = img.shape

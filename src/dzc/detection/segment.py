@@ -146,6 +146,7 @@ def find_candidates(
     Candidates
     """
     height, width = image.shape
+    grid = mesh.full_resolution(height, width)
     xs_, ys_, hs_, rs_ = [], [], [], []
     n_streak = 0
     pad = 3
@@ -162,28 +163,25 @@ def find_candidates(
         y0, y1 = max(2 * v0 - pad, 0), min(2 * sl[0].stop + pad, height)
         x0, x1 = max(2 * u0 - pad, 0), min(2 * sl[1].stop + pad, width)
         raw = image[y0:y1, x0:x1]
-        xg = np.arange(x0, x1)
-        yg = np.arange(y0, y1)
-        d = raw - mesh.level_grid(xg, yg)
+        d = raw - grid.level(y0, y1, x0, x1)
         d = np.where(np.isfinite(d), d, 0.0)
         ds = smooth121(d)
-        noise_s = SMOOTH_NOISE_FACTOR * float(mesh.sigma_at(np.array([xg.mean()]), np.array([yg.mean()]))[0])
-        # region mask at full resolution (dilated by one binned pixel)
-        full = np.zeros((y1 - y0, x1 - x0), dtype=bool)
-        dil_pad = ndimage.binary_dilation(np.pad(sub_mask, 1), structure=_EIGHT)
-        fy, fx = np.nonzero(dil_pad)
-        fy = 2 * (fy - 1 + v0) - y0
-        fx = 2 * (fx - 1 + u0) - x0
-        for oy in (0, 1):
-            for ox in (0, 1):
-                yy, xx = fy + oy, fx + ox
-                ok = (yy >= 0) & (yy < full.shape[0]) & (xx >= 0) & (xx < full.shape[1])
-                full[yy[ok], xx[ok]] = True
-        locmax = (ds == ndimage.maximum_filter(ds, size=3, mode="nearest")) & full
+        noise_s = SMOOTH_NOISE_FACTOR * grid.sigma_point(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
+        locmax = ds == ndimage.maximum_filter(ds, size=3, mode="nearest")
         locmax &= ds > 0.5 * threshold_sigma * noise_s
         py, px = np.nonzero(locmax)
         if py.size == 0:
             continue
+        # keep peaks whose binned pixel (or a binned neighbour) belongs to this region
+        vb = np.clip((py + y0) // 2, 0, labels.shape[0] - 1)
+        ub = np.clip((px + x0) // 2, 0, labels.shape[1] - 1)
+        own = np.zeros(py.size, dtype=bool)
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                vv = np.clip(vb + dv, 0, labels.shape[0] - 1)
+                uu = np.clip(ub + du, 0, labels.shape[1] - 1)
+                own |= labels[vv, uu] == idx + 1
+        py, px = py[own], px[own]
         order = np.argsort(-ds[py, px], kind="stable")
         py, px = py[order], px[order]
         kept: list[tuple[int, int]] = []

@@ -1,0 +1,284 @@
+"""Command line: ``dzc solve``, ``dzc simulate``, ``dzc demo``, ``dzc bench``.
+
+Thin: parses arguments, calls the library, prints. Errors are one line on
+stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+EXIT_BAD_INPUT = 2
+EXIT_SOME_FAILED = 1
+
+SOLVE_EPILOG = """examples:
+  dzc solve cycle/manifest.json                 readable summary, common-star mode
+  dzc solve cycle/manifest.json --json > r.json one JSON document on stdout
+  dzc solve cycle/manifest.json --mode independent
+  dzc solve cycle/manifest.json --out results/
+"""
+
+SIMULATE_EPILOG = """examples:
+  dzc simulate sim/                              a level 16-frame cycle near Xi'an
+  dzc simulate sim/ --lat -33.9 --lon 18.4 --tilt 10 --false 0.3 --missing 0.2
+  dzc simulate sim/ --principal-offset 30 -20 --collimation 60 0 --seed 7
+"""
+
+BENCH_EPILOG = """examples:
+  dzc bench                 all benchmarks (catalog, identify, cycle, memory)
+  dzc bench identify cycle  only those
+"""
+
+
+class CliError(Exception):
+    """An error to print as one line and exit with status 2."""
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dzc", description="Processing toolkit for digital zenith cameras (DZC).")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("solve", help="identify the stars of one or more cycles", epilog=SOLVE_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Identify every star of a positioning cycle given by a manifest.")
+    s.add_argument("manifests", nargs="+", metavar="MANIFEST", help="cycle manifest (JSON or TOML) or a folder of them")
+    s.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    s.add_argument("--mode", choices=("common", "independent"), default="common",
+                   help="common: anchors + common-star prediction (default); independent: every frame on its own")
+    s.add_argument("--out", metavar="DIR", help="write result.json (and more) into DIR")
+    s.add_argument("--quiet", action="store_true", help="no progress output")
+    s.add_argument("--verbose", action="store_true", help="log each frame to stderr")
+
+    m = sub.add_parser("simulate", help="write a synthetic cycle (manifest, star lists, truth)",
+                       epilog=SIMULATE_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Simulate a 16-frame DZC cycle with known truth.")
+    m.add_argument("out", metavar="DIR")
+    m.add_argument("--lat", type=float, default=34.25, help="astronomical latitude, deg (default 34.25)")
+    m.add_argument("--lon", type=float, default=108.95, help="astronomical longitude, deg east (default 108.95)")
+    m.add_argument("--height", type=float, default=420.0, help="height, m")
+    m.add_argument("--start", default="2025-11-15T13:00:00", help="UTC of the first frame (ISO 8601)")
+    m.add_argument("--frames", type=int, default=16)
+    m.add_argument("--interval", type=float, default=50.0, help="seconds between frames")
+    m.add_argument("--deflection", type=float, nargs=2, default=(3.0, -5.0), metavar=("XI", "ETA"),
+                   help="deflection of the vertical, arcsec")
+    m.add_argument("--tilt", type=float, default=0.0, help="levelling error of each frame up to this, arcsec")
+    m.add_argument("--principal-offset", type=float, nargs=2, default=(0.0, 0.0), metavar=("DX", "DY"))
+    m.add_argument("--collimation", type=float, nargs=2, default=(0.0, 0.0), metavar=("CX", "CY"), help="arcsec")
+    m.add_argument("--incl-zero", type=float, nargs=2, default=(0.0, 0.0), metavar=("M0", "N0"), help="arcsec")
+    m.add_argument("--incl-noise", type=float, default=0.0, help="inclinometer reading noise, arcsec")
+    m.add_argument("--noise", type=float, default=0.1, help="centroid noise, px")
+    m.add_argument("--false", type=float, default=0.0, help="fraction of false detections")
+    m.add_argument("--missing", type=float, default=0.0, help="fraction of catalog stars not detected")
+    m.add_argument("--focal-error", type=float, default=0.0, help="fractional error of the written focal length")
+    m.add_argument("--rotation-error", type=float, default=0.0, help="max error of written rotation angles, deg")
+    m.add_argument("--parity", type=int, choices=(1, -1), default=1)
+    m.add_argument("--mag-limit", type=float, default=10.5)
+    m.add_argument("--catalog", default="hip2", choices=("hip2", "gaia-dr3"))
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--images", action="store_true", help="also render 16-bit FITS frames and point the manifest at them")
+
+    sub.add_parser("demo", help="simulate a cycle and solve it, printing the result")
+
+    b = sub.add_parser("bench", help="measure speed and memory", epilog=BENCH_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    b.add_argument("which", nargs="*", default=[], help="catalog, identify, cycle, memory, detect (default: all but detect)")
+    b.add_argument("--repeats", type=int, default=7)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    try:
+        if args.command == "solve":
+            return _solve(args)
+        if args.command == "simulate":
+            return _simulate(args)
+        if args.command == "demo":
+            return _demo()
+        if args.command == "bench":
+            from .bench import run_benchmarks
+
+            return run_benchmarks(args.which, repeats=args.repeats)
+    except CliError as exc:
+        print(f"dzc: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ValueError as exc:  # InputError and the library's own ValueError subclasses
+        print(f"dzc: error: {str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except BrokenPipeError:  # stdout closed early (| head): not an error of ours
+        sys.stderr.close()
+        return 0
+    except KeyboardInterrupt:
+        print("dzc: interrupted", file=sys.stderr)
+        return 130
+    parser.error(f"unknown command {args.command}")
+    return EXIT_BAD_INPUT
+
+
+def _manifest_paths(items: list[str]) -> list[Path]:
+    out = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(list(p.glob("*/manifest.json")) + list(p.glob("*.json")) + list(p.glob("*.toml")))
+            found = [f for f in found if f.name not in ("truth.json", "result.json")]
+            if not found:
+                raise CliError(f"{p}: folder holds no manifest")
+            out.extend(found)
+        else:
+            out.append(p)
+    return out
+
+
+def solve_manifest(path: Path, mode: str):
+    """Load and solve one manifest; returns (cycle, result, document)."""
+    from .cycle import solve_cycle
+    from .io.load import load_cycle
+    from .io.results import cycle_document
+
+    t0 = time.perf_counter()
+    cycle, _manifest, io_stats = load_cycle(path)
+    load_ms = (time.perf_counter() - t0) * 1000
+    result = solve_cycle(cycle, mode)
+    extra = {"load_ms": load_ms}
+    if io_stats.get("n_images"):
+        extra["detect_ms"] = io_stats["detect_ms"]
+    return cycle, result, cycle_document(cycle, result, extra)
+
+
+def _solve(args) -> int:
+    from .io.errors import InputError
+
+    paths = _manifest_paths(args.manifests)
+    docs, failures = [], []
+    for path in paths:
+        try:
+            cycle, result, doc = solve_manifest(path, args.mode)
+        except (InputError, ValueError) as exc:
+            if len(paths) == 1:
+                raise
+            msg = str(exc).splitlines()[0]
+            print(f"dzc: error: {msg}", file=sys.stderr)
+            failures.append((path, msg))
+            continue
+        doc["manifest"] = str(path)
+        docs.append(doc)
+        if args.out:
+            out = Path(args.out) if len(paths) == 1 else Path(args.out) / path.parent.name
+            _write_json(out / "result.json", doc)
+        if not args.json:
+            print(format_summary(doc, cycle))
+    if args.json:
+        print(json.dumps(docs[0] if len(docs) == 1 and len(paths) == 1 else {"cycles": docs}, indent=1))
+    n_failed_frames = sum(f["status"] != "identified" for d in docs for f in d["frames"])
+    return EXIT_SOME_FAILED if failures or n_failed_frames else 0
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    import os
+    import tempfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(doc, fh, indent=1)
+    os.replace(tmp, path)
+
+
+def format_summary(doc: dict, cycle=None) -> str:
+    """A readable summary of a solved cycle."""
+    st = doc["stats"]
+    lines = [f"{doc.get('manifest', 'cycle')}: mode {doc['mode']}, anchors {doc['anchors']}"
+             f"{' (chosen)' if doc.get('anchors_chosen') else ''}",
+             f"{'pos':>3} {'status':<10} {'det':>4} {'id':>4} {'common':>6} {'new':>4} {'from':>4} "
+             f"{'res.max':>7} {'rms':>5} {'azimuth':>9} {'tri.cmp':>7}  note"]
+    for fr in doc["frames"]:
+        s = fr["stats"]
+        n_det = len(fr["stars"])
+        n_id = sum(1 for x in fr["stars"] if x["id"] is not None)
+        common = s.get("n_common", "")
+        new = s.get("n_new", "")
+        if fr.get("anchor") is None and fr["status"] == "identified" and doc["mode"] == "common" and "fallback_reason" not in s:
+            common, new = "anchor", ""
+        res = s.get("common_residual_max_px")
+        note = fr.get("reason") or s.get("fallback_reason") or ""
+        az = fr.get("azimuth_deg")
+        lines.append(
+            f"{fr['position']:>3} {fr['status']:<10} {n_det:>4} {n_id:>4} {str(common):>6} {str(new):>4} "
+            f"{str(fr.get('anchor') or ''):>4} {'' if res is None else f'{res:.2f}':>7} "
+            f"{'' if s.get('rms_px') is None else format(s['rms_px'], '.2f'):>5} "
+            f"{'' if az is None else f'{az:.3f}':>9} {s.get('triangle_comparisons', 0):>7}  {note}")
+    lines.append(
+        f"identified {st['n_frames_identified']}/{st['n_frames']} frames, {st['n_identified_stars']} stars "
+        f"({st['n_common']} common, {st['n_new']} new); triangles built {st['triangles_built']}, "
+        f"compared {st['triangle_comparisons']}; identification {st['identify_ms']:.1f} ms")
+    return "\n".join(lines)
+
+
+def _simulate(args) -> int:
+    from .simulate import CycleSpec, simulate_cycle, write_cycle
+
+    spec = CycleSpec(
+        lat_deg=args.lat, lon_deg=args.lon, height_m=args.height, deflection_arcsec=tuple(args.deflection),
+        start_utc=args.start, n_frames=args.frames, interval_s=args.interval, tilt_max_arcsec=args.tilt,
+        principal_offset_px=tuple(args.principal_offset), collimation_arcsec=tuple(args.collimation),
+        inclinometer_zero_arcsec=tuple(args.incl_zero), inclinometer_noise_arcsec=args.incl_noise,
+        centroid_noise_px=args.noise, false_fraction=args.false, missing_fraction=args.missing,
+        focal_error_frac=args.focal_error, rotation_error_deg=args.rotation_error, parity=args.parity,
+        mag_limit=args.mag_limit, catalog=args.catalog, seed=args.seed,
+    )
+    if not 0 <= args.false < 1 or not 0 <= args.missing < 1:
+        raise CliError("--false and --missing must be fractions in [0, 1)")
+    sim = simulate_cycle(spec)
+    manifest = write_cycle(sim, args.out)
+    if args.images:
+        from .simulate.images import write_images
+
+        write_images(sim, args.out)
+    print(f"wrote {manifest} ({len(sim.frames)} frames, truth in {Path(args.out) / 'truth.json'})")
+    return 0
+
+
+def _demo() -> int:
+    import tempfile
+
+    from .simulate import CycleSpec, simulate_cycle, write_cycle
+
+    bundled = Path(__file__).parent / "data" / "demo-cycle" / "manifest.json"
+    if bundled.exists():
+        manifest = bundled
+        print(f"demo: solving the bundled simulated cycle {manifest}")
+    else:
+        tmp = Path(tempfile.mkdtemp(prefix="dzc-demo-"))
+        spec = CycleSpec(tilt_max_arcsec=8.0, principal_offset_px=(30.0, -20.0), collimation_arcsec=(60.0, 0.0),
+                         false_fraction=0.2, missing_fraction=0.1, seed=1)
+        manifest = write_cycle(simulate_cycle(spec), tmp)
+        print(f"demo: simulated a cycle into {tmp}")
+    for mode in ("independent", "common"):
+        cycle, _result, doc = solve_manifest(manifest, mode)
+        doc["manifest"] = str(manifest)
+        print()
+        print(format_summary(doc, cycle))
+        if mode == "independent":
+            indep = doc["stats"]
+    common = doc["stats"]
+    print()
+    print("common stars per frame (like the seed's Table 4):")
+    row = [(f["position"], f["stats"].get("n_common")) for f in doc["frames"] if f["stats"].get("n_common") is not None]
+    print("  frame  " + " ".join(f"{p:>3}" for p, _ in row))
+    print("  common " + " ".join(f"{c:>3}" for _, c in row))
+    print(f"triangle comparisons: independent {indep['triangle_comparisons']}, common {common['triangle_comparisons']}; "
+          f"identification time: independent {indep['identify_ms']:.1f} ms, common {common['identify_ms']:.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
