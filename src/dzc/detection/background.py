@@ -151,8 +151,8 @@ class FullResolutionGrid:
 
     def sigma_point(self, x_px: float, y_px: float) -> float:
         """Noise (ADU rms) at a pixel (nearest row/column weights)."""
-        iy = int(np.clip(round(y_px), 0, self.wy.shape[0] - 1))
-        ix = int(np.clip(round(x_px), 0, self.wx.shape[0] - 1))
+        iy = min(max(int(y_px + 0.5), 0), self.wy.shape[0] - 1)
+        ix = min(max(int(x_px + 0.5), 0), self.wx.shape[0] - 1)
         return float(self.wy[iy] @ self.sigma_px @ self.wx[ix])
 
     def level_points(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:

@@ -13,20 +13,19 @@ stamps around the candidates.
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
-from scipy.special import erf
 
 from .background import BackgroundMesh, bin2x2, estimate_background
-from .centroid import fit_gaussians
+from .measure import FitContext, estimate_psf_sigma, measure_candidates
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
 from .segment import Candidates, find_candidates, label_regions, smooth121
-from .shapes import classify_shapes, saturated_core_shape, windowed_moments
+from .shapes import artefact_mask, classify_shapes, sharp_peaks
 
 __all__ = ["detect_stars"]
 
-_DEFAULT_SIGMA_PX = 1.7
+#: Unsaturated fits broader than this times the PSF sigma are not point sources.
+_MAX_BROAD = 2.5
+
 _MAX_REGIONS = 20000
 
 
@@ -136,24 +135,26 @@ def detect_stars(
     labels, slices = label_regions(smooth121(binned, normalise=False), mesh, threshold_sigma)
     del binned
     slices = _limit_regions(slices, labels)
-    cands = find_candidates(
-        img, labels, slices, mesh, threshold_sigma, max_peaks_per_region=8 if deblend else 1
-    )
+    grid = mesh.full_resolution(*img.shape)
+    cands = find_candidates(img, labels, slices, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1)
     del labels
     n_streak = cands.n_streak_regions
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_streak=n_streak, **diag)
 
-    grid = mesh.full_resolution(*img.shape)
-    art, cands = _presharp(img, grid, cands, saturation_adu)
-    n_sharp_pre = int(art.count)
+    lvl = grid.level_points(cands.x_px, cands.y_px)
+    sig = grid.sigma_points(cands.x_px, cands.y_px)
+    pre_sharp, xpk, ypk = sharp_peaks(img, lvl, sig, cands.x_px, cands.y_px)
+    art = artefact_mask(img.shape, img, lvl[pre_sharp], sig[pre_sharp], xpk[pre_sharp], ypk[pre_sharp])
+    n_sharp_pre = int(pre_sharp.sum())
+    cands = _subset(cands, ~pre_sharp)
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_sharp=n_sharp_pre, n_rejected_streak=n_streak, **diag)
     sat_peak = img[cands.y_px, cands.x_px] >= saturation_adu
     gain_eff = gain_e_per_adu if gain_e_per_adu is not None else _effective_gain(mesh)
-    ctx = _FitContext(img, grid, art.mask, saturation_adu, gain_e_per_adu, gain_eff)
-    sigma0 = psf_sigma_px if psf_sigma_px is not None else _estimate_sigma(ctx, cands, sat_peak)
-    out = _fit_all(ctx, cands, sat_peak, sigma0)
+    ctx = FitContext(img, grid, art, float(saturation_adu), gain_e_per_adu, gain_eff)
+    sigma0 = psf_sigma_px if psf_sigma_px is not None else estimate_psf_sigma(ctx, cands, sat_peak)
+    out = measure_candidates(ctx, cands, sat_peak, sigma0)
     n_sharp, n_str, keep = _shape_filter(out, sharp_sigma_px, max_elongation)
     n_sharp += n_sharp_pre
     n_streak += n_str
@@ -161,11 +162,14 @@ def detect_stars(
     h, w = img.shape
     valid &= (out["x"] > -0.5) & (out["x"] < w - 0.5) & (out["y"] > -0.5) & (out["y"] < h - 0.5)
     valid &= out["shift"] <= out["max_shift"]
+    broad = ~out["saturated"] & (out["sigma"] > _MAX_BROAD * sigma0) & valid
+    n_broad = int(broad.sum())
+    valid &= ~broad
     idx = np.flatnonzero(valid)
     idx = idx[np.argsort(-out["flux"][idx], kind="stable")]
     idx = _dedupe(out["x"][idx], out["y"][idx], idx, min_dist_px=1.0)
     if idx.size == 0:
-        return Detections.empty(n_rejected_sharp=n_sharp, n_rejected_streak=n_streak, **diag)
+        return Detections.empty(n_rejected_sharp=n_sharp, n_rejected_streak=n_streak, n_rejected_broad=n_broad, **diag)
     xy = np.column_stack([out["x"][idx], out["y"][idx]])
     sig = out["sigma"][idx]
     flags = np.where(out["saturated"][idx], SATURATED, 0)
@@ -188,6 +192,7 @@ def detect_stars(
         sigma_px=sig,
         n_rejected_sharp=n_sharp,
         n_rejected_streak=n_streak,
+        n_rejected_broad=n_broad,
         **diag,
     )
     if max_stars is not None and len(det) > max_stars:
@@ -228,170 +233,16 @@ def _dedupe(x: np.ndarray, y: np.ndarray, idx: np.ndarray, min_dist_px: float) -
     return idx[~drop]
 
 
-def _peak_fraction(sigma_px: float) -> float:
-    """Fraction of a pixel-integrated Gaussian in its central pixel (centred)."""
-    return float(erf(0.5 / (np.sqrt(2.0) * sigma_px)) ** 2)
+def _subset(c: Candidates, keep: np.ndarray) -> Candidates:
+    return Candidates(c.x_px[keep], c.y_px[keep], c.height_adu[keep], c.region[keep], c.n_regions, c.n_streak_regions)
 
 
-def _estimate_sigma(img, mesh, cands: Candidates, sat_peak, saturation_adu) -> float:
-    """PSF sigma from a quick fit of the brightest isolated unsaturated candidates."""
-    counts = np.bincount(cands.region)
-    alone = (counts[cands.region] == 1) & ~sat_peak
-    order = np.flatnonzero(alone)[np.argsort(-cands.height_adu[alone], kind="stable")][:15]
-    if order.size == 0:
-        return _DEFAULT_SIGMA_PX
-    sub = Candidates(cands.x_px[order], cands.y_px[order], cands.height_adu[order], np.arange(order.size), order.size, 0)
-    out = _fit_all(img, mesh, sub, np.zeros(order.size, dtype=bool), _DEFAULT_SIGMA_PX, saturation_adu, None, half_px=8)
-    good = out["ok"] & (out["snr"] > 20) & (out["sigma"] > 0.8) & (out["sigma"] < 11.0)
-    if good.sum() < 1:
-        return _DEFAULT_SIGMA_PX
-    return float(np.median(out["sigma"][good]))
-
-
-def _groups(cands: Candidates, radius_px: float) -> np.ndarray:
-    """Group label per candidate: same region, or within ``radius_px`` of each other."""
-    n = cands.x_px.size
-    rows, cols = [np.arange(n)], [np.arange(n)]
-    # same region
-    order = np.argsort(cands.region, kind="stable")
-    same = cands.region[order][1:] == cands.region[order][:-1]
-    rows.append(order[1:][same])
-    cols.append(order[:-1][same])
-    if n > 1:
-        pairs = cKDTree(np.column_stack([cands.x_px, cands.y_px])).query_pairs(radius_px, output_type="ndarray")
-        if pairs.size:
-            rows.append(pairs[:, 0])
-            cols.append(pairs[:, 1])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(r.size), (r, c)), shape=(n, n))
-    return connected_components(graph, directed=False)[1]
-
-
-def _fit_all(img, mesh: BackgroundMesh, cands: Candidates, sat_peak, sigma0, saturation_adu, gain, half_px=None):
-    """Fit every candidate (grouped, batched); returns per-candidate arrays."""
-    h_img, w_img = img.shape
-    n = cands.x_px.size
-    half = int(half_px if half_px is not None else max(6, int(np.ceil(4.0 * sigma0))))
-    # saturated cores: radius from the saturated pixel count near the peak
-    core_r = np.zeros(n)
-    for i in np.flatnonzero(sat_peak):
-        y, x = cands.y_px[i], cands.x_px[i]
-        win = img[max(y - 25, 0) : y + 26, max(x - 25, 0) : x + 26]
-        core_r[i] = np.sqrt(np.count_nonzero(win >= saturation_adu) / np.pi)
-    half_i = half + np.ceil(core_r).astype(int)
-    group = _groups(cands, radius_px=2.0 * half) if n > 1 else np.zeros(n, dtype=int)
-
-    res = {k: np.full(n, np.nan) for k in ("x", "y", "flux", "sigma", "snr", "ex", "ey", "major", "minor", "shift")}
-    res["ok"] = np.zeros(n, dtype=bool)
-    res["saturated"] = sat_peak.copy()
-    res["masked_core"] = np.zeros(n, dtype=bool)
-    res["max_shift"] = 3.0 + core_r
-    res["sat_npix"] = np.zeros(n, dtype=int)
-    res["sat_ring"] = np.ones(n)
-    res["sat_elong"] = np.ones(n)
-
-    # build stamps per group
-    order = np.argsort(group, kind="stable")
-    bounds = np.flatnonzero(np.diff(group[order])) + 1
-    members_list = np.split(order, bounds)
-    stamps = []
-    for members in members_list:
-        hm = half_i[members]
-        x0 = max(int(np.min(cands.x_px[members] - hm)), 0)
-        x1 = min(int(np.max(cands.x_px[members] + hm)) + 1, w_img)
-        y0 = max(int(np.min(cands.y_px[members] - hm)), 0)
-        y1 = min(int(np.max(cands.y_px[members] + hm)) + 1, h_img)
-        stamps.append((members, x0, x1, y0, y1))
-    batches: dict[tuple[int, int, int], list] = {}
-    for st in stamps:
-        members, x0, x1, y0, y1 = st
-        key = (len(members), -(-(y1 - y0) // 4) * 4, -(-(x1 - x0) // 4) * 4)
-        batches.setdefault(key, []).append(st)
-
-    p0 = _peak_fraction(sigma0)
-    for (k, hh, ww), group_stamps in batches.items():
-        nb = len(group_stamps)
-        data = np.zeros((nb, hh, ww))
-        weight = np.zeros((nb, hh, ww))
-        raw_b = np.full((nb, hh, ww), np.nan)
-        badpix = np.zeros((nb, hh, ww), dtype=bool)
-        origin = np.zeros((nb, 2), dtype=np.int64)
-        init_f = np.zeros((nb, k))
-        init_xy = np.zeros((nb, k, 2))
-        noise = np.zeros(nb)
-        bkg_b = np.zeros(nb)
-        mem = np.zeros((nb, k), dtype=np.int64)
-        for b, (members, x0, x1, y0, y1) in enumerate(group_stamps):
-            raw = img[y0:y1, x0:x1].astype(float)
-            xg, yg = np.arange(x0, x1), np.arange(y0, y1)
-            bk = mesh.level_grid(xg, yg)
-            sig_pix = float(mesh.sigma_at(np.array([xg.mean()]), np.array([yg.mean()]))[0])
-            d = raw - bk
-            good = np.isfinite(raw) & (raw < saturation_adu) & (d > -6.0 * sig_pix)
-            sh = (y1 - y0, x1 - x0)
-            data[b, : sh[0], : sh[1]] = np.where(good, d, 0.0)
-            weight[b, : sh[0], : sh[1]] = good
-            raw_b[b, : sh[0], : sh[1]] = raw
-            badpix[b, : sh[0], : sh[1]] = ~good & ~(raw >= saturation_adu)
-            origin[b] = (x0, y0)
-            noise[b] = sig_pix
-            bkg_b[b] = float(np.median(bk))
-            mem[b] = members
-            for j, i in enumerate(members):
-                cx, cy = cands.x_px[i] - x0, cands.y_px[i] - y0
-                if sat_peak[i]:
-                    win = raw[max(cy - 25, 0) : cy + 26, max(cx - 25, 0) : cx + 26] >= saturation_adu
-                    yy, xx = np.nonzero(win)
-                    init_xy[b, j] = (xx.mean() + max(cx - 25, 0) + x0, yy.mean() + max(cy - 25, 0) + y0)
-                    peak = (saturation_adu - bk[cy, cx]) * np.exp(core_r[i] ** 2 / (2.0 * sigma0**2))
-                    init_f[b, j] = peak / p0
-                else:
-                    ys0, xs0 = max(cy - 1, 0), max(cx - 1, 0)
-                    box = np.clip(d[ys0 : cy + 2, xs0 : cx + 2], 0.0, None)
-                    box = np.where(np.isfinite(box), box, 0.0)
-                    tot = box.sum()
-                    if tot > 0:
-                        yy, xx = np.mgrid[ys0 : ys0 + box.shape[0], xs0 : xs0 + box.shape[1]]
-                        init_xy[b, j] = ((box * xx).sum() / tot + x0, (box * yy).sum() / tot + y0)
-                    else:
-                        init_xy[b, j] = (cands.x_px[i], cands.y_px[i])
-                    init_f[b, j] = max(float(cands.height_adu[i]), sig_pix) / p0
-        fit = fit_gaussians(data, weight, origin, init_f, init_xy, np.full(nb, sigma0))
-        # per-star quantities
-        xs = origin[:, 0:1].astype(float) + np.arange(ww)[None, :]
-        ys = origin[:, 1:2].astype(float) + np.arange(hh)[None, :]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            for j in range(k):
-                ids = mem[:, j]
-                f = fit.flux[:, j]
-                var_f = noise**2 / fit.sum_p2[:, j]
-                if gain is not None:
-                    var_f = var_f + np.maximum(f, 0.0) / gain
-                res["flux"][ids] = f
-                res["snr"][ids] = f / np.sqrt(var_f)
-                res["x"][ids] = fit.x_px[:, j]
-                res["y"][ids] = fit.y_px[:, j]
-                res["sigma"][ids] = fit.sigma_px
-                res["ex"][ids] = noise * np.sqrt(fit.var_unit[:, 3 * j + 1])
-                res["ey"][ids] = noise * np.sqrt(fit.var_unit[:, 3 * j + 2])
-                res["ok"][ids] = fit.ok
-                res["shift"][ids] = np.hypot(fit.x_px[:, j] - init_xy[:, j, 0], fit.y_px[:, j] - init_xy[:, j, 1])
-                own = fit.model[:, j] + fit.residual
-                major, minor, _ = windowed_moments(own, weight, xs, ys, fit.x_px[:, j], fit.y_px[:, j], np.maximum(fit.sigma_px, 1.0))
-                res["major"][ids] = major
-                res["minor"][ids] = minor
-                # masked (NaN / dead) pixels inside the core -> EDGE-type flag
-                r2 = (xs[:, None, :] - fit.x_px[:, j, None, None]) ** 2 + (ys[:, :, None] - fit.y_px[:, j, None, None]) ** 2
-                core = r2 <= (2.0 * fit.sigma_px[:, None, None]) ** 2
-                res["masked_core"][ids] = (core & badpix).any(axis=(1, 2))
-        for b in range(nb):
-            for j in range(k):
-                i = mem[b, j]
-                if sat_peak[i]:
-                    cy, cx = cands.y_px[i] - origin[b, 1], cands.x_px[i] - origin[b, 0]
-                    n_sat, ring, elong = saturated_core_shape(raw_b[b], (int(cy), int(cx)), saturation_adu, bkg_b[b])
-                    res["sat_npix"][i], res["sat_ring"][i], res["sat_elong"][i] = n_sat, ring, elong
-    return res
+def _effective_gain(mesh: BackgroundMesh) -> float:
+    """Gain (e/ADU) implied by the sky if its noise were pure shot noise (an upper bound)."""
+    level, noise = mesh.level_adu, mesh.noise_adu
+    if level > 0 and noise > 0:
+        return max(level / noise**2, 1e-3)
+    return 1.0
 
 
 def _shape_filter(res, sharp_sigma_px, max_elongation):

@@ -53,9 +53,13 @@ class Detections:
     sigma_px : numpy.ndarray
         (N,) fitted PSF Gaussian sigma.
     n_rejected_sharp : int
-        Candidates rejected as hot pixels / cosmic-ray hits (too sharp).
+        Candidate peaks rejected as hot pixels / cosmic-ray hits (too sharp);
+        a multi-pixel artefact may count more than once.
     n_rejected_streak : int
-        Candidates rejected as streaks (too elongated or thin).
+        Candidates rejected as streaks (too elongated or thin), and long
+        streak regions.
+    n_rejected_broad : int
+        Fits much broader than the PSF (noise or extended light), dropped.
     background_adu : float
         Median sky background per pixel.
     noise_adu : float
@@ -72,6 +76,7 @@ class Detections:
     sigma_px: np.ndarray
     n_rejected_sharp: int = 0
     n_rejected_streak: int = 0
+    n_rejected_broad: int = 0
     background_adu: float = float("nan")
     noise_adu: float = float("nan")
     image_shape: tuple[int, int] = field(default=(0, 0))
@@ -105,6 +110,7 @@ class Detections:
             self.sigma_px[keep],
             n_rejected_sharp=self.n_rejected_sharp,
             n_rejected_streak=self.n_rejected_streak,
+            n_rejected_broad=self.n_rejected_broad,
             background_adu=self.background_adu,
             noise_adu=self.noise_adu,
             image_shape=self.image_shape,

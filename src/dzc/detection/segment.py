@@ -14,6 +14,8 @@ full resolution on a small stamp: local maxima of the lightly smoothed
 is kept as a separate star (deblending) only if the smoothed profile dips
 between it and every brighter peak by more than ``dip_sigma`` noise and
 ``dip_fraction`` of its height, and it is ``min_separation_px`` away.
+Regions of at most 9 binned pixels (faint stars, hot pixels) cannot hold two
+resolved stars: their single peak is the brightest raw pixel.
 """
 
 from __future__ import annotations
@@ -23,13 +25,15 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .background import BackgroundMesh
+from .background import BackgroundMesh, FullResolutionGrid
 
 __all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "smooth121", "label_regions", "find_candidates"]
 
 #: rms of the normalised 3x3 binomial kernel: noise(smoothed) / noise(input) for white noise.
 SMOOTH_NOISE_FACTOR = 0.375
 _EIGHT = np.ones((3, 3), dtype=bool)
+#: Regions of at most this many binned pixels hold one peak (no deblending search).
+_SMALL_AREA = 9
 
 
 def smooth121(a: np.ndarray, normalise: bool = True) -> np.ndarray:
@@ -76,7 +80,7 @@ class Candidates:
     x_px, y_px : numpy.ndarray
         Peak pixel (int) at full resolution.
     height_adu : numpy.ndarray
-        Smoothed, background-subtracted peak value.
+        Background-subtracted value of the peak pixel.
     region : numpy.ndarray
         Region index the peak came from (peaks of one region are fitted together).
     n_regions : int
@@ -95,28 +99,32 @@ class Candidates:
 
 def _dip_ok(ds: np.ndarray, p: tuple[int, int], q: tuple[int, int], need: float) -> bool:
     """True if the profile between pixels p and q (y, x) dips by more than ``need`` below ds[p]."""
-    n = int(np.ceil(2.0 * np.hypot(p[0] - q[0], p[1] - q[1]))) + 1
-    t = np.linspace(0.0, 1.0, n)
-    yy = np.rint(p[0] + t * (q[0] - p[0])).astype(int)
-    xx = np.rint(p[1] + t * (q[1] - p[1])).astype(int)
+    if p == q:
+        return False
+    n = int(2.0 * max(abs(p[0] - q[0]), abs(p[1] - q[1]))) + 1
+    t = np.arange(n + 1) / n
+    yy = (p[0] + t * (q[0] - p[0]) + 0.5).astype(int)
+    xx = (p[1] + t * (q[1] - p[1]) + 0.5).astype(int)
     return bool(ds[p] - ds[yy, xx].min() > need)
 
 
 def _region_is_streak(sub_mask: np.ndarray, min_length_binned: float, min_elongation: float) -> bool:
-    n = int(sub_mask.sum())
-    if n < 12:
-        return False
+    """Long thin region: major axis rms > ``min_length_binned`` and axis ratio > ``min_elongation``."""
+    if max(sub_mask.shape) < 2.0 * min_length_binned:
+        return False  # too short to be a streak of that length (rms <= extent / 2)
     yy, xx = np.nonzero(sub_mask)
-    cov = np.cov(np.vstack([xx, yy]).astype(float)) + np.eye(2) / 12.0
-    ev = np.linalg.eigvalsh(cov)
-    return bool(np.sqrt(ev[1]) > min_length_binned and np.sqrt(ev[1] / ev[0]) > min_elongation)
+    dx, dy = xx - xx.mean(), yy - yy.mean()
+    cxx, cyy, cxy = (dx * dx).mean() + 1 / 12, (dy * dy).mean() + 1 / 12, (dx * dy).mean()
+    tr, disc = 0.5 * (cxx + cyy), np.sqrt(0.25 * (cxx - cyy) ** 2 + cxy**2)
+    l1, l2 = tr + disc, tr - disc
+    return bool(np.sqrt(l1) > min_length_binned and l1 > min_elongation**2 * l2)
 
 
 def find_candidates(
     image: np.ndarray,
     labels: np.ndarray,
     slices: list,
-    mesh: BackgroundMesh,
+    grid: FullResolutionGrid,
     threshold_sigma: float,
     *,
     min_area_binned: int = 2,
@@ -135,8 +143,8 @@ def find_candidates(
         Full-resolution image (NaN marks bad pixels).
     labels, slices : numpy.ndarray, list
         Output of :func:`label_regions`.
-    mesh : BackgroundMesh
-        Background and noise.
+    grid : FullResolutionGrid
+        Per-pixel background and noise.
     threshold_sigma : float
         Peak significance needed on the smoothed full-resolution stamp is
         ``threshold_sigma / 2`` (the region is already significant).
@@ -146,69 +154,79 @@ def find_candidates(
     Candidates
     """
     height, width = image.shape
-    grid = mesh.full_resolution(height, width)
-    xs_, ys_, hs_, rs_ = [], [], [], []
+    xs_, ys_, rs_ = [], [], []
     n_streak = 0
-    pad = 3
+    pad = 2
     for idx, sl in enumerate(slices):
         if sl is None:
             continue
         sub_mask = labels[sl] == idx + 1
-        if sub_mask.sum() < min_area_binned:
+        area = int(np.count_nonzero(sub_mask))
+        if area < min_area_binned:
             continue
-        if _region_is_streak(sub_mask, streak_length_binned, streak_elongation):
+        if area >= 12 and _region_is_streak(sub_mask, streak_length_binned, streak_elongation):
             n_streak += 1
             continue
         v0, u0 = sl[0].start, sl[1].start
+        if area <= _SMALL_AREA or max_peaks_per_region == 1:
+            # one star (or artefact) at most: brightest raw pixel of the region
+            y0, x0 = 2 * v0, 2 * u0
+            raw = image[y0 : min(2 * sl[0].stop, height), x0 : min(2 * sl[1].stop, width)]
+            up = np.repeat(np.repeat(sub_mask, 2, axis=0), 2, axis=1)[: raw.shape[0], : raw.shape[1]]
+            with np.errstate(invalid="ignore"):
+                vals = np.where(up & np.isfinite(raw), raw, -np.inf)
+            y, x = np.unravel_index(int(np.argmax(vals)), vals.shape)
+            if np.isfinite(vals[y, x]):
+                xs_.append(x + x0)
+                ys_.append(y + y0)
+                rs_.append(idx)
+            continue
         y0, y1 = max(2 * v0 - pad, 0), min(2 * sl[0].stop + pad, height)
         x0, x1 = max(2 * u0 - pad, 0), min(2 * sl[1].stop + pad, width)
-        raw = image[y0:y1, x0:x1]
-        d = raw - grid.level(y0, y1, x0, x1)
+        d = image[y0:y1, x0:x1] - grid.level(y0, y1, x0, x1)
         d = np.where(np.isfinite(d), d, 0.0)
         ds = smooth121(d)
         noise_s = SMOOTH_NOISE_FACTOR * grid.sigma_point(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
-        locmax = ds == ndimage.maximum_filter(ds, size=3, mode="nearest")
-        locmax &= ds > 0.5 * threshold_sigma * noise_s
-        py, px = np.nonzero(locmax)
-        if py.size == 0:
-            continue
-        # keep peaks whose binned pixel (or a binned neighbour) belongs to this region
-        vb = np.clip((py + y0) // 2, 0, labels.shape[0] - 1)
-        ub = np.clip((px + x0) // 2, 0, labels.shape[1] - 1)
-        own = np.zeros(py.size, dtype=bool)
-        for dv in (-1, 0, 1):
-            for du in (-1, 0, 1):
-                vv = np.clip(vb + dv, 0, labels.shape[0] - 1)
-                uu = np.clip(ub + du, 0, labels.shape[1] - 1)
-                own |= labels[vv, uu] == idx + 1
-        py, px = py[own], px[own]
-        order = np.argsort(-ds[py, px], kind="stable")
-        py, px = py[order], px[order]
-        kept: list[tuple[int, int]] = []
-        for y, x in zip(py, px):
-            p = (int(y), int(x))
-            if not kept:
-                kept.append(p)
-                continue
-            if len(kept) >= max_peaks_per_region:
-                break
-            need = max(dip_sigma * noise_s, dip_fraction * ds[p])
-            distinct = True
-            for q in kept:
-                if np.hypot(p[0] - q[0], p[1] - q[1]) < min_separation_px or not _dip_ok(ds, p, q, need):
-                    distinct = False
-                    break
-            if distinct:
-                kept.append(p)
+        # pixels of the stamp that belong to the region (binned mask upsampled)
+        own = np.zeros(ds.shape, dtype=bool)
+        up = np.repeat(np.repeat(sub_mask, 2, axis=0), 2, axis=1)
+        oy, ox = 2 * v0 - y0, 2 * u0 - x0
+        hh, ww = min(up.shape[0], own.shape[0] - oy), min(up.shape[1], own.shape[1] - ox)
+        own[oy : oy + hh, ox : ox + ww] = up[:hh, :ww]
+        masked = np.where(own, ds, -np.inf)
+        p0 = np.unravel_index(int(np.argmax(masked)), ds.shape)
+        kept: list[tuple[int, int]] = [(int(p0[0]), int(p0[1]))]
+        if max_peaks_per_region > 1:
+            thr = threshold_sigma * noise_s
+            inner = masked[1:-1, 1:-1]
+            c = inner > thr
+            if c.sum() > 1:
+                for dy in (0, 1, 2):
+                    for dx in (0, 1, 2):
+                        if dy != 1 or dx != 1:
+                            c &= inner >= masked[dy : dy + inner.shape[0], dx : dx + inner.shape[1]]
+                py, px = np.nonzero(c)
+                order = np.argsort(-inner[py, px], kind="stable")[:16]
+                for y, x in zip(py[order] + 1, px[order] + 1):
+                    p = (int(y), int(x))
+                    if len(kept) >= max_peaks_per_region:
+                        break
+                    need = max(dip_sigma * noise_s, dip_fraction * ds[p])
+                    if all(
+                        (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 >= min_separation_px**2 and _dip_ok(ds, p, q, need)
+                        for q in kept
+                    ):
+                        kept.append(p)
         for y, x in kept:
             xs_.append(x + x0)
             ys_.append(y + y0)
-            hs_.append(ds[y, x])
             rs_.append(idx)
+    x_px = np.asarray(xs_, dtype=np.int64)
+    y_px = np.asarray(ys_, dtype=np.int64)
     return Candidates(
-        x_px=np.asarray(xs_, dtype=np.int64),
-        y_px=np.asarray(ys_, dtype=np.int64),
-        height_adu=np.asarray(hs_, dtype=float),
+        x_px=x_px,
+        y_px=y_px,
+        height_adu=image[y_px, x_px] - grid.level_points(x_px, y_px),
         region=np.asarray(rs_, dtype=np.int64),
         n_regions=sum(s is not None for s in slices),
         n_streak_regions=n_streak,

@@ -3,6 +3,14 @@
 Pixel convention: 0-based, (0, 0) is the centre of the first pixel, x = column,
 y = row (``img[y, x]``).
 
+Before fitting, every candidate's brightest pixel is compared with its four
+neighbours (:func:`sharp_peaks`): a significant peak (> 8 noise) whose
+neighbours average less than ``0.45`` of it cannot be a star of sigma >~0.7 px
+(a centred pixel-integrated Gaussian of sigma 0.7 px has 0.42, 1.7 px has
+0.84; a hot pixel ~0, a 2-pixel hit <= 0.25).  Such candidates are
+rejected and their bright pixels masked for the fits of their neighbours
+(:func:`artefact_mask`).
+
 Tests on one fitted star (its own model plus the fit residual, so that
 neighbours fitted jointly do not disturb it):
 
@@ -25,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["windowed_moments", "classify_shapes", "saturated_core_shape"]
+__all__ = ["windowed_moments", "classify_shapes", "saturated_core_shape", "sharp_peaks", "artefact_mask"]
 
 
 def windowed_moments(
@@ -125,3 +133,77 @@ def classify_shapes(
     streak |= line & ~small
     sharp &= ~streak
     return sharp, streak
+
+
+def sharp_peaks(
+    image: np.ndarray,
+    level_adu: np.ndarray,
+    sigma_adu: np.ndarray,
+    x_px: np.ndarray,
+    y_px: np.ndarray,
+    *,
+    min_significance: float = 8.0,
+    max_neighbour_ratio: float = 0.45,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pre-fit sharpness test at candidate peaks (vectorised).
+
+    Parameters
+    ----------
+    image : (H, W) frame.
+    level_adu, sigma_adu : (N,) background and noise at the candidates.
+    x_px, y_px : (N,) integer candidate positions; the brightest pixel of the
+        3x3 box around each is tested.
+
+    Returns
+    -------
+    (sharp, x_peak, y_peak)
+        Boolean array and the (int) brightest-pixel positions.
+    """
+    h, w = image.shape
+    offs = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+    yy = np.clip(y_px[:, None] + offs[None, :, 0], 0, h - 1)
+    xx = np.clip(x_px[:, None] + offs[None, :, 1], 0, w - 1)
+    vals = np.where(np.isfinite(image[yy, xx]), image[yy, xx], -np.inf)
+    best = np.argmax(vals, axis=1)
+    yp = yy[np.arange(len(best)), best]
+    xp = xx[np.arange(len(best)), best]
+    peak = image[yp, xp] - level_adu
+    nb = []
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        y2, x2 = yp + dy, xp + dx
+        inside = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
+        v = image[np.clip(y2, 0, h - 1), np.clip(x2, 0, w - 1)] - level_adu
+        nb.append(np.where(inside & np.isfinite(v), v, np.nan))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.nanmean(np.vstack(nb), axis=0) / peak
+    sharp = (peak > min_significance * sigma_adu) & (ratio < max_neighbour_ratio)
+    return sharp, xp, yp
+
+
+def artefact_mask(
+    shape: tuple[int, int],
+    image: np.ndarray,
+    level_adu: np.ndarray,
+    sigma_adu: np.ndarray,
+    x_px: np.ndarray,
+    y_px: np.ndarray,
+    radius_px: int = 2,
+    k_sigma: float = 4.0,
+) -> np.ndarray:
+    """Boolean image marking the pixels > ``k_sigma`` above background within
+    ``radius_px`` (box) of each artefact peak (x_px, y_px)."""
+    mask = np.zeros(shape, dtype=bool)
+    if len(x_px) == 0:
+        return mask
+    h, w = shape
+    r = np.arange(-radius_px, radius_px + 1)
+    dy, dx = np.meshgrid(r, r, indexing="ij")
+    yy = y_px[:, None] + dy.ravel()[None, :]
+    xx = x_px[:, None] + dx.ravel()[None, :]
+    inside = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
+    yy, xx = np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)
+    with np.errstate(invalid="ignore"):
+        hot = inside & (image[yy, xx] - level_adu[:, None] > k_sigma * sigma_adu[:, None])
+    hot[:, (radius_px * (2 * radius_px + 1) + radius_px)] = True  # the peak itself
+    mask[yy[hot], xx[hot]] = True
+    return mask

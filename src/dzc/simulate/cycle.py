@@ -95,7 +95,7 @@ class SimFrame:
     true_xy_px: np.ndarray  # noise-free positions (NaN for false detections)
     true_mag: np.ndarray
     theta_rad: tuple[float, float]  # true elevations of the pixel axes
-    rotation_pixel_px: np.ndarray  # image of the rotation axis (level camera)
+    rotation_pixel_px: np.ndarray  # image of the rotation axis in raw pixels (tilt-corrected: the principal point)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,268 @@
+"""Measure candidates: group neighbours, cut stamps, fit PSFs, clip outliers.
+
+Pixel convention: 0-based, (0, 0) is the centre of the first pixel, x = column,
+y = row (``img[y, x]``).
+
+Candidates of one region, or closer than twice the stamp half-size, form a
+group fitted jointly on one stamp (so that a neighbour's light does not pull
+the centroid).  Stamps of groups with the same number of stars and similar
+size are fitted in one numpy batch (:func:`dzc.detection.centroid.fit_gaussians`).
+Pixels get weight 0 when NaN, saturated, far below the background (dead
+pixels/columns) or marked as artefacts (hot pixels, cosmic rays).  After the
+fit, pixels far above the model (a cosmic ray on a star's wing: residual
+> 6 expected noise and > half the model there) are masked and the stamp is
+refitted once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+from scipy.special import erf
+
+from .background import FullResolutionGrid
+from .centroid import fit_gaussians
+from .segment import Candidates
+from .shapes import saturated_core_shape, windowed_moments
+
+__all__ = ["FitContext", "measure_candidates", "estimate_psf_sigma"]
+
+DEFAULT_SIGMA_PX = 1.7
+_CLIP_SIGMA = 6.0
+_CLIP_MODEL_FRACTION = 0.5
+_DEAD_SIGMA = 6.0
+
+
+@dataclass(frozen=True)
+class FitContext:
+    """What the stamp fits need from the frame.
+
+    Attributes
+    ----------
+    image : float32 (H, W) frame (NaN = bad pixel).
+    grid : per-pixel background / noise.
+    artefact_mask : bool (H, W), True for pixels of rejected hot pixels / cosmic rays.
+    saturation_adu : saturation level.
+    gain_e_per_adu : user gain (for the flux errors) or None.
+    gain_eff : gain used for the expected-noise model of the outlier clipping.
+    """
+
+    image: np.ndarray
+    grid: FullResolutionGrid
+    artefact_mask: np.ndarray
+    saturation_adu: float
+    gain_e_per_adu: float | None
+    gain_eff: float
+
+
+def _peak_fraction(sigma_px: float) -> float:
+    """Fraction of a centred pixel-integrated Gaussian in its central pixel."""
+    return float(erf(0.5 / (np.sqrt(2.0) * sigma_px)) ** 2)
+
+
+def _groups(cands: Candidates, radius_px: float) -> np.ndarray:
+    """Group label per candidate: same region, or within ``radius_px`` of each other."""
+    n = cands.x_px.size
+    if n < 2:
+        return np.zeros(n, dtype=np.int64)
+    order = np.argsort(cands.region, kind="stable")
+    same = cands.region[order][1:] == cands.region[order][:-1]
+    rows = [np.arange(n), order[1:][same]]
+    cols = [np.arange(n), order[:-1][same]]
+    pairs = cKDTree(np.column_stack([cands.x_px, cands.y_px])).query_pairs(radius_px, output_type="ndarray")
+    if pairs.size:
+        rows.append(pairs[:, 0])
+        cols.append(pairs[:, 1])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(r.size), (r, c)), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def estimate_psf_sigma(ctx: FitContext, cands: Candidates, sat_peak: np.ndarray) -> float:
+    """PSF sigma: median fitted sigma of the (up to 15) brightest isolated unsaturated candidates."""
+    counts = np.bincount(cands.region)
+    alone = (counts[cands.region] == 1) & ~sat_peak
+    order = np.flatnonzero(alone)[np.argsort(-cands.height_adu[alone], kind="stable")][:15]
+    if order.size == 0:
+        return DEFAULT_SIGMA_PX
+    sub = Candidates(cands.x_px[order], cands.y_px[order], cands.height_adu[order], np.arange(order.size), order.size, 0)
+    out = measure_candidates(ctx, sub, np.zeros(order.size, dtype=bool), DEFAULT_SIGMA_PX, half_px=8, clip=False, shapes=False)
+    good = out["ok"] & (out["snr"] > 20) & (out["sigma"] > 0.8) & (out["sigma"] < 11.0)
+    if not good.any():
+        return DEFAULT_SIGMA_PX
+    return float(np.median(out["sigma"][good]))
+
+
+def measure_candidates(
+    ctx: FitContext,
+    cands: Candidates,
+    sat_peak: np.ndarray,
+    sigma0_px: float,
+    *,
+    half_px: int | None = None,
+    clip: bool = True,
+    shapes: bool = True,
+) -> dict[str, np.ndarray]:
+    """Fit every candidate; returns per-candidate arrays.
+
+    Keys: x, y, flux, sigma, snr, ex, ey (centroid errors), shift (from the
+    initial position), max_shift, ok, saturated, masked_core (bad pixels within
+    2 sigma), major / minor (windowed moment axes), sat_npix, sat_ring,
+    sat_elong (saturated-core shape).
+    """
+    img = ctx.image
+    h_img, w_img = img.shape
+    n = cands.x_px.size
+    half = int(half_px if half_px is not None else max(6, int(np.ceil(4.0 * sigma0_px))))
+    core_r = np.zeros(n)
+    for i in np.flatnonzero(sat_peak):
+        y, x = cands.y_px[i], cands.x_px[i]
+        win = img[max(y - 25, 0) : y + 26, max(x - 25, 0) : x + 26]
+        core_r[i] = np.sqrt(np.count_nonzero(win >= ctx.saturation_adu) / np.pi)
+    half_i = half + np.ceil(core_r).astype(int)
+    group = _groups(cands, radius_px=2.0 * half)
+
+    res = {key: np.full(n, np.nan) for key in ("x", "y", "flux", "sigma", "snr", "ex", "ey", "major", "minor", "shift")}
+    res["ok"] = np.zeros(n, dtype=bool)
+    res["saturated"] = np.asarray(sat_peak, dtype=bool).copy()
+    res["masked_core"] = np.zeros(n, dtype=bool)
+    res["max_shift"] = 3.0 + core_r
+    res["sat_npix"] = np.zeros(n, dtype=np.int64)
+    res["sat_ring"] = np.ones(n)
+    res["sat_elong"] = np.ones(n)
+
+    order = np.argsort(group, kind="stable")
+    members_list = np.split(order, np.flatnonzero(np.diff(group[order])) + 1)
+    batches: dict[tuple[int, int, int], list] = {}
+    for members in members_list:
+        hm = half_i[members]
+        x0 = max(int(np.min(cands.x_px[members] - hm)), 0)
+        x1 = min(int(np.max(cands.x_px[members] + hm)) + 1, w_img)
+        y0 = max(int(np.min(cands.y_px[members] - hm)), 0)
+        y1 = min(int(np.max(cands.y_px[members] + hm)) + 1, h_img)
+        key = (len(members), -(-(y1 - y0) // 8) * 8, -(-(x1 - x0) // 8) * 8)
+        batches.setdefault(key, []).append((members, x0, x1, y0, y1))
+
+    p0 = _peak_fraction(sigma0_px)
+    for (k, hh, ww), stamps in batches.items():
+        _measure_batch(ctx, cands, sat_peak, core_r, sigma0_px, p0, k, hh, ww, stamps, res, clip, shapes)
+    return res
+
+
+def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, res, clip, shapes):
+    img, sat_level = ctx.image, ctx.saturation_adu
+    nb = len(stamps)
+    data = np.zeros((nb, hh, ww))
+    weight = np.zeros((nb, hh, ww))
+    raw_b = np.full((nb, hh, ww), np.nan)
+    badpix = np.zeros((nb, hh, ww), dtype=bool)
+    origin = np.zeros((nb, 2), dtype=np.int64)
+    init_f = np.zeros((nb, k))
+    init_xy = np.zeros((nb, k, 2))
+    noise = np.zeros(nb)
+    bkg_med = np.zeros(nb)
+    mem = np.zeros((nb, k), dtype=np.int64)
+    for b, (members, x0, x1, y0, y1) in enumerate(stamps):
+        raw = img[y0:y1, x0:x1].astype(float)
+        bk = ctx.grid.level(y0, y1, x0, x1)
+        sig_pix = ctx.grid.sigma_point(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
+        d = raw - bk
+        with np.errstate(invalid="ignore"):
+            good = np.isfinite(raw) & (raw < sat_level) & (d > -_DEAD_SIGMA * sig_pix)
+        good &= ~ctx.artefact_mask[y0:y1, x0:x1]
+        sh = (y1 - y0, x1 - x0)
+        data[b, : sh[0], : sh[1]] = np.where(good, d, 0.0)
+        weight[b, : sh[0], : sh[1]] = good
+        raw_b[b, : sh[0], : sh[1]] = raw
+        badpix[b, : sh[0], : sh[1]] = ~good & ~(raw >= sat_level)
+        origin[b] = (x0, y0)
+        noise[b] = sig_pix
+        bkg_med[b] = float(np.median(bk))
+        mem[b] = members
+        for j, i in enumerate(members):
+            cx, cy = int(cands.x_px[i] - x0), int(cands.y_px[i] - y0)
+            if sat_peak[i]:
+                wy0, wx0 = max(cy - 25, 0), max(cx - 25, 0)
+                yy, xx = np.nonzero(raw[wy0 : cy + 26, wx0 : cx + 26] >= sat_level)
+                init_xy[b, j] = (xx.mean() + wx0 + x0, yy.mean() + wy0 + y0)
+                peak = (sat_level - bk[cy, cx]) * np.exp(min(core_r[i] ** 2 / (2.0 * sigma0**2), 30.0))
+                init_f[b, j] = peak / p0
+            else:
+                ys0, xs0 = max(cy - 1, 0), max(cx - 1, 0)
+                box = np.where(good[ys0 : cy + 2, xs0 : cx + 2], np.clip(d[ys0 : cy + 2, xs0 : cx + 2], 0.0, None), 0.0)
+                tot = box.sum()
+                if tot > 0:
+                    yy, xx = np.mgrid[ys0 : ys0 + box.shape[0], xs0 : xs0 + box.shape[1]]
+                    init_xy[b, j] = ((box * xx).sum() / tot + x0, (box * yy).sum() / tot + y0)
+                else:
+                    init_xy[b, j] = (cands.x_px[i], cands.y_px[i])
+                init_f[b, j] = max(float(cands.height_adu[i]), sig_pix) / p0
+
+    fit = fit_gaussians(data, weight, origin, init_f, init_xy, np.full(nb, sigma0))
+    if clip:
+        # mask pixels far above the model (cosmic ray / hot pixel on a star) and refit once
+        comps = fit.model.sum(axis=1)
+        var = noise[:, None, None] ** 2 + np.maximum(comps, 0.0) / ctx.gain_eff
+        outlier = (fit.residual > _CLIP_SIGMA * np.sqrt(var)) & (fit.residual > _CLIP_MODEL_FRACTION * comps) & (weight > 0)
+        redo = np.flatnonzero(outlier.any(axis=(1, 2)))
+        if redo.size:
+            weight[outlier] = 0.0
+            data[outlier] = 0.0
+            refit = fit_gaussians(
+                data[redo],
+                weight[redo],
+                origin[redo],
+                fit.flux[redo],
+                np.stack([fit.x_px[redo], fit.y_px[redo]], axis=-1),
+                fit.sigma_px[redo],
+            )
+            fit = _merge_fit(fit, refit, redo)
+
+    xs = origin[:, 0:1].astype(float) + np.arange(ww)[None, :]
+    ys = origin[:, 1:2].astype(float) + np.arange(hh)[None, :]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for j in range(k):
+            ids = mem[:, j]
+            f = fit.flux[:, j]
+            var_f = noise**2 / fit.sum_p2[:, j]
+            if ctx.gain_e_per_adu is not None:
+                var_f = var_f + np.maximum(f, 0.0) / ctx.gain_e_per_adu
+            res["flux"][ids] = f
+            res["snr"][ids] = f / np.sqrt(var_f)
+            res["x"][ids] = fit.x_px[:, j]
+            res["y"][ids] = fit.y_px[:, j]
+            res["sigma"][ids] = fit.sigma_px
+            res["ex"][ids] = noise * np.sqrt(fit.var_unit[:, 3 * j + 1])
+            res["ey"][ids] = noise * np.sqrt(fit.var_unit[:, 3 * j + 2])
+            res["ok"][ids] = fit.ok
+            res["shift"][ids] = np.hypot(fit.x_px[:, j] - init_xy[:, j, 0], fit.y_px[:, j] - init_xy[:, j, 1])
+            r2 = (xs[:, None, :] - fit.x_px[:, j, None, None]) ** 2 + (ys[:, :, None] - fit.y_px[:, j, None, None]) ** 2
+            core = r2 <= (2.0 * fit.sigma_px[:, None, None]) ** 2
+            res["masked_core"][ids] = (core & badpix).any(axis=(1, 2))
+            if shapes:
+                own = fit.model[:, j] + fit.residual
+                major, minor, _ = windowed_moments(own, weight, xs, ys, fit.x_px[:, j], fit.y_px[:, j], np.maximum(fit.sigma_px, 1.0))
+                res["major"][ids] = major
+                res["minor"][ids] = minor
+    if shapes:
+        for b, j in zip(*np.nonzero(sat_peak[mem])):
+            i = mem[b, j]
+            cy, cx = int(cands.y_px[i] - origin[b, 1]), int(cands.x_px[i] - origin[b, 0])
+            n_sat, ring, elong = saturated_core_shape(raw_b[b], (cy, cx), sat_level, bkg_med[b])
+            res["sat_npix"][i], res["sat_ring"][i], res["sat_elong"][i] = n_sat, ring, elong
+
+
+def _merge_fit(fit, refit, redo):
+    """Copy the refitted stamps ``redo`` into ``fit`` (returns a new PsfFit)."""
+    from dataclasses import replace
+
+    fields = {}
+    for name in ("flux", "x_px", "y_px", "sigma_px", "background", "var_unit", "sum_p2", "model", "residual", "ok"):
+        arr = getattr(fit, name).copy()
+        arr[redo] = getattr(refit, name)
+        fields[name] = arr
+    return replace(fit, **fields)

@@ -1,0 +1,193 @@
+"""The common-star cycle (issue 3): reduction model signs, robustness, counts, fallbacks."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from dzc.astrometry import instant_from_iso, seconds_between
+from dzc.catalog import load_catalog
+from dzc.cycle import CycleConfig, CycleInput, FrameInput, solve_cycle
+from dzc.identification import field_stars, identify_frame
+from dzc.reduction import ReductionModel, psi_from_matrix
+from dzc.simulate import CycleSpec, seed_schedule, simulate_cycle
+from dzc.units import DEG, PX
+
+HARD = dict(tilt_max_arcsec=10.0, principal_offset_px=(60.0, -70.0), collimation_arcsec=(60.0, -30.0),
+            rotation_error_deg=0.3, focal_error_frac=0.01, false_fraction=0.2, missing_fraction=0.1)
+
+
+def cycle_input(sim, **kw) -> CycleInput:
+    frames = tuple(FrameInput(f.position, f.time_utc, f.rotation_deg, f.xy_px, f.flux, f.tilt_arcsec) for f in sim.frames)
+    return CycleInput(sim.manifest_site, sim.camera, frames, mag_limit=sim.spec.mag_limit, **kw)
+
+
+def score(sim, result):
+    """(wrong ids, fraction of catalog stars identified); frames cut short in a test keep their first truths."""
+    wrong = n_true = n_correct = 0
+    for fr, res in zip(sim.frames, result.frames):
+        got = res.ids != 0
+        if len(res.ids) != len(fr.true_id):
+            if len(res.ids) > len(fr.true_id) or np.any(got):  # replaced detections must stay unidentified
+                wrong += int(np.sum(got))
+            continue
+        wrong += int(np.sum(res.ids[got] != fr.true_id[got]))
+        n_true += int(np.sum(fr.true_id > 0))
+        n_correct += int(np.sum(res.ids[got] == fr.true_id[got]))
+    return wrong, n_correct / max(1, n_true)
+
+
+@pytest.mark.parametrize("parity", [1, -1])
+def test_reduction_model_lands_where_apparent_places_put_the_star(parity):
+    """Pins the sign of the Earth rotation (eqs. 18-19) and of the instrument turn (eq. 24)."""
+    sim = simulate_cycle(CycleSpec(parity=parity, centroid_noise_px=0.0, principal_offset_px=(40.0, -25.0),
+                                   collimation_arcsec=(30.0, -20.0), azimuth0_deg=33.0, seed=4))
+    a = sim.frames[8]
+    fld = field_stars(load_catalog("hip2"), sim.camera, instant_from_iso(a.time_utc), sim.manifest_site, mag_limit=10.5)
+    sol = identify_frame(a.xy_px, fld, (4096, 4096))
+    model = ReductionModel(sim.true_focal_length_px, a.rotation_pixel_px, sim.manifest_site.lat_rad, parity)
+    psi = psi_from_matrix(sol.transform.matrix, parity)
+    for k in (0, 7, 9, 15):  # 400 s back to 350 s ahead, rotations 0 to 180 deg apart
+        b = sim.frames[k]
+        pred = model.predict(a.xy_px, psi, seconds_between(a.time_utc, b.time_utc), b.rotation_deg - a.rotation_deg)
+        common, ia, ib = np.intersect1d(a.true_id, b.true_id, return_indices=True)
+        keep = common > 0
+        assert keep.sum() >= 8
+        assert np.max(np.abs(pred[ia[keep]] - b.xy_px[ib[keep]])) < 0.1 * PX
+        # the opposite Earth-rotation sign would be off by far more
+        wrong = model.predict(a.xy_px, psi, -seconds_between(a.time_utc, b.time_utc), b.rotation_deg - a.rotation_deg)
+        if abs(seconds_between(a.time_utc, b.time_utc)) > 100:
+            assert np.max(np.abs(wrong[ia[keep]] - b.xy_px[ib[keep]])) > 50 * PX
+
+
+@pytest.fixture(scope="module")
+def hard_cycle():
+    sim = simulate_cycle(CycleSpec(seed=21, **HARD))
+    return sim, solve_cycle(cycle_input(sim), "common"), solve_cycle(cycle_input(sim), "independent")
+
+
+def test_common_mode_identifies_every_frame_without_a_wrong_star(hard_cycle):
+    sim, common, independent = hard_cycle
+    for result in (common, independent):
+        assert all(r.status == "identified" for r in result.frames)
+        wrong, frac = score(sim, result)
+        assert wrong == 0
+        assert frac >= 0.95
+    assert common.anchors == (9, 10)
+    assert common.stats["n_fallbacks"] == 0
+
+
+def test_most_stars_of_non_anchor_frames_are_common(hard_cycle):
+    sim, common, _ = hard_cycle
+    for r in common.frames:
+        if r.position in (9, 10):
+            assert set(r.methods[r.ids != 0]) == {"anchor"}
+            continue
+        n_id = int((r.ids != 0).sum())
+        assert r.stats["n_common"] + r.stats["n_new"] == n_id
+        assert r.stats["n_common"] > 0.4 * n_id
+        assert r.stats["triangle_comparisons"] == 0
+    total_common = common.stats["n_common"]
+    total_new = common.stats["n_new"]
+    assert total_common > total_new
+
+
+def test_common_residuals_after_refit_stay_within_3_px(hard_cycle):
+    _, common, _ = hard_cycle
+    for r in common.frames:
+        if r.common_residual_px is not None:
+            assert r.stats["common_residual_max_px"] <= 3.0 * PX
+            assert np.max(np.abs(r.common_residual_px)) <= 0.6 * PX  # 0.1 px noise: ~6 sigma at most
+
+
+def test_common_mode_needs_far_fewer_triangle_comparisons(hard_cycle):
+    _, common, independent = hard_cycle
+    assert common.stats["triangle_comparisons"] * 3 < independent.stats["triangle_comparisons"]
+    assert common.stats["triangles_built"] * 3 < independent.stats["triangles_built"]
+
+
+def test_rotation_pixel_found_from_opposite_anchors(hard_cycle):
+    sim, common, _ = hard_cycle
+    z = common.model.rotation_pixel_px
+    # in tilt-corrected pixels the vertical, and so the turn, is at the true principal point
+    truth = sim.true_principal_px
+    assert np.hypot(*(z - truth)) < 3.0 * PX
+    assert abs(common.model.focal_length_px / sim.true_focal_length_px - 1) < 1e-4
+
+
+def test_rotation_pixel_unknown_by_100_px_with_close_anchors():
+    """Anchors 5 and 6 turn by 22.5 deg only: the rotation pixel cannot be solved, coarse voting copes."""
+    sim = simulate_cycle(CycleSpec(seed=22, **{**HARD, "principal_offset_px": (70.0, 70.0)}))
+    result = solve_cycle(cycle_input(sim, anchors=(5, 6)), "common")
+    assert all(r.status == "identified" for r in result.frames)
+    assert score(sim, result)[0] == 0
+    assert result.stats["n_fallbacks"] == 0
+    assert result.stats["n_common"] > result.stats["n_new"]
+
+
+def test_wrong_rotation_sign_falls_back_and_says_why():
+    sim = simulate_cycle(CycleSpec(seed=23, tilt_max_arcsec=5.0))
+    frames = list(cycle_input(sim).frames)
+    frames[2] = replace(frames[2], rotation_deg=-frames[2].rotation_deg + 17.0)  # a bad manifest entry
+    cyc = replace(cycle_input(sim), frames=tuple(frames))
+    result = solve_cycle(cyc, "common")
+    bad = result.frames[2]
+    assert bad.status == "identified"
+    assert "fallback_reason" in bad.stats and "did not fit" in bad.stats["fallback_reason"]
+    assert score(sim, result)[0] == 0
+
+
+def test_bad_time_falls_back_or_is_absorbed_without_wrong_ids():
+    sim = simulate_cycle(CycleSpec(seed=24))
+    frames = list(cycle_input(sim).frames)
+    from astropy.time import Time, TimeDelta
+
+    frames[0] = replace(frames[0], time_utc=(Time(frames[0].time_utc) + TimeDelta(900, format="sec")).isot)
+    result = solve_cycle(replace(cycle_input(sim), frames=tuple(frames)), "common")
+    wrong, _ = score(sim, result)
+    assert wrong == 0
+    assert result.frames[0].status in ("identified", "failed")
+
+
+def test_frames_with_few_stars_and_a_failed_frame_do_not_stop_the_cycle():
+    sim = simulate_cycle(CycleSpec(seed=25, **HARD))
+    frames = list(cycle_input(sim).frames)
+    frames[0] = replace(frames[0], xy_px=frames[0].xy_px[:4], flux=frames[0].flux[:4])  # clouds
+    frames[1] = replace(frames[1], xy_px=np.empty((0, 2)), flux=np.empty(0), failure="no stars detected")
+    result = solve_cycle(replace(cycle_input(sim), frames=tuple(frames)), "common")
+    assert result.frames[1].status == "failed" and result.frames[1].reason == "no stars detected"
+    assert score(sim, result)[0] == 0
+    assert sum(r.status == "identified" for r in result.frames) >= 14
+
+
+def test_anchors_are_chosen_when_9_and_10_are_absent():
+    spec = CycleSpec(seed=26, n_frames=8, rotations_deg=tuple(seed_schedule(8)), **HARD)
+    sim = simulate_cycle(spec)
+    result = solve_cycle(cycle_input(sim), "common")
+    assert result.anchors_chosen and len(result.anchors) == 2
+    assert all(r.status == "identified" for r in result.frames)
+    assert score(sim, result)[0] == 0
+
+
+def test_failed_anchor_is_replaced():
+    sim = simulate_cycle(CycleSpec(seed=27))
+    frames = list(cycle_input(sim).frames)
+    rng = np.random.default_rng(0)
+    frames[8] = replace(frames[8], xy_px=rng.uniform(0, 4095, (30, 2)), flux=np.ones(30))  # anchor 9 is garbage
+    result = solve_cycle(replace(cycle_input(sim), frames=tuple(frames)), "common")
+    assert result.frames[8].status == "failed"
+    assert 9 not in result.anchors and len(result.anchors) == 2
+    assert sum(r.status == "identified" for r in result.frames) == 15
+    assert score(sim, result)[0] == 0
+
+
+def test_latitude_from_anchor_common_stars_when_site_is_not_trusted():
+    sim = simulate_cycle(CycleSpec(seed=28, lat_deg=45.0, tilt_max_arcsec=3.0, anchors=(1, 16)))
+    site = replace(sim.manifest_site, lat_rad=sim.manifest_site.lat_rad + 2.0 * DEG)
+    cyc = replace(cycle_input(sim, anchors=(1, 16)), site=site)
+    result = solve_cycle(cyc, "common", CycleConfig(trust_site_latitude=False))
+    assert abs(result.model.lat_rad - sim.true_site.lat_rad) < 0.2 * DEG
+    assert all(r.status == "identified" for r in result.frames)
+    assert score(sim, result)[0] == 0
