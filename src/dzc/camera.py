@@ -136,10 +136,14 @@ def camera_ray(xy_px: np.ndarray, focal_length_px: float, principal_px) -> np.nd
 # --------------------------------------------------------------------------- rotations
 def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     """Right-handed rotation matrix (Rodrigues) turning vectors by ``angle_rad`` about ``axis``."""
-    k = np.asarray(axis, float)
-    k = k / np.linalg.norm(k)
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle_rad) * kx + (1.0 - np.cos(angle_rad)) * (kx @ kx)
+    x, y, z = np.asarray(axis, float) / np.sqrt(np.dot(axis, axis))
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    t = 1.0 - c
+    return np.array([
+        [c + x * x * t, x * y * t - z * s, x * z * t + y * s],
+        [y * x * t + z * s, c + y * y * t, y * z * t - x * s],
+        [z * x * t - y * s, z * y * t + x * s, c + z * z * t],
+    ])
 
 
 def rot2(angle_rad: float) -> np.ndarray:
@@ -184,9 +188,8 @@ def leveling_rotation(theta1_rad: float, theta2_rad: float) -> np.ndarray:
         return np.eye(3)
     if sin_theta >= 1.0:
         raise CameraError(f"tilt of {np.rad2deg(np.arcsin(min(sin_theta, 1)))} deg is impossible")
-    up_cam = np.array([s1, s2, np.sqrt(1.0 - sin_theta**2)])
-    axis = np.cross(up_cam, [0.0, 0.0, 1.0])
-    return rotation_about(axis, float(np.arcsin(sin_theta)))
+    # axis = up_cam x z = (s2, -s1, 0)
+    return rotation_about(np.array([s2, -s1, 0.0]), float(np.arcsin(sin_theta)))
 
 
 def level_pixels(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_length_px: float, principal_px) -> np.ndarray:
@@ -197,8 +200,18 @@ def level_pixels(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_
     xy = np.asarray(xy_px, float)
     if theta1_rad == 0.0 and theta2_rad == 0.0:
         return xy.copy()
-    rays = camera_ray(xy, focal_length_px, principal_px)
-    return project_camera(rays @ leveling_rotation(theta1_rad, theta2_rad).T, focal_length_px, principal_px)
+    return _turn_rays(xy, leveling_rotation(theta1_rad, theta2_rad), focal_length_px, principal_px)
+
+
+def _turn_rays(xy: np.ndarray, rotation: np.ndarray, f: float, principal_px) -> np.ndarray:
+    """Pixels of the rays of ``xy`` turned by ``rotation`` about the projection centre (unnormalised rays)."""
+    pp = np.asarray(principal_px, float)
+    dx, dy = pp[0] - xy[:, 0], pp[1] - xy[:, 1]  # ray = (-(x - x0), -(y - y0), f)
+    r = rotation
+    rx = r[0, 0] * dx + r[0, 1] * dy + r[0, 2] * f
+    ry = r[1, 0] * dx + r[1, 1] * dy + r[1, 2] * f
+    rz = r[2, 0] * dx + r[2, 1] * dy + r[2, 2] * f
+    return np.column_stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz])
 
 
 def unlevel_pixels(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_length_px: float, principal_px) -> np.ndarray:
@@ -206,8 +219,7 @@ def unlevel_pixels(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, foca
     xy = np.asarray(xy_px, float)
     if theta1_rad == 0.0 and theta2_rad == 0.0:
         return xy.copy()
-    rays = camera_ray(xy, focal_length_px, principal_px)
-    return project_camera(rays @ leveling_rotation(theta1_rad, theta2_rad), focal_length_px, principal_px)
+    return _turn_rays(xy, leveling_rotation(theta1_rad, theta2_rad).T, focal_length_px, principal_px)
 
 
 def seed_tilt_correction(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_length_px: float, principal_px) -> np.ndarray:

@@ -9,8 +9,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import erfa
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .astrometry import Corrections, Site, instant_from_iso, seconds_between
 from .camera import CameraModel, inclinometer_to_tilt, level_pixels
@@ -171,6 +171,7 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
                       corrections=config.corrections) if usable else None
 
     levels = {f.position: _level(f, camera) for f in frames}
+    times_s = _elapsed_s(instants)
     fields = {}
 
     def field_of(pos):
@@ -232,7 +233,8 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
                     continue
                 t0 = time.perf_counter()
                 results[f.position] = _solve_by_common_stars(
-                    f, anchors, results, by_pos, levels, field_of(f.position), model, shape, config, independent)
+                    f, anchors, results, by_pos, levels, field_of(f.position), model, shape, config, independent,
+                    times_s)
                 frame_ms.setdefault(f.position, (time.perf_counter() - t0) * 1000)
         else:
             for f in usable:
@@ -254,6 +256,16 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
         "n_fallbacks": int(sum("fallback_reason" in r.stats for r in ordered)),
     }
     return CycleResult(mode, ordered, tuple(anchors), anchors_chosen, totals, model)
+
+
+def _elapsed_s(instants: dict) -> dict:
+    """SI seconds of each frame since the first (one vectorised UTC -> TAI, leap seconds honoured)."""
+    if not instants:
+        return {}
+    keys = list(instants)
+    tai1, tai2 = erfa.utctai(np.array([instants[k].utc1 for k in keys]), np.array([instants[k].utc2 for k in keys]))
+    sec = ((tai1 - tai1[0]) + (tai2 - tai2[0])) * 86400.0
+    return dict(zip(keys, sec.tolist()))
 
 
 def _stats_dict(st: IdentifyStats) -> dict:
@@ -288,16 +300,16 @@ def _reduction_model(anchors, results, by_pos, camera, site, config) -> Reductio
     return ReductionModel(f_fit, np.asarray(z, float), lat, parity)
 
 
-def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, shape, config, independent):
+def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, shape, config, independent, times_s):
     """Common stars from the nearest anchor, then the new stars by eq. 7; fall back to independent."""
-    anchor = min(anchors, key=lambda a: _anchor_cost(frame, by_pos[a], model))
+    anchor = min(anchors, key=lambda a: _anchor_cost(frame, by_pos[a], model, times_s))
     ares = results[anchor]
     asol = ares.solution
     src = np.nonzero(ares.ids)[0]
     src_xy = ares.level_xy_px[src]
     src_ids = ares.ids[src]
     psi = psi_from_matrix(asol.transform.matrix, model.parity)
-    dt = seconds_between(by_pos[anchor].time_utc, frame.time_utc)
+    dt = times_s[frame.position] - times_s[anchor]
     drot = frame.rotation_deg - by_pos[anchor].rotation_deg
     pred = model.predict(src_xy, psi, dt, drot)
     det = levels[frame.position]
@@ -305,7 +317,7 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
     found = _match_prediction(pred, det, shape, config)
     if not found:
         return independent(frame, "new", f"the common-star prediction from frame {anchor} did not fit: {found.reason}")
-    pi, di, common_resid, raw_resid, det_tree = found
+    pi, di, common_resid, raw_resid = found
     # the frame transform from the common stars' catalog places, then eq. 7 for all field stars
     id_to_field = {int(i): k for k, i in enumerate(fld.ids)}
     fidx = np.array([id_to_field.get(int(i), -1) for i in src_ids[pi]])
@@ -316,7 +328,7 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
     if not start:
         return independent(frame, "new", f"common stars: {start.reason}")
     st = IdentifyStats()
-    sol = refine_solution(start, det, fld, shape, config.identify, det_tree=det_tree, n_trials=1, stats=st,
+    sol = refine_solution(start, det, fld, shape, config.identify, n_trials=1, stats=st,
                           recenter=False)
     if not sol:
         return independent(frame, "new", f"common stars did not verify: {sol.reason}")
@@ -337,14 +349,14 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
         "n_new": int((res.methods == "new").sum()),
         "common_residual_max_px": float(abs_r.max()) if len(abs_r) else 0.0,
         "common_residual_rms_px": float(np.sqrt(np.mean(np.sum(common_resid**2, axis=1)))) if len(abs_r) else 0.0,
-        "prediction_offset_px": float(np.median(np.hypot(*raw_resid.T))) if len(raw_resid) else 0.0,
+        "prediction_rms_px": float(np.sqrt(np.mean(np.sum(raw_resid**2, axis=1)))) if len(raw_resid) else 0.0,
     })
     return res
 
 
-def _anchor_cost(frame, anchor_frame, model) -> float:
+def _anchor_cost(frame, anchor_frame, model, times_s) -> float:
     """Expected mean displacement (px) between a frame and an anchor: Earth rotation plus the turn."""
-    dt = abs(seconds_between(anchor_frame.time_utc, frame.time_utc))
+    dt = abs(times_s[frame.position] - times_s[anchor_frame.position])
     drot = abs((frame.rotation_deg - anchor_frame.rotation_deg + 180) % 360 - 180)
     shift_px = EARTH_ROTATION_RAD_S * dt * abs(np.cos(model.lat_rad)) * model.focal_length_px
     return shift_px + np.deg2rad(drot) * 1500.0
@@ -369,26 +381,19 @@ def _match_prediction(pred, det, shape, config):
     cand = np.nonzero(inside)[0]
     if len(cand) < config.min_common or len(det) < config.min_common:
         return _PredictionFailure(f"{len(cand)} predicted stars fall on the sensor")
-    # 1. coarse shift: the densest cell of detection-minus-prediction vectors,
-    # counted on two grids offset by half a cell so a cluster is never split
-    diffs = (det[None, :, :] - pred[cand][:, None, :]).reshape(-1, 2)
-    cell = 2.0 * config.coarse_radius_px
-    best_count, shift = 0, None
-    for offset in (0.0, 0.5 * cell):
-        keys = np.floor((diffs + offset) / cell).astype(np.int64)
-        flat = keys[:, 0] * 1_000_003 + keys[:, 1]
-        uniq, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-        k = int(np.argmax(counts))
-        if counts[k] > best_count:
-            best_count = int(counts[k])
-            shift = np.median(diffs[inverse.ravel() == k], axis=0)
-    if best_count < config.min_common:
-        return _PredictionFailure(f"no consistent shift (best cluster {best_count} stars)")
-    det_tree = cKDTree(det)
-    moved = pred[cand] + shift
-    # 2. refit a similarity on the coarse matches, then tighten
+    # 1. fast path: when the model is good (rotation pixel known from opposite
+    # anchors) the prediction is within the coarse radius as it stands
+    pi, di, _ = match_unique(pred[cand], det, config.coarse_radius_px)
+    moved = pred[cand]
+    if len(pi) < max(config.min_common, len(cand) // 3):
+        # 2. coarse shift: the densest cell of detection-minus-prediction vectors,
+        # counted on two grids offset by half a cell so a cluster is never split
+        shift = _vote_shift(det[None, :, :] - pred[cand][:, None, :], 2.0 * config.coarse_radius_px)
+        if shift is None:
+            return _PredictionFailure("no consistent shift between predicted and detected stars")
+        moved = pred[cand] + shift
+        pi, di, _ = match_unique(moved, det, config.coarse_radius_px)
     # the errors left (rotation-axis pixel, rotation angle) make a similarity: one refit removes them
-    pi, di, _ = match_unique(moved, det, config.coarse_radius_px, det_tree)
     if len(pi) < config.min_common:
         return _PredictionFailure(f"only {len(pi)} common stars within {config.coarse_radius_px:.0f} px")
     transform = fit_similarity(pred[cand][pi], det[di], 1)
@@ -396,11 +401,29 @@ def _match_prediction(pred, det, shape, config):
         return _PredictionFailure(transform.reason)
     # 3. eq. 25: |dx| <= eps and |dy| <= eps after the refit
     refined = transform.apply(pred[cand])
-    pi, di, _ = match_unique(refined, det, config.common_radius_px * np.sqrt(2.0), det_tree)
+    pi, di, _ = match_unique(refined, det, config.common_radius_px * np.sqrt(2.0))
     resid = det[di] - refined[pi]
     box = np.all(np.abs(resid) <= config.common_radius_px, axis=1)
     pi, di, resid = pi[box], di[box], resid[box]
     if len(pi) < config.min_common:
         return _PredictionFailure(f"only {len(pi)} common stars pass the {config.common_radius_px} px test")
     raw = det[di] - pred[cand][pi]
-    return cand[pi], di, resid, raw, det_tree
+    return cand[pi], di, resid, raw
+
+
+def _vote_shift(diffs: np.ndarray, cell_px: float) -> np.ndarray | None:
+    """The most common shift among detection-minus-prediction vectors (median of the densest cell)."""
+    diffs = diffs.reshape(-1, 2)
+    lo = diffs.min(axis=0)
+    best_count, best = 0, None
+    for offset in (0.0, 0.5 * cell_px):
+        cells = np.floor((diffs - lo + offset) / cell_px).astype(np.intp)
+        n_y = int(cells[:, 1].max()) + 1
+        flat = cells[:, 0] * n_y + cells[:, 1]
+        counts = np.bincount(flat)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best_count, best = int(counts[k]), flat == k
+    if best_count < 3:
+        return None
+    return np.median(diffs[best], axis=0)

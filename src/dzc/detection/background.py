@@ -38,11 +38,8 @@ def bin2x2(image: np.ndarray) -> np.ndarray:
     h2, w2 = image.shape[0] // 2, image.shape[1] // 2
     if h2 == 0 or w2 == 0:
         raise ValueError(f"image of shape {image.shape} is too small to bin 2x2")
-    a = image[0 : 2 * h2 : 2, 0 : 2 * w2 : 2].astype(np.float32, copy=True)
-    a += image[1 : 2 * h2 : 2, 0 : 2 * w2 : 2]
-    a += image[0 : 2 * h2 : 2, 1 : 2 * w2 : 2]
-    a += image[1 : 2 * h2 : 2, 1 : 2 * w2 : 2]
-    return a
+    rows = np.add(image[0 : 2 * h2 : 2], image[1 : 2 * h2 : 2], dtype=np.float32)  # contiguous rows first
+    return np.add(rows[:, 0 : 2 * w2 : 2], rows[:, 1 : 2 * w2 : 2])
 
 
 def interpolation_matrix(coord: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -164,35 +161,55 @@ class FullResolutionGrid:
         return np.einsum("ij,jk,ik->i", self.wy[y_px], self.sigma_px, self.wx[x_px])
 
 
-def _clipped_stats(samples: np.ndarray, n_iter: int = 4, clip_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
-    """Row-wise clipped median and sigma of ``samples`` (rows = boxes); NaN-aware."""
+def _row_search(s: np.ndarray, n_valid: np.ndarray, values: np.ndarray, right: bool) -> np.ndarray:
+    """Vectorised per-row ``searchsorted`` on the first ``n_valid`` entries of sorted rows."""
+    rows = np.arange(s.shape[0])
+    lo = np.zeros(s.shape[0], dtype=np.int64)
+    hi = n_valid.astype(np.int64).copy()
+    while True:
+        active = lo < hi
+        if not active.any():
+            return lo
+        mid = (lo + hi) // 2
+        v = s[rows, np.minimum(mid, s.shape[1] - 1)]
+        go = (v <= values) if right else (v < values)
+        lo = np.where(active & go, mid + 1, lo)
+        hi = np.where(active & ~go, mid, hi)
+
+
+def _clipped_stats(samples: np.ndarray, n_iter: int = 5, clip_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Row-wise clipped median and sigma of ``samples`` (rows = boxes); NaN-aware.
+
+    Each row is sorted once; the clipped set is then an index range, so the
+    iterations only move two indices per row (binary search).
+    """
     s = np.sort(samples, axis=1)  # NaN sorts to the end
     nrow, ncol = s.shape
     rows = np.arange(nrow)
+    n_fin = np.count_nonzero(np.isfinite(s), axis=1).astype(np.int64)
     lo = np.zeros(nrow, dtype=np.int64)
-    hi = np.count_nonzero(np.isfinite(s), axis=1).astype(np.int64)
-    for _ in range(n_iter):
+    hi = n_fin.copy()
+
+    def stats(lo, hi):
         n = np.maximum(hi - lo, 1)
-        med = s[rows, np.minimum(lo + n // 2, ncol - 1)]
+        med = s[rows, np.minimum(lo + n // 2, ncol - 1)].astype(float)
         q1 = s[rows, np.minimum(lo + n // 4, ncol - 1)]
         q3 = s[rows, np.minimum(lo + (3 * n) // 4, ncol - 1)]
-        sig = (q3 - q1) * _IQR_TO_SIGMA
-        new_lo = np.count_nonzero(s < (med - clip_sigma * sig)[:, None], axis=1)
-        new_hi = np.count_nonzero(s <= (med + clip_sigma * sig)[:, None], axis=1)
+        return med, ((q3 - q1) * _IQR_TO_SIGMA).astype(float)
+
+    for _ in range(n_iter):
+        med, sig = stats(lo, hi)
+        new_lo = _row_search(s, n_fin, med - clip_sigma * sig, right=False)
+        new_hi = _row_search(s, n_fin, med + clip_sigma * sig, right=True)
         if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
             break
         lo, hi = new_lo, new_hi
+    med, sig = stats(lo, hi)
     n = hi - lo
-    med = s[rows, np.clip(lo + n // 2, 0, ncol - 1)].astype(float)
-    q1 = s[rows, np.clip(lo + n // 4, 0, ncol - 1)]
-    q3 = s[rows, np.clip(lo + (3 * n) // 4, 0, ncol - 1)]
-    sig = ((q3 - q1) * _IQR_TO_SIGMA).astype(float)
     # quantised, almost noise-free data: IQR can be 0; fall back to the clipped rms
     zero = (sig <= 0) & (n >= _MIN_SAMPLES)
-    if np.any(zero):
-        for r in np.flatnonzero(zero):
-            seg = s[r, lo[r] : hi[r]].astype(float)
-            sig[r] = seg.std()
+    for r in np.flatnonzero(zero):
+        sig[r] = s[r, lo[r] : hi[r]].astype(float).std()
     bad = n < _MIN_SAMPLES
     med[bad] = np.nan
     sig[bad] = np.nan

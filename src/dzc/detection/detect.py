@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .background import BackgroundMesh, bin2x2, estimate_background
-from .measure import FitContext, estimate_psf_sigma, measure_candidates
+from .measure import DEFAULT_SIGMA_PX, FitContext, measure_candidates, psf_sigma_from_fits, split_blends
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
 from .segment import Candidates, find_candidates, label_regions, smooth121
 from .shapes import artefact_mask, classify_shapes, sharp_peaks
@@ -82,7 +82,9 @@ def detect_stars(
     box_px : int
         Background mesh box size in pixels.
     psf_sigma_px : float, optional
-        Initial PSF sigma; by default estimated from the brightest isolated stars.
+        Initial PSF sigma (sets the stamp size, 4 sigma).  By default 1.7 px,
+        and the candidates are refitted with the median fitted sigma of the
+        good stars when that differs by more than 30 %.
     gain_e_per_adu : float, optional
         Adds the stars' Poisson noise to the flux errors (SNR) when given.
     sharp_sigma_px : float
@@ -132,12 +134,10 @@ def detect_stars(
     mesh = _floor_noise(mesh, bmax - bmin)
     diag = dict(background_adu=mesh.level_adu, noise_adu=mesh.noise_adu, image_shape=img.shape)
 
-    labels, slices = label_regions(smooth121(binned, normalise=False), mesh, threshold_sigma)
+    regions = label_regions(smooth121(binned, normalise=False), mesh, threshold_sigma, max_regions=_MAX_REGIONS)
     del binned
-    slices = _limit_regions(slices, labels)
     grid = mesh.full_resolution(*img.shape)
-    cands = find_candidates(img, labels, slices, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1)
-    del labels
+    cands = find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1)
     n_streak = cands.n_streak_regions
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_streak=n_streak, **diag)
@@ -153,11 +153,19 @@ def detect_stars(
     sat_peak = img[cands.y_px, cands.x_px] >= saturation_adu
     gain_eff = gain_e_per_adu if gain_e_per_adu is not None else _effective_gain(mesh)
     ctx = FitContext(img, grid, art, float(saturation_adu), gain_e_per_adu, gain_eff)
-    sigma0 = psf_sigma_px if psf_sigma_px is not None else estimate_psf_sigma(ctx, cands, sat_peak)
+    sigma0 = DEFAULT_SIGMA_PX if psf_sigma_px is None else float(psf_sigma_px)
     out = measure_candidates(ctx, cands, sat_peak, sigma0)
+    if psf_sigma_px is None:
+        # PSF much wider or narrower than the default guess: refit with the measured sigma
+        sigma_meas = psf_sigma_from_fits(out)
+        if sigma_meas is not None and abs(sigma_meas / sigma0 - 1.0) > 0.3:
+            sigma0 = sigma_meas
+            out = measure_candidates(ctx, cands, sat_peak, sigma0)
     n_sharp, n_str, keep = _shape_filter(out, sharp_sigma_px, max_elongation)
     n_sharp += n_sharp_pre
     n_streak += n_str
+    if deblend:
+        out, keep = _split_blends(ctx, out, keep, psf_sigma_px, min_snr)
     valid = keep & out["ok"] & (out["flux"] > 0) & (out["snr"] >= min_snr)
     h, w = img.shape
     valid &= (out["x"] > -0.5) & (out["x"] < w - 0.5) & (out["y"] > -0.5) & (out["y"] < h - 0.5)
@@ -200,6 +208,37 @@ def detect_stars(
     return det
 
 
+def _split_blends(ctx, out, keep, psf_sigma_px, min_snr):
+    """Try two-star fits on broad, elongated single fits; append the accepted pairs."""
+    sigma_psf = psf_sigma_from_fits(out, min_count=5)
+    if sigma_psf is None:
+        if psf_sigma_px is None:
+            return out, keep  # too few stars to know the PSF: no model-based splitting
+        sigma_psf = float(psf_sigma_px)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        elong = out["major"] / out["minor"]
+    cand = keep & out["ok"] & ~out["saturated"] & (out["snr"] > 20) & (out["sigma"] > 1.15 * sigma_psf) & (elong > 1.15)
+    cand &= out["shift"] <= out["max_shift"]
+    split = split_blends(ctx, out, np.flatnonzero(cand), sigma_psf, min_snr)
+    if split["index"].size == 0:
+        return out, keep
+    m = split["x"].size
+    new = {}
+    for key, arr in out.items():
+        if key in split and key != "index":
+            extra = split[key]
+        elif arr.dtype == bool:
+            extra = np.zeros(m, dtype=bool) | (key == "ok")
+        else:
+            extra = np.zeros(m, dtype=arr.dtype) if key in ("shift", "sat_npix") else np.full(m, np.nan if arr.dtype.kind == "f" else 0, dtype=arr.dtype)
+        new[key] = np.concatenate([arr, extra])
+    new["max_shift"][-m:] = np.inf
+    new["shift"][-m:] = 0.0
+    keep = np.concatenate([keep, np.ones(m, dtype=bool)])
+    keep[split["index"]] = False
+    return new, keep
+
+
 def _floor_noise(mesh: BackgroundMesh, spread: float) -> BackgroundMesh:
     """Replace zero noise (noise-free synthetic data) by a tiny positive floor."""
     sig = mesh.sigma_binned
@@ -207,16 +246,6 @@ def _floor_noise(mesh: BackgroundMesh, spread: float) -> BackgroundMesh:
         return mesh
     floor = max(float(np.max(sig)), 1e-4 * spread, 1e-6)
     return BackgroundMesh(mesh.level_binned, np.where(sig > 0, sig, floor), mesh.centres_u, mesh.centres_v, mesh.shape_binned)
-
-
-def _limit_regions(slices: list, labels: np.ndarray) -> list:
-    """Keep at most _MAX_REGIONS regions (the largest) in pathological frames."""
-    n = sum(s is not None for s in slices)
-    if n <= _MAX_REGIONS:
-        return slices
-    areas = np.bincount(labels.ravel())[1:]
-    keep = set(np.argsort(-areas)[:_MAX_REGIONS].tolist())
-    return [s if i in keep else None for i, s in enumerate(slices)]
 
 
 def _dedupe(x: np.ndarray, y: np.ndarray, idx: np.ndarray, min_dist_px: float) -> np.ndarray:

@@ -29,7 +29,7 @@ from .centroid import fit_gaussians
 from .segment import Candidates
 from .shapes import saturated_core_shape, windowed_moments
 
-__all__ = ["FitContext", "measure_candidates", "estimate_psf_sigma"]
+__all__ = ["DEFAULT_SIGMA_PX", "FitContext", "measure_candidates", "psf_sigma_from_fits", "split_blends"]
 
 DEFAULT_SIGMA_PX = 1.7
 _CLIP_SIGMA = 6.0
@@ -82,19 +82,15 @@ def _groups(cands: Candidates, radius_px: float) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
-def estimate_psf_sigma(ctx: FitContext, cands: Candidates, sat_peak: np.ndarray) -> float:
-    """PSF sigma: median fitted sigma of the (up to 15) brightest isolated unsaturated candidates."""
-    counts = np.bincount(cands.region)
-    alone = (counts[cands.region] == 1) & ~sat_peak
-    order = np.flatnonzero(alone)[np.argsort(-cands.height_adu[alone], kind="stable")][:15]
-    if order.size == 0:
-        return DEFAULT_SIGMA_PX
-    sub = Candidates(cands.x_px[order], cands.y_px[order], cands.height_adu[order], np.arange(order.size), order.size, 0)
-    out = measure_candidates(ctx, sub, np.zeros(order.size, dtype=bool), DEFAULT_SIGMA_PX, half_px=8, clip=False, shapes=False)
-    good = out["ok"] & (out["snr"] > 20) & (out["sigma"] > 0.8) & (out["sigma"] < 11.0)
-    if not good.any():
-        return DEFAULT_SIGMA_PX
-    return float(np.median(out["sigma"][good]))
+def psf_sigma_from_fits(res: dict[str, np.ndarray], min_count: int = 1) -> float | None:
+    """Median fitted sigma of good unsaturated stars (SNR > 20, sigma in 0.8..11 px).
+
+    None when fewer than ``min_count`` such stars.
+    """
+    good = res["ok"] & ~res["saturated"] & (res["snr"] > 20) & (res["sigma"] > 0.8) & (res["sigma"] < 11.0)
+    if good.sum() < max(min_count, 1):
+        return None
+    return float(np.median(res["sigma"][good]))
 
 
 def measure_candidates(
@@ -126,7 +122,7 @@ def measure_candidates(
     half_i = half + np.ceil(core_r).astype(int)
     group = _groups(cands, radius_px=2.0 * half)
 
-    res = {key: np.full(n, np.nan) for key in ("x", "y", "flux", "sigma", "snr", "ex", "ey", "major", "minor", "shift")}
+    res = {key: np.full(n, np.nan) for key in ("x", "y", "flux", "sigma", "snr", "ex", "ey", "major", "minor", "theta", "shift")}
     res["ok"] = np.zeros(n, dtype=bool)
     res["saturated"] = np.asarray(sat_peak, dtype=bool).copy()
     res["masked_core"] = np.zeros(n, dtype=bool)
@@ -245,9 +241,12 @@ def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, 
             res["masked_core"][ids] = (core & badpix).any(axis=(1, 2))
             if shapes:
                 own = fit.model[:, j] + fit.residual
-                major, minor, _ = windowed_moments(own, weight, xs, ys, fit.x_px[:, j], fit.y_px[:, j], np.maximum(fit.sigma_px, 1.0))
+                major, minor, _, theta = windowed_moments(
+                    own, weight, xs, ys, fit.x_px[:, j], fit.y_px[:, j], np.maximum(fit.sigma_px, 1.0)
+                )
                 res["major"][ids] = major
                 res["minor"][ids] = minor
+                res["theta"][ids] = theta
     if shapes:
         for b, j in zip(*np.nonzero(sat_peak[mem])):
             i = mem[b, j]
@@ -266,3 +265,91 @@ def _merge_fit(fit, refit, redo):
         arr[redo] = getattr(refit, name)
         fields[name] = arr
     return replace(fit, **fields)
+
+
+def _stamp(ctx: FitContext, x0: int, x1: int, y0: int, y1: int):
+    """Background-subtracted stamp, 0/1 weights and pixel noise of ``image[y0:y1, x0:x1]``."""
+    raw = ctx.image[y0:y1, x0:x1].astype(float)
+    d = raw - ctx.grid.level(y0, y1, x0, x1)
+    sig_pix = ctx.grid.sigma_point(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(raw) & (raw < ctx.saturation_adu) & (d > -_DEAD_SIGMA * sig_pix)
+    good &= ~ctx.artefact_mask[y0:y1, x0:x1]
+    return np.where(good, d, 0.0), good.astype(float), sig_pix
+
+
+def split_blends(
+    ctx: FitContext,
+    res: dict[str, np.ndarray],
+    candidates: np.ndarray,
+    sigma_psf_px: float,
+    min_snr: float,
+    *,
+    min_delta_chi2: float = 25.0,
+    min_separation_px: float = 1.5,
+) -> dict[str, np.ndarray]:
+    """Model-based deblending of unresolved pairs.
+
+    A single fit broader than the PSF and elongated is refitted on the same
+    stamp as two stars (PSF sigma fixed, starting on either side along the
+    major axis).  The pair is kept when it lowers the noise-normalised chi^2
+    by more than ``min_delta_chi2``, the two are ``min_separation_px`` apart and
+    both have SNR >= ``min_snr``.
+
+    Returns
+    -------
+    dict
+        ``index`` (M,) of the split candidates and, per new star (2M rows),
+        x, y, flux, snr, ex, ey, sigma.
+    """
+    h_img, w_img = ctx.image.shape
+    half = max(6, int(np.ceil(4.0 * sigma_psf_px))) + 2
+    out: dict[str, list] = {key: [] for key in ("index", "x", "y", "flux", "snr", "ex", "ey", "sigma")}
+    if candidates.size == 0:
+        return {key: np.asarray(v) for key, v in out.items()}
+    size = 2 * half + 1
+    nb = candidates.size
+    data = np.zeros((nb, size, size))
+    weight = np.zeros((nb, size, size))
+    origin = np.zeros((nb, 2), dtype=np.int64)
+    noise = np.zeros(nb)
+    for b, i in enumerate(candidates):
+        cx, cy = int(round(res["x"][i])), int(round(res["y"][i]))
+        x0, x1 = max(cx - half, 0), min(cx + half + 1, w_img)
+        y0, y1 = max(cy - half, 0), min(cy + half + 1, h_img)
+        d, wgt, noise[b] = _stamp(ctx, x0, x1, y0, y1)
+        data[b, : y1 - y0, : x1 - x0] = d
+        weight[b, : y1 - y0, : x1 - x0] = wgt
+        origin[b] = (x0, y0)
+    xy1 = np.stack([res["x"][candidates], res["y"][candidates]], axis=-1)[:, None, :]
+    f1 = res["flux"][candidates][:, None]
+    fit1 = fit_gaussians(data, weight, origin, f1, xy1, res["sigma"][candidates])
+    sig1 = fit1.sigma_px
+    a = np.sqrt(np.maximum(2.0 * (sig1**2 - sigma_psf_px**2), 1.0))
+    th = res["theta"][candidates]
+    off = np.stack([a * np.cos(th), a * np.sin(th)], axis=-1)[:, None, :] * np.array([1.0, -1.0])[None, :, None]
+    fit2 = fit_gaussians(
+        data, weight, origin, np.repeat(0.5 * fit1.flux, 2, axis=1), xy1 + off, np.full(nb, sigma_psf_px), fit_sigma=False
+    )
+    m1 = fit1.model.sum(axis=1)
+    var = noise[:, None, None] ** 2 + np.maximum(m1, 0.0) / ctx.gain_eff
+    chi1 = (fit1.residual**2 / var).sum(axis=(1, 2))
+    chi2 = (fit2.residual**2 / var).sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        snr2 = fit2.flux / (noise[:, None] / np.sqrt(fit2.sum_p2))
+        if ctx.gain_e_per_adu is not None:
+            snr2 = fit2.flux / np.sqrt(noise[:, None] ** 2 / fit2.sum_p2 + np.maximum(fit2.flux, 0) / ctx.gain_e_per_adu)
+    sep = np.hypot(fit2.x_px[:, 0] - fit2.x_px[:, 1], fit2.y_px[:, 0] - fit2.y_px[:, 1])
+    accept = fit1.ok & fit2.ok & (chi1 - chi2 > min_delta_chi2) & (sep >= min_separation_px)
+    accept &= np.all(snr2 >= min_snr, axis=1) & np.all(fit2.flux > 0, axis=1)
+    for b in np.flatnonzero(accept):
+        out["index"].append(candidates[b])
+        for j in range(2):
+            out["x"].append(fit2.x_px[b, j])
+            out["y"].append(fit2.y_px[b, j])
+            out["flux"].append(fit2.flux[b, j])
+            out["snr"].append(snr2[b, j])
+            out["ex"].append(noise[b] * np.sqrt(fit2.var_unit[b, 3 * j + 1]))
+            out["ey"].append(noise[b] * np.sqrt(fit2.var_unit[b, 3 * j + 2]))
+            out["sigma"].append(sigma_psf_px)
+    return {key: np.asarray(v) for key, v in out.items()}

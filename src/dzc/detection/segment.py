@@ -24,10 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .background import BackgroundMesh, FullResolutionGrid
 
-__all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "smooth121", "label_regions", "find_candidates"]
+__all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "Region", "smooth121", "label_regions", "find_candidates"]
 
 #: rms of the normalised 3x3 binomial kernel: noise(smoothed) / noise(input) for white noise.
 SMOOTH_NOISE_FACTOR = 0.375
@@ -39,36 +41,109 @@ _SMALL_AREA = 9
 def smooth121(a: np.ndarray, normalise: bool = True) -> np.ndarray:
     """3x3 binomial smoothing ([1,2,1] along each axis), edges replicated.
 
-    With ``normalise=False`` the result is 16 times the normalised one (saves a pass).
+    Done as two pair sums per axis ([1,1] * [1,1] = [1,2,1]) into preallocated
+    buffers.  With ``normalise=False`` the result is 16 times the normalised one
+    (saves a pass over large images).
     """
     a = np.asarray(a, dtype=np.float32)
-    if a.shape[0] < 2 or a.shape[1] < 2:
+    h, w = a.shape
+    if h < 2 or w < 2:
         return a.copy()
-    s = np.empty_like(a)
-    s[1:-1] = a[:-2] + a[2:]
-    s[1:-1] += 2.0 * a[1:-1]
-    s[0] = 3.0 * a[0] + a[1]
-    s[-1] = 3.0 * a[-1] + a[-2]
-    o = np.empty_like(a)
-    o[:, 1:-1] = s[:, :-2] + s[:, 2:]
-    o[:, 1:-1] += 2.0 * s[:, 1:-1]
-    o[:, 0] = 3.0 * s[:, 0] + s[:, 1]
-    o[:, -1] = 3.0 * s[:, -1] + s[:, -2]
+    t = np.empty((h + 1, w), dtype=np.float32)
+    np.add(a[:-1], a[1:], out=t[1:-1])
+    np.multiply(a[0], 2.0, out=t[0])
+    np.multiply(a[-1], 2.0, out=t[-1])
+    v = np.add(t[:-1], t[1:])
+    del t
+    u = np.empty((h, w + 1), dtype=np.float32)
+    np.add(v[:, :-1], v[:, 1:], out=u[:, 1:-1])
+    np.multiply(v[:, 0], 2.0, out=u[:, 0])
+    np.multiply(v[:, -1], 2.0, out=u[:, -1])
+    np.add(u[:, :-1], u[:, 1:], out=v)
     if normalise:
-        o *= np.float32(1.0 / 16.0)
-    return o
+        v *= np.float32(1.0 / 16.0)
+    return v
 
 
-def label_regions(smoothed16_binned: np.ndarray, mesh: BackgroundMesh, threshold_sigma: float) -> tuple[np.ndarray, list]:
-    """Label pixels of the (un-normalised, x16) smoothed binned image above threshold.
+@dataclass(frozen=True)
+class Region:
+    """A connected region of above-threshold binned pixels.
 
-    Returns the label image and the ``find_objects`` slices.
+    Attributes
+    ----------
+    slices : (slice, slice)
+        Bounding box in the binned image (rows, columns).
+    mask : numpy.ndarray
+        Boolean mask of the region inside the bounding box.
+    """
+
+    slices: tuple[slice, slice]
+    mask: np.ndarray
+
+    @property
+    def area(self) -> int:
+        return int(np.count_nonzero(self.mask))
+
+
+def label_regions(
+    smoothed16_binned: np.ndarray, mesh: BackgroundMesh, threshold_sigma: float, max_regions: int = 20000
+) -> list[Region]:
+    """Connected regions (8-connectivity) of the smoothed binned image above threshold.
+
+    ``smoothed16_binned`` is :func:`smooth121` with ``normalise=False``.  When
+    few pixels are above threshold (the usual case) the regions are found as
+    connected components of the sparse pixel-adjacency graph, otherwise with
+    ``scipy.ndimage.label``.  At most ``max_regions`` (the largest) are returned.
     """
     thr_mesh = 16.0 * (mesh.level_binned + threshold_sigma * SMOOTH_NOISE_FACTOR * mesh.sigma_binned)
-    thr = mesh.map_binned(thr_mesh)
-    mask = np.greater(smoothed16_binned, thr)
-    labels, _ = ndimage.label(mask, structure=_EIGHT)
-    return labels, ndimage.find_objects(labels)
+    mask = np.greater(smoothed16_binned, mesh.map_binned(thr_mesh))
+    idx = np.flatnonzero(mask)
+    hb, wb = mask.shape
+    if idx.size == 0:
+        return []
+    if idx.size > max(200000, mask.size // 50):
+        labels, _ = ndimage.label(mask, structure=_EIGHT)
+        regions = [Region(sl, labels[sl] == i + 1) for i, sl in enumerate(ndimage.find_objects(labels)) if sl is not None]
+    else:
+        regions = _sparse_regions(idx, hb, wb)
+    if len(regions) > max_regions:
+        areas = np.array([r.area for r in regions])
+        keep = np.sort(np.argsort(-areas, kind="stable")[:max_regions])
+        regions = [regions[i] for i in keep]
+    return regions
+
+
+def _sparse_regions(idx: np.ndarray, hb: int, wb: int) -> list[Region]:
+    """8-connected components of the sorted flat pixel indices ``idx``."""
+    n = idx.size
+    ys, xs = np.divmod(idx, wb)
+    rows, cols = [], []
+    for off, dx in ((1, 1), (wb - 1, -1), (wb, 0), (wb + 1, 1)):
+        cand = idx + off
+        pos = np.minimum(np.searchsorted(idx, cand), n - 1)
+        hit = idx[pos] == cand
+        xn = xs + dx
+        hit &= (xn >= 0) & (xn < wb)
+        rows.append(np.flatnonzero(hit))
+        cols.append(pos[hit])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(n, n))
+    ncomp, comp = connected_components(graph, directed=False)
+    order = np.argsort(comp, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(comp[order]) != 0])
+    bounds = np.r_[starts, n]
+    ys_o, xs_o = ys[order], xs[order]
+    y_min = np.minimum.reduceat(ys_o, starts)
+    y_max = np.maximum.reduceat(ys_o, starts)
+    x_min = np.minimum.reduceat(xs_o, starts)
+    x_max = np.maximum.reduceat(xs_o, starts)
+    regions = []
+    for k in range(ncomp):
+        a, b = bounds[k], bounds[k + 1]
+        m = np.zeros((y_max[k] - y_min[k] + 1, x_max[k] - x_min[k] + 1), dtype=bool)
+        m[ys_o[a:b] - y_min[k], xs_o[a:b] - x_min[k]] = True
+        regions.append(Region((slice(int(y_min[k]), int(y_max[k]) + 1), slice(int(x_min[k]), int(x_max[k]) + 1)), m))
+    return regions
 
 
 @dataclass(frozen=True)
@@ -122,8 +197,7 @@ def _region_is_streak(sub_mask: np.ndarray, min_length_binned: float, min_elonga
 
 def find_candidates(
     image: np.ndarray,
-    labels: np.ndarray,
-    slices: list,
+    regions: list[Region],
     grid: FullResolutionGrid,
     threshold_sigma: float,
     *,
@@ -141,7 +215,7 @@ def find_candidates(
     ----------
     image : numpy.ndarray
         Full-resolution image (NaN marks bad pixels).
-    labels, slices : numpy.ndarray, list
+    regions : list of Region
         Output of :func:`label_regions`.
     grid : FullResolutionGrid
         Per-pixel background and noise.
@@ -157,10 +231,8 @@ def find_candidates(
     xs_, ys_, rs_ = [], [], []
     n_streak = 0
     pad = 2
-    for idx, sl in enumerate(slices):
-        if sl is None:
-            continue
-        sub_mask = labels[sl] == idx + 1
+    for idx, reg in enumerate(regions):
+        sl, sub_mask = reg.slices, reg.mask
         area = int(np.count_nonzero(sub_mask))
         if area < min_area_binned:
             continue
@@ -228,6 +300,6 @@ def find_candidates(
         y_px=y_px,
         height_adu=image[y_px, x_px] - grid.level_points(x_px, y_px),
         region=np.asarray(rs_, dtype=np.int64),
-        n_regions=sum(s is not None for s in slices),
+        n_regions=len(regions),
         n_streak_regions=n_streak,
     )

@@ -49,9 +49,9 @@ def windowed_moments(
 
     Returns
     -------
-    (major, minor, sum_w) : (B,) arrays
-        Square roots of the eigenvalues of the moment matrix (px) and the
-        windowed flux.
+    (major, minor, sum_w, theta) : (B,) arrays
+        Square roots of the eigenvalues of the moment matrix (px), the
+        windowed flux and the major-axis angle (rad, from +x toward +y).
     """
     dx = xs - xc[:, None]
     dy = ys - yc[:, None]
@@ -66,7 +66,8 @@ def windowed_moments(
         disc = np.sqrt(np.maximum(0.25 * (ixx - iyy) ** 2 + ixy**2, 0.0))
         l1 = tr + disc
         l2 = tr - disc
-    return np.sqrt(np.maximum(l1, 0.0)), np.sqrt(np.maximum(l2, 0.0)), s0
+        theta = 0.5 * np.arctan2(2.0 * ixy, ixx - iyy)
+    return np.sqrt(np.maximum(l1, 0.0)), np.sqrt(np.maximum(l2, 0.0)), s0, theta
 
 
 def saturated_core_shape(raw: np.ndarray, peak_yx: tuple[int, int], saturation_adu: float, background_adu: float) -> tuple[int, float, float]:

@@ -10,7 +10,7 @@ import numpy as np
 from ..astrometry import CONE_MARGIN_RAD, Corrections, Instant, Site, astrom_for, propagate, zenith_icrs
 from ..camera import CameraModel
 from ..catalog import Catalog
-from ..units import DEG
+from ..units import DEG, EARTH_ROTATION_RAD_S
 
 
 @dataclass(frozen=True)
@@ -129,17 +129,17 @@ def sky_patch(
 ) -> SkyPatch:
     """Catalog stars that any frame of ``instants`` can see (pointing up to ``prior_error_rad`` off)."""
     radius = camera.half_diagonal_rad + prior_error_rad + CONE_MARGIN_RAD
-    # the zenith moves along a small circle: its ends bound the whole path
-    ends = sorted(instants, key=lambda i: i.utc1 + i.utc2)
-    zeniths = np.array([zenith_icrs(i, site, corrections) for i in (ends[0], ends[-1])])
-    mid = zeniths.mean(axis=0)
-    mid /= np.linalg.norm(mid)
-    spread = float(np.max(np.arccos(np.clip(zeniths @ mid, -1, 1))))
+    # the zenith moves along a small circle at w cos(lat): the middle zenith and
+    # half the duration bound the whole path
+    ordered = sorted(instants, key=lambda i: i.utc1 + i.utc2)
+    middle = ordered[len(ordered) // 2]
+    mid = zenith_icrs(middle, site, corrections)
+    span_s = max(abs((i.utc1 - middle.utc1) + (i.utc2 - middle.utc2)) for i in ordered) * 86400.0
+    spread = EARTH_ROTATION_RAD_S * 1.0028 * span_s * abs(np.cos(site.lat_rad)) + 1e-5
     idx = catalog.cone(mid, radius + spread, mag_limit=mag_limit)
     stars = catalog.stars[idx]
     jyear = float(np.mean([i.jyear for i in instants]))
     ra, dec, px = propagate(stars, catalog.epoch_jyear, jyear)
-    middle = sorted(instants, key=lambda i: i.utc1 + i.utc2)[len(instants) // 2]
     return SkyPatch(idx, np.asarray(stars["id"], np.int64), np.asarray(stars["mag"], float), ra, dec, px, site,
                     radius, corrections, astrom_for(middle, site, corrections))
 

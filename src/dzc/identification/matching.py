@@ -22,6 +22,8 @@ def match_unique(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float, det_
     empty = (np.empty(0, np.intp), np.empty(0, np.intp), np.empty(0))
     if len(pred_xy) == 0 or len(det_xy) < 1:
         return empty
+    if len(pred_xy) * len(det_xy) <= _BRUTE_FORCE_PAIRS:
+        return _match_brute(pred_xy, det_xy, radius_px)
     tree = det_tree if det_tree is not None else cKDTree(det_xy)
     k = 2 if len(det_xy) > 1 else 1
     dist, idx = tree.query(pred_xy, k=k, distance_upper_bound=radius_px)
@@ -38,3 +40,22 @@ def match_unique(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float, det_
     claimed = np.bincount(idx[near_pred, 0], minlength=len(det_xy) + 1)
     single = claimed[det_index] == 1
     return pred_index[single], det_index[single], d[single]
+
+
+#: Below this many pairs a distance matrix beats a k-d tree query.
+_BRUTE_FORCE_PAIRS = 6000
+
+
+def _match_brute(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float):
+    """:func:`match_unique` by a full distance matrix (small sets)."""
+    dx = pred_xy[:, 0:1] - det_xy[:, 0]
+    dy = pred_xy[:, 1:2] - det_xy[:, 1]
+    d2 = dx * dx + dy * dy
+    within = d2 <= radius_px * radius_px
+    per_pred = np.count_nonzero(within, axis=1)
+    per_det = np.count_nonzero(within, axis=0)
+    pred_index = np.flatnonzero(per_pred == 1)
+    det_index = within[pred_index].argmax(axis=1)
+    single = per_det[det_index] == 1
+    pred_index, det_index = pred_index[single], det_index[single]
+    return pred_index, det_index, np.sqrt(d2[pred_index, det_index])

@@ -20,9 +20,12 @@ class IdentifyConfig:
 
     Attributes
     ----------
-    triangle_tiers : (detections, catalog stars) used for triangles, brightest
-        first; a frame that fails with one tier is tried with the next (false
-        detections can be bright)
+    triangle_tiers : (detections, catalog stars, pointing margin in deg or None)
+        used for triangles, brightest first; a frame that fails with one tier
+        is tried with the next. The first tier trusts the prior pointing to
+        0.1 deg and so needs few catalog stars; the later ones search the
+        whole field of ``field`` (prior off by up to 0.5 deg) and reach deeper
+        (false detections can be bright)
     focal_tolerance : fractional focal-length uncertainty accepted (1 % + margin)
     centroid_sigma_px : largest centroid noise expected (1-sigma per axis)
     min_side_px : shortest triangle side used (short sides carry little shape)
@@ -30,7 +33,8 @@ class IdentifyConfig:
     max_log10_false_alarm : largest accepted log10 chance-match probability
     """
 
-    triangle_tiers: tuple[tuple[int, int], ...] = ((12, 36), (20, 48), (32, 64))
+    triangle_tiers: tuple[tuple[int, int, float | None], ...] = (
+        (12, 24, 0.1), (12, 36, None), (20, 48, None), (32, 64, None))
     focal_tolerance: float = 0.015
     centroid_sigma_px: float = 0.3
     min_side_px: float = 120.0
@@ -138,7 +142,7 @@ def refine_solution(
     match-and-refit at the eq. 7 radius follows the given transform.
     """
     stats = stats or IdentifyStats()
-    tree = det_tree if det_tree is not None else cKDTree(det_xy)
+    tree = det_tree  # match_unique builds one only for large sets
     radius = config.match_radius_px
     radii = ([coarse_radius_px] if coarse_radius_px else []) + [radius] + ([radius] if recenter else [])
     current_field = field
@@ -210,21 +214,30 @@ def identify_frame(
     if len(field) < 3:
         return IdentificationFailure(f"{len(field)} catalog stars in the field are too few", stats)
     failure: IdentificationFailure | None = None
-    for n_det, n_cat in config.triangle_tiers:
-        result = _identify_with(det_xy, field, shape_px, config, n_det, n_cat, stats)
+    half_diag_rad = float(np.arctan(0.5 * np.hypot(*shape_px) / field.focal_length_px))
+    cos_off = field.enu @ field.center_enu
+    for n_det, n_cat, margin_deg in config.triangle_tiers:
+        if margin_deg is None:
+            candidates = np.arange(min(n_cat, len(field)))
+        else:
+            near = np.flatnonzero(cos_off >= np.cos(half_diag_rad + np.deg2rad(margin_deg)))
+            candidates = near[:n_cat]
+        result = _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats)
         if result:
             return result
         failure = result
-        if n_det >= len(det_xy) and n_cat >= len(field):
+        if n_det >= len(det_xy) and n_cat >= len(field) and margin_deg is None:
             break
     return failure
 
 
-def _identify_with(det_xy, field, shape_px, config, n_det, n_cat, stats):
+def _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats):
+    """One attempt: triangles of the ``n_det`` brightest detections against those of the
+    ``candidates`` field stars, clustering of the similarity hypotheses, refinement."""
     eps = 2.0 * config.match_radius_px
     diag_px = float(np.hypot(*shape_px))
     obs = build_triangles(det_xy[:n_det], config.min_side_px, diag_px)
-    cat_xy = field.XY[:n_cat]
+    cat_xy = field.XY[candidates]
     cat = build_triangles(cat_xy, config.min_side_px * (1 - config.focal_tolerance),
                           diag_px * (1 + config.focal_tolerance))
     index = TriangleIndex.build(cat)

@@ -82,22 +82,21 @@ def fit_affine(XY: np.ndarray, xy: np.ndarray, weights: np.ndarray | None = None
     n = len(XY)
     if n < 3:
         return FitFailure(f"an affine fit needs 3 stars, got {n}", n)
-    center = XY.mean(axis=0)
-    design = np.empty((n, 3))
-    design[:, :2] = XY - center
-    design[:, 2] = 1.0
-    if weights is not None:
-        w = np.asarray(weights, float)
-        normal = design.T @ (design * w[:, None])
-        rhs = design.T @ (xy * w[:, None])
-    else:
-        normal = design.T @ design
-        rhs = design.T @ xy
-    # normal equations on centred coordinates: well conditioned, and 10x faster than lstsq
-    spread = normal[0, 0] * normal[1, 1] - normal[0, 1] ** 2
-    if spread <= 1e-9 * (normal[0, 0] + normal[1, 1]) ** 2:
+    w = np.ones(n) if weights is None else np.asarray(weights, float)
+    sw = w.sum()
+    center = (w @ XY) / sw
+    P = XY - center
+    wP = P * w[:, None]
+    # normal equations on centred coordinates: the offset decouples, leaving a 2x2 system
+    sxx, sxy, syy = wP[:, 0] @ P[:, 0], wP[:, 0] @ P[:, 1], wP[:, 1] @ P[:, 1]
+    det = sxx * syy - sxy * sxy
+    if det <= 1e-9 * (sxx + syy) ** 2:
         return FitFailure("the stars of the affine fit are collinear", n)
-    coef = np.linalg.solve(normal, rhs)
+    rhs = wP.T @ xy  # (2, 2): rows X, Y; columns x, y
+    inv = np.array([[syy, -sxy], [-sxy, sxx]]) / det
+    coef2 = inv @ rhs  # rows: coefficients of P_x, P_y; columns: x, y
+    mean_xy = (w @ xy) / sw
+    coef = np.vstack([coef2, mean_xy])
     matrix = coef[:2].T
     offset = coef[2] - matrix @ center
     resid = xy - (XY @ matrix.T + offset)
@@ -108,24 +107,27 @@ def fit_affine(XY: np.ndarray, xy: np.ndarray, weights: np.ndarray | None = None
 
 def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int) -> AffineTransform | FitFailure:
     """Least-squares similarity (rotation, scale, shift) with the given parity (+1 or -1)."""
-    XY = np.asarray(XY, float).copy()
+    XY = np.asarray(XY, float)
     xy = np.asarray(xy, float)
     n = len(XY)
     if n < 2:
         return FitFailure(f"a similarity fit needs 2 stars, got {n}", n)
-    XY[:, 1] *= parity
-    mX, mx = XY.mean(axis=0), xy.mean(axis=0)
-    P, p = XY - mX, xy - mx
-    denom = np.sum(P**2)
+    X, Y = XY[:, 0], XY[:, 1] * parity
+    mX, mY = X.mean(), Y.mean()
+    mx, my = xy[:, 0].mean(), xy[:, 1].mean()
+    P, Q, p, q = X - mX, Y - mY, xy[:, 0] - mx, xy[:, 1] - my
+    denom = P @ P + Q @ Q
     if denom == 0:
         return FitFailure("the stars of the similarity fit coincide", n)
-    a = np.sum(P[:, 0] * p[:, 0] + P[:, 1] * p[:, 1]) / denom
-    b = np.sum(P[:, 0] * p[:, 1] - P[:, 1] * p[:, 0]) / denom
-    rot = np.array([[a, -b], [b, a]])
-    matrix = rot @ np.diag([1.0, float(parity)])
-    offset = mx - rot @ mX
-    resid = xy - (np.asarray(XY) @ rot.T + offset)
-    rms = float(np.sqrt(np.sum(resid**2) / (n - 2))) if n > 2 else 0.0
+    a = (P @ p + Q @ q) / denom
+    b = (P @ q - Q @ p) / denom
+    matrix = np.array([[a, -b * parity], [b, a * parity]])
+    offset = np.array([mx - (a * mX - b * mY), my - (b * mX + a * mY)])
+    if n > 2:
+        rx, ry = p - (a * P - b * Q), q - (b * P + a * Q)
+        rms = float(np.sqrt((rx @ rx + ry @ ry) / (n - 2)))
+    else:
+        rms = 0.0
     return AffineTransform(matrix, offset, rms, n)
 
 

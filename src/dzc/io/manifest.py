@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import datetime as _dt
 import json
 import math
 from dataclasses import dataclass
@@ -57,12 +58,45 @@ def _number(path, obj: dict, key: str, where: str, required: bool = True, defaul
         if required:
             raise InputError(path, "missing", f"{where}.{key}")
         return default
-    value = obj[key]
+    return _finite(path, obj[key], f"{where}.{key}")
+
+
+def _finite(path, value, field: str) -> float:
+    """``value`` as a finite float, else InputError (bools, strings, NaN, inf, ints beyond float range)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(path, f"{value!r} is not a number", f"{where}.{key}")
-    if not math.isfinite(value):
-        raise InputError(path, f"{value!r} is not finite", f"{where}.{key}")
-    return float(value)
+        raise InputError(path, f"{_short(value)} is not a number", field)
+    try:
+        number = float(value)
+    except OverflowError:
+        raise InputError(path, f"{_short(value)} is too large", field) from None
+    if not math.isfinite(number):
+        raise InputError(path, f"{value!r} is not finite", field)
+    return number
+
+
+def _short(value, limit: int = 60) -> str:
+    """``repr`` of a manifest value, cut to ``limit`` characters (a huge int or a long string)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 200:
+        return "a huge integer"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _file_name(path, value, field: str) -> str | None:
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value.strip() or "\x00" in value:
+        raise InputError(path, f"{_short(value)} is not a file name", field)
+    return value
+
+
+def _time_string(value):
+    """TOML has native datetimes: turn one into the ISO 8601 UTC string the manifest expects."""
+    if isinstance(value, _dt.datetime):
+        if value.tzinfo is not None:
+            value = value.astimezone(_dt.timezone.utc).replace(tzinfo=None)
+        return value.isoformat()
+    return value
 
 
 def _load_document(path: Path) -> dict:
@@ -72,17 +106,27 @@ def _load_document(path: Path) -> dict:
         raise InputError(path, "manifest not found") from None
     except OSError as exc:
         raise InputError(path, f"cannot read manifest ({exc.strerror or exc})") from None
+    except ValueError as exc:  # a NUL byte in the name
+        raise InputError(path, f"cannot read manifest ({exc})") from None
     if path.suffix.lower() == ".toml":
         import tomllib
 
         try:
-            doc = tomllib.loads(raw.decode("utf-8"))
+            doc = tomllib.loads(raw.decode("utf-8-sig"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(path, f"not valid TOML ({str(exc).splitlines()[0]})") from None
+        except RecursionError:
+            raise InputError(path, "not valid TOML (nested too deeply)") from None
+        except ValueError as exc:  # an integer literal beyond Python's digit limit
             raise InputError(path, f"not valid TOML ({str(exc).splitlines()[0]})") from None
     else:
         try:
-            doc = json.loads(raw.decode("utf-8"), parse_constant=lambda c: float("nan"))
+            doc = json.loads(raw.decode("utf-8-sig"), parse_constant=lambda c: float("nan"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(path, f"not valid JSON ({str(exc).splitlines()[0]})") from None
+        except RecursionError:
+            raise InputError(path, "not valid JSON (nested too deeply)") from None
+        except ValueError as exc:  # an integer literal beyond Python's digit limit
             raise InputError(path, f"not valid JSON ({str(exc).splitlines()[0]})") from None
     if not isinstance(doc, dict):
         raise InputError(path, f"expected a JSON object at the top, got {type(doc).__name__}")
@@ -124,9 +168,9 @@ def load_manifest(path: str | Path) -> Manifest:
     c = _section(path, doc, "camera")
     pp = c.get("principal_point_px")
     if pp is not None:
-        if not (isinstance(pp, list) and len(pp) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pp)):
-            raise InputError(path, f"{pp!r} must be [x, y]", "camera.principal_point_px")
-        pp = (float(pp[0]), float(pp[1]))
+        if not (isinstance(pp, list) and len(pp) == 2):
+            raise InputError(path, f"{_short(pp)} must be [x, y]", "camera.principal_point_px")
+        pp = tuple(_finite(path, v, "camera.principal_point_px") for v in pp)
     width = _number(path, c, "width_px", "camera")
     height_px = _number(path, c, "height_px", "camera")
     for key, val in (("width_px", width), ("height_px", height_px)):
@@ -145,8 +189,8 @@ def load_manifest(path: str | Path) -> Manifest:
         raise InputError(path, str(exc).replace("camera ", "", 1), "camera") from None
 
     catalog = doc.get("catalog", "hip2")
-    if catalog not in CATALOG_NAMES:
-        raise InputError(path, f"unknown catalog {catalog!r} (choose {', '.join(CATALOG_NAMES)})", "catalog")
+    if not isinstance(catalog, str) or catalog not in CATALOG_NAMES:
+        raise InputError(path, f"unknown catalog {_short(catalog)} (choose {', '.join(CATALOG_NAMES)})", "catalog")
     mag_limit = _number(path, doc, "mag_limit", "manifest", required=False)
 
     frames_doc = doc.get("frames")
@@ -160,14 +204,14 @@ def load_manifest(path: str | Path) -> Manifest:
             raise InputError(path, f"expected an object, got {type(fd).__name__}", where)
         pos = fd.get("position")
         if isinstance(pos, bool) or not isinstance(pos, int):
-            raise InputError(path, f"{pos!r} is not an integer", f"{where}.position")
+            raise InputError(path, f"{_short(pos)} is not an integer", f"{where}.position")
         if pos in seen:
             raise InputError(path, f"position {pos} appears twice", f"{where}.position")
         seen.add(pos)
-        time_utc = fd.get("time_utc")
+        time_utc = _time_string(fd.get("time_utc"))
         if time_utc is not None:
             if not isinstance(time_utc, str):
-                raise InputError(path, f"{time_utc!r} is not an ISO 8601 string", f"{where}.time_utc")
+                raise InputError(path, f"{_short(time_utc)} is not an ISO 8601 string", f"{where}.time_utc")
             try:
                 instant_from_iso(time_utc)
             except TimeError as exc:
@@ -176,24 +220,23 @@ def load_manifest(path: str | Path) -> Manifest:
         tilt = fd.get("tilt_arcsec")
         if tilt is not None:
             if not (isinstance(tilt, list) and len(tilt) == 2):
-                raise InputError(path, f"{tilt!r} must be [m, n] in arcsec", f"{where}.tilt_arcsec")
+                raise InputError(path, f"{_short(tilt)} must be [m, n] in arcsec", f"{where}.tilt_arcsec")
+            tilt = tuple(_finite(path, v, f"{where}.tilt_arcsec") for v in tilt)
             for v in tilt:
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise InputError(path, f"{v!r} is not a finite number", f"{where}.tilt_arcsec")
                 if abs(v) > 3600:
                     raise InputError(path, f"{v} arcsec is beyond an inclinometer's range", f"{where}.tilt_arcsec")
-            tilt = (float(tilt[0]), float(tilt[1]))
-        stars, image = fd.get("stars"), fd.get("image")
+        stars = _file_name(path, fd.get("stars"), f"{where}.stars")
+        image = _file_name(path, fd.get("image"), f"{where}.image")
         if stars is None and image is None:
             raise InputError(path, "needs \"stars\" (CSV) or \"image\" (FITS)", where)
-        for key, val in (("stars", stars), ("image", image)):
-            if val is not None and not isinstance(val, str):
-                raise InputError(path, f"{val!r} is not a file name", f"{where}.{key}")
         if time_utc is None and image is None:
             raise InputError(path, "missing (needed for a star list)", f"{where}.time_utc")
         plane = fd.get("plane")
         if plane is not None and (isinstance(plane, bool) or not isinstance(plane, int)):
-            raise InputError(path, f"{plane!r} is not an integer", f"{where}.plane")
+            raise InputError(path, f"{_short(plane)} is not an integer", f"{where}.plane")
+        hdu = fd.get("hdu")
+        if hdu is not None and (isinstance(hdu, bool) or not isinstance(hdu, (int, str))):
+            raise InputError(path, f"{_short(hdu)} is not an HDU index or name", f"{where}.hdu")
         frames.append(
             FrameEntry(
                 position=pos,
@@ -202,14 +245,14 @@ def load_manifest(path: str | Path) -> Manifest:
                 tilt_arcsec=tilt,
                 stars_path=(base / stars) if stars is not None else None,
                 image_path=(base / image) if image is not None else None,
-                image_hdu=fd.get("hdu"),
+                image_hdu=hdu,
                 image_plane=plane,
             )
         )
     anchors = doc.get("anchors")
     if anchors is not None:
         if not (isinstance(anchors, list) and 1 <= len(anchors) <= 2 and all(isinstance(a, int) and not isinstance(a, bool) for a in anchors)):
-            raise InputError(path, f"{anchors!r} must be a list of one or two frame positions", "anchors")
+            raise InputError(path, f"{_short(anchors)} must be a list of one or two frame positions", "anchors")
         unknown = [a for a in anchors if a not in seen]
         if unknown:
             raise InputError(path, f"position(s) {unknown} are not frames of this manifest", "anchors")

@@ -13,6 +13,18 @@ from .errors import InputError
 REQUIRED_COLUMNS = ("x", "y", "flux")
 
 
+def _numbered_rows(path: Path, reader):
+    """``(line number, row)`` of the data rows; a row the csv module cannot split is an InputError."""
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise InputError(path, f"line {reader.line_num}: {exc}") from None
+        yield reader.line_num, row
+
+
 def read_star_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a star list; returns ``xy_px`` (N, 2) and ``flux`` (N,), brightest first.
 
@@ -27,19 +39,22 @@ def read_star_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise InputError(path, "star list not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, ValueError) as exc:  # ValueError: a NUL byte in the name
         raise InputError(path, f"cannot read star list ({exc.__class__.__name__})") from None
     lines = text.splitlines()
     if not lines or not lines[0].strip():
         raise InputError(path, "empty star list (expected a header x,y,flux)")
     reader = csv.reader(lines)
-    header = [h.strip().lower() for h in next(reader)]
+    try:
+        header = [h.strip().lower() for h in next(reader)]
+    except csv.Error as exc:  # a NUL byte, a field over the csv module's size limit
+        raise InputError(path, f"line 1: {exc}", "header") from None
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
         raise InputError(path, f"missing column(s) {', '.join(missing)} in header {','.join(header)!r}", "header")
     cols = [header.index(c) for c in REQUIRED_COLUMNS]
     rows = []
-    for lineno, row in enumerate(reader, start=2):
+    for lineno, row in _numbered_rows(path, reader):
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) < len(header):
