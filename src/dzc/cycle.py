@@ -84,6 +84,9 @@ class FrameResult:
     stats: dict = field(default_factory=dict)
     anchor: int | None = None
     common_residual_px: np.ndarray | None = None  # (n_common, 2) after refit
+    common_det_index: np.ndarray | None = None  # detections found as common stars
+    common_anchor_xy_px: np.ndarray | None = None  # their level pixels in the anchor frame
+    common_predicted_xy_px: np.ndarray | None = None  # the reduction model's prediction (before refit)
 
     @property
     def azimuth_deg(self) -> float | None:
@@ -342,6 +345,9 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
             n_common += 1
     res.anchor = anchor
     res.common_residual_px = common_resid
+    res.common_det_index = di
+    res.common_anchor_xy_px = src_xy[pi]
+    res.common_predicted_xy_px = pred[pi]
     abs_r = np.abs(common_resid)
     res.stats.update({
         "anchor": anchor,

@@ -209,15 +209,16 @@ def detect_stars(
 
 
 def _split_blends(ctx, out, keep, psf_sigma_px, min_snr):
-    """Try two-star fits on broad, elongated single fits; append the accepted pairs."""
+    """Try two-star fits on single fits with a companion in the residual, or
+    broad and elongated ones; replace the accepted ones by the pairs."""
     sigma_psf = psf_sigma_from_fits(out, min_count=5)
-    if sigma_psf is None:
-        if psf_sigma_px is None:
-            return out, keep  # too few stars to know the PSF: no model-based splitting
+    if sigma_psf is None and psf_sigma_px is not None:
         sigma_psf = float(psf_sigma_px)
     with np.errstate(invalid="ignore", divide="ignore"):
         elong = out["major"] / out["minor"]
-    cand = keep & out["ok"] & ~out["saturated"] & (out["snr"] > 20) & (out["sigma"] > 1.15 * sigma_psf) & (elong > 1.15)
+        companion = (out["rp_z"] > 5.0) & (out["rp_frac"] > 0.1)
+        broad = (elong > 1.15) & (out["sigma"] > 1.15 * sigma_psf) if sigma_psf is not None else False
+    cand = keep & out["ok"] & ~out["saturated"] & (out["snr"] > 20) & (companion | broad)
     cand &= out["shift"] <= out["max_shift"]
     split = split_blends(ctx, out, np.flatnonzero(cand), sigma_psf, min_snr)
     if split["index"].size == 0:

@@ -122,7 +122,12 @@ def measure_candidates(
     half_i = half + np.ceil(core_r).astype(int)
     group = _groups(cands, radius_px=2.0 * half)
 
-    res = {key: np.full(n, np.nan) for key in ("x", "y", "flux", "sigma", "snr", "ex", "ey", "major", "minor", "theta", "shift")}
+    res = {
+        key: np.full(n, np.nan)
+        for key in (
+            "x", "y", "flux", "sigma", "snr", "ex", "ey", "major", "minor", "theta", "shift", "rp_x", "rp_y", "rp_z", "rp_frac"
+        )
+    }
     res["ok"] = np.zeros(n, dtype=bool)
     res["saturated"] = np.asarray(sat_peak, dtype=bool).copy()
     res["masked_core"] = np.zeros(n, dtype=bool)
@@ -247,12 +252,47 @@ def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, 
                 res["major"][ids] = major
                 res["minor"][ids] = minor
                 res["theta"][ids] = theta
+        if shapes and k == 1:
+            _residual_peaks(fit, weight, noise, xs, ys, ctx.gain_eff, mem[:, 0], res)
     if shapes:
         for b, j in zip(*np.nonzero(sat_peak[mem])):
             i = mem[b, j]
             cy, cx = int(cands.y_px[i] - origin[b, 1]), int(cands.x_px[i] - origin[b, 0])
             n_sat, ring, elong = saturated_core_shape(raw_b[b], (cy, cx), sat_level, bkg_med[b])
             res["sat_npix"][i], res["sat_ring"][i], res["sat_elong"][i] = n_sat, ring, elong
+
+
+def _smooth_batch(a: np.ndarray) -> np.ndarray:
+    """[1,2,1] x [1,2,1] / 16 smoothing of (B, H, W) stamps (zero outside)."""
+    p = np.pad(a, ((0, 0), (1, 1), (1, 1)))
+    v = p[:, :-2] + 2.0 * p[:, 1:-1] + p[:, 2:]
+    return (v[:, :, :-2] + 2.0 * v[:, :, 1:-1] + v[:, :, 2:]) / 16.0
+
+
+def _residual_peaks(fit, weight, noise, xs, ys, gain_eff, ids, res) -> None:
+    """Strongest positive peak of the smoothed fit residual >= 2 px from the star.
+
+    Stores its position (rp_x, rp_y), significance (rp_z, in expected-noise
+    units of the smoothed residual) and height relative to the star's smoothed
+    peak (rp_frac): a companion the segmentation did not resolve.
+    """
+    model = fit.model[:, 0]
+    rs = _smooth_batch(fit.residual)
+    ws = _smooth_batch(weight)
+    var = noise[:, None, None] ** 2 + np.maximum(model, 0.0) / gain_eff
+    sig_s = 0.375 * np.sqrt(var)
+    r2 = (xs[:, None, :] - fit.x_px[:, 0, None, None]) ** 2 + (ys[:, :, None] - fit.y_px[:, 0, None, None]) ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.where((r2 >= 4.0) & (ws > 0.99) & (weight > 0), rs / sig_s, -np.inf)
+    flat = z.reshape(z.shape[0], -1)
+    best = np.argmax(flat, axis=1)
+    b = np.arange(z.shape[0])
+    iy, ix = np.unravel_index(best, z.shape[1:])
+    peak_model = _smooth_batch(model).reshape(z.shape[0], -1).max(axis=1)
+    res["rp_z"][ids] = flat[b, best]
+    res["rp_frac"][ids] = rs[b, iy, ix] / np.maximum(peak_model, 1e-12)
+    res["rp_x"][ids] = xs[b, ix]
+    res["rp_y"][ids] = ys[b, iy]
 
 
 def _merge_fit(fit, refit, redo):
@@ -282,7 +322,7 @@ def split_blends(
     ctx: FitContext,
     res: dict[str, np.ndarray],
     candidates: np.ndarray,
-    sigma_psf_px: float,
+    sigma_psf_px: float | None,
     min_snr: float,
     *,
     min_delta_chi2: float = 25.0,
@@ -290,9 +330,9 @@ def split_blends(
 ) -> dict[str, np.ndarray]:
     """Model-based deblending of unresolved pairs.
 
-    A single fit broader than the PSF and elongated is refitted on the same
-    stamp as two stars (PSF sigma fixed, starting on either side along the
-    major axis).  The pair is kept when it lowers the noise-normalised chi^2
+    A single fit with a significant residual peak (a companion), or broader
+    than the PSF and elongated, is refitted on the same stamp as two stars
+    (starting at the residual peak, or on either side along the major axis).  The pair is kept when it lowers the noise-normalised chi^2
     by more than ``min_delta_chi2``, the two are ``min_separation_px`` apart and
     both have SNR >= ``min_snr``.
 
@@ -303,7 +343,7 @@ def split_blends(
         x, y, flux, snr, ex, ey, sigma.
     """
     h_img, w_img = ctx.image.shape
-    half = max(6, int(np.ceil(4.0 * sigma_psf_px))) + 2
+    half = max(6, int(np.ceil(4.0 * np.nanmedian(res["sigma"][candidates]) if candidates.size else 6))) + 2
     out: dict[str, list] = {key: [] for key in ("index", "x", "y", "flux", "snr", "ex", "ey", "sigma")}
     if candidates.size == 0:
         return {key: np.asarray(v) for key, v in out.items()}
@@ -325,12 +365,21 @@ def split_blends(
     f1 = res["flux"][candidates][:, None]
     fit1 = fit_gaussians(data, weight, origin, f1, xy1, res["sigma"][candidates])
     sig1 = fit1.sigma_px
-    a = np.sqrt(np.maximum(2.0 * (sig1**2 - sigma_psf_px**2), 1.0))
+    s_psf = sig1 if sigma_psf_px is None else np.full(nb, sigma_psf_px)
+    # start: a companion at the residual peak, or a symmetric pair along the major axis
+    a = np.sqrt(np.maximum(2.0 * (sig1**2 - s_psf**2), 1.0))
     th = res["theta"][candidates]
     off = np.stack([a * np.cos(th), a * np.sin(th)], axis=-1)[:, None, :] * np.array([1.0, -1.0])[None, :, None]
-    fit2 = fit_gaussians(
-        data, weight, origin, np.repeat(0.5 * fit1.flux, 2, axis=1), xy1 + off, np.full(nb, sigma_psf_px), fit_sigma=False
-    )
+    init_xy = xy1 + off
+    init_f = np.repeat(0.5 * fit1.flux, 2, axis=1)
+    use_rp = np.isfinite(res["rp_z"][candidates]) & (res["rp_z"][candidates] > 5.0)
+    rp = np.stack([res["rp_x"][candidates], res["rp_y"][candidates]], axis=-1)
+    init_xy[use_rp, 0] = xy1[use_rp, 0]
+    init_xy[use_rp, 1] = rp[use_rp]
+    frac = np.clip(res["rp_frac"][candidates], 0.05, 1.0)
+    init_f[use_rp, 1] = fit1.flux[use_rp, 0] * frac[use_rp]
+    init_f[use_rp, 0] = fit1.flux[use_rp, 0] * (1.0 - 0.5 * frac[use_rp])
+    fit2 = fit_gaussians(data, weight, origin, init_f, init_xy, s_psf)
     m1 = fit1.model.sum(axis=1)
     var = noise[:, None, None] ** 2 + np.maximum(m1, 0.0) / ctx.gain_eff
     chi1 = (fit1.residual**2 / var).sum(axis=(1, 2))
@@ -351,5 +400,5 @@ def split_blends(
             out["snr"].append(snr2[b, j])
             out["ex"].append(noise[b] * np.sqrt(fit2.var_unit[b, 3 * j + 1]))
             out["ey"].append(noise[b] * np.sqrt(fit2.var_unit[b, 3 * j + 2]))
-            out["sigma"].append(sigma_psf_px)
+            out["sigma"].append(fit2.sigma_px[b])
     return {key: np.asarray(v) for key, v in out.items()}

@@ -204,7 +204,7 @@ def find_candidates(
     min_area_binned: int = 2,
     max_peaks_per_region: int = 8,
     dip_sigma: float = 3.0,
-    dip_fraction: float = 0.1,
+    dip_fraction: float = 0.03,
     min_separation_px: float = 2.5,
     streak_length_binned: float = 10.0,
     streak_elongation: float = 4.0,

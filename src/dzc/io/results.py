@@ -41,8 +41,21 @@ def cycle_document(cycle: CycleInput, result: CycleResult, extra_stats: dict | N
         entry = {"position": fr.position, "status": fr.status}
         if fr.reason:
             entry["reason"] = fr.reason
+        common = []
+        if fr.common_det_index is not None:
+            for k, d in enumerate(fr.common_det_index):
+                common.append({
+                    "id": int(fr.ids[d]) if fr.ids[d] else None,
+                    "x": _num(fr.level_xy_px[d, 0], 4), "y": _num(fr.level_xy_px[d, 1], 4),
+                    "anchor_x": _num(fr.common_anchor_xy_px[k, 0], 4), "anchor_y": _num(fr.common_anchor_xy_px[k, 1], 4),
+                    "predicted_x": _num(fr.common_predicted_xy_px[k, 0], 4),
+                    "predicted_y": _num(fr.common_predicted_xy_px[k, 1], 4),
+                    "refit_residual_x": _num(fr.common_residual_px[k, 0], 4),
+                    "refit_residual_y": _num(fr.common_residual_px[k, 1], 4),
+                })
         entry.update({
             "stars": stars,
+            "common_stars": common,
             "azimuth_deg": _num(fr.azimuth_deg, 6),
             "anchor": fr.anchor,
             "transform": ({"matrix": np.round(sol.transform.matrix, 9).tolist(),
