@@ -138,20 +138,30 @@ def _manifest_paths(items: list[str]) -> list[Path]:
     return out
 
 
-def solve_manifest(path: Path, mode: str):
-    """Load and solve one manifest; returns (cycle, result, document)."""
+def solve_manifest(path: Path, mode: str, compare: bool = False):
+    """Load and solve one manifest; returns (cycle, result, document).
+
+    With ``compare`` the cycle is also solved in the other mode and its counts
+    stored under ``doc["comparison"]`` (for the report's side-by-side table).
+    """
+    from .catalog import load_catalog
     from .cycle import solve_cycle
     from .io.load import load_cycle
     from .io.results import cycle_document
 
     t0 = time.perf_counter()
     cycle, _manifest, io_stats = load_cycle(path)
+    load_catalog(cycle.catalog)  # warm: catalog loading is not identification time
     load_ms = (time.perf_counter() - t0) * 1000
     result = solve_cycle(cycle, mode)
     extra = {"load_ms": load_ms}
     if io_stats.get("n_images"):
         extra["detect_ms"] = io_stats["detect_ms"]
-    return cycle, result, cycle_document(cycle, result, extra)
+    doc = cycle_document(cycle, result, extra)
+    if compare:
+        other = "independent" if mode == "common" else "common"
+        doc["comparison"] = {other: solve_cycle(cycle, other).stats}
+    return cycle, result, doc
 
 
 def _solve(args) -> int:
@@ -161,7 +171,7 @@ def _solve(args) -> int:
     docs, failures = [], []
     for path in paths:
         try:
-            cycle, result, doc = solve_manifest(path, args.mode)
+            cycle, result, doc = solve_manifest(path, args.mode, compare=bool(args.out))
         except (InputError, ValueError) as exc:
             if len(paths) == 1:
                 raise
@@ -172,25 +182,16 @@ def _solve(args) -> int:
         doc["manifest"] = str(path)
         docs.append(doc)
         if args.out:
+            from .io.output import write_outputs
+
             out = Path(args.out) if len(paths) == 1 else Path(args.out) / path.parent.name
-            _write_json(out / "result.json", doc)
+            write_outputs(out, cycle, result, doc)
         if not args.json:
             print(format_summary(doc, cycle))
     if args.json:
         print(json.dumps(docs[0] if len(docs) == 1 and len(paths) == 1 else {"cycles": docs}, indent=1))
     n_failed_frames = sum(f["status"] != "identified" for d in docs for f in d["frames"])
     return EXIT_SOME_FAILED if failures or n_failed_frames else 0
-
-
-def _write_json(path: Path, doc: dict) -> None:
-    import os
-    import tempfile
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(doc, fh, indent=1)
-    os.replace(tmp, path)
 
 
 def format_summary(doc: dict, cycle=None) -> str:

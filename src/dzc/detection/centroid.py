@@ -218,10 +218,14 @@ def fit_gaussians(
     hess = hess + frozen * eye
     ok = np.all(np.isfinite(params.reshape(nb, -1)), axis=1) & np.isfinite(sigma) & np.isfinite(bkg)
     var_unit = np.full((nb, npar), np.nan)
-    cond_ok = np.linalg.cond(hess) < 1e14
-    good = ok & cond_ok
+    # condition of the scale-free (correlation) form: fluxes ~1e7 and positions ~1 mix
+    dg = np.sqrt(np.abs(np.diagonal(hess, axis1=1, axis2=2)))
+    dg = np.where(dg > 0, dg, 1.0)
+    corr = hess / (dg[:, :, None] * dg[:, None, :])
+    good = ok & np.all(np.isfinite(corr), axis=(1, 2))
+    good[good] &= np.linalg.cond(corr[good]) < 1e12
     if good.any():
-        inv = np.linalg.inv(hess[good])
+        inv = np.linalg.inv(corr[good]) / (dg[good][:, :, None] * dg[good][:, None, :])
         var_unit[good] = np.diagonal(inv, axis1=1, axis2=2)
     ok = good & np.all(var_unit[:, :-1] > 0, axis=1)
     comps = params[:, :, 0][:, :, None, None] * pxy

@@ -19,12 +19,12 @@ from .background import BackgroundMesh, bin2x2, estimate_background
 from .measure import DEFAULT_SIGMA_PX, FitContext, measure_candidates, psf_sigma_from_fits, split_blends
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
 from .segment import Candidates, find_candidates, label_regions, smooth121
-from .shapes import artefact_mask, classify_shapes, sharp_peaks
+from .shapes import artefact_mask, classify_shapes, light_beside_artefacts, sharp_peaks
 
 __all__ = ["detect_stars"]
 
 #: Unsaturated fits broader than this times the PSF sigma are not point sources.
-_MAX_BROAD = 2.5
+_MAX_BROAD = 2.0
 
 _MAX_REGIONS = 20000
 
@@ -146,8 +146,15 @@ def detect_stars(
     sig = grid.sigma_points(cands.x_px, cands.y_px)
     pre_sharp, xpk, ypk = sharp_peaks(img, lvl, sig, cands.x_px, cands.y_px)
     art = artefact_mask(img.shape, img, lvl[pre_sharp], sig[pre_sharp], xpk[pre_sharp], ypk[pre_sharp])
+    # a star under a hot pixel / cosmic ray: keep a candidate on its unmasked light
+    sel = np.flatnonzero(pre_sharp)
+    under, xu, yu = light_beside_artefacts(img, art, lvl[sel], sig[sel], xpk[sel], ypk[sel])
     n_sharp_pre = int(pre_sharp.sum())
-    cands = _subset(cands, ~pre_sharp)
+    keep_c = ~pre_sharp
+    keep_c[sel[under]] = True
+    x_new, y_new = cands.x_px.copy(), cands.y_px.copy()
+    x_new[sel[under]], y_new[sel[under]] = xu[under], yu[under]
+    cands = _subset(Candidates(x_new, y_new, cands.height_adu, cands.region, cands.n_regions, cands.n_streak_regions), keep_c)
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_sharp=n_sharp_pre, n_rejected_streak=n_streak, **diag)
     sat_peak = img[cands.y_px, cands.x_px] >= saturation_adu

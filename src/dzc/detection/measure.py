@@ -9,9 +9,10 @@ the centroid).  Stamps of groups with the same number of stars and similar
 size are fitted in one numpy batch (:func:`dzc.detection.centroid.fit_gaussians`).
 Pixels get weight 0 when NaN, saturated, far below the background (dead
 pixels/columns) or marked as artefacts (hot pixels, cosmic rays).  After the
-fit, pixels far above the model (a cosmic ray on a star's wing: residual
-> 6 expected noise and > half the model there) are masked and the stamp is
-refitted once.
+fit, sharp pixels far above the model (a cosmic ray on a star's wing:
+residual > 6 expected noise, > half the model there and > 0.4 above the mean
+residual of its four neighbours, so a companion star is not clipped) are
+masked and the stamp is refitted once.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ __all__ = ["DEFAULT_SIGMA_PX", "FitContext", "measure_candidates", "psf_sigma_fr
 DEFAULT_SIGMA_PX = 1.7
 _CLIP_SIGMA = 6.0
 _CLIP_MODEL_FRACTION = 0.5
+_CLIP_SHARPNESS = 0.4
 _DEAD_SIGMA = 6.0
 
 
@@ -208,7 +210,11 @@ def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, 
         # mask pixels far above the model (cosmic ray / hot pixel on a star) and refit once
         comps = fit.model.sum(axis=1)
         var = noise[:, None, None] ** 2 + np.maximum(comps, 0.0) / ctx.gain_eff
-        outlier = (fit.residual > _CLIP_SIGMA * np.sqrt(var)) & (fit.residual > _CLIP_MODEL_FRACTION * comps) & (weight > 0)
+        r = fit.residual
+        rp = np.pad(r, ((0, 0), (1, 1), (1, 1)))
+        nb4 = 0.25 * (rp[:, :-2, 1:-1] + rp[:, 2:, 1:-1] + rp[:, 1:-1, :-2] + rp[:, 1:-1, 2:])
+        outlier = (r > _CLIP_SIGMA * np.sqrt(var)) & (r > _CLIP_MODEL_FRACTION * comps) & (weight > 0)
+        outlier &= r - nb4 > _CLIP_SHARPNESS * r  # sharp (hit, hot pixel), not a companion star
         redo = np.flatnonzero(outlier.any(axis=(1, 2)))
         if redo.size:
             weight[outlier] = 0.0

@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["windowed_moments", "classify_shapes", "saturated_core_shape", "sharp_peaks", "artefact_mask"]
+__all__ = ["windowed_moments", "classify_shapes", "saturated_core_shape", "sharp_peaks", "artefact_mask", "light_beside_artefacts"]
 
 
 def windowed_moments(
@@ -188,11 +188,18 @@ def artefact_mask(
     sigma_adu: np.ndarray,
     x_px: np.ndarray,
     y_px: np.ndarray,
-    radius_px: int = 2,
+    radius_px: int = 3,
     k_sigma: float = 4.0,
+    sharpness: float = 0.4,
 ) -> np.ndarray:
-    """Boolean image marking the pixels > ``k_sigma`` above background within
-    ``radius_px`` (box) of each artefact peak (x_px, y_px)."""
+    """Boolean image of the artefact pixels around each artefact peak (x_px, y_px).
+
+    A pixel within ``radius_px`` (box) is marked when it is more than
+    ``k_sigma`` noise above the background and sharp: its excess over the mean
+    of its four neighbours exceeds ``sharpness`` times its own height (a hot
+    pixel ~1, a pixel of a 1-px wide track >= 0.5, a star of sigma 1.7 px
+    ~0.16), so the light of a star under a cosmic ray stays usable.
+    """
     mask = np.zeros(shape, dtype=bool)
     if len(x_px) == 0:
         return mask
@@ -203,8 +210,51 @@ def artefact_mask(
     xx = x_px[:, None] + dx.ravel()[None, :]
     inside = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
     yy, xx = np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)
-    with np.errstate(invalid="ignore"):
-        hot = inside & (image[yy, xx] - level_adu[:, None] > k_sigma * sigma_adu[:, None])
-    hot[:, (radius_px * (2 * radius_px + 1) + radius_px)] = True  # the peak itself
+    lvl = level_adu[:, None]
+    v = image[yy, xx] - lvl
+    nb = np.zeros_like(v)
+    cnt = np.zeros_like(v)
+    for oy, ox in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        y2, x2 = yy + oy, xx + ox
+        ok = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
+        u = image[np.clip(y2, 0, h - 1), np.clip(x2, 0, w - 1)] - lvl
+        ok &= np.isfinite(u)
+        nb += np.where(ok, u, 0.0)
+        cnt += ok
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nb = nb / np.maximum(cnt, 1)
+        hot = inside & (v > k_sigma * sigma_adu[:, None]) & (v - nb > sharpness * v)
+    centre = radius_px * (2 * radius_px + 1) + radius_px
+    hot[:, centre] = True  # the peak itself
     mask[yy[hot], xx[hot]] = True
     return mask
+
+
+def light_beside_artefacts(
+    image: np.ndarray,
+    artefact: np.ndarray,
+    level_adu: np.ndarray,
+    sigma_adu: np.ndarray,
+    x_px: np.ndarray,
+    y_px: np.ndarray,
+    radius_px: int = 2,
+    k_sigma: float = 6.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A star under a rejected artefact: the brightest unmasked pixel near it.
+
+    Returns ``(found, x, y)``: True where a pixel within ``radius_px`` (box)
+    of the artefact peak, not in the ``artefact`` mask, is more than
+    ``k_sigma`` noise above the background (more than the 4-sigma level the
+    mask was cut at, so it is light the artefact does not explain).
+    """
+    h, w = image.shape
+    r = np.arange(-radius_px, radius_px + 1)
+    dy, dx = np.meshgrid(r, r, indexing="ij")
+    yy = np.clip(y_px[:, None] + dy.ravel()[None, :], 0, h - 1)
+    xx = np.clip(x_px[:, None] + dx.ravel()[None, :], 0, w - 1)
+    v = image[yy, xx] - level_adu[:, None]
+    v = np.where(artefact[yy, xx] | ~np.isfinite(v), -np.inf, v)
+    best = np.argmax(v, axis=1)
+    rows = np.arange(len(best))
+    found = v[rows, best] > k_sigma * sigma_adu
+    return found, xx[rows, best], yy[rows, best]

@@ -70,6 +70,10 @@ def cycle_document(cycle: CycleInput, result: CycleResult, extra_stats: dict | N
         stats.update({k: (_num(v, 3) if isinstance(v, float) else v) for k, v in extra_stats.items()})
     doc = {
         "mode": result.mode,
+        "camera": {"width_px": cycle.camera.width_px, "height_px": cycle.camera.height_px,
+                   "focal_length_mm": cycle.camera.focal_length_mm, "pixel_size_um": cycle.camera.pixel_size_um},
+        "site": {"lat_deg": cycle.site.lat_deg, "lon_deg": cycle.site.lon_deg, "height_m": cycle.site.height_m},
+        "catalog": cycle.catalog,
         "anchors": list(result.anchors),
         "anchors_chosen": result.anchors_chosen,
         "frames": frames,

@@ -1,0 +1,68 @@
+"""FITS WCS (TAN, with SIP where needed) of an identified frame, from its fitted transform.
+
+The frame's own model maps a raw pixel to the sky: tilt correction -> inverse
+affine -> tangent plane of the observed places -> ENU direction -> ICRS
+(``erfa.atoiq`` then ``erfa.aticq``, the exact inverse of the observed-place
+chain). A TAN WCS is fitted to a noise-free grid of such pixel/sky pairs, so it
+agrees with the frame's transform far below 0.01 px; SIP terms of degree 2 are
+added only when the plain TAN leaves more than 1 mpx.
+
+Sky coordinates are ICRS astrometric places at the epoch of the frame (the
+catalog moved by proper motion to that date).
+"""
+
+from __future__ import annotations
+
+import erfa
+import numpy as np
+
+from ..astrometry import Corrections, Instant, Site, astrom_for
+from ..camera import CameraModel, level_pixels
+from ..identification import FrameSolution, tangent_basis
+
+
+def pixels_to_icrs(xy_px: np.ndarray, solution: FrameSolution, camera: CameraModel, tilt_rad: tuple[float, float],
+                   instant: Instant, site: Site, corrections: Corrections = Corrections()) -> tuple[np.ndarray, np.ndarray]:
+    """ICRS (ra, dec) in radians of raw pixels through a frame's fitted model (0-based pixels)."""
+    level = level_pixels(np.asarray(xy_px, float), tilt_rad[0], tilt_rad[1], camera.focal_length_px, camera.principal_px)
+    tan = solution.transform.inverse_apply(level) / solution.field.focal_length_px
+    local = np.column_stack([tan, np.ones(len(tan))])
+    enu = local @ tangent_basis(solution.field.center_enu)
+    enu /= np.linalg.norm(enu, axis=1, keepdims=True)
+    az = np.mod(np.arctan2(enu[:, 0], enu[:, 1]), 2 * np.pi)
+    zd = np.arctan2(np.hypot(enu[:, 0], enu[:, 1]), enu[:, 2])
+    astrom = astrom_for(instant, site, corrections)
+    ri, di = erfa.atoiq("A", az, zd, astrom)
+    rc, dc = erfa.aticq(ri, di, astrom)
+    return np.mod(rc, 2 * np.pi), dc
+
+
+def frame_wcs(solution: FrameSolution, camera: CameraModel, tilt_rad: tuple[float, float], instant: Instant,
+              site: Site, corrections: Corrections = Corrections(), grid: int = 12):
+    """An ``astropy.wcs.WCS`` (1-based FITS pixels, as the standard wants) for an identified frame."""
+    import astropy.units as u
+    from astropy.coordinates import SkyCoord
+    from astropy.wcs.utils import fit_wcs_from_points
+
+    w, h = camera.width_px, camera.height_px
+    gx, gy = np.meshgrid(np.linspace(0, w - 1, grid), np.linspace(0, h - 1, grid))
+    xy = np.column_stack([gx.ravel(), gy.ravel()])
+    ra, dec = pixels_to_icrs(xy, solution, camera, tilt_rad, instant, site, corrections)
+    world = SkyCoord(ra * u.rad, dec * u.rad, frame="icrs")
+    centre_ra, centre_dec = pixels_to_icrs(camera.center_px[None], solution, camera, tilt_rad, instant, site, corrections)
+    centre = SkyCoord(centre_ra[0] * u.rad, centre_dec[0] * u.rad, frame="icrs")
+    fits_xy = (xy[:, 0] + 1.0, xy[:, 1] + 1.0)  # FITS pixels are 1-based: converted here, once
+    wcs = fit_wcs_from_points(fits_xy, world, proj_point=centre, projection="TAN")
+    back = np.column_stack(wcs.world_to_pixel_values(np.rad2deg(ra), np.rad2deg(dec)))
+    if np.max(np.abs(back - xy)) > 1e-3:
+        wcs = fit_wcs_from_points(fits_xy, world, proj_point=centre, projection="TAN", sip_degree=2)
+    return wcs
+
+
+def wcs_header(wcs, extra: dict | None = None):
+    """A FITS header with the WCS (relax=True keeps SIP keywords) and provenance cards."""
+    header = wcs.to_header(relax=True)
+    header["RADESYS"] = "ICRS"
+    for key, value in (extra or {}).items():
+        header[key] = value
+    return header

@@ -1,0 +1,252 @@
+"""Per-frame part of positioning: level pixels, exact observed places, affine fits, the frame zeniths.
+
+All frames of a cycle are handled at once on padded (frames, stars) arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import erfa
+import numpy as np
+
+from ..astrometry import Corrections, Instant, Site, TimeError, astrom_for, instant_from_iso, propagate
+from ..camera import inclinometer_to_tilt, level_pixels
+from ..catalog import Catalog
+from ..units import ARCSEC
+from .results import FramePosition, PositioningConfig
+
+_LN4 = 2.0 * np.log(2.0)  # median of a chi-square with 2 degrees of freedom
+
+
+@dataclass(frozen=True)
+class PreparedFrames:
+    """The identified stars of the usable frames, padded to ``(F, S)``.
+
+    Attributes
+    ----------
+    positions : (F,) frame positions
+    instants : per frame
+    valid : (F, S) bool, real stars
+    xy_px : (F, S, 2) level pixels (tilt corrected)
+    ra_rad, dec_rad, parallax_arcsec : (F, S) ICRS places moved to each frame's instant
+    tilt_arcsec : per frame (theta1, theta2) used, or None
+    star_frame, star_slot : frame and slot of each valid star (flat order)
+    """
+
+    positions: np.ndarray
+    instants: tuple[Instant, ...]
+    valid: np.ndarray
+    xy_px: np.ndarray
+    ra_rad: np.ndarray
+    dec_rad: np.ndarray
+    parallax_arcsec: np.ndarray
+    tilt_arcsec: tuple
+    star_frame: np.ndarray
+    star_slot: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+
+_ID_INDEX: dict = {}
+
+
+def _catalog_rows(catalog: Catalog, ids: np.ndarray) -> np.ndarray:
+    """Row indices of catalog ids (-1 where absent), with the id order computed once per catalog."""
+    key = (catalog.name, catalog.size)
+    if key not in _ID_INDEX:
+        order = np.argsort(catalog.stars["id"], kind="stable")
+        _ID_INDEX[key] = (order, np.asarray(catalog.stars["id"])[order])
+    order, sorted_ids = _ID_INDEX[key]
+    pos = np.clip(np.searchsorted(sorted_ids, ids), 0, len(order) - 1)
+    return np.where(sorted_ids[pos] == ids, order[pos], -1)
+
+
+def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
+    """Level pixels and catalog places of each identified frame.
+
+    Returns ``(PreparedFrames, skipped)``; ``skipped`` maps position -> FramePosition of frames
+    that cannot give a zenith.
+    """
+    camera = cycle.camera
+    f, pp = camera.focal_length_px, camera.principal_px
+    by_pos = {fr.position: fr for fr in result.frames}
+    skipped: dict[int, FramePosition] = {}
+    rows = []
+    for frame in cycle.frames:
+        fr = by_pos.get(frame.position)
+
+        def skip(reason: str) -> None:
+            skipped[frame.position] = FramePosition(frame.position, "skipped", reason)
+
+        if fr is None:
+            skip("not in the cycle result")
+            continue
+        if frame.failure is not None or fr.status != "identified":
+            skip(f"not identified: {fr.reason or frame.failure}")
+            continue
+        ids = np.asarray(fr.ids, np.int64)
+        det = np.nonzero(ids)[0]
+        cat = _catalog_rows(catalog, ids[det])
+        det, cat = det[cat >= 0], cat[cat >= 0]
+        if len(det) < config.min_stars:
+            skip(f"only {len(det)} identified stars (need {config.min_stars})")
+            continue
+        try:
+            instant = instant_from_iso(frame.time_utc)
+        except TimeError as exc:
+            skip(str(exc))
+            continue
+        xy = np.asarray(frame.xy_px, float)[det]
+        tilt = None
+        if config.use_tilt and frame.tilt_arcsec is not None:
+            t1, t2 = inclinometer_to_tilt(frame.tilt_arcsec[0], frame.tilt_arcsec[1], camera.inclinometer_angle_deg)
+            xy = level_pixels(xy, t1, t2, f, pp)
+            tilt = (t1 / ARCSEC, t2 / ARCSEC)
+        ra, dec, px = propagate(catalog.stars[cat], catalog.epoch_jyear, instant.jyear)
+        rows.append((frame.position, instant, xy, ra, dec, px, tilt))
+    n_frames = len(rows)
+    n_max = max((len(r[2]) for r in rows), default=0)
+    valid = np.zeros((n_frames, n_max), bool)
+    xy_px = np.zeros((n_frames, n_max, 2))
+    ra = np.zeros((n_frames, n_max))
+    dec = np.zeros((n_frames, n_max))
+    px = np.zeros((n_frames, n_max))
+    for k, (_p, _i, xy, r, d, p, _t) in enumerate(rows):
+        n = len(xy)
+        valid[k, :n] = True
+        xy_px[k, :n], ra[k, :n], dec[k, :n], px[k, :n] = xy, r, d, p
+    star_frame, star_slot = np.nonzero(valid)
+    prepared = PreparedFrames(
+        positions=np.array([r[0] for r in rows], int), instants=tuple(r[1] for r in rows), valid=valid,
+        xy_px=xy_px, ra_rad=ra, dec_rad=dec, parallax_arcsec=px, tilt_arcsec=tuple(r[6] for r in rows),
+        star_frame=star_frame, star_slot=star_slot)
+    return prepared, skipped
+
+
+def astrom_with(instant: Instant, site: Site, corrections: Corrections) -> np.ndarray:
+    """ERFA star-independent parameters with the corrections honoured.
+
+    ``erfa.apco13`` folds the diurnal aberration into the observer's velocity
+    (``astrom["v"]``) and leaves ``astrom["diurab"] = 0``, so zeroing
+    ``diurab`` alone does not switch it off. When the switch is off and
+    :func:`dzc.astrometry.astrom_for` left the velocity unchanged, the
+    geocentric velocity of :func:`erfa.apci13` (Earth only) is put back.
+    """
+    astrom = astrom_for(instant, site, corrections)
+    if corrections.diurnal_aberration:
+        return astrom
+    full = astrom_for(instant, site, replace(corrections, diurnal_aberration=True))
+    if not np.array_equal(full["v"], astrom["v"]):
+        return astrom  # astrom_for already removed it
+    tt = erfa.taitt(*erfa.utctai(instant.utc1, instant.utc2))
+    geocentric, _eo = erfa.apci13(*tt)
+    astrom = astrom.copy()
+    astrom["v"] = geocentric["v"]
+    astrom["bm1"] = geocentric["bm1"]
+    return astrom
+
+
+def observed_tangent(prep: PreparedFrames, trial: Site, corrections: Corrections, focal_length_px: float) -> np.ndarray:
+    """Tangent-plane coordinates (F, S, 2) about the trial zenith of every star, times the focal length."""
+    astroms = np.stack([astrom_with(i, trial, corrections) for i in prep.instants])
+    per_star = astroms[prep.star_frame]
+    ra = prep.ra_rad[prep.star_frame, prep.star_slot]
+    dec = prep.dec_rad[prep.star_frame, prep.star_slot]
+    px = prep.parallax_arcsec[prep.star_frame, prep.star_slot]
+    zeros = np.zeros_like(ra)
+    ri, di = erfa.atciq(ra, dec, zeros, zeros, px, zeros, per_star)
+    az, zd, _ha, _dec, _ra = erfa.atioq(ri, di, per_star)
+    tz = np.tan(zd)  # e/u, n/u of the ENU vector (sin zd sin az, sin zd cos az, cos zd)
+    out = np.zeros(prep.valid.shape + (2,))
+    out[prep.star_frame, prep.star_slot, 0] = tz * np.sin(az) * focal_length_px
+    out[prep.star_frame, prep.star_slot, 1] = tz * np.cos(az) * focal_length_px
+    return out
+
+
+@dataclass(frozen=True)
+class FrameFits:
+    """Affine fits ``xy = M XY + c`` of every prepared frame and the zeniths they give.
+
+    Attributes
+    ----------
+    ok : (F,) bool, the fit could be made with at least ``min_stars`` stars
+    reason : per frame, why not ok (None when ok)
+    matrix : (F, 2, 2) ``M`` (pixels per tangent-plane unit times the focal length)
+    offset : (F, 2) ``c``
+    keep : (F, S) stars kept after clipping
+    rms_px : (F,) 2-D residual rms per star
+    zenith_rad : (F, 2) the nominal principal point in the trial tangent plane (east, north)
+    cov_rad2 : (F, 2, 2) its covariance
+    """
+
+    ok: np.ndarray
+    reason: tuple
+    matrix: np.ndarray
+    offset: np.ndarray
+    keep: np.ndarray
+    rms_px: np.ndarray
+    zenith_rad: np.ndarray
+    cov_rad2: np.ndarray
+
+
+def _affine_batch(XY, xy, w):
+    """Weighted (0/1) affine least squares of every frame. Returns coef (F,3,2), inverse normal, centre, good."""
+    n = w.sum(axis=1)
+    center = np.einsum("fs,fsi->fi", w, XY) / np.maximum(n, 1)[:, None]
+    design = np.concatenate([XY - center[:, None, :], np.ones(w.shape + (1,))], axis=-1)
+    normal = np.einsum("fsi,fs,fsj->fij", design, w, design)
+    spread = normal[:, 0, 0] * normal[:, 1, 1] - normal[:, 0, 1] ** 2
+    good = (n >= 3) & (spread > 1e-9 * (normal[:, 0, 0] + normal[:, 1, 1]) ** 2)
+    normal[~good] = np.eye(3)
+    inv_normal = np.linalg.inv(normal)
+    coef = inv_normal @ np.einsum("fsi,fs,fsk->fik", design, w, xy)
+    return coef, inv_normal, center, good, design
+
+
+def fit_frames(XY: np.ndarray, prep: PreparedFrames, principal_px: np.ndarray, focal_length_px: float,
+               config: PositioningConfig) -> FrameFits:
+    """Affine fit of each frame with iterative clipping of stars on a robust scale, then the zenith."""
+    xy = prep.xy_px
+    valid = prep.valid
+    keep = valid.copy()
+    for _round in range(config.max_clip_rounds):
+        coef, inv_normal, center, good, design = _affine_batch(XY, xy, keep.astype(float))
+        resid = xy - design @ coef
+        r2 = np.sum(resid**2, axis=-1)
+        n = keep.sum(axis=1)
+        med = np.nanmedian(np.where(keep, r2, np.nan), axis=1) if keep.any() else np.zeros(len(n))
+        # per-axis variance on a robust scale; residuals of kept stars shrink by 1 - 3/n on average
+        sig2 = np.nan_to_num(med) / _LN4 / np.clip(1.0 - 3.0 / np.maximum(n, 4), 0.25, 1.0)
+        sig2 = np.maximum(sig2, 1e-12)
+        new = valid & (r2 <= config.star_clip_sigma**2 * sig2[:, None])
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    else:
+        coef, inv_normal, center, good, design = _affine_batch(XY, xy, keep.astype(float))
+        resid = xy - design @ coef
+        r2 = np.sum(resid**2, axis=-1)
+    n = keep.sum(axis=1)
+    matrix = np.transpose(coef[:, :2, :], (0, 2, 1))
+    offset = coef[:, 2, :] - np.einsum("fki,fi->fk", matrix, center)
+    det = np.linalg.det(matrix)
+    ok = good & (n >= config.min_stars) & (np.abs(det) > 0)
+    reasons = tuple(None if o else (f"only {m} stars left after clipping" if m < config.min_stars else
+                                    "the affine fit is degenerate") for o, m in zip(ok, n))
+    matrix_safe = np.where(ok[:, None, None], matrix, np.eye(2))
+    minv = np.linalg.inv(matrix_safe)
+    zen_XY = np.einsum("fij,fj->fi", minv, principal_px[None, :] - offset)
+    sum_r2 = np.sum(np.where(keep, r2, 0.0), axis=1)
+    dof = np.maximum(2 * n - 6, 1)
+    sigma2 = sum_r2 / dof  # per-axis variance of a star's pixel
+    rms = np.sqrt(sum_r2 / np.maximum(n - 3, 1))
+    a = np.concatenate([zen_XY - center, np.ones((len(n), 1))], axis=1)
+    q = np.einsum("fi,fij,fj->f", a, inv_normal, a)  # variance factor of the fitted pixel at the zenith
+    cov_XY = (sigma2 * q)[:, None, None] * (minv @ np.transpose(minv, (0, 2, 1)))
+    cov = cov_XY / focal_length_px**2
+    if config.inclinometer_sigma_arcsec > 0:
+        cov = cov + (config.inclinometer_sigma_arcsec * ARCSEC) ** 2 * np.eye(2)
+    return FrameFits(ok=ok, reason=reasons, matrix=matrix, offset=offset, keep=keep, rms_px=rms,
+                     zenith_rad=zen_XY / focal_length_px, cov_rad2=cov)
