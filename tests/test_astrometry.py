@@ -126,13 +126,19 @@ def test_zenith_icrs_is_at_the_zenith(hip2, lat, lon, height, iso):
 
 
 def test_zenith_moves_with_sidereal_rate():
+    """In 60 s the zenith slides 60 s x 1.0027378 x 15"/s along its diurnal circle (radius cos(lat)).
+
+    (The ICRS right ascension alone grows a little slower, because the ICRS pole is not the
+    pole of date; the arc length along the circle is frame independent.)
+    """
     site = A.Site.from_deg(34.25, 108.95)
     z1 = A.zenith_icrs(A.instant_from_iso("2025-11-15T13:00:00"), site)
     z2 = A.zenith_icrs(A.instant_from_iso("2025-11-15T13:01:00"), site)
-    ra1, ra2 = np.arctan2(z1[1], z1[0]), np.arctan2(z2[1], z2[0])
-    # 60 s of sidereal time = 60 * 1.0027379 s * 15"/s, eastward (RA grows)
-    dra = np.angle(np.exp(1j * (ra2 - ra1)))
-    assert dra / ARCSEC == pytest.approx(60 * 1.00273791 * 15.0, abs=0.05)
+    arc = _sep(z1, z2) / ARCSEC
+    assert arc == pytest.approx(60 * 1.00273781191 * 15.0 * math.cos(site.lat_rad), abs=0.1)
+    # eastward: the later zenith has the larger right ascension
+    dra = np.angle(np.exp(1j * (np.arctan2(z2[1], z2[0]) - np.arctan2(z1[1], z1[0]))))
+    assert dra > 0
 
 
 # --------------------------------------------------------------------------- time and EOP
@@ -253,43 +259,68 @@ def test_diurnal_aberration_pushes_stars_toward_the_east_point(hip2, lat, lon, i
     assert np.max(np.abs(d[:, 1])) < 0.005
 
 
+def _rotvec_matrix(w):
+    """Rotation matrix of a rotation vector (scipy, independent of dzc.camera.rotation_about)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(w, float)).as_matrix()
+
+
+def _itrs_to_enu(lat_rad, lon_rad):
+    """Rows: east, north, up of a site as ITRS unit vectors (literal formulae)."""
+    sl, cl, sp, cp = math.sin(lon_rad), math.cos(lon_rad), math.sin(lat_rad), math.cos(lat_rad)
+    return np.array([[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]])
+
+
 @pytest.mark.parametrize("lat,lon,iso", [(34.25, 108.95, "2025-11-15T13:00:00"), (-33.9, 18.4, "2010-03-01T22:00:00"),
                                          (65.0, -120.0, "2000-06-21T01:00:00"), (-60.0, 150.0, "2019-01-01T00:00:00")])
-def test_polar_motion_shift_matches_iers_xp_yp(hip2, lat, lon, iso):
-    """Turning polar motion off moves the zenith by the classical (dphi, dlambda cos phi).
+def test_polar_motion_is_the_rotation_carrying_the_pole_to_the_cip(hip2, lat, lon, iso):
+    """Polar motion ON vs OFF: the sky turns by the small rotation that carries the conventional
+    pole (ITRS z) to the CIP at ITRS (xp, -yp, 1): rotation vector z x (xp, -yp, 0) = (yp, xp, 0).
 
-    dphi = xp cos(lon) - yp sin(lon),  dlambda = (xp sin(lon) + yp cos(lon)) tan(lat):
-    with polar motion ON the plumb line lies further north by dphi and further east by
-    dlambda cos(lat), so the stars' ENU places move by -(dlambda cos(lat), dphi).
+    Its ENU components give the classical variations of latitude and longitude:
+    east component dphi = xp cos(lon) - yp sin(lon) (stars move south by dphi), and
+    north component -(xp sin(lon) + yp cos(lon)) sin(lat) = -dlambda cos(lat).
     """
     site, inst, stars = _zenith_field(hip2, lat, lon, iso)
     on = A.observed_enu(stars, hip2.epoch_jyear, inst, site)
     off = A.observed_enu(stars, hip2.epoch_jyear, inst, site, A.Corrections(polar_motion=False))
-    xp, yp = inst.xp_rad / ARCSEC, inst.yp_rad / ARCSEC
-    assert 0.01 < math.hypot(xp, yp) < 0.7
+    xp, yp = inst.xp_rad, inst.yp_rad
+    assert 0.01 * ARCSEC < math.hypot(xp, yp) < 0.7 * ARCSEC  # the IERS values are of the usual size
+    w_enu = _itrs_to_enu(site.lat_rad, site.lon_rad) @ np.array([yp, xp, 0.0])
+    predicted = off @ _rotvec_matrix(w_enu).T
+    assert np.max(_sep(on, predicted)) < 1 * MAS
+    # the effect is real and of the size of the pole offset
+    assert 0.5 * math.hypot(xp, yp) < np.max(_sep(on, off)) <= math.hypot(xp, yp) + 1 * MAS
+
     L, P = lon * DEG, lat * DEG
-    dphi = xp * math.cos(L) - yp * math.sin(L)
-    dlam_cos = (xp * math.sin(L) + yp * math.cos(L)) * math.sin(P)
-    shift = (on - off)[:, :2] / ARCSEC
-    assert np.allclose(shift[:, 0], -dlam_cos, atol=0.002)
-    assert np.allclose(shift[:, 1], -dphi, atol=0.002)
-    # zenith distances change by about the size of the pole offset, not more
+    dphi = (xp * math.cos(L) - yp * math.sin(L)) / ARCSEC
+    dlam_cos = (xp * math.sin(L) + yp * math.cos(L)) * math.sin(P) / ARCSEC
     _, zd_on = A.enu_to_azzd(on)
     _, zd_off = A.enu_to_azzd(off)
-    assert np.max(np.abs(zd_on - zd_off)) / ARCSEC <= math.hypot(xp, yp) + 0.002
-    # the zenith itself moves by sqrt(dphi^2 + (dlambda cos phi)^2)
+    assert np.max(np.abs(zd_on - zd_off)) / ARCSEC <= math.hypot(dphi, dlam_cos) + 0.001
+    # the zenith itself moves on the sky by sqrt(dphi^2 + (dlambda cos phi)^2)
     z_on = A.zenith_icrs(inst, site)
     z_off = A.zenith_icrs(inst, site, A.Corrections(polar_motion=False))
-    assert _sep(z_on, z_off) / ARCSEC == pytest.approx(math.hypot(dphi, dlam_cos), abs=0.002)
+    assert _sep(z_on, z_off) / ARCSEC == pytest.approx(math.hypot(dphi, dlam_cos), abs=0.001)
+    # a star exactly at the OFF zenith is seen ON at E = -dlambda cos(phi), N = -dphi
+    row = np.zeros(1, dtype=hip2.stars.dtype)
+    row["ra_rad"], row["dec_rad"] = np.arctan2(z_off[1], z_off[0]) % (2 * np.pi), np.arcsin(z_off[2])
+    e, n, _ = A.observed_enu(row, inst.jyear, inst, site)[0] / ARCSEC
+    assert e == pytest.approx(-dlam_cos, abs=0.001) and n == pytest.approx(-dphi, abs=0.001)
 
 
-def test_dut1_switch_turns_the_sky_by_the_earth_rotation_angle(hip2):
-    site, inst, stars = _zenith_field(hip2, 34.25, 108.95, "2025-11-15T13:00:00")
-    on = A.observed_enu(stars, hip2.epoch_jyear, inst, site)
-    off = A.observed_enu(stars, hip2.epoch_jyear, inst, site, A.Corrections(dut1=False))
-    # ignoring UT1-UTC = +d s puts the Earth d * 15.04"/s behind: the sky sits further east by that
-    # angle on the sky's rotation (cos(lat) at the zenith), stars in the ON places are west of OFF.
-    expected = -inst.dut1_s * 15.041067 * math.cos(site.lat_rad)
-    shift = (on - off)[:, :2] / ARCSEC
-    assert np.allclose(shift[:, 0], expected, atol=0.005)
-    assert np.max(np.abs(shift[:, 1])) < 0.01
+def test_dut1_switch_turns_the_sky_about_the_pole(hip2):
+    """UT1-UTC = d s ON vs OFF: the Earth has turned d x 15.041"/s further, so the sky turns by
+    -d x omega about the celestial pole, ENU (0, cos(lat), sin(lat))."""
+    for lat, lon, iso in [(34.25, 108.95, "2025-11-15T13:00:00"), (-33.9, 18.4, "2010-03-01T22:00:00")]:
+        site, inst, stars = _zenith_field(hip2, lat, lon, iso)
+        on = A.observed_enu(stars, hip2.epoch_jyear, inst, site)
+        off = A.observed_enu(stars, hip2.epoch_jyear, inst, site, A.Corrections(dut1=False))
+        omega = 1.00273781191135448 * 2 * math.pi / 86400.0  # rad per UT1 second
+        pole = np.array([0.0, math.cos(site.lat_rad), math.sin(site.lat_rad)])
+        predicted = off @ _rotvec_matrix(-inst.dut1_s * omega * pole).T
+        assert np.max(_sep(on, predicted)) < 1 * MAS
+        # stars in the ON places lie west of the OFF places when UT1 > UTC
+        shift_e = (on - off)[:, 0]
+        assert np.all(np.sign(shift_e) == -np.sign(inst.dut1_s))

@@ -138,7 +138,7 @@ def _manifest_paths(items: list[str]) -> list[Path]:
     return out
 
 
-def solve_manifest(path: Path, mode: str, compare: bool = False):
+def solve_manifest(path: Path, mode: str, compare: bool = False, progress=None):
     """Load and solve one manifest; returns (cycle, result, document).
 
     With ``compare`` the cycle is also solved in the other mode and its counts
@@ -150,7 +150,7 @@ def solve_manifest(path: Path, mode: str, compare: bool = False):
     from .io.results import cycle_document
 
     t0 = time.perf_counter()
-    cycle, _manifest, io_stats = load_cycle(path)
+    cycle, _manifest, io_stats = load_cycle(path, progress=progress)
     load_catalog(cycle.catalog)  # warm: catalog loading is not identification time
     load_ms = (time.perf_counter() - t0) * 1000
     result = solve_cycle(cycle, mode)
@@ -158,40 +158,89 @@ def solve_manifest(path: Path, mode: str, compare: bool = False):
     if io_stats.get("n_images"):
         extra["detect_ms"] = io_stats["detect_ms"]
     doc = cycle_document(cycle, result, extra)
+    doc["manifest"] = str(path)
     if compare:
         other = "independent" if mode == "common" else "common"
         doc["comparison"] = {other: solve_cycle(cycle, other).stats}
     return cycle, result, doc
 
 
+def _log_frames(doc: dict) -> None:
+    for fr in doc["frames"]:
+        s = fr["stats"]
+        n_id = sum(1 for x in fr["stars"] if x["id"] is not None)
+        what = (f"{n_id} stars ({s.get('n_common', 0)} common, {s.get('n_new', 0)} new, from frame {fr['anchor']})"
+                if fr.get("anchor") else f"{n_id} stars on its own")
+        note = fr.get("reason") or s.get("fallback_reason")
+        print(f"dzc: {Path(doc['manifest']).name} frame {fr['position']}: {fr['status']}, {what}"
+              f"{'; ' + note if note else ''}", file=sys.stderr)
+
+
 def _solve(args) -> int:
     from .io.errors import InputError
+    from .progress import Progress
 
     paths = _manifest_paths(args.manifests)
     docs, failures = [], []
+    show = None if not args.quiet else False
     for path in paths:
+        bar = Progress(1, f"{path.parent.name or path.name}", enabled=show)
         try:
-            cycle, result, doc = solve_manifest(path, args.mode, compare=bool(args.out))
+            from .io.manifest import load_manifest
+
+            manifest = load_manifest(path)
+            bar = Progress(len(manifest.frames), f"{path.parent.name or path.name}", enabled=show)
+            cycle, result, doc = solve_manifest(manifest, args.mode, compare=bool(args.out), progress=bar.advance)
+            doc["manifest"] = str(path)
         except (InputError, ValueError) as exc:
+            bar.close()
             if len(paths) == 1:
                 raise
             msg = str(exc).splitlines()[0]
             print(f"dzc: error: {msg}", file=sys.stderr)
             failures.append((path, msg))
             continue
-        doc["manifest"] = str(path)
+        bar.close()
         docs.append(doc)
+        if args.verbose:
+            _log_frames(doc)
         if args.out:
             from .io.output import write_outputs
 
-            out = Path(args.out) if len(paths) == 1 else Path(args.out) / path.parent.name
+            out = Path(args.out) if len(paths) == 1 else Path(args.out) / _cycle_folder_name(path, paths)
             write_outputs(out, cycle, result, doc)
         if not args.json:
             print(format_summary(doc, cycle))
+            if len(paths) > 1:
+                print()
     if args.json:
-        print(json.dumps(docs[0] if len(docs) == 1 and len(paths) == 1 else {"cycles": docs}, indent=1))
+        print(json.dumps(docs[0] if len(paths) == 1 else {"cycles": docs, "failed": [
+            {"manifest": str(p), "error": m} for p, m in failures]}, indent=1))
+    elif len(paths) > 1:
+        print(format_cycles_table(docs, failures))
     n_failed_frames = sum(f["status"] != "identified" for d in docs for f in d["frames"])
     return EXIT_SOME_FAILED if failures or n_failed_frames else 0
+
+
+def _cycle_folder_name(path: Path, paths: list[Path]) -> str:
+    """A distinct output folder per manifest: its folder name, or its file stem when folders repeat."""
+    parents = [p.parent.name for p in paths]
+    return path.parent.name if parents.count(path.parent.name) == 1 and path.parent.name else path.stem
+
+
+def format_cycles_table(docs: list[dict], failures: list[tuple[Path, str]]) -> str:
+    """Summary of several cycles, one line each; failed manifests with their error."""
+    lines = [f"{'cycle':<40} {'frames':>7} {'stars':>6} {'common':>6} {'new':>5} {'ms':>7}  status"]
+    for d in docs:
+        st = d["stats"]
+        ok = st["n_frames_identified"] == st["n_frames"]
+        lines.append(f"{d['manifest'][-40:]:<40} {st['n_frames_identified']:>3}/{st['n_frames']:<3} "
+                     f"{st['n_identified_stars']:>6} {st['n_common']:>6} {st['n_new']:>5} {st['identify_ms']:>7.1f}  "
+                     f"{'ok' if ok else 'some frames failed'}")
+    for p, msg in failures:
+        lines.append(f"{str(p)[-40:]:<40} {'-':>7} {'-':>6} {'-':>6} {'-':>5} {'-':>7}  failed: {msg}")
+    lines.append(f"{len(docs)} cycle(s) solved, {len(failures)} failed")
+    return "\n".join(lines)
 
 
 def format_summary(doc: dict, cycle=None) -> str:

@@ -154,6 +154,16 @@ def detect_stars(
     keep_c[sel[under]] = True
     x_new, y_new = cands.x_px.copy(), cands.y_px.copy()
     x_new[sel[under]], y_new[sel[under]] = xu[under], yu[under]
+    if under.any() and (~pre_sharp).any():
+        # a rescued peak next to another candidate is that candidate's light
+        near, _ = cKDTree(np.column_stack([cands.x_px, cands.y_px])[~pre_sharp]).query(
+            np.column_stack([xu[under], yu[under]]), distance_upper_bound=3.0
+        )
+        keep_c[sel[under][np.isfinite(near)]] = False
+    # peaks lying on another candidate's artefact pixels are part of that artefact
+    on_art = art[cands.y_px, cands.x_px] & ~pre_sharp
+    n_sharp_pre += int(on_art.sum())
+    keep_c &= ~on_art
     cands = _subset(Candidates(x_new, y_new, cands.height_adu, cands.region, cands.n_regions, cands.n_streak_regions), keep_c)
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_sharp=n_sharp_pre, n_rejected_streak=n_streak, **diag)

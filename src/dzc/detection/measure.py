@@ -104,6 +104,7 @@ def measure_candidates(
     half_px: int | None = None,
     clip: bool = True,
     shapes: bool = True,
+    grouping: bool = True,
 ) -> dict[str, np.ndarray]:
     """Fit every candidate; returns per-candidate arrays.
 
@@ -122,7 +123,7 @@ def measure_candidates(
         win = img[max(y - 25, 0) : y + 26, max(x - 25, 0) : x + 26]
         core_r[i] = np.sqrt(np.count_nonzero(win >= ctx.saturation_adu) / np.pi)
     half_i = half + np.ceil(core_r).astype(int)
-    group = _groups(cands, radius_px=2.0 * half)
+    group = _groups(cands, radius_px=2.0 * half) if grouping else np.arange(n)
 
     res = {
         key: np.full(n, np.nan)
@@ -153,6 +154,17 @@ def measure_candidates(
     p0 = _peak_fraction(sigma0_px)
     for (k, hh, ww), stamps in batches.items():
         _measure_batch(ctx, cands, sat_peak, core_r, sigma0_px, p0, k, hh, ww, stamps, res, clip, shapes)
+    if grouping:
+        # a joint fit that failed (e.g. two peaks of one star): fit its members one by one
+        multi = np.bincount(group)[group] > 1
+        failed = np.flatnonzero(multi & ~res["ok"])
+        if failed.size:
+            sub = Candidates(cands.x_px[failed], cands.y_px[failed], cands.height_adu[failed], np.arange(failed.size), failed.size, 0)
+            again = measure_candidates(
+                ctx, sub, np.asarray(sat_peak)[failed], sigma0_px, half_px=half_px, clip=clip, shapes=shapes, grouping=False
+            )
+            for key, arr in again.items():
+                res[key][failed] = arr
     return res
 
 

@@ -244,8 +244,8 @@ def light_beside_artefacts(
 
     Returns ``(found, x, y)``: True where a pixel within ``radius_px`` (box)
     of the artefact peak, not in the ``artefact`` mask, is more than
-    ``k_sigma`` noise above the background (more than the 4-sigma level the
-    mask was cut at, so it is light the artefact does not explain).
+    ``k_sigma`` noise above the background and a local maximum among the
+    unmasked pixels: light the artefact does not explain.
     """
     h, w = image.shape
     r = np.arange(-radius_px, radius_px + 1)
@@ -256,5 +256,15 @@ def light_beside_artefacts(
     v = np.where(artefact[yy, xx] | ~np.isfinite(v), -np.inf, v)
     best = np.argmax(v, axis=1)
     rows = np.arange(len(best))
+    xb, yb = xx[rows, best], yy[rows, best]
     found = v[rows, best] > k_sigma * sigma_adu
-    return found, xx[rows, best], yy[rows, best]
+    # and a local maximum of the unmasked image (not the wing of a star further away)
+    vb = image[yb, xb]
+    for oy in (-1, 0, 1):
+        for ox in (-1, 0, 1):
+            if oy == 0 and ox == 0:
+                continue
+            y2, x2 = np.clip(yb + oy, 0, h - 1), np.clip(xb + ox, 0, w - 1)
+            u = np.where(artefact[y2, x2] | ~np.isfinite(image[y2, x2]), -np.inf, image[y2, x2])
+            found &= vb >= u
+    return found, xb, yb

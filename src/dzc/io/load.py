@@ -45,8 +45,10 @@ def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, flo
     return FrameInput(entry.position, time_utc, entry.rotation_deg, xy, flux, entry.tilt_arcsec), ms
 
 
-def load_cycle(path_or_manifest: str | Path | Manifest) -> tuple[CycleInput, Manifest, dict]:
+def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[CycleInput, Manifest, dict]:
     """Read a manifest and its frames. Returns the cycle input, the manifest and I/O stats.
+
+    ``progress``, if given, is called with a note after each frame is read.
 
     Raises
     ------
@@ -64,6 +66,8 @@ def load_cycle(path_or_manifest: str | Path | Manifest) -> tuple[CycleInput, Man
             frame, ms = _image_frame(entry, manifest)
             detect_ms += ms
             frames.append(frame)
+        if progress is not None:
+            progress(f"frame {entry.position}")
     cycle = CycleInput(manifest.site, manifest.camera, tuple(frames), manifest.catalog, manifest.anchors,
                        manifest.mag_limit)
     return cycle, manifest, {"detect_ms": detect_ms, "n_images": sum(e.image_path is not None for e in manifest.frames)}
