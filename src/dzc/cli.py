@@ -290,9 +290,14 @@ def _simulate(args) -> int:
     sim = simulate_cycle(spec)
     manifest = write_cycle(sim, args.out)
     if args.images:
+        from .progress import Progress
         from .simulate.images import write_images
 
-        write_images(sim, args.out)
+        bar = Progress(len(sim.frames), "rendering")
+        (Path(args.out) / "manifest.json").rename(Path(args.out) / "manifest-stars.json")
+        manifest = write_images(sim, args.out, progress=bar.advance)
+        bar.close()
+        print(f"wrote {len(sim.frames)} FITS frames; the star lists stay in {Path(args.out) / 'manifest-stars.json'}")
     print(f"wrote {manifest} ({len(sim.frames)} frames, truth in {Path(args.out) / 'truth.json'})")
     return 0
 
