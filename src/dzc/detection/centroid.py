@@ -6,11 +6,12 @@ y = row (``img[y, x]``); pixel i covers [i - 0.5, i + 0.5].
 Model of a stamp holding K stars (K >= 1, fitted jointly for blends)::
 
     m(x, y) = B + sum_k A_k * Px_k(x) * Py_k(y)
-    Px_k(x) = 0.5 * (erf((x + 0.5 - x_k) / (sqrt2 s)) - erf((x - 0.5 - x_k) / (sqrt2 s)))
+    Px_k(x) = 0.5 * (erf((x + 0.5 - x_k) / (sqrt2 s_k)) - erf((x - 0.5 - x_k) / (sqrt2 s_k)))
 
-i.e. a circular Gaussian of sigma ``s`` (shared by the K stars) integrated
-exactly over each pixel, so ``A_k`` is the star's total flux.  Parameters per
-stamp: (A_k, x_k, y_k) for each star, s and B.  Pixels of weight 0 (NaN,
+i.e. circular Gaussians of sigma ``s_k`` integrated exactly over each pixel,
+so ``A_k`` is the star's total flux.  Parameters per stamp: (A_k, x_k, y_k,
+s_k) for each star (each has its own sigma, so that a hot pixel fitted next
+to a star does not sharpen the star) and B.  Pixels of weight 0 (NaN,
 saturated, dead or outside the image) do not enter the fit, so saturated stars
 are centred on their wings.  All stamps of one batch share K and the stamp
 shape and are solved together with numpy (no Python loop over stamps).
@@ -37,10 +38,10 @@ class PsfFit:
     ----------
     flux : (B, K) fitted total fluxes A_k.
     x_px, y_px : (B, K) fitted centres, absolute pixel coordinates.
-    sigma_px : (B,) fitted PSF sigma.
+    sigma_px : (B, K) fitted PSF sigmas.
     background : (B,) fitted constant background offset.
     var_unit : (B, P) diagonal of the covariance for unit pixel noise, parameter
-        order [A_1, x_1, y_1, ..., A_K, x_K, y_K, s, B].
+        order [A_1, x_1, y_1, s_1, ..., A_K, x_K, y_K, s_K, B].
     sum_p2 : (B, K) ``sum(weight * (Px Py)^2)``: the fixed-shape flux variance is
         ``noise^2 / sum_p2``.
     model : (B, K, H, W) each star's fitted model (without background).
@@ -60,9 +61,13 @@ class PsfFit:
     ok: np.ndarray
 
 
+#: parameters per star in the packed vector (A, x, y, s)
+NPAR_STAR = 4
+
+
 def _profiles(coord: np.ndarray, centre: np.ndarray, sigma: np.ndarray):
-    """Pixel-integrated 1-D profile and its derivatives; shapes (B, K, n)."""
-    s = sigma[:, None, None]
+    """Pixel-integrated 1-D profile and its derivatives; shapes (B, K, n); sigma (B, K)."""
+    s = sigma[:, :, None]
     u = coord[:, None, :] - centre[:, :, None]
     a_hi = u + 0.5
     a_lo = u - 0.5
@@ -75,28 +80,21 @@ def _profiles(coord: np.ndarray, centre: np.ndarray, sigma: np.ndarray):
     return p, dp_dc, dp_ds
 
 
-def _model(params, sigma, bkg, xs, ys):
-    amp = params[:, :, 0]
-    px, _, _ = _profiles(xs, params[:, :, 1], sigma)
-    py, _, _ = _profiles(ys, params[:, :, 2], sigma)
-    comps = amp[:, :, None, None] * py[:, :, :, None] * px[:, :, None, :]
-    return comps, comps.sum(axis=1) + bkg[:, None, None]
-
-
-def _jacobian(params, sigma, bkg, xs, ys):
+def _jacobian(params, bkg, xs, ys):
+    """Jacobian (B, P, H, W), total model (B, H, W) and unit profiles (B, K, H, W)."""
     b, k, _ = params.shape
     h, w = ys.shape[1], xs.shape[1]
-    amp = params[:, :, 0]
-    px, dpx, dpxs = _profiles(xs, params[:, :, 1], sigma)
-    py, dpy, dpys = _profiles(ys, params[:, :, 2], sigma)
+    amp, sig = params[:, :, 0], params[:, :, 3]
+    px, dpx, dpxs = _profiles(xs, params[:, :, 1], sig)
+    py, dpy, dpys = _profiles(ys, params[:, :, 2], sig)
     pxy = py[:, :, :, None] * px[:, :, None, :]  # (B, K, H, W)
-    jac = np.empty((b, 3 * k + 2, h, w))
     a4 = amp[:, :, None, None]
-    jac[:, 0 : 3 * k : 3] = pxy
-    jac[:, 1 : 3 * k : 3] = a4 * py[:, :, :, None] * dpx[:, :, None, :]
-    jac[:, 2 : 3 * k : 3] = a4 * dpy[:, :, :, None] * px[:, :, None, :]
-    jac[:, 3 * k] = (a4 * (dpys[:, :, :, None] * px[:, :, None, :] + py[:, :, :, None] * dpxs[:, :, None, :])).sum(axis=1)
-    jac[:, 3 * k + 1] = 1.0
+    jac = np.empty((b, NPAR_STAR * k + 1, h, w))
+    jac[:, 0 : NPAR_STAR * k : NPAR_STAR] = pxy
+    jac[:, 1 : NPAR_STAR * k : NPAR_STAR] = a4 * py[:, :, :, None] * dpx[:, :, None, :]
+    jac[:, 2 : NPAR_STAR * k : NPAR_STAR] = a4 * dpy[:, :, :, None] * px[:, :, None, :]
+    jac[:, 3 : NPAR_STAR * k : NPAR_STAR] = a4 * (dpys[:, :, :, None] * px[:, :, None, :] + py[:, :, :, None] * dpxs[:, :, None, :])
+    jac[:, NPAR_STAR * k] = 1.0
     model = (a4 * pxy).sum(axis=1) + bkg[:, None, None]
     return jac, model, pxy
 
@@ -127,11 +125,11 @@ def fit_gaussians(
     init_flux : (B, K) array
     init_xy_px : (B, K, 2) array
         Initial centres, absolute pixel coordinates.
-    init_sigma_px : (B,) array
+    init_sigma_px : (B,) or (B, K) array
     fit_sigma : bool
-        Fit the PSF sigma (else keep ``init_sigma_px``).
+        Fit the sigmas (else keep ``init_sigma_px``).
     sigma_bounds_px : (float, float)
-        Sigma is clamped to this range.
+        Sigmas are clamped to this range.
     max_iter : int
         Levenberg-Marquardt iterations at most.
     tol_px : float
@@ -145,25 +143,28 @@ def fit_gaussians(
     weight = np.asarray(weight, dtype=float)
     nb, h, w = data.shape
     k = init_flux.shape[1]
-    npar = 3 * k + 2
+    npar = NPAR_STAR * k + 1
     xs = origin_xy_px[:, 0:1].astype(float) + np.arange(w)[None, :]
     ys = origin_xy_px[:, 1:2].astype(float) + np.arange(h)[None, :]
-    params = np.empty((nb, k, 3))
+    params = np.empty((nb, k, NPAR_STAR))
     params[:, :, 0] = init_flux
-    params[:, :, 1:] = init_xy_px
-    sigma = np.clip(np.asarray(init_sigma_px, dtype=float), *sigma_bounds_px)
+    params[:, :, 1:3] = init_xy_px
+    sig0 = np.asarray(init_sigma_px, dtype=float)
+    params[:, :, 3] = np.clip(sig0[:, None] if sig0.ndim == 1 else sig0, *sigma_bounds_px)
     bkg = np.zeros(nb)
     lam = np.full(nb, 1e-3)
     frozen = np.zeros(npar, dtype=bool)
     if not fit_sigma:
-        frozen[3 * k] = True
+        frozen[3 : NPAR_STAR * k : NPAR_STAR] = True
     lo_xy = np.stack([xs[:, 0] - 1.0, ys[:, 0] - 1.0], axis=1)[:, None, :]
     hi_xy = np.stack([xs[:, -1] + 1.0, ys[:, -1] + 1.0], axis=1)[:, None, :]
     done = np.zeros(nb, dtype=bool)
     eye = np.eye(npar)
     wflat = weight.reshape(nb, 1, h * w)
+    ix = slice(1, NPAR_STAR * k, NPAR_STAR)
+    iy = slice(2, NPAR_STAR * k, NPAR_STAR)
 
-    jac, model, _ = _jacobian(params, sigma, bkg, xs, ys)
+    jac, model, _ = _jacobian(params, bkg, xs, ys)
     resid = data - model
     chi2 = np.einsum("bhw,bhw->b", weight * resid, resid)
     for _ in range(max_iter):
@@ -190,18 +191,17 @@ def fit_gaussians(
                     step[i] = np.linalg.lstsq(a[i], grad[i, :, 0], rcond=None)[0]
                 except np.linalg.LinAlgError:
                     pass
-        p_new = params[act] + step[:, : 3 * k].reshape(na, k, 3)
-        p_new[:, :, 1:] = np.clip(p_new[:, :, 1:], lo_xy[act], hi_xy[act])
-        s_new = np.clip(sigma[act] + step[:, 3 * k], *sigma_bounds_px)
-        b_new = bkg[act] + step[:, 3 * k + 1]
-        jac_n, m_new, _ = _jacobian(p_new, s_new, b_new, xs[act], ys[act])
+        p_new = params[act] + step[:, : NPAR_STAR * k].reshape(na, k, NPAR_STAR)
+        p_new[:, :, 1:3] = np.clip(p_new[:, :, 1:3], lo_xy[act], hi_xy[act])
+        p_new[:, :, 3] = np.clip(p_new[:, :, 3], *sigma_bounds_px)
+        b_new = bkg[act] + step[:, NPAR_STAR * k]
+        jac_n, m_new, _ = _jacobian(p_new, b_new, xs[act], ys[act])
         r_new = data[act] - m_new
         chi2_new = np.einsum("bhw,bhw->b", weight[act] * r_new, r_new)
         better = (chi2_new <= chi2[act]) & np.isfinite(chi2_new)
-        move = np.maximum(np.abs(step[:, 1 : 3 * k : 3]).max(axis=1), np.abs(step[:, 2 : 3 * k : 3]).max(axis=1))
+        move = np.maximum(np.abs(step[:, ix]).max(axis=1), np.abs(step[:, iy]).max(axis=1))
         acc = act[better]
         params[acc] = p_new[better]
-        sigma[acc] = s_new[better]
         bkg[acc] = b_new[better]
         jac[acc] = jac_n[better]
         resid[acc] = r_new[better]
@@ -209,32 +209,32 @@ def fit_gaussians(
         lam[act] = np.where(better, lam[act] * 0.3, lam[act] * 5.0)
         done[act] = (better & (move < tol_px)) | (lam[act] > 1e8)
 
-    jac, model, pxy = _jacobian(params, sigma, bkg, xs, ys)
+    jac, model, pxy = _jacobian(params, bkg, xs, ys)
     jf = jac.reshape(nb, npar, h * w)
     jw = jf * weight.reshape(nb, 1, h * w)
     hess = jw @ jf.transpose(0, 2, 1)
     hess[:, frozen, :] = 0.0
     hess[:, :, frozen] = 0.0
     hess = hess + frozen * eye
-    ok = np.all(np.isfinite(params.reshape(nb, -1)), axis=1) & np.isfinite(sigma) & np.isfinite(bkg)
+    ok = np.all(np.isfinite(params.reshape(nb, -1)), axis=1) & np.isfinite(bkg)
     var_unit = np.full((nb, npar), np.nan)
     # condition of the scale-free (correlation) form: fluxes ~1e7 and positions ~1 mix
-    dg = np.sqrt(np.abs(np.diagonal(hess, axis1=1, axis2=2)))
-    dg = np.where(dg > 0, dg, 1.0)
-    corr = hess / (dg[:, :, None] * dg[:, None, :])
+    dgn = np.sqrt(np.abs(np.diagonal(hess, axis1=1, axis2=2)))
+    dgn = np.where(dgn > 0, dgn, 1.0)
+    corr = hess / (dgn[:, :, None] * dgn[:, None, :])
     good = ok & np.all(np.isfinite(corr), axis=(1, 2))
     good[good] &= np.linalg.cond(corr[good]) < 1e12
     if good.any():
-        inv = np.linalg.inv(corr[good]) / (dg[good][:, :, None] * dg[good][:, None, :])
+        inv = np.linalg.inv(corr[good]) / (dgn[good][:, :, None] * dgn[good][:, None, :])
         var_unit[good] = np.diagonal(inv, axis1=1, axis2=2)
-    ok = good & np.all(var_unit[:, :-1] > 0, axis=1)
+    ok = good & np.all(var_unit[:, ix] > 0, axis=1) & np.all(var_unit[:, iy] > 0, axis=1)
     comps = params[:, :, 0][:, :, None, None] * pxy
     sum_p2 = np.einsum("bkhw,bhw->bk", pxy * pxy, weight)
     return PsfFit(
         flux=params[:, :, 0].copy(),
         x_px=params[:, :, 1].copy(),
         y_px=params[:, :, 2].copy(),
-        sigma_px=sigma,
+        sigma_px=params[:, :, 3].copy(),
         background=bkg,
         var_unit=var_unit,
         sum_p2=sum_p2,

@@ -10,8 +10,9 @@ size are fitted in one numpy batch (:func:`dzc.detection.centroid.fit_gaussians`
 Pixels get weight 0 when NaN, saturated, far below the background (dead
 pixels/columns) or marked as artefacts (hot pixels, cosmic rays).  After the
 fit, sharp pixels far above the model (a cosmic ray on a star's wing:
-residual > 6 expected noise, > half the model there and > 0.4 above the mean
-residual of its four neighbours, so a companion star is not clipped) are
+residual > 6 expected noise, > half the model there and more than half of it
+above the residual of its left/right or up/down neighbour pair, so a
+companion star is not clipped) are
 masked and the stamp is refitted once.
 """
 
@@ -26,7 +27,7 @@ from scipy.spatial import cKDTree
 from scipy.special import erf
 
 from .background import FullResolutionGrid
-from .centroid import fit_gaussians
+from .centroid import NPAR_STAR, fit_gaussians
 from .segment import Candidates
 from .shapes import saturated_core_shape, windowed_moments
 
@@ -35,7 +36,7 @@ __all__ = ["DEFAULT_SIGMA_PX", "FitContext", "measure_candidates", "psf_sigma_fr
 DEFAULT_SIGMA_PX = 1.7
 _CLIP_SIGMA = 6.0
 _CLIP_MODEL_FRACTION = 0.5
-_CLIP_SHARPNESS = 0.4
+_CLIP_SHARPNESS = 0.5
 _DEAD_SIGMA = 6.0
 
 
@@ -224,9 +225,9 @@ def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, 
         var = noise[:, None, None] ** 2 + np.maximum(comps, 0.0) / ctx.gain_eff
         r = fit.residual
         rp = np.pad(r, ((0, 0), (1, 1), (1, 1)))
-        nb4 = 0.25 * (rp[:, :-2, 1:-1] + rp[:, 2:, 1:-1] + rp[:, 1:-1, :-2] + rp[:, 1:-1, 2:])
+        nb = np.minimum(0.5 * (rp[:, :-2, 1:-1] + rp[:, 2:, 1:-1]), 0.5 * (rp[:, 1:-1, :-2] + rp[:, 1:-1, 2:]))
         outlier = (r > _CLIP_SIGMA * np.sqrt(var)) & (r > _CLIP_MODEL_FRACTION * comps) & (weight > 0)
-        outlier &= r - nb4 > _CLIP_SHARPNESS * r  # sharp (hit, hot pixel), not a companion star
+        outlier &= r - nb > _CLIP_SHARPNESS * r  # sharp (hit, hot pixel, track), not a companion star
         redo = np.flatnonzero(outlier.any(axis=(1, 2)))
         if redo.size:
             weight[outlier] = 0.0
@@ -254,18 +255,18 @@ def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, 
             res["snr"][ids] = f / np.sqrt(var_f)
             res["x"][ids] = fit.x_px[:, j]
             res["y"][ids] = fit.y_px[:, j]
-            res["sigma"][ids] = fit.sigma_px
-            res["ex"][ids] = noise * np.sqrt(fit.var_unit[:, 3 * j + 1])
-            res["ey"][ids] = noise * np.sqrt(fit.var_unit[:, 3 * j + 2])
+            res["sigma"][ids] = fit.sigma_px[:, j]
+            res["ex"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 1])
+            res["ey"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 2])
             res["ok"][ids] = fit.ok
             res["shift"][ids] = np.hypot(fit.x_px[:, j] - init_xy[:, j, 0], fit.y_px[:, j] - init_xy[:, j, 1])
             r2 = (xs[:, None, :] - fit.x_px[:, j, None, None]) ** 2 + (ys[:, :, None] - fit.y_px[:, j, None, None]) ** 2
-            core = r2 <= (2.0 * fit.sigma_px[:, None, None]) ** 2
+            core = r2 <= (2.0 * fit.sigma_px[:, j, None, None]) ** 2
             res["masked_core"][ids] = (core & badpix).any(axis=(1, 2))
             if shapes:
                 own = fit.model[:, j] + fit.residual
                 major, minor, _, theta = windowed_moments(
-                    own, weight, xs, ys, fit.x_px[:, j], fit.y_px[:, j], np.maximum(fit.sigma_px, 1.0)
+                    own, weight, xs, ys, fit.x_px[:, j], fit.y_px[:, j], np.maximum(fit.sigma_px[:, j], 1.0)
                 )
                 res["major"][ids] = major
                 res["minor"][ids] = minor
@@ -382,7 +383,7 @@ def split_blends(
     xy1 = np.stack([res["x"][candidates], res["y"][candidates]], axis=-1)[:, None, :]
     f1 = res["flux"][candidates][:, None]
     fit1 = fit_gaussians(data, weight, origin, f1, xy1, res["sigma"][candidates])
-    sig1 = fit1.sigma_px
+    sig1 = fit1.sigma_px[:, 0]
     s_psf = sig1 if sigma_psf_px is None else np.full(nb, sigma_psf_px)
     # start: a companion at the residual peak, or a symmetric pair along the major axis
     a = np.sqrt(np.maximum(2.0 * (sig1**2 - s_psf**2), 1.0))
@@ -397,7 +398,7 @@ def split_blends(
     frac = np.clip(res["rp_frac"][candidates], 0.05, 1.0)
     init_f[use_rp, 1] = fit1.flux[use_rp, 0] * frac[use_rp]
     init_f[use_rp, 0] = fit1.flux[use_rp, 0] * (1.0 - 0.5 * frac[use_rp])
-    fit2 = fit_gaussians(data, weight, origin, init_f, init_xy, s_psf)
+    fit2 = fit_gaussians(data, weight, origin, init_f, init_xy, np.repeat(s_psf[:, None], 2, axis=1))
     m1 = fit1.model.sum(axis=1)
     var = noise[:, None, None] ** 2 + np.maximum(m1, 0.0) / ctx.gain_eff
     chi1 = (fit1.residual**2 / var).sum(axis=(1, 2))
@@ -416,7 +417,7 @@ def split_blends(
             out["y"].append(fit2.y_px[b, j])
             out["flux"].append(fit2.flux[b, j])
             out["snr"].append(snr2[b, j])
-            out["ex"].append(noise[b] * np.sqrt(fit2.var_unit[b, 3 * j + 1]))
-            out["ey"].append(noise[b] * np.sqrt(fit2.var_unit[b, 3 * j + 2]))
-            out["sigma"].append(fit2.sigma_px[b])
+            out["ex"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 1]))
+            out["ey"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 2]))
+            out["sigma"].append(fit2.sigma_px[b, j])
     return {key: np.asarray(v) for key, v in out.items()}

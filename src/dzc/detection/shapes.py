@@ -3,11 +3,12 @@
 Pixel convention: 0-based, (0, 0) is the centre of the first pixel, x = column,
 y = row (``img[y, x]``).
 
-Before fitting, every candidate's brightest pixel is compared with its four
-neighbours (:func:`sharp_peaks`): a significant peak (> 8 noise) whose
-neighbours average less than ``0.45`` of it cannot be a star of sigma >~0.7 px
-(a centred pixel-integrated Gaussian of sigma 0.7 px has 0.42, 1.7 px has
-0.84; a hot pixel ~0, a 2-pixel hit <= 0.25).  Such candidates are
+Before fitting, every candidate's brightest pixel is compared with its
+neighbours (:func:`sharp_peaks`): with ``n`` the smaller of the mean of its
+left/right and of its up/down neighbours, a significant peak (> 8 noise) with
+``n`` below ``0.45`` of it cannot be a star of sigma >~0.7 px (a centred
+pixel-integrated Gaussian of sigma 0.7 px has 0.42, 1.7 px has 0.84; a hot
+pixel, a 1-3 pixel hit and a 1-px wide track in any direction ~0).  Such candidates are
 rejected and their bright pixels masked for the fits of their neighbours
 (:func:`artefact_mask`).
 
@@ -33,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["windowed_moments", "classify_shapes", "saturated_core_shape", "sharp_peaks", "artefact_mask", "light_beside_artefacts"]
+__all__ = ["windowed_moments", "classify_shapes", "saturated_core_shape", "sharp_peaks", "artefact_mask", "light_beside_artefacts", "pair_neighbour_level"]
 
 
 def windowed_moments(
@@ -169,16 +170,36 @@ def sharp_peaks(
     yp = yy[np.arange(len(best)), best]
     xp = xx[np.arange(len(best)), best]
     peak = image[yp, xp] - level_adu
-    nb = []
-    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        y2, x2 = yp + dy, xp + dx
-        inside = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
-        v = image[np.clip(y2, 0, h - 1), np.clip(x2, 0, w - 1)] - level_adu
-        nb.append(np.where(inside & np.isfinite(v), v, np.nan))
     with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.nanmean(np.vstack(nb), axis=0) / peak
+        ratio = pair_neighbour_level(image, xp, yp, level_adu) / peak
     sharp = (peak > min_significance * sigma_adu) & (ratio < max_neighbour_ratio)
     return sharp, xp, yp
+
+
+def pair_neighbour_level(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, level_adu) -> np.ndarray:
+    """min(mean of the left/right neighbours, mean of the up/down neighbours) - level.
+
+    Low for a hot pixel and for every pixel of a 1-px wide track in any
+    direction (across the track both neighbours are sky); for a star of
+    sigma 1.7 px ~0.84 of the pixel's own height.  Off-image or NaN
+    neighbours are left out of their pair's mean.
+    """
+    h, w = image.shape
+    lvl = np.asarray(level_adu, dtype=float)
+    means = []
+    for pair in (((0, -1), (0, 1)), ((-1, 0), (1, 0))):
+        tot = np.zeros(np.shape(x_px))
+        cnt = np.zeros(np.shape(x_px))
+        for dy, dx in pair:
+            y2, x2 = y_px + dy, x_px + dx
+            ok = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
+            v = image[np.clip(y2, 0, h - 1), np.clip(x2, 0, w - 1)] - lvl
+            ok &= np.isfinite(v)
+            tot += np.where(ok, v, 0.0)
+            cnt += ok
+        with np.errstate(invalid="ignore", divide="ignore"):
+            means.append(np.where(cnt > 0, tot / cnt, np.nan))
+    return np.fmin(means[0], means[1])
 
 
 def artefact_mask(
@@ -190,14 +211,14 @@ def artefact_mask(
     y_px: np.ndarray,
     radius_px: int = 3,
     k_sigma: float = 4.0,
-    sharpness: float = 0.4,
+    sharpness: float = 0.5,
 ) -> np.ndarray:
     """Boolean image of the artefact pixels around each artefact peak (x_px, y_px).
 
     A pixel within ``radius_px`` (box) is marked when it is more than
-    ``k_sigma`` noise above the background and sharp: its excess over the mean
-    of its four neighbours exceeds ``sharpness`` times its own height (a hot
-    pixel ~1, a pixel of a 1-px wide track >= 0.5, a star of sigma 1.7 px
+    ``k_sigma`` noise above the background and sharp: its excess over
+    :func:`pair_neighbour_level` exceeds ``sharpness`` times its own height (a
+    hot pixel or a pixel of a 1-px wide track ~1, a star of sigma 1.7 px
     ~0.16), so the light of a star under a cosmic ray stays usable.
     """
     mask = np.zeros(shape, dtype=bool)
@@ -212,17 +233,8 @@ def artefact_mask(
     yy, xx = np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)
     lvl = level_adu[:, None]
     v = image[yy, xx] - lvl
-    nb = np.zeros_like(v)
-    cnt = np.zeros_like(v)
-    for oy, ox in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        y2, x2 = yy + oy, xx + ox
-        ok = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
-        u = image[np.clip(y2, 0, h - 1), np.clip(x2, 0, w - 1)] - lvl
-        ok &= np.isfinite(u)
-        nb += np.where(ok, u, 0.0)
-        cnt += ok
-    with np.errstate(invalid="ignore", divide="ignore"):
-        nb = nb / np.maximum(cnt, 1)
+    nb = pair_neighbour_level(image, xx, yy, np.broadcast_to(lvl, v.shape))
+    with np.errstate(invalid="ignore"):
         hot = inside & (v > k_sigma * sigma_adu[:, None]) & (v - nb > sharpness * v)
     centre = radius_px * (2 * radius_px + 1) + radius_px
     hot[:, centre] = True  # the peak itself
