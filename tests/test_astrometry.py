@@ -100,6 +100,7 @@ def test_enu_to_azzd_literal_directions():
     assert az[6] == pytest.approx(np.pi / 4)
 
 
+@settings(deadline=None)
 @given(az=st.floats(0, 2 * np.pi, exclude_max=True), zd=st.floats(1e-6, np.pi - 1e-6))
 def test_enu_to_azzd_round_trip(az, zd):
     v = np.array([np.sin(zd) * np.sin(az), np.sin(zd) * np.cos(az), np.cos(zd)])

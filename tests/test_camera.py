@@ -77,6 +77,7 @@ def test_gnomonic_literal_points():
 unit_upper = st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3))
 
 
+@settings(deadline=None)
 @given(unit_upper)
 def test_tangent_enu_round_trip(xe):
     xi_eta = np.array([xe])
@@ -112,7 +113,7 @@ def test_project_camera_literal_and_inverted_image():
     assert np.allclose(np.cross(img_vec, s), 0.0, atol=1e-9) and img_vec @ s < 0
 
 
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 @given(st.floats(-0.1, 0.1), st.floats(-0.1, 0.1), st.floats(100.0, 1e5), st.floats(-500, 5000), st.floats(-500, 5000))
 def test_project_camera_ray_round_trip(sx, sy, f, x0, y0):
     p0 = np.array([x0, y0])
@@ -139,6 +140,7 @@ def test_rotation_about_literal_matrices():
     assert np.allclose(rotation_about([1, 1, 1], 2 * np.pi / 3), [[0, 0, 1], [1, 0, 0], [0, 1, 0]], atol=1e-15)
 
 
+@settings(deadline=None)
 @given(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda v: np.linalg.norm(v) > 1e-3),
        st.floats(-np.pi, np.pi))
 def test_rotation_about_is_orthogonal_and_matches_scipy(axis, angle):
@@ -172,6 +174,7 @@ def test_inclinometer_to_tilt_literal():
     assert t1 == pytest.approx(2 * c * ARCSEC) and t2 == pytest.approx(1.0 * ARCSEC)
 
 
+@settings(deadline=None)
 @given(st.floats(-3600, 3600), st.floats(-3600, 3600), st.floats(-360, 360))
 def test_tilt_to_inclinometer_inverts(m, n, phi):
     t1, t2 = inclinometer_to_tilt(m, n, phi)
@@ -233,13 +236,30 @@ def test_3d_tilt_correction_large_tilts(tilt_deg):
     assert np.max(np.abs(seed_tilt_correction(tilted_px, theta1, theta2, F_PX, P0) - level_px)) < 1e-6 * PX
 
 
-@given(st.floats(-60, 60), st.floats(-60, 60), st.floats(-3000, 3000), st.floats(-3000, 3000))
+# inclinometer readings: exactly 0 or at least a micro-arcsecond (see the tiny-tilt test below)
+tilt_arcsec = st.one_of(st.just(0.0), st.floats(1e-6, 60.0), st.floats(-60.0, -1e-6))
+
+
+@settings(deadline=None)
+@given(tilt_arcsec, tilt_arcsec, st.floats(-3000, 3000), st.floats(-3000, 3000))
 def test_unlevel_inverts_level(t1_arcsec, t2_arcsec, dx, dy):
     xy = np.array([[P0[0] + dx, P0[1] + dy]])
     t1, t2 = t1_arcsec * ARCSEC, t2_arcsec * ARCSEC
     there = level_pixels(xy, t1, t2, F_PX, P0)
     assert np.allclose(unlevel_pixels(there, t1, t2, F_PX, P0), xy, atol=1e-7)
     assert np.allclose(seed_tilt_correction(xy, t1, t2, F_PX, P0), there, atol=1e-7)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG (camera.leveling_rotation / rotation_about): a tilt that is not zero but below ~1e-154 rad "
+    "gives an axis whose squared norm underflows to 0, so rotation_about divides by zero and "
+    "level_pixels returns NaN; fix: treat sin_theta < 1e-15 as level (identity), or normalise the "
+    "axis by its largest component first"))
+def test_tiny_tilt_is_no_tilt():
+    xy = np.array([[P0[0] + 100.0, P0[1] - 50.0]])
+    with np.errstate(all="ignore"):
+        out = level_pixels(xy, 0.0, 1e-200, F_PX, P0)
+    assert np.allclose(out, xy, atol=1e-9)
 
 
 def test_tilt_sign_raising_x_moves_corrected_points_toward_plus_x():

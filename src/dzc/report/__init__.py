@@ -1,0 +1,30 @@
+"""Offline HTML report of a solved cycle (``result.json``): ``DIR/report.html`` plus PNGs in ``DIR/plots/``.
+
+    from dzc.report import write_report, report_from_dir
+    write_report("results/", doc)        # doc: the dict that ``dzc solve --out results/`` wrote
+    report_from_dir("results/")          # re-reads results/result.json (what ``dzc report DIR`` does)
+
+Optional blocks used when present: ``camera`` (sensor size, default 4096 x 4096),
+``comparison`` (the same cycle in another mode, for the identification-cost table) and
+``station`` (final position and per-frame zenith estimates).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .html import REPORT_NAME, render_html, write_report
+
+__all__ = ["write_report", "report_from_dir", "load_result", "render_html", "REPORT_NAME"]
+
+
+def load_result(out_dir) -> dict:
+    """The result document ``out_dir/result.json``."""
+    with open(Path(out_dir) / "result.json", encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def report_from_dir(out_dir) -> Path:
+    """Re-read ``out_dir/result.json`` and write ``out_dir/report.html``; returns its path."""
+    return write_report(out_dir, load_result(out_dir))
