@@ -154,11 +154,6 @@ def test_instant_from_iso_rejects_bad_strings(bad):
     assert isinstance(err.value, ValueError)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG (astrometry.instant_from_iso): instants outside the bundled IERS tables (before 1973-01-02 or "
-    "after the predictions end, ~2027-12) are accepted with UT1-UTC and polar motion clamped to the "
-    "table's end values, although the docstring promises TimeError; fix: call ut1_utc/pm_xy with "
-    "return_status=True and raise TimeError where the status is negative"))
 @pytest.mark.parametrize("outside", ["1950-01-01T00:00:00", "2090-01-01T00:00:00"])
 def test_instant_outside_iers_tables_is_time_error(outside):
     with warnings.catch_warnings():
@@ -167,9 +162,6 @@ def test_instant_outside_iers_tables_is_time_error(outside):
             A.instant_from_iso(outside)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG (astrometry.instant_from_iso): the TimeError message embeds astropy's multi-line message "
-    "(it contains a newline); errors are meant to be one line"))
 def test_time_error_message_is_one_line():
     with pytest.raises(A.TimeError) as err:
         A.instant_from_iso("yesterday")
@@ -240,12 +232,6 @@ def _zenith_field(hip2, lat, lon, iso):
     return site, inst, stars
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG (astrometry.astrom_for): Corrections(diurnal_aberration=False) changes nothing. erfa.apco13 "
-    "already puts the diurnal aberration into the observer's velocity (astrom['v']) and sets "
-    "astrom['diurab'] = 0 ('redundant step disabled'), so zeroing diurab is a no-op. Fix: build the "
-    "ICRS-GCRS part with erfa.apcs(tt, pv with the observer's geocentric position and ZERO velocity, "
-    "epv00's barycentric pv, heliocentric p) and copy pmt, eb, eh, em, v, bm1 into the apco13 astrom"))
 @pytest.mark.parametrize("lat,lon,iso", [(34.25, 108.95, "2025-11-15T13:00:00"), (-60.5, 150.0, "2019-01-01T00:00:00"),
                                          (0.0, 0.0, "2019-01-01T00:00:00")])
 def test_diurnal_aberration_pushes_stars_toward_the_east_point(hip2, lat, lon, iso):

@@ -250,11 +250,6 @@ def test_unlevel_inverts_level(t1_arcsec, t2_arcsec, dx, dy):
     assert np.allclose(seed_tilt_correction(xy, t1, t2, F_PX, P0), there, atol=1e-7)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG (camera.leveling_rotation / rotation_about): a tilt that is not zero but below ~1e-154 rad "
-    "gives an axis whose squared norm underflows to 0, so rotation_about divides by zero and "
-    "level_pixels returns NaN; fix: treat sin_theta < 1e-15 as level (identity), or normalise the "
-    "axis by its largest component first"))
 def test_tiny_tilt_is_no_tilt():
     xy = np.array([[P0[0] + 100.0, P0[1] - 50.0]])
     with np.errstate(all="ignore"):
@@ -348,25 +343,16 @@ def test_camera_model_rejects_nan_inclinometer_angle():
         _cam(inclinometer_angle_deg=float("nan"))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG (camera.CameraModel): a fractional pixel count such as width_px=640.5 passes the range check "
-    "(only isinstance(int, float) and 16..1e6 are tested); the sensor centre becomes (319.75, ...)"))
 def test_camera_model_rejects_fractional_width():
     with pytest.raises(CameraError, match="width_px"):
         _cam(width_px=640.5)
 
 
-@pytest.mark.xfail(strict=True, raises=CameraError, reason=(
-    "BUG (camera.CameraModel): numpy integers are refused (isinstance(np.int64(640), int) is False), "
-    "so CameraModel(width_px=arr.shape[1]-like numpy ints) raises CameraError for a valid camera"))
 def test_camera_model_accepts_numpy_integers():
     cam = _cam(width_px=np.int64(640), height_px=np.int32(480))
     assert np.array_equal(cam.center_px, [319.5, 239.5])
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError, reason=(
-    "BUG (camera.CameraModel): a non-numeric inclinometer_angle_deg (None, a string) raises TypeError "
-    "from np.isfinite instead of CameraError naming the field"))
 def test_camera_model_rejects_non_numeric_inclinometer_angle():
     with pytest.raises(CameraError, match="inclinometer_angle_deg"):
         _cam(inclinometer_angle_deg=None)

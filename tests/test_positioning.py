@@ -37,12 +37,13 @@ OFFSETS = dict(principal_offset_px=(30.0, -12.0), collimation_arcsec=(60.0, 0.0)
 
 SITES = {
     "xian": dict(lat_deg=34.25, lon_deg=108.95),
-    "cape-town-south": dict(lat_deg=-33.9, lon_deg=18.4, start_utc="2024-06-20T20:00:00", deflection_arcsec=(-7.0, 2.5)),
+    "cape-town-south": dict(lat_deg=-33.9, lon_deg=18.4, start_utc="2024-06-20T20:00:00",
+                            deflection_arcsec=(-7.0, 2.5)),
     "north-70-pairs": dict(lat_deg=70.0, lon_deg=-20.0, start_utc="2023-01-10T02:00:00", rotations_deg=PAIRS),
     "south-70": dict(lat_deg=-70.0, lon_deg=-60.0, start_utc="2025-03-01T03:00:00", deflection_arcsec=(12.0, -9.0)),
     "mirrored-pairs": dict(lat_deg=52.4, lon_deg=9.7, rotations_deg=PAIRS, parity=-1, inclinometer_angle_deg=30.0,
                            azimuth0_deg=40.0),
-    "equator": dict(lat_deg=0.5, lon_deg=-78.5, start_utc="2024-10-05T04:00:00"),
+    "equator-focal-error": dict(lat_deg=0.5, lon_deg=-78.5, start_utc="2024-10-05T04:00:00", focal_error_frac=0.01),
 }
 
 
@@ -134,6 +135,24 @@ def test_rotating_offset_is_estimated_and_removed_within_100_mas(name):
         assert c[1] == pytest.approx(f.residual_east_arcsec, abs=1e-4)
 
 
+def test_no_systematic_error_left_by_the_instrument_model():
+    """With almost no centroid noise, everything the model absorbs leaves less than 3 mas.
+
+    Principal point 100 px off, collimation 300", inclinometer zero offsets, manifest focal length 1 % off,
+    tilts up to 10" (levelled with the fitted focal length) and a mirrored readout.
+    """
+    for parity, seed in ((1, 61), (-1, 62)):
+        spec = CycleSpec(lat_deg=-45.0, lon_deg=170.0, tilt_max_arcsec=10.0, centroid_noise_px=0.005,
+                         principal_offset_px=(100.0, -60.0), collimation_arcsec=(300.0, -120.0),
+                         inclinometer_zero_arcsec=(4.0, 2.0), focal_error_frac=0.01, parity=parity,
+                         inclinometer_angle_deg=-20.0, seed=seed)
+        sim, cycle, result = solved(spec)
+        st = position_cycle(cycle, result)
+        north, east = error_arcsec(st, sim.true_site)
+        assert abs(north) < 0.003 and abs(east) < 0.003, (parity, north, east)
+        assert st.stats["fitted_focal_length_px"] == pytest.approx(sim.true_focal_length_px, rel=1e-5)
+
+
 def _normalised_errors(seeds) -> np.ndarray:
     z = []
     for seed in seeds:
@@ -168,16 +187,15 @@ def test_polar_motion_sign_and_size(lat_deg, lon_deg):
     inst = instant_from_iso(sim.frames[8].time_utc)
     xp, yp = inst.xp_rad / ARCSEC, inst.yp_rad / ARCSEC
     phi, lam = np.deg2rad(on.lat_deg), np.deg2rad(on.lon_deg)
-    # without polar motion the result is referred to the CIP: Phi + x cos L - y sin L, Lambda + (x sin L + y cos L) tan Phi
+    # without polar motion the result is referred to the CIP:
+    # Phi + x cos L - y sin L, Lambda + (x sin L + y cos L) tan Phi
     d_lat = xp * np.cos(lam) - yp * np.sin(lam)
     d_lon = (xp * np.sin(lam) + yp * np.cos(lam)) * np.tan(phi)
     # the same from ERFA's polar-motion matrix (V_ITRS = rpom V_TIRS)
-    tt = erfa.taitt(*erfa.utctai(inst.utc1, inst.utc2))
     rpom = erfa.pom00(inst.xp_rad, inst.yp_rad, 0.0)
     la, lo = latlon_of_itrs(rpom.T @ enu_basis_itrs(phi, lam)[2])
     assert np.rad2deg(la - phi) * 3600 == pytest.approx(d_lat, rel=1e-3, abs=1e-4)
     assert np.rad2deg(lo - lam) * 3600 == pytest.approx(d_lon, rel=1e-3, abs=1e-4)
-    assert tt[0] > 0
     north, east = shift_arcsec(off, on)
     assert north == pytest.approx(d_lat, rel=0.1, abs=1e-3)
     assert east == pytest.approx(d_lon * np.cos(phi), rel=0.1, abs=1e-3)
@@ -284,6 +302,32 @@ def test_spoiled_frame_is_flagged_and_the_result_kept():
     assert abs(north) <= 0.05 and abs(east) <= 0.05
 
 
+def test_two_spoiled_frames_are_both_flagged():
+    sim = simulate_cycle(spec_of(**SITES["xian"], seed=31))
+    tilts = [f.tilt_arcsec for f in sim.frames]
+    tilts[4] = (tilts[4][0] + 30.0, tilts[4][1])
+    tilts[11] = (tilts[11][0], tilts[11][1] - 2.0)  # 2": ~40 sigma of a frame
+    cycle = inputs_from(sim, tilts)
+    st = position_cycle(cycle, solve_cycle(cycle, "common"))
+    assert sorted(st.outliers) == [5, 12]
+    assert [f.position for f in st.frames if f.outlier] == [5, 12]
+    north, east = error_arcsec(st, sim.true_site)
+    assert abs(north) <= 0.05 and abs(east) <= 0.05
+
+
+def test_a_bad_star_is_clipped():
+    sim, cycle, result = solved(spec_of(**SITES["xian"], seed=11))
+    frame = cycle.frames[2]
+    xy = frame.xy_px.copy()
+    xy[np.nonzero(result.frames[2].ids)[0][5]] += (1.5, -1.0)  # a blend or a misidentification: 1.8 px off
+    frames = cycle.frames[:2] + (dataclasses.replace(frame, xy_px=xy),) + cycle.frames[3:]
+    st = position_cycle(dataclasses.replace(cycle, frames=frames), result)
+    assert [f.n_clipped for f in st.frames][2] == 1
+    assert st.frames[2].rms_px < 0.2
+    north, east = error_arcsec(st, sim.true_site)
+    assert abs(north) <= 0.05 and abs(east) <= 0.05
+
+
 def test_one_identified_frame_is_a_failure():
     sim, cycle, result = solved(spec_of(**SITES["xian"], seed=11))
     frames = [dataclasses.replace(f, failure="unreadable") if f.position != 9 else f for f in cycle.frames]
@@ -297,17 +341,23 @@ def test_one_identified_frame_is_a_failure():
 
 def test_frames_with_too_few_stars_are_skipped():
     sim, cycle, result = solved(spec_of(**SITES["xian"], seed=11))
-    frames = []
-    for fr in result.frames:
-        ids = fr.ids.copy()
-        if fr.position not in (1, 9):
-            ids[np.nonzero(ids)[0][3:]] = 0  # three stars left
-        frames.append(dataclasses.replace(fr, ids=ids))
-    thin = dataclasses.replace(result, frames=frames)
-    assert not position_cycle(cycle, thin)  # two frames of the same orientation... still two frames
-    st = position_cycle(cycle, thin)
-    if st:
-        pytest.fail("expected a failure")
+
+    def thinned(keep_full):
+        frames = []
+        for fr in result.frames:
+            ids = fr.ids.copy()
+            if fr.position not in keep_full:
+                ids[np.nonzero(ids)[0][3:]] = 0  # three stars left
+            frames.append(dataclasses.replace(fr, ids=ids))
+        return dataclasses.replace(result, frames=frames)
+
+    st = position_cycle(cycle, thinned({1, 9}))  # frames 1 and 9 are opposite: enough
+    assert st and st.n_frames == 2
+    assert all("only 3 identified stars" in f.reason for f in st.frames if f.position not in (1, 9))
+    north, east = error_arcsec(st, sim.true_site)
+    assert abs(north) <= 0.15 and abs(east) <= 0.15
+    fail = position_cycle(cycle, thinned({9}))
+    assert not fail and isinstance(fail, PositioningFailure) and "only 1 frames" in fail.reason
 
 
 def test_two_opposite_frames():
@@ -340,6 +390,11 @@ def test_document_is_json_ready():
     assert {"position", "zenith_lat_deg", "zenith_lon_deg", "corrected_lat_deg", "n_stars", "rms_px",
             "residual_east_arcsec", "residual_north_arcsec", "used", "outlier"} <= set(back["frames"][0])
     assert len(back["frames"]) == 16
+    # what the report reads: sigmas on the sky, per-frame covariances [[nn, ne], [en, ee]]
+    assert back["sigma_east_arcsec"] == back["east_sigma_arcsec"] and back["sigma_north_arcsec"] > 0
+    f0 = back["frames"][0]
+    assert f0["cov_arcsec2"][0][0] == pytest.approx(f0["sigma_north_arcsec"] ** 2, rel=1e-3)
+    assert f0["cov_arcsec2"][1][1] == pytest.approx(f0["sigma_east_arcsec"] ** 2, rel=1e-3)
 
 
 def test_config_is_checked():

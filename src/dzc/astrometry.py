@@ -109,14 +109,20 @@ def instant_from_iso(time_utc: str, use_polar_motion: bool = True, use_dut1: boo
     try:
         t = Time(str(time_utc).replace("Z", ""), format="isot", scale="utc")
     except ValueError as exc:
-        raise TimeError(f"time_utc {time_utc!r} is not ISO 8601 UTC ({exc})") from None
+        first = str(exc).splitlines()[0] if str(exc) else "unparsable"
+        raise TimeError(f"time_utc {str(time_utc)[:60]!r} is not ISO 8601 UTC ({first})") from None
     table = iers.earth_orientation_table.get()
     try:
-        dut1 = float(table.ut1_utc(t).to_value("s"))
-        xp, yp = table.pm_xy(t)
+        ut1_utc, status = table.ut1_utc(t, return_status=True)
+        xp, yp, pm_status = table.pm_xy(t, return_status=True)
+        dut1 = float(ut1_utc.to_value("s"))
         xp_rad, yp_rad = float(xp.to_value("rad")), float(yp.to_value("rad"))
     except (IndexError, ValueError) as exc:
-        raise TimeError(f"time_utc {time_utc!r} lies outside the bundled IERS tables ({exc})") from None
+        first = str(exc).splitlines()[0] if str(exc) else "lookup failed"
+        raise TimeError(f"time_utc {time_utc!r} lies outside the bundled IERS tables ({first})") from None
+    if int(np.min(status)) < 0 or int(np.min(pm_status)) < 0:
+        raise TimeError(f"time_utc {time_utc!r} lies outside the bundled IERS tables "
+                        f"(astropy-iers-data {_iers_range(table)})")
     if not np.isfinite(dut1):
         raise TimeError(f"time_utc {time_utc!r}: no UT1-UTC in the bundled IERS tables")
     utc1, utc2 = erfa.dtf2d("UTC", *_calendar(t))
@@ -131,6 +137,13 @@ def instant_from_iso(time_utc: str, use_polar_motion: bool = True, use_dut1: boo
         yp_rad=yp_rad if use_polar_motion else 0.0,
         jyear=jyear,
     )
+
+
+def _iers_range(table) -> str:
+    mjd = np.asarray(table["MJD"].value if hasattr(table["MJD"], "value") else table["MJD"], float)
+    from astropy.time import Time
+
+    return f"covers {Time(mjd.min(), format='mjd').iso[:10]} to {Time(mjd.max(), format='mjd').iso[:10]}"
 
 
 def _calendar(t) -> tuple[int, int, int, int, int, float]:
@@ -175,9 +188,36 @@ def astrom_for(instant: Instant, site: Site, corrections: Corrections = Correcti
         xp, yp, 0.0, 0.0, 0.0, 0.55,
     )
     if not corrections.diurnal_aberration:
-        astrom = astrom.copy()
-        astrom["diurab"] = 0.0
+        astrom = _without_diurnal_aberration(astrom, instant, site, xp, yp, dut1)
     return astrom
+
+
+def _without_diurnal_aberration(astrom, instant: Instant, site: Site, xp: float, yp: float, dut1: float):
+    """``astrom`` with the observer's velocity from Earth rotation removed.
+
+    ``erfa.apco13`` folds diurnal aberration into the observer velocity (and
+    sets ``diurab`` to 0); this redoes its ICRS-GCRS step (``erfa.apcs``) with
+    the observer's geocentric velocity set to zero, as ``eraApco`` does it
+    otherwise.
+    """
+    tai1, tai2 = erfa.utctai(instant.utc1, instant.utc2)
+    tt1, tt2 = erfa.taitt(tai1, tai2)
+    ut11, ut12 = erfa.utcut1(instant.utc1, instant.utc2, dut1)
+    ehpv, ebpv = erfa.epv00(tt1, tt2)
+    x, y = erfa.bpn2xy(erfa.pnm06a(tt1, tt2))
+    s = erfa.s06(tt1, tt2, x, y)
+    theta = erfa.era00(ut11, ut12)
+    sp = erfa.sp00(tt1, tt2)
+    c2i = erfa.c2ixys(x, y, s)
+    pv_cirs = erfa.pvtob(site.lon_rad, site.lat_rad, site.height_m, xp, yp, sp, theta)
+    pv = erfa.trxpv(c2i, pv_cirs)
+    pv = pv.copy()
+    pv["v"] = 0.0
+    still = erfa.apcs(tt1, tt2, pv, ebpv, ehpv["p"])
+    out = astrom.copy()
+    for key in ("pmt", "eb", "eh", "em", "v", "bm1"):
+        out[key] = still[key]
+    return out
 
 
 def propagate(stars: np.ndarray, epoch_jyear: float, to_jyear: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

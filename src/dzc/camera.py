@@ -55,13 +55,17 @@ class CameraModel:
             "height_px": (self.height_px, 16, 1e6),
         }
         for name, (value, lo, hi) in checks.items():
-            if not isinstance(value, (int, float)) or not np.isfinite(value) or not lo <= value <= hi:
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not np.isfinite(value) or not lo <= value <= hi:
                 raise CameraError(f"camera {name} = {value!r} is impossible (expected {lo:g} to {hi:g})")
+            if name.endswith("_px") and value != int(value):
+                raise CameraError(f"camera {name} = {value!r} is not a whole number of pixels")
         if self.principal_point_px is not None:
             pp = np.asarray(self.principal_point_px, float)
             if pp.shape != (2,) or not np.all(np.isfinite(pp)):
                 raise CameraError(f"camera principal_point_px = {self.principal_point_px!r} must be two finite numbers")
-        if not np.isfinite(self.inclinometer_angle_deg):
+        angle = self.inclinometer_angle_deg
+        if isinstance(angle, bool) or not isinstance(angle, (int, float, np.integer, np.floating)) or not np.isfinite(angle):
             raise CameraError(f"camera inclinometer_angle_deg = {self.inclinometer_angle_deg!r} must be finite")
 
     @property
@@ -184,7 +188,7 @@ def leveling_rotation(theta1_rad: float, theta2_rad: float) -> np.ndarray:
     """
     s1, s2 = np.sin(theta1_rad), np.sin(theta2_rad)
     sin_theta = np.hypot(s1, s2)
-    if sin_theta == 0.0:
+    if sin_theta < 1e-15:  # below any real tilt; the axis would underflow
         return np.eye(3)
     if sin_theta >= 1.0:
         raise CameraError(f"tilt of {np.rad2deg(np.arcsin(min(sin_theta, 1)))} deg is impossible")

@@ -38,7 +38,7 @@ STAR_DTYPE = np.dtype(
     ]
 )
 
-_CACHE_FORMAT = 1
+_CACHE_FORMAT = 2
 
 
 class CatalogError(ValueError):
@@ -92,7 +92,7 @@ def parse_gaia_bin(path: str | os.PathLike) -> np.ndarray:
     then 36-byte records: source_id i8, ra f8 deg, dec f8 deg, G f4, pmra f4, pmdec f4 mas/yr).
 
     Negative ids are the package's Hipparcos stars (``-HIP``); the file has no
-    parallaxes, so parallax is 0.
+    parallaxes, so parallax is 0, and no usable proper motions (see below).
     """
     raw = Path(path).read_bytes()
     if raw[:4] != b"GDR3":
@@ -106,8 +106,12 @@ def parse_gaia_bin(path: str | os.PathLike) -> np.ndarray:
     out["ra_rad"] = np.deg2rad(rec["ra"])
     out["dec_rad"] = np.deg2rad(rec["dec"])
     out["parallax_mas"] = 0.0
-    out["pm_ra_cosdec_mas_yr"] = np.nan_to_num(rec["pmra"])
-    out["pm_dec_mas_yr"] = np.nan_to_num(rec["pmdec"])
+    # The package's README calls the last two columns pmra/pmdec, but their values
+    # (medians ~9 "mas/yr", correlated with G, uncorrelated with Hipparcos proper
+    # motions) are not proper motions: they are ignored. Positions stay at 2016.0,
+    # which costs ~0.1" for typical stars a decade later.
+    out["pm_ra_cosdec_mas_yr"] = 0.0
+    out["pm_dec_mas_yr"] = 0.0
     out["mag"] = rec["mag"]
     return out
 
@@ -133,8 +137,8 @@ def _load_cached(name: str, source: Path) -> np.ndarray:
             arr = np.load(cached, mmap_mode="r")
             if arr.dtype == STAR_DTYPE:
                 return arr
-        except (OSError, ValueError):
-            pass  # a damaged cache is rebuilt below
+        except (OSError, ValueError, EOFError):
+            pass  # a damaged or empty cache is rebuilt below
     stars = parse_hip2(source) if name == "hip2" else parse_gaia_bin(source)
     stars = stars[np.isfinite(stars["ra_rad"]) & np.isfinite(stars["dec_rad"])]
     try:

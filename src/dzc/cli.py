@@ -15,6 +15,14 @@ from pathlib import Path
 EXIT_BAD_INPUT = 2
 EXIT_SOME_FAILED = 1
 
+TOP_EPILOG = """examples:
+  dzc demo                                       simulate and solve a cycle, print the result
+  dzc simulate sim/ && dzc solve sim/manifest.json
+  dzc solve night/ --out results/                every manifest in night/, with a report each
+  dzc bench                                      speed and memory figures
+run 'dzc COMMAND --help' for the options of each command
+"""
+
 SOLVE_EPILOG = """examples:
   dzc solve cycle/manifest.json                 readable summary, common-star mode
   dzc solve cycle/manifest.json --json > r.json one JSON document on stdout
@@ -39,7 +47,8 @@ class CliError(Exception):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dzc", description="Processing toolkit for digital zenith cameras (DZC).")
+    p = argparse.ArgumentParser(prog="dzc", description="Processing toolkit for digital zenith cameras (DZC).",
+                                epilog=TOP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     s = sub.add_parser("solve", help="identify the stars of one or more cycles", epilog=SOLVE_EPILOG,

@@ -9,11 +9,14 @@ The statistics are computed on the 2x2-binned image (sum of four pixels, see
 ``(2u + 0.5, 2v + 0.5)``.  The binned image is cut into boxes of about
 ``box_px`` full-resolution pixels; in each box a subsample of ~1000 binned
 pixels is sorted once and the median and IQR-based sigma are iterated with
-3-sigma clipping (stars and hot pixels fall in the upper tail).  Empty or
+3-sigma clipping (stars and hot pixels fall in the upper tail): the median is
+the background.  The noise is the clipped IQR sigma of ~1000 differences of
+horizontally adjacent binned pixels divided by sqrt(2), so a sky gradient
+inside a box does not inflate it.  Empty or
 invalid boxes are filled from their nearest valid neighbour, the mesh is
 median-filtered over 3x3 boxes (so a bright star cannot bias a box) and
-interpolated bilinearly between box centres (constant beyond the outer
-centres).  Because bilinear interpolation is separable, the full map is two
+interpolated bilinearly between box centres (extended linearly over the
+outer half boxes).  Because bilinear interpolation is separable, the full map is two
 small matrix products, and a stamp's background is ``Wy @ mesh @ Wx.T``.
 """
 
@@ -43,15 +46,21 @@ def bin2x2(image: np.ndarray) -> np.ndarray:
 
 
 def interpolation_matrix(coord: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Linear-interpolation weights (len(coord), len(centres)), constant outside.
+    """Linear-interpolation weights (len(coord), len(centres)).
 
-    ``values_at_coord = W @ values_at_centres``.
+    ``values_at_coord = W @ values_at_centres``; beyond the outer centres
+    (the outer half boxes) the end segments are extended linearly, so a sky
+    gradient is followed up to the frame border.
     """
     coord = np.asarray(coord, dtype=float)
+    centres = np.asarray(centres, dtype=float)
     n = len(centres)
     if n == 1:
         return np.ones((coord.size, 1))
     t = np.interp(coord, centres, np.arange(n, dtype=float))
+    lo, hi = coord < centres[0], coord > centres[-1]
+    t[lo] = (coord[lo] - centres[0]) / (centres[1] - centres[0])
+    t[hi] = n - 1 + (coord[hi] - centres[-1]) / (centres[-1] - centres[-2])
     i0 = np.clip(np.floor(t).astype(int), 0, n - 2)
     f = t - i0
     w = np.zeros((coord.size, n))
@@ -253,9 +262,19 @@ def estimate_background(binned: np.ndarray, box_px: int = 128, filter_size: int 
     ny, nx = max(1, int(round(hb / box_b))), max(1, int(round(wb / box_b)))
     bh, bw = hb // ny, wb // nx
     step = max(1, int(np.sqrt(bh * bw / 1024.0)))
-    blocks = binned[: ny * bh, : nx * bw].reshape(ny, bh, nx, bw)[:, ::step, :, ::step]
-    samples = blocks.transpose(0, 2, 1, 3).reshape(ny * nx, -1)
-    med, sig = _clipped_stats(samples)
+    view = binned[: ny * bh, : nx * bw].reshape(ny, bh, nx, bw)
+    samples = view[:, ::step, :, ::step].transpose(0, 2, 1, 3).reshape(ny * nx, -1)
+    med, _ = _clipped_stats(samples)
+    # noise from differences of horizontally adjacent pixels: blind to gradients
+    if bw >= 2:
+        last = bw - 1 - (bw - 1) % step if bw - 1 >= step else bw - 1
+        left = view[:, ::step, :, 0:last:step]
+        right = view[:, ::step, :, 1 : last + 1 : step]
+        diffs = (left - right).transpose(0, 2, 1, 3).reshape(ny * nx, -1)
+        _, sig = _clipped_stats(diffs)
+        sig = sig / np.sqrt(2.0)
+    else:
+        _, sig = _clipped_stats(samples)
     if not np.isfinite(med).any():
         raise ValueError("no background box has enough finite pixels")
     level = _fill_nearest(med.reshape(ny, nx))

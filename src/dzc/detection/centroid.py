@@ -46,7 +46,7 @@ class PsfFit:
         ``noise^2 / sum_p2``.
     model : (B, K, H, W) each star's fitted model (without background).
     residual : (B, H, W) ``weight * (data - model_total)``.
-    ok : (B,) the fit converged to finite values with a regular normal matrix.
+    ok : (B, K) per star: finite values and positive centroid variances.
     """
 
     flux: np.ndarray
@@ -223,11 +223,12 @@ def fit_gaussians(
     dgn = np.where(dgn > 0, dgn, 1.0)
     corr = hess / (dgn[:, :, None] * dgn[:, None, :])
     good = ok & np.all(np.isfinite(corr), axis=(1, 2))
-    good[good] &= np.linalg.cond(corr[good]) < 1e12
     if good.any():
-        inv = np.linalg.inv(corr[good]) / (dgn[good][:, :, None] * dgn[good][:, None, :])
+        # a tiny ridge keeps one degenerate star from spoiling its neighbours' errors
+        inv = np.linalg.inv(corr[good] + 1e-10 * eye) / (dgn[good][:, :, None] * dgn[good][:, None, :])
         var_unit[good] = np.diagonal(inv, axis1=1, axis2=2)
-    ok = good & np.all(var_unit[:, ix] > 0, axis=1) & np.all(var_unit[:, iy] > 0, axis=1)
+    with np.errstate(invalid="ignore"):
+        ok = good[:, None] & (var_unit[:, ix] > 0) & (var_unit[:, iy] > 0) & np.isfinite(params).all(axis=2)
     comps = params[:, :, 0][:, :, None, None] * pxy
     sum_p2 = np.einsum("bkhw,bhw->bk", pxy * pxy, weight)
     return PsfFit(

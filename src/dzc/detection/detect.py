@@ -165,6 +165,7 @@ def detect_stars(
     n_sharp_pre += int(on_art.sum())
     keep_c &= ~on_art
     cands = _subset(Candidates(x_new, y_new, cands.height_adu, cands.region, cands.n_regions, cands.n_streak_regions), keep_c)
+    cands = _subset(cands, _dedupe_candidates(cands, min_dist_px=2.0))
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_sharp=n_sharp_pre, n_rejected_streak=n_streak, **diag)
     sat_peak = img[cands.y_px, cands.x_px] >= saturation_adu
@@ -264,6 +265,19 @@ def _floor_noise(mesh: BackgroundMesh, spread: float) -> BackgroundMesh:
         return mesh
     floor = max(float(np.max(sig)), 1e-4 * spread, 1e-6)
     return BackgroundMesh(mesh.level_binned, np.where(sig > 0, sig, floor), mesh.centres_u, mesh.centres_v, mesh.shape_binned)
+
+
+def _dedupe_candidates(c: Candidates, min_dist_px: float) -> np.ndarray:
+    """Keep mask dropping the lower of two candidate peaks closer than ``min_dist_px``."""
+    n = c.x_px.size
+    keep = np.ones(n, dtype=bool)
+    if n < 2:
+        return keep
+    order = np.argsort(-c.height_adu, kind="stable")
+    kept = _dedupe(c.x_px[order].astype(float), c.y_px[order].astype(float), order, min_dist_px)
+    keep[:] = False
+    keep[kept] = True
+    return keep
 
 
 def _dedupe(x: np.ndarray, y: np.ndarray, idx: np.ndarray, min_dist_px: float) -> np.ndarray:

@@ -38,6 +38,8 @@ _CLIP_SIGMA = 6.0
 _CLIP_MODEL_FRACTION = 0.5
 _CLIP_SHARPNESS = 0.5
 _DEAD_SIGMA = 6.0
+#: A fitted star with a centroid error above this (px) is not usable (degenerate fit).
+_MAX_ERR_PX = 2.0
 
 
 @dataclass(frozen=True)
@@ -225,9 +227,11 @@ def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, 
         var = noise[:, None, None] ** 2 + np.maximum(comps, 0.0) / ctx.gain_eff
         r = fit.residual
         rp = np.pad(r, ((0, 0), (1, 1), (1, 1)))
-        nb = np.minimum(0.5 * (rp[:, :-2, 1:-1] + rp[:, 2:, 1:-1]), 0.5 * (rp[:, 1:-1, :-2] + rp[:, 1:-1, 2:]))
+        orth = np.minimum(0.5 * (rp[:, :-2, 1:-1] + rp[:, 2:, 1:-1]), 0.5 * (rp[:, 1:-1, :-2] + rp[:, 1:-1, 2:]))
+        diag = np.minimum(0.5 * (rp[:, :-2, :-2] + rp[:, 2:, 2:]), 0.5 * (rp[:, :-2, 2:] + rp[:, 2:, :-2]))
         outlier = (r > _CLIP_SIGMA * np.sqrt(var)) & (r > _CLIP_MODEL_FRACTION * comps) & (weight > 0)
-        outlier &= r - nb > _CLIP_SHARPNESS * r  # sharp (hit, hot pixel, track), not a companion star
+        # sharp (hit, hot pixel, track), not a companion star
+        outlier &= (orth < (1.0 - _CLIP_SHARPNESS) * r) | (diag < (1.0 - _CLIP_SHARPNESS) ** 2 * r)
         redo = np.flatnonzero(outlier.any(axis=(1, 2)))
         if redo.size:
             weight[outlier] = 0.0
@@ -258,7 +262,8 @@ def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, 
             res["sigma"][ids] = fit.sigma_px[:, j]
             res["ex"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 1])
             res["ey"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 2])
-            res["ok"][ids] = fit.ok
+            with np.errstate(invalid="ignore"):
+                res["ok"][ids] = fit.ok[:, j] & (res["ex"][ids] < _MAX_ERR_PX) & (res["ey"][ids] < _MAX_ERR_PX)
             res["shift"][ids] = np.hypot(fit.x_px[:, j] - init_xy[:, j, 0], fit.y_px[:, j] - init_xy[:, j, 1])
             r2 = (xs[:, None, :] - fit.x_px[:, j, None, None]) ** 2 + (ys[:, :, None] - fit.y_px[:, j, None, None]) ** 2
             core = r2 <= (2.0 * fit.sigma_px[:, j, None, None]) ** 2
@@ -408,7 +413,7 @@ def split_blends(
         if ctx.gain_e_per_adu is not None:
             snr2 = fit2.flux / np.sqrt(noise[:, None] ** 2 / fit2.sum_p2 + np.maximum(fit2.flux, 0) / ctx.gain_e_per_adu)
     sep = np.hypot(fit2.x_px[:, 0] - fit2.x_px[:, 1], fit2.y_px[:, 0] - fit2.y_px[:, 1])
-    accept = fit1.ok & fit2.ok & (chi1 - chi2 > min_delta_chi2) & (sep >= min_separation_px)
+    accept = fit1.ok[:, 0] & fit2.ok.all(axis=1) & (chi1 - chi2 > min_delta_chi2) & (sep >= min_separation_px)
     accept &= np.all(snr2 >= min_snr, axis=1) & np.all(fit2.flux > 0, axis=1)
     for b in np.flatnonzero(accept):
         out["index"].append(candidates[b])

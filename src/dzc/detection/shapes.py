@@ -6,9 +6,10 @@ y = row (``img[y, x]``).
 Before fitting, every candidate's brightest pixel is compared with its
 neighbours (:func:`sharp_peaks`): with ``n`` the smaller of the mean of its
 left/right and of its up/down neighbours, a significant peak (> 8 noise) with
-``n`` below ``0.45`` of it cannot be a star of sigma >~0.7 px (a centred
-pixel-integrated Gaussian of sigma 0.7 px has 0.42, 1.7 px has 0.84; a hot
-pixel, a 1-3 pixel hit and a 1-px wide track in any direction ~0).  Such candidates are
+``n`` below ``0.45`` of it, or the diagonal analogue below ``0.45**2``, cannot
+be a star of sigma >~0.7 px (a centred pixel-integrated Gaussian of sigma
+0.7 px has 0.42 / 0.18, 1.7 px has 0.84 / 0.71; a hot pixel, a 1-3 pixel hit
+and a 1-px wide track in any direction ~0 in one of them).  Such candidates are
 rejected and their bright pixels masked for the fits of their neighbours
 (:func:`artefact_mask`).
 
@@ -170,36 +171,45 @@ def sharp_peaks(
     yp = yy[np.arange(len(best)), best]
     xp = xx[np.arange(len(best)), best]
     peak = image[yp, xp] - level_adu
+    orth, diag = pair_neighbour_level(image, xp, yp, level_adu)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = pair_neighbour_level(image, xp, yp, level_adu) / peak
-    sharp = (peak > min_significance * sigma_adu) & (ratio < max_neighbour_ratio)
+        sharp = (orth / peak < max_neighbour_ratio) | (diag / peak < max_neighbour_ratio**2)
+    sharp &= peak > min_significance * sigma_adu
     return sharp, xp, yp
 
 
-def pair_neighbour_level(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, level_adu) -> np.ndarray:
-    """min(mean of the left/right neighbours, mean of the up/down neighbours) - level.
+def pair_neighbour_level(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, level_adu) -> tuple[np.ndarray, np.ndarray]:
+    """Lowest mean of opposite neighbour pairs, orthogonal and diagonal, minus level.
 
-    Low for a hot pixel and for every pixel of a 1-px wide track in any
-    direction (across the track both neighbours are sky); for a star of
-    sigma 1.7 px ~0.84 of the pixel's own height.  Off-image or NaN
-    neighbours are left out of their pair's mean.
+    Returns ``(orth, diag)``: min(mean(left, right), mean(up, down)) and
+    min(mean(up-left, down-right), mean(up-right, down-left)).  Across a
+    1-px wide track in any direction, at a hot pixel and at the corner of an
+    L-shaped hit one of them is sky; for a star of sigma 1.7 px they are ~0.84
+    and ~0.71 of the pixel's own height, for sigma 0.7 px ~0.42 and ~0.18.
+    Off-image or NaN neighbours are left out of their pair's mean.
     """
     h, w = image.shape
     lvl = np.asarray(level_adu, dtype=float)
-    means = []
-    for pair in (((0, -1), (0, 1)), ((-1, 0), (1, 0))):
-        tot = np.zeros(np.shape(x_px))
-        cnt = np.zeros(np.shape(x_px))
-        for dy, dx in pair:
-            y2, x2 = y_px + dy, x_px + dx
-            ok = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
-            v = image[np.clip(y2, 0, h - 1), np.clip(x2, 0, w - 1)] - lvl
-            ok &= np.isfinite(v)
-            tot += np.where(ok, v, 0.0)
-            cnt += ok
-        with np.errstate(invalid="ignore", divide="ignore"):
-            means.append(np.where(cnt > 0, tot / cnt, np.nan))
-    return np.fmin(means[0], means[1])
+    out = []
+    for pairs in (
+        (((0, -1), (0, 1)), ((-1, 0), (1, 0))),
+        (((-1, -1), (1, 1)), ((-1, 1), (1, -1))),
+    ):
+        means = []
+        for pair in pairs:
+            tot = np.zeros(np.shape(x_px))
+            cnt = np.zeros(np.shape(x_px))
+            for dy, dx in pair:
+                y2, x2 = y_px + dy, x_px + dx
+                ok = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
+                v = image[np.clip(y2, 0, h - 1), np.clip(x2, 0, w - 1)] - lvl
+                ok &= np.isfinite(v)
+                tot += np.where(ok, v, 0.0)
+                cnt += ok
+            with np.errstate(invalid="ignore", divide="ignore"):
+                means.append(np.where(cnt > 0, tot / cnt, np.nan))
+        out.append(np.fmin(means[0], means[1]))
+    return out[0], out[1]
 
 
 def artefact_mask(
@@ -216,10 +226,11 @@ def artefact_mask(
     """Boolean image of the artefact pixels around each artefact peak (x_px, y_px).
 
     A pixel within ``radius_px`` (box) is marked when it is more than
-    ``k_sigma`` noise above the background and sharp: its excess over
-    :func:`pair_neighbour_level` exceeds ``sharpness`` times its own height (a
-    hot pixel or a pixel of a 1-px wide track ~1, a star of sigma 1.7 px
-    ~0.16), so the light of a star under a cosmic ray stays usable.
+    ``k_sigma`` noise above the background and sharp: the orthogonal
+    neighbour level (:func:`pair_neighbour_level`) below ``1 - sharpness`` of
+    its height, or the diagonal one below ``(1 - sharpness)**2`` (a hot pixel
+    or a pixel of a 1-px wide track ~0; a star of sigma 1.7 px 0.84 / 0.71),
+    so the light of a star under a cosmic ray stays usable.
     """
     mask = np.zeros(shape, dtype=bool)
     if len(x_px) == 0:
@@ -233,9 +244,10 @@ def artefact_mask(
     yy, xx = np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)
     lvl = level_adu[:, None]
     v = image[yy, xx] - lvl
-    nb = pair_neighbour_level(image, xx, yy, np.broadcast_to(lvl, v.shape))
+    orth, diag = pair_neighbour_level(image, xx, yy, np.broadcast_to(lvl, v.shape))
     with np.errstate(invalid="ignore"):
-        hot = inside & (v > k_sigma * sigma_adu[:, None]) & (v - nb > sharpness * v)
+        sharp = (orth < (1.0 - sharpness) * v) | (diag < (1.0 - sharpness) ** 2 * v)
+        hot = inside & (v > k_sigma * sigma_adu[:, None]) & sharp
     centre = radius_px * (2 * radius_px + 1) + radius_px
     hot[:, centre] = True  # the peak itself
     mask[yy[hot], xx[hot]] = True

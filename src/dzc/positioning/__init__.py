@@ -10,7 +10,10 @@ Method (what a digital zenith camera does)
 ------------------------------------------
 1. **Frame.** The identified stars' measured pixels are turned into level
    pixels with the frame's inclinometer tilt (:func:`dzc.camera.level_pixels`
-   about the nominal principal point). Their exact observed places
+   about the nominal principal point, with the focal length the affine fits
+   measure once the first pass has run: a tilt theta moves the image by
+   ``f theta``, so a 1 % focal-length error would otherwise leave 1 % of each
+   tilt in the zenith). Their exact observed places
    (:mod:`dzc.astrometry`: space motion to the frame's instant, precession-
    nutation, light deflection, annual and diurnal aberration, UT1-UTC, polar
    motion; no refraction) are computed for a *trial* station (first the
@@ -54,6 +57,10 @@ Modelled and not modelled
   offset (constant in the camera frame), which make a zenith error that turns
   with the camera. Collimation (CCD normal vs rotation axis) does not bias
   the result when the inclinometer reads the CCD axes.
+* Diurnal aberration: ``erfa.apco13`` puts it into the observer's velocity
+  (``astrom["v"]``, ``diurab = 0``); switching it off
+  (``Corrections(diurnal_aberration=False)``) puts the geocentric velocity
+  back (:func:`dzc.positioning.frames.astrom_with`).
 * Not modelled: anomalous and lateral refraction (tilted air layers shift the
   zenith directly), seeing beyond what the residuals show, optical distortion
   beyond affine, inclinometer scale errors and zero drift within a cycle,

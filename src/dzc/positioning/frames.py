@@ -5,6 +5,7 @@ All frames of a cycle are handled at once on padded (frames, stars) arrays.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, replace
 
 import erfa
@@ -17,6 +18,7 @@ from ..units import ARCSEC
 from .results import FramePosition, PositioningConfig
 
 _LN4 = 2.0 * np.log(2.0)  # median of a chi-square with 2 degrees of freedom
+_MIN_SIGMA_PX = 1e-3  # floor of the robust clipping scale: noise-free data are not clipped on rounding
 
 
 @dataclass(frozen=True)
@@ -28,9 +30,9 @@ class PreparedFrames:
     positions : (F,) frame positions
     instants : per frame
     valid : (F, S) bool, real stars
-    xy_px : (F, S, 2) level pixels (tilt corrected)
+    xy_px : (F, S, 2) measured pixels
     ra_rad, dec_rad, parallax_arcsec : (F, S) ICRS places moved to each frame's instant
-    tilt_arcsec : per frame (theta1, theta2) used, or None
+    tilt_arcsec : per frame (theta1, theta2) used for the tilt correction (arcsec), or None
     star_frame, star_slot : frame and slot of each valid star (flat order)
     """
 
@@ -48,6 +50,21 @@ class PreparedFrames:
     def __len__(self) -> int:
         return len(self.positions)
 
+    def level_px(self, focal_length_px: float, principal_px: np.ndarray) -> np.ndarray:
+        """Level pixels (F, S, 2): :func:`dzc.camera.level_pixels` with each frame's tilt.
+
+        The focal length is the one the affine fits measure (after the first pass):
+        the image of a tilt of theta moves by ``f theta``, so a 1 % error of the
+        nominal focal length would leave 1 % of each frame's tilt in its zenith.
+        """
+        out = self.xy_px.copy()
+        for k, tilt in enumerate(self.tilt_arcsec):
+            if tilt is not None:
+                n = int(self.valid[k].sum())
+                out[k, :n] = level_pixels(self.xy_px[k, :n], tilt[0] * ARCSEC, tilt[1] * ARCSEC,
+                                          focal_length_px, principal_px)
+        return out
+
 
 _ID_INDEX: dict = {}
 
@@ -64,13 +81,12 @@ def _catalog_rows(catalog: Catalog, ids: np.ndarray) -> np.ndarray:
 
 
 def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
-    """Level pixels and catalog places of each identified frame.
+    """Measured pixels, tilts and catalog places (moved to each frame's instant) of each identified frame.
 
     Returns ``(PreparedFrames, skipped)``; ``skipped`` maps position -> FramePosition of frames
     that cannot give a zenith.
     """
     camera = cycle.camera
-    f, pp = camera.focal_length_px, camera.principal_px
     by_pos = {fr.position: fr for fr in result.frames}
     skipped: dict[int, FramePosition] = {}
     rows = []
@@ -102,7 +118,6 @@ def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
         tilt = None
         if config.use_tilt and frame.tilt_arcsec is not None:
             t1, t2 = inclinometer_to_tilt(frame.tilt_arcsec[0], frame.tilt_arcsec[1], camera.inclinometer_angle_deg)
-            xy = level_pixels(xy, t1, t2, f, pp)
             tilt = (t1 / ARCSEC, t2 / ARCSEC)
         ra, dec, px = propagate(catalog.stars[cat], catalog.epoch_jyear, instant.jyear)
         rows.append((frame.position, instant, xy, ra, dec, px, tilt))
@@ -205,10 +220,10 @@ def _affine_batch(XY, xy, w):
     return coef, inv_normal, center, good, design
 
 
-def fit_frames(XY: np.ndarray, prep: PreparedFrames, principal_px: np.ndarray, focal_length_px: float,
-               config: PositioningConfig) -> FrameFits:
-    """Affine fit of each frame with iterative clipping of stars on a robust scale, then the zenith."""
-    xy = prep.xy_px
+def fit_frames(XY: np.ndarray, xy: np.ndarray, prep: PreparedFrames, principal_px: np.ndarray,
+               focal_length_px: float, config: PositioningConfig) -> FrameFits:
+    """Affine fit of each frame (tangent-plane ``XY`` -> level pixels ``xy``, both (F, S, 2)) with
+    iterative clipping of stars on a robust scale, then the zenith."""
     valid = prep.valid
     keep = valid.copy()
     for _round in range(config.max_clip_rounds):
@@ -216,10 +231,12 @@ def fit_frames(XY: np.ndarray, prep: PreparedFrames, principal_px: np.ndarray, f
         resid = xy - design @ coef
         r2 = np.sum(resid**2, axis=-1)
         n = keep.sum(axis=1)
-        med = np.nanmedian(np.where(keep, r2, np.nan), axis=1) if keep.any() else np.zeros(len(n))
+        with warnings.catch_warnings():  # a frame with no star kept: NaN, handled below
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(np.where(keep, r2, np.nan), axis=1)
         # per-axis variance on a robust scale; residuals of kept stars shrink by 1 - 3/n on average
         sig2 = np.nan_to_num(med) / _LN4 / np.clip(1.0 - 3.0 / np.maximum(n, 4), 0.25, 1.0)
-        sig2 = np.maximum(sig2, 1e-12)
+        sig2 = np.maximum(sig2, _MIN_SIGMA_PX**2)
         new = valid & (r2 <= config.star_clip_sigma**2 * sig2[:, None])
         if np.array_equal(new, keep):
             break

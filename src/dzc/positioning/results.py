@@ -81,6 +81,14 @@ def _num(v, digits: int | None = None):
     return round(v, digits) if digits is not None else v
 
 
+def _cov_doc(sigma_north: float, sigma_east: float, corr: float):
+    """``[[nn, ne], [en, ee]]`` in arcsec^2, or None."""
+    if not all(math.isfinite(v) for v in (sigma_north, sigma_east, corr)):
+        return None
+    ne = corr * sigma_north * sigma_east
+    return [[_num(sigma_north**2, 8), _num(ne, 8)], [_num(ne, 8), _num(sigma_east**2, 8)]]
+
+
 @dataclass(frozen=True)
 class FramePosition:
     """One frame's part in the station solution.
@@ -95,6 +103,7 @@ class FramePosition:
     zenith_lat_deg, zenith_lon_deg : the frame's own plumb line (nominal principal point)
     corrected_lat_deg, corrected_lon_deg : the same with the fitted offset ``b`` taken out
     sigma_east_arcsec, sigma_north_arcsec : formal uncertainty of the frame's zenith (from its fit)
+    corr : correlation of the frame zenith's east and north errors
     residual_east_arcsec, residual_north_arcsec : corrected zenith minus station (the frame's cycle-fit residual)
     normalised_residual : 2-D residual in (robustly scaled) sigmas, compared with ``outlier_sigma``
     tilt_arcsec : (theta1, theta2) used for the tilt correction, None when not corrected
@@ -113,6 +122,7 @@ class FramePosition:
     corrected_lon_deg: float = math.nan
     sigma_east_arcsec: float = math.nan
     sigma_north_arcsec: float = math.nan
+    corr: float = math.nan
     residual_east_arcsec: float = math.nan
     residual_north_arcsec: float = math.nan
     normalised_residual: float = math.nan
@@ -143,6 +153,8 @@ class FramePosition:
             "corrected_lon_deg": _num(self.corrected_lon_deg, 10),
             "sigma_east_arcsec": _num(self.sigma_east_arcsec, 5),
             "sigma_north_arcsec": _num(self.sigma_north_arcsec, 5),
+            "corr": _num(self.corr, 4),
+            "cov_arcsec2": _cov_doc(self.sigma_north_arcsec, self.sigma_east_arcsec, self.corr),
             "residual_east_arcsec": _num(self.residual_east_arcsec, 5),
             "residual_north_arcsec": _num(self.residual_north_arcsec, 5),
             "normalised_residual": _num(self.normalised_residual, 3),
@@ -260,7 +272,10 @@ class StationResult:
             "lat_sigma_arcsec": _num(self.lat_sigma_arcsec, 5),
             "lon_sigma_arcsec": _num(self.lon_sigma_arcsec, 5),
             "east_sigma_arcsec": _num(self.east_sigma_arcsec, 5),
+            "sigma_north_arcsec": _num(self.lat_sigma_arcsec, 5),
+            "sigma_east_arcsec": _num(self.east_sigma_arcsec, 5),
             "east_north_correlation": _num(self.east_north_correlation, 4),
+            "cov_arcsec2": _cov_doc(self.lat_sigma_arcsec, self.east_sigma_arcsec, self.east_north_correlation),
             "n_frames": int(self.n_frames),
             "n_stars": int(self.n_stars),
             "xi_arcsec": _num(self.xi_arcsec, 5),

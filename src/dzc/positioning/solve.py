@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -94,7 +93,8 @@ def combine_frames(fits: FrameFits, focal_length_px: float, config: PositioningC
             reason = "not requested (estimate_offset=False)"
         elif used.sum() < 2 or spread < config.min_rotation_spread:
             reason = (f"the frames' orientations span too little (spread {spread:.3f} < "
-                      f"{config.min_rotation_spread}): the offset is not separated from the station and is in the result")
+                      f"{config.min_rotation_spread}): the offset is not separated from the station "
+                      "and is in the result")
         with_offset = reason is None
         x, inv_normal, normal, design, resid, z2, chi2, dof = _solve(y, W, C, G, used, with_offset)
         finite = used & np.isfinite(z2)
@@ -173,30 +173,30 @@ def position_cycle(cycle: "CycleInput", result: "CycleResult",
     if len(prep) < config.min_frames:
         return failure(f"only {len(prep)} frames with identified stars (need {config.min_frames})")
     trial = cycle.site
+    f_level = f  # focal length of the tilt correction: the fitted one after the first pass
     converged, change_mas, iterations = False, float("nan"), 0
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        for iterations in range(1, config.max_iterations + 1):
-            basis = enu_basis_itrs(trial.lat_rad, trial.lon_rad)
-            XY = observed_tangent(prep, trial, config.corrections, f)
-            fits = fit_frames(XY, prep, pp, f, config)
-            if fits.ok.sum() < config.min_frames:
-                bad = {int(p): FramePosition(int(p), "skipped", r) for p, r, o in
-                       zip(prep.positions, fits.reason, fits.ok) if not o}
-                return failure(f"only {int(fits.ok.sum())} frames could be fitted (need {config.min_frames})", bad)
-            cfit = combine_frames(fits, f, config)
-            d_rad = cfit.x[:2] * ARCSEC
-            lat, lon = tangent_to_latlon(d_rad, basis)
-            change_mas = float(np.hypot(*d_rad) / MAS)
-            fit_basis, trial = basis, Site(float(lat), float(lon), cycle.site.height_m)
-            if change_mas < config.convergence_mas:
-                converged = True
-                break
+    for iterations in range(1, config.max_iterations + 1):
+        basis = enu_basis_itrs(trial.lat_rad, trial.lon_rad)
+        XY = observed_tangent(prep, trial, config.corrections, f)
+        fits = fit_frames(XY, prep.level_px(f_level, pp), prep, pp, f, config)
+        if fits.ok.sum() < config.min_frames:
+            bad = {int(p): FramePosition(int(p), "skipped", r) for p, r, o in
+                   zip(prep.positions, fits.reason, fits.ok) if not o}
+            return failure(f"only {int(fits.ok.sum())} frames could be fitted (need {config.min_frames})", bad)
+        cfit = combine_frames(fits, f, config)
+        f_level = f * float(np.median(np.sqrt(np.abs(np.linalg.det(fits.matrix[fits.ok])))))
+        d_rad = cfit.x[:2] * ARCSEC
+        lat, lon = tangent_to_latlon(d_rad, basis)
+        change_mas = float(np.hypot(*d_rad) / MAS)
+        fit_basis, trial = basis, Site(float(lat), float(lon), cycle.site.height_m)
+        if change_mas < config.convergence_mas:
+            converged = True
+            break
     return _station(cycle, config, prep, skipped, fits, cfit, fit_basis, trial, iterations, converged, change_mas,
-                    (time.perf_counter() - t_start) * 1000)
+                    f_level, (time.perf_counter() - t_start) * 1000)
 
 
-def _station(cycle, config, prep, skipped, fits, cfit, basis, station, iterations, converged, change_mas, ms):
+def _station(cycle, config, prep, skipped, fits, cfit, basis, station, iterations, converged, change_mas, f_fit, ms):
     f = cycle.camera.focal_length_px
     geo = cycle.site
     lat_deg = station.lat_deg
@@ -231,6 +231,7 @@ def _station(cycle, config, prep, skipped, fits, cfit, basis, station, iteration
             corrected_lat_deg=float(np.rad2deg(cor_lat[k])),
             corrected_lon_deg=geo.lon_deg + float(wrap_deg(np.rad2deg(cor_lon[k]) - geo.lon_deg)),
             sigma_east_arcsec=float(sig[0]), sigma_north_arcsec=float(sig[1]),
+            corr=float(fits.cov_rad2[k, 0, 1] / ARCSEC**2 / (sig[0] * sig[1])),
             residual_east_arcsec=float(cfit.residual[k, 0]), residual_north_arcsec=float(cfit.residual[k, 1]),
             normalised_residual=float(cfit.normalised[k]), tilt_arcsec=prep.tilt_arcsec[k],
             rotation_deg=float(np.rad2deg(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))))
@@ -241,7 +242,8 @@ def _station(cycle, config, prep, skipped, fits, cfit, basis, station, iteration
         "position_ms": ms,
         "n_frames_fitted": int(fits.ok.sum()),
         "n_stars_clipped": int((prep.valid & ~fits.keep)[fits.ok].sum()),
-        "focal_length_px": float(f),
+        "nominal_focal_length_px": float(f),
+        "fitted_focal_length_px": float(f_fit),
     }
     return StationResult(
         lat_deg=lat_deg, lon_deg=lon_deg,

@@ -12,9 +12,22 @@ import tempfile
 from pathlib import Path
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _temp_for(path: Path) -> tuple[int, str]:
+    """A temporary file next to ``path``, with the permissions a plain ``open`` would give
+    (mkstemp makes it 0600, which would hide a report from a web server or a colleague)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    return tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())
+    except OSError:
+        pass
+    return fd, tmp
 
 
 def _discard(tmp: str) -> None:

@@ -224,10 +224,11 @@ def _summary_section(doc: dict) -> str:
 def _common_table_section(doc: dict) -> str:
     """Common stars per frame, as the seed paper's Table 4."""
     rows = []
-    tot_c = tot_n = 0
+    tot_c = tot_n = tot_id = 0
     for fr in doc.get("frames") or []:
         s = fr.get("stats") or {}
         _, n_id = _counts(fr)
+        tot_id += n_id
         failed = fr.get("status") != "identified"
         cls = ' class="failed"' if failed else ""
         if _is_anchor_frame(doc, fr):
@@ -235,6 +236,8 @@ def _common_table_section(doc: dict) -> str:
         else:
             common, new = s.get("n_common"), s.get("n_new")
             src = fr.get("anchor")
+            if src is None and not failed:
+                src = "triangles"  # independent mode, or a fallback from prediction
             if _is_num(common):
                 tot_c += common
             if _is_num(new):
@@ -242,8 +245,8 @@ def _common_table_section(doc: dict) -> str:
         rows.append(f"<tr{cls}>{_cell(fr.get('position'))}{_cell(src, num=True)}{_cell(n_id)}{_cell(common, num=True)}"
                     f"{_cell(new, num=True)}{_cell(s.get('common_residual_max_px'), 3)}"
                     f"{_cell(s.get('prediction_rms_px'), 3)}</tr>")
-    foot = (f'<tr><td>total</td><td></td><td class="n">{esc(fmt((doc.get("stats") or {}).get("n_identified_stars")))}'
-            f'</td><td class="n">{tot_c}</td><td class="n">{tot_n}</td><td></td><td></td></tr>')
+    foot = (f'<tr><td>total</td><td></td><td class="n">{tot_id}</td><td class="n">{tot_c}</td>'
+            f'<td class="n">{tot_n}</td><td></td><td></td></tr>')
     return ('<h2 id="common">Common stars per frame</h2>'
             + _table(["frame", "predicted from", "identified", "common stars", "new stars", "residual max (px)",
                       "prediction rms (px)"], rows, foot) +

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse, Rectangle
 
@@ -80,12 +81,14 @@ def _finish(fig: Figure, path, dpi: int = DPI) -> Path:
         fig.clear()  # drop every artist now; the figure was never registered with pyplot
 
 
-def _sensor_axes(ax, size: tuple[int, int], margin: float = 0.03, labels: bool = True) -> None:
+def _sensor_axes(ax, size: tuple[int, int], margin: float = 0.03, labels: bool = True,
+                 bottom: float | None = None) -> None:
     w, h = size
     ax.add_patch(Rectangle((-0.5, -0.5), w, h, fill=False, edgecolor="0.2", linewidth=1.0, zorder=0))
     mx, my = margin * w, margin * h
+    mb = my if bottom is None else bottom * h
     ax.set_xlim(-0.5 - mx, w - 0.5 + mx)
-    ax.set_ylim(h - 0.5 + my, -0.5 - my)  # y grows downward, origin upper left
+    ax.set_ylim(h - 0.5 + mb, -0.5 - my)  # y grows downward, origin upper left
     ax.set_aspect("equal")
     if labels:
         ax.set_xlabel(X_LABEL, fontsize=8)
@@ -167,8 +170,10 @@ def plot_frame(frame: dict, path, *, camera: tuple[int, int] | None = None, n_la
         order = np.argsort(-np.nan_to_num(flux, nan=-np.inf))
         chosen = [k for k in order if ident[k]][:n_labels]
         for k in chosen:
-            ax.annotate(str(ids[k]), (xy[k, 0], xy[k, 1]), xytext=(4, -4), textcoords="offset points",
-                        fontsize=7, color="0.1", zorder=4)
+            right = xy[k, 0] > 0.85 * size[0]  # keep labels near the right edge inside the sensor
+            ax.annotate(str(ids[k]), (xy[k, 0], xy[k, 1]), xytext=(-4 if right else 4, -4),
+                        textcoords="offset points", ha="right" if right else "left", fontsize=7, color="0.1",
+                        zorder=4)
     ax.set_title(_frame_title(frame), fontsize=9)
     if frame.get("status") != "identified":
         reason = frame.get("reason") or (frame.get("stats") or {}).get("fallback_reason") or "no reason given"
@@ -177,8 +182,10 @@ def plot_frame(frame: dict, path, *, camera: tuple[int, int] | None = None, n_la
                 bbox=dict(boxstyle="round", facecolor="white", edgecolor="tab:red", alpha=0.9), zorder=5)
     handles, _ = ax.get_legend_handles_labels()
     if handles:
+        n_lab = min(n_labels, int(ident.sum()))
         ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False,
-                  title=f"ids: {min(n_labels, int(ident.sum()))} brightest labelled", title_fontsize=7)
+                  title=f"catalog ids of the {n_lab} brightest\nidentified stars labelled" if n_lab else None,
+                  title_fontsize=7)
     return _finish(fig, path, dpi)
 
 
@@ -200,18 +207,16 @@ def plot_common(frame: dict, path, *, camera: tuple[int, int] | None = None, exa
     if exaggeration is None:
         p95 = float(np.percentile(mag[ok], 95)) if ok.any() else 0.0
         exaggeration = nice_number(0.04 * max(size) / p95) if p95 > 0 else 1.0
-    fig = _figure(11.0, 5.4)
-    ax = fig.add_axes([0.07, 0.11, 0.5, 0.78])
+    fig = _figure(11.0, 6.0)
+    ax = fig.add_axes([0.07, 0.2, 0.5, 0.72])
     _sensor_axes(ax, size)
     n = len(c["x"])
     if n:
-        for k in range(n):
-            ax.plot([c["anchor_x"][k], c["x"][k]], [c["anchor_y"][k], c["y"][k]], color="0.6", lw=0.5, alpha=0.6,
-                    zorder=1)
-            if ok[k]:
-                ax.plot([c["predicted_x"][k], c["predicted_x"][k] + exaggeration * dx[k]],
-                        [c["predicted_y"][k], c["predicted_y"][k] + exaggeration * dy[k]],
-                        color="tab:red", lw=1.2, zorder=4)
+        travel = np.stack([np.column_stack([c["anchor_x"], c["anchor_y"]]), np.column_stack([c["x"], c["y"]])], axis=1)
+        ax.add_collection(LineCollection(travel, colors="0.6", linewidths=0.5, alpha=0.6, zorder=1))
+        p0 = np.column_stack([c["predicted_x"], c["predicted_y"]])[ok]
+        err = np.stack([p0, p0 + exaggeration * np.column_stack([dx, dy])[ok]], axis=1)
+        ax.add_collection(LineCollection(err, colors="tab:red", linewidths=1.2, zorder=4))
         ax.scatter(c["anchor_x"], c["anchor_y"], marker="s", s=22, facecolors="none", edgecolors="tab:blue",
                    linewidths=0.8, label="in the anchor frame", zorder=2)
         ax.scatter(c["predicted_x"], c["predicted_y"], marker="+", s=40, c="tab:orange", linewidths=1.0,
@@ -219,7 +224,7 @@ def plot_common(frame: dict, path, *, camera: tuple[int, int] | None = None, exa
         ax.scatter(c["x"], c["y"], marker="o", s=9, c="black", edgecolors="none", label="measured (this frame)",
                    zorder=5)
         ax.plot([], [], color="tab:red", lw=1.2, label=f"predicted → measured, ×{exaggeration:g}")
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, fontsize=7, frameon=False)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, fontsize=7, frameon=False)
     else:
         ax.text(0.5, 0.5, "no common stars", transform=ax.transAxes, ha="center", va="center", fontsize=10)
     pos, anchor = frame.get("position", "?"), frame.get("anchor")
@@ -227,10 +232,11 @@ def plot_common(frame: dict, path, *, camera: tuple[int, int] | None = None, exa
                  fontsize=9)
     ax.set_xlabel(X_LABEL + "  (anchor positions: anchor-frame pixels)", fontsize=7)
 
-    bx = fig.add_axes([0.64, 0.2, 0.33, 0.66])
+    bx = fig.add_axes([0.64, 0.25, 0.33, 0.6])
     if ok.any():
-        for k in np.flatnonzero(ok):
-            bx.plot([0, dx[k]], [0, dy[k]], color="tab:red", lw=0.7, alpha=0.7)
+        d = np.column_stack([dx, dy])[ok]
+        bx.add_collection(LineCollection(np.stack([np.zeros_like(d), d], axis=1), colors="tab:red",
+                                         linewidths=0.7, alpha=0.7))
         bx.scatter(dx[ok], dy[ok], s=10, c="black", zorder=3)
         rms = float(np.sqrt(np.mean(mag[ok] ** 2)))
         lim = 1.15 * max(float(np.max(mag[ok])), 1e-3)
@@ -289,19 +295,21 @@ def plot_residuals(doc: dict, path, *, exaggeration: float | None = None, key_px
     fig.subplots_adjust(left=0.08, right=0.98, bottom=0.06, top=top, wspace=0.25, hspace=0.35)
     for i, (fr, x, y, u, v) in enumerate(data):
         ax = fig.add_subplot(nrows, ncols, i + 1)
-        _sensor_axes(ax, size, labels=False)
+        _sensor_axes(ax, size, labels=False, bottom=0.14)  # room below the sensor for the scale arrow
         q = ax.quiver(x, y, u, v, angles="xy", scale_units="xy", scale=1.0 / exaggeration, width=0.006,
                       color="tab:red", zorder=3)
         ax.scatter(x, y, s=4, c="black", zorder=2)
-        ax.quiverkey(q, 0.12, 0.06, key_px, f"{key_px:g} px", labelpos="E", coordinates="axes",
+        ax.quiverkey(q, 0.08, 0.045, key_px, f"{key_px:g} px", labelpos="E", coordinates="axes",
                      fontproperties={"size": 7})
         rms = float(np.sqrt(np.mean(u ** 2 + v ** 2))) if len(u) else float("nan")
         anchor = fr.get("anchor")
         ax.set_title(f"frame {fr.get('position', '?')} (anchor {anchor if anchor is not None else '—'}): "
                      f"n {len(u)}, rms {rms:.3f} px", fontsize=7)
-        if i % ncols == 0:
+        left, bottom_row = i % ncols == 0, i >= n - ncols
+        ax.tick_params(labelleft=left, labelbottom=bottom_row)
+        if left:
             ax.set_ylabel("y (px, down)", fontsize=7)
-        if i >= n - ncols:
+        if bottom_row:
             ax.set_xlabel("x (px, right)", fontsize=7)
     fig.suptitle(f"Refit residuals of the common stars (measured − refitted prediction); vectors ×{exaggeration:g}, "
                  f"scale arrow {key_px:g} px", fontsize=9)
@@ -397,10 +405,10 @@ def plot_station(doc: dict, path, *, k_sigma: float = 2.0, dpi: int = DPI) -> Pa
         ax.annotate(str(p["position"]), (e, nn), xytext=(4, 3), textcoords="offset points", fontsize=7, color=color)
     sn, se = station_sigmas_arcsec(st)
     if sn is not None and se is not None:
-        ell = _ellipse_en(np.diag([sn * sn, se * se]), k_sigma, fill=False, edgecolor="black", lw=1.8)
+        ell = _ellipse_en(np.diag([sn * sn, se * se]), k_sigma, fill=False, edgecolor="black", lw=1.8, zorder=6)
         ax.add_patch(ell)
         ext.append(k_sigma * max(sn, se))
-    ax.plot(0, 0, marker="*", color="black", ms=11, ls="none")
+    ax.plot(0, 0, marker="*", color="black", ms=8, ls="none", zorder=5)
     lim = 1.15 * max(ext) if max(ext) > 0 else 1.0
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
@@ -411,11 +419,11 @@ def plot_station(doc: dict, path, *, k_sigma: float = 2.0, dpi: int = DPI) -> Pa
     ax.set_ylabel("north offset from the station (arcsec)", fontsize=8)
     ax.tick_params(labelsize=7)
     n_out = sum(p["outlier"] for p in pts)
-    ax.set_title(f"Zenith per frame around the station: {len(pts)} frames, {n_out} outliers; "
+    ax.set_title(f"Zenith per frame around the station: {len(pts)} frames, {n_out} outlier{'' if n_out == 1 else 's'}; "
                  f"{k_sigma:g}σ ellipses", fontsize=9)
     ax.plot([], [], "o", color="tab:blue", ms=4, label="frame zenith")
     ax.plot([], [], "x", color="tab:red", ms=7, mew=1.5, label="outlier (rejected)")
-    ax.plot([], [], "*", color="black", ms=11, label="station")
+    ax.plot([], [], "*", color="black", ms=8, label="station")
     ax.plot([], [], color="black", lw=1.8, label=f"station {k_sigma:g}σ")
     ax.plot([], [], color="tab:blue", lw=0.8, label=f"frame {k_sigma:g}σ")
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)

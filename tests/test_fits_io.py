@@ -1,0 +1,144 @@
+"""Tests of FITS frame input/output (dzc.io.fits).
+
+Pixel convention: 0-based ``data[y, x]``; FITS pixel (i, j) (1-based,
+NAXIS1 = width) is our (i - 1, j - 1).
+"""
+
+import os
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from dzc.io.fits import FitsError, FitsFrame, frame_time_utc, read_fits_image, write_fits_image
+
+
+def _marker_image(height=48, width=64):
+    data = np.full((height, width), 1000, dtype=np.uint16)
+    data[5, 40] = 60000  # row y=5, column x=40: above 32767, needs BZERO
+    data[30, 7] = 123
+    return data
+
+
+def test_uint16_round_trip_keeps_values_and_orientation(tmp_path):
+    path = tmp_path / "frame.fits"
+    data = _marker_image()
+    write_fits_image(path, data, {"DATE-OBS": "2024-03-01T12:00:00", "EXPTIME": (2.0, "exposure [s]")})
+    with fits.open(path) as hdul:
+        hdr = hdul[0].header
+        assert hdr["BITPIX"] == 16 and hdr["BZERO"] == 32768
+        assert (hdr["NAXIS1"], hdr["NAXIS2"]) == (64, 48)  # NAXIS1 is x (width)
+    frame = read_fits_image(path)
+    assert isinstance(frame, FitsFrame)
+    assert frame.data.dtype == np.float32 and frame.data.shape == (48, 64)
+    np.testing.assert_array_equal(frame.data, data.astype(np.float32))
+    assert frame.data[5, 40] == 60000.0 and frame.data[30, 7] == 123.0
+    assert frame.header["EXPTIME"] == 2.0
+
+
+def test_write_is_atomic_and_overwrites(tmp_path):
+    path = tmp_path / "f.fits"
+    write_fits_image(path, _marker_image(), {})
+    write_fits_image(path, np.zeros((4, 5), dtype=np.uint16) + 7, {})
+    assert read_fits_image(path).data.shape == (4, 5)
+    assert sorted(os.listdir(tmp_path)) == ["f.fits"]  # no temporary file left behind
+    with pytest.raises(FitsError, match="uint16"):
+        write_fits_image(tmp_path / "g.fits", np.full((4, 4), -1, dtype=np.int32), {})
+    with pytest.raises(FitsError, match="2-D or 3-D"):
+        write_fits_image(tmp_path / "g.fits", np.zeros(4, dtype=np.uint16), {})
+
+
+def test_bscale_bzero_applied(tmp_path):
+    path = tmp_path / "scaled.fits"
+    raw = np.arange(12, dtype=np.int16).reshape(3, 4)
+    hdu = fits.PrimaryHDU(raw)
+    hdu.header["BSCALE"] = 2.0
+    hdu.header["BZERO"] = 10.0
+    hdu.writeto(path)
+    # astropy rescales on write when BSCALE/BZERO are set after construction; read back raw to know
+    with fits.open(path, do_not_scale_image_data=True) as hdul:
+        stored = hdul[0].data.astype(float)
+        bscale, bzero = hdul[0].header.get("BSCALE", 1.0), hdul[0].header.get("BZERO", 0.0)
+    frame = read_fits_image(path)
+    np.testing.assert_allclose(frame.data, stored * bscale + bzero)
+    assert frame.data.dtype == np.float32
+
+
+def test_float_image_and_named_extension(tmp_path):
+    path = tmp_path / "mef.fits"
+    sci = np.random.default_rng(0).normal(100, 5, (20, 30)).astype(np.float32)
+    fits.HDUList([fits.PrimaryHDU(), fits.ImageHDU(np.ones((5, 5), np.float32), name="DQ"), fits.ImageHDU(sci, name="SCI")]).writeto(path)
+    assert read_fits_image(path).data.shape == (5, 5)  # first image HDU with 2-D data
+    np.testing.assert_array_equal(read_fits_image(path, hdu="SCI").data, sci)
+    np.testing.assert_array_equal(read_fits_image(path, hdu=2).data, sci)
+    with pytest.raises(FitsError, match="mef.fits: no HDU 'NOPE'"):
+        read_fits_image(path, hdu="NOPE")
+
+
+def test_cube_needs_plane(tmp_path):
+    path = tmp_path / "cube.fits"
+    cube = (np.arange(3 * 10 * 12).reshape(3, 10, 12) + 1).astype(np.float32)
+    fits.PrimaryHDU(cube).writeto(path)
+    with pytest.raises(FitsError, match=r"cube\.fits: .*3-D cube of 3 planes"):
+        read_fits_image(path)
+    np.testing.assert_array_equal(read_fits_image(path, plane=2).data, cube[2])
+    with pytest.raises(FitsError, match="out of range"):
+        read_fits_image(path, plane=3)
+
+
+def test_not_fits_truncated_missing(tmp_path):
+    junk = tmp_path / "notes.fits"
+    junk.write_text("this is not a FITS file\n" * 200)
+    with pytest.raises(FitsError, match="notes.fits"):
+        read_fits_image(junk)
+    good = tmp_path / "good.fits"
+    write_fits_image(good, np.full((200, 300), 500, dtype=np.uint16), {})
+    truncated = tmp_path / "truncated.fits"
+    truncated.write_bytes(good.read_bytes()[: 2880 + 40000])
+    with pytest.raises(FitsError, match="truncated.fits") as info:
+        read_fits_image(truncated)
+    assert "\n" not in str(info.value)
+    empty = tmp_path / "empty.fits"
+    empty.write_bytes(b"")
+    with pytest.raises(FitsError, match="empty.fits"):
+        read_fits_image(empty)
+    with pytest.raises(FitsError, match="missing.fits: no such file"):
+        read_fits_image(tmp_path / "missing.fits")
+    assert issubclass(FitsError, ValueError)
+
+
+def test_all_zero_and_all_nan_rejected(tmp_path):
+    zero = tmp_path / "zero.fits"
+    write_fits_image(zero, np.zeros((10, 10), dtype=np.uint16), {})
+    with pytest.raises(FitsError, match="zero.fits: all pixels are zero"):
+        read_fits_image(zero)
+    nan = tmp_path / "nan.fits"
+    fits.PrimaryHDU(np.full((10, 10), np.nan, dtype=np.float32)).writeto(nan)
+    with pytest.raises(FitsError, match="nan.fits: all pixels are NaN"):
+        read_fits_image(nan)
+
+
+def test_mid_exposure_time_rules():
+    t, note = frame_time_utc({"DATE-OBS": "2024-03-01T12:00:00", "EXPTIME": 3.0})
+    assert t == "2024-03-01T12:00:01.500000" and "start" in note and "EXPTIME/2" in note
+    t, note = frame_time_utc({"DATE-OBS": "2024-03-01T12:00:00"})
+    assert t == "2024-03-01T12:00:00.000000" and "no EXPTIME" in note
+    t, note = frame_time_utc({"DATE-OBS": "2024-03-01T12:00:00", "EXPTIME": 3.0, "DATE-MID": "2024-03-01T12:00:05.25"})
+    assert t == "2024-03-01T12:00:05.250000" and note.startswith("DATE-MID")
+    t, note = frame_time_utc({"MJD-MID": 60000.5})
+    assert t == "2023-02-25T12:00:00.000000" and note.startswith("MJD-MID")
+    t, note = frame_time_utc({"DATE-OBS": "2024-03-01", "TIME-OBS": "01:02:03", "EXPTIME": 2.0})
+    assert t == "2024-03-01T01:02:04.000000"
+    t, note = frame_time_utc({"DATE-OBS": "2024-03-01T00:01:09.184", "TIMESYS": "TT"})
+    assert t == "2024-03-01T00:00:00.000000"  # TT - UTC = 69.184 s in 2024
+    assert frame_time_utc({}) == (None, "no time keyword (DATE-MID, MJD-MID, DATE-OBS, MJD-OBS)")
+    t, note = frame_time_utc({"DATE-OBS": "not a date"})
+    assert t is None and "unparseable" in note
+
+
+def test_time_read_from_file(tmp_path):
+    path = tmp_path / "t.fits"
+    write_fits_image(path, _marker_image(), {"DATE-OBS": "2024-03-01T12:00:00.000", "EXPTIME": 1.0})
+    frame = read_fits_image(path)
+    assert frame.time_utc == "2024-03-01T12:00:00.500000"
+    assert "EXPTIME/2" in frame.time_note
