@@ -36,6 +36,11 @@ SIMULATE_EPILOG = """examples:
   dzc simulate sim/ --principal-offset 30 -20 --collimation 60 0 --seed 7
 """
 
+REPORT_EPILOG = """examples:
+  dzc solve cycle/manifest.json --out results/ --no-report
+  dzc report results/              writes results/report.html and results/plots/*.png
+"""
+
 BENCH_EPILOG = """examples:
   dzc bench                 all benchmarks (catalog, identify, cycle, memory)
   dzc bench identify cycle  only those
@@ -59,6 +64,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--mode", choices=("common", "independent"), default="common",
                    help="common: anchors + common-star prediction (default); independent: every frame on its own")
     s.add_argument("--out", metavar="DIR", help="write result.json (and more) into DIR")
+    s.add_argument("--no-report", action="store_true", help="with --out: skip report.html and its plots")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.add_argument("--verbose", action="store_true", help="log each frame to stderr")
 
@@ -90,7 +96,12 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--images", action="store_true", help="also render 16-bit FITS frames and point the manifest at them")
 
-    sub.add_parser("demo", help="simulate a cycle and solve it, printing the result")
+    r = sub.add_parser("report", help="(re)build DIR/report.html from DIR/result.json", epilog=REPORT_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Draw the plots and write report.html of a solved cycle's output folder.")
+    r.add_argument("folder", metavar="DIR", help="a folder written by 'dzc solve --out DIR'")
+
+    sub.add_parser("demo", help="solve a bundled simulated cycle (star lists and images), print the result and write a report")
 
     b = sub.add_parser("bench", help="measure speed and memory", epilog=BENCH_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -112,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
             return _simulate(args)
         if args.command == "demo":
             return _demo()
+        if args.command == "report":
+            return _report(args)
         if args.command == "bench":
             from .bench import run_benchmarks
 
@@ -218,6 +231,10 @@ def _solve(args) -> int:
 
             out = Path(args.out) if len(paths) == 1 else Path(args.out) / _cycle_folder_name(path, paths)
             write_outputs(out, cycle, result, doc)
+            if not args.no_report:
+                from .report import write_report
+
+                write_report(out, doc)
         if not args.json:
             print(format_summary(doc, cycle))
             if len(paths) > 1:
@@ -308,6 +325,20 @@ def _simulate(args) -> int:
         bar.close()
         print(f"wrote {len(sim.frames)} FITS frames; the star lists stay in {Path(args.out) / 'manifest-stars.json'}")
     print(f"wrote {manifest} ({len(sim.frames)} frames, truth in {Path(args.out) / 'truth.json'})")
+    return 0
+
+
+def _report(args) -> int:
+    from .report import report_from_dir
+
+    folder = Path(args.folder)
+    if not (folder / "result.json").is_file():
+        raise CliError(f"{folder}: no result.json (run 'dzc solve MANIFEST --out {folder}' first)")
+    try:
+        path = report_from_dir(folder)
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise CliError(f"{folder / 'result.json'}: not a dzc result ({exc.__class__.__name__}: {exc})") from None
+    print(f"wrote {path}")
     return 0
 
 
