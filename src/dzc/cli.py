@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 EXIT_BAD_INPUT = 2
 EXIT_SOME_FAILED = 1
 
@@ -170,6 +172,7 @@ def solve_manifest(path: Path, mode: str, compare: bool = False, progress=None):
     from .cycle import solve_cycle
     from .io.load import load_cycle
     from .io.results import cycle_document
+    from .positioning import position_cycle
 
     t0 = time.perf_counter()
     cycle, _manifest, io_stats = load_cycle(path, progress=progress)
@@ -179,7 +182,11 @@ def solve_manifest(path: Path, mode: str, compare: bool = False, progress=None):
     extra = {"load_ms": load_ms}
     if io_stats.get("n_images"):
         extra["detect_ms"] = io_stats["detect_ms"]
+    t1 = time.perf_counter()
+    station = position_cycle(cycle, result)
+    extra["position_ms"] = (time.perf_counter() - t1) * 1000
     doc = cycle_document(cycle, result, extra)
+    doc["station"] = station.to_document()  # {"status": "failed", "reason": ...} when it failed
     doc["manifest"] = str(path)
     if compare:
         other = "independent" if mode == "common" else "common"
@@ -230,7 +237,7 @@ def _solve(args) -> int:
             from .io.output import write_outputs
 
             out = Path(args.out) if len(paths) == 1 else Path(args.out) / _cycle_folder_name(path, paths)
-            write_outputs(out, cycle, result, doc)
+            write_outputs(out, cycle, result, doc, station_doc=doc.get("station"))
             if not args.no_report:
                 from .report import write_report
 
@@ -296,7 +303,26 @@ def format_summary(doc: dict, cycle=None) -> str:
         f"identified {st['n_frames_identified']}/{st['n_frames']} frames, {st['n_identified_stars']} stars "
         f"({st['n_common']} common, {st['n_new']} new); triangles built {st['triangles_built']}, "
         f"compared {st['triangle_comparisons']}; identification {st['identify_ms']:.1f} ms")
+    station = doc.get("station")
+    if station and station.get("status") == "ok":
+        lines.append(
+            f"station: Phi = {_dms(station['lat_deg'])} +- {station['lat_sigma_arcsec']:.3f}\", "
+            f"Lambda = {_dms(station['lon_deg'])} +- {station['lon_sigma_arcsec']:.3f}\" "
+            f"({station['n_frames']} frames, {station['n_stars']} stars); "
+            f"deflection xi = {station['xi_arcsec']:+.3f}\", eta = {station['eta_arcsec']:+.3f}\"")
+        if station.get("outliers"):
+            lines.append(f"station: outlying frames {station['outliers']} left out of the fit")
+    elif station:
+        lines.append(f"station: not determined: {station.get('reason')}")
     return "\n".join(lines)
+
+
+def _dms(deg: float) -> str:
+    sign = "-" if deg < 0 else "+"
+    a = abs(deg) * 3600.0
+    d, rem = divmod(a, 3600.0)
+    m, sec = divmod(rem, 60.0)
+    return f"{sign}{int(d)}d{int(m):02d}'{sec:06.3f}\""
 
 
 def _simulate(args) -> int:
@@ -342,36 +368,66 @@ def _report(args) -> int:
     return 0
 
 
-def _demo() -> int:
-    import tempfile
+def _demo(out_dir: str = "demo-out", images: bool = True) -> int:
+    """Solve the bundled cycle in both modes, then the same sky rendered as FITS frames; write a report."""
+    from .io.output import write_outputs
+    from .report import write_report
 
-    from .simulate import CycleSpec, simulate_cycle, write_cycle
-
-    bundled = Path(__file__).parent / "data" / "demo-cycle" / "manifest.json"
-    if bundled.exists():
-        manifest = bundled
-        print(f"demo: solving the bundled simulated cycle {manifest}")
-    else:
-        tmp = Path(tempfile.mkdtemp(prefix="dzc-demo-"))
-        spec = CycleSpec(tilt_max_arcsec=8.0, principal_offset_px=(30.0, -20.0), collimation_arcsec=(60.0, 0.0),
-                         false_fraction=0.2, missing_fraction=0.1, seed=1)
-        manifest = write_cycle(simulate_cycle(spec), tmp)
-        print(f"demo: simulated a cycle into {tmp}")
+    bundled = Path(__file__).parent / "data" / "demo-cycle"
+    manifest = bundled / "manifest.json"
+    truth = json.loads((bundled / "truth.json").read_text())
+    print(f"demo: the bundled simulated cycle {manifest}")
+    solve_manifest(manifest, "independent")  # warm-up: first calls pay for lazy imports
+    docs = {}
     for mode in ("independent", "common"):
-        cycle, _result, doc = solve_manifest(manifest, mode)
-        doc["manifest"] = str(manifest)
+        cycle, result, doc = solve_manifest(manifest, mode)
+        docs[mode] = doc
         print()
         print(format_summary(doc, cycle))
-        if mode == "independent":
-            indep = doc["stats"]
-    common = doc["stats"]
+    indep, common = docs["independent"]["stats"], docs["common"]["stats"]
     print()
     print("common stars per frame (like the seed's Table 4):")
-    row = [(f["position"], f["stats"].get("n_common")) for f in doc["frames"] if f["stats"].get("n_common") is not None]
+    row = [(f["position"], f["stats"].get("n_common")) for f in docs["common"]["frames"]
+           if f["stats"].get("n_common") is not None]
     print("  frame  " + " ".join(f"{p:>3}" for p, _ in row))
     print("  common " + " ".join(f"{c:>3}" for _, c in row))
-    print(f"triangle comparisons: independent {indep['triangle_comparisons']}, common {common['triangle_comparisons']}; "
-          f"identification time: independent {indep['identify_ms']:.1f} ms, common {common['identify_ms']:.1f} ms")
+    print(f"triangle comparisons: independent {indep['triangle_comparisons']}, common {common['triangle_comparisons']} "
+          f"({indep['triangle_comparisons'] / max(1, common['triangle_comparisons']):.1f}x fewer); identification "
+          f"time: independent {indep['identify_ms']:.1f} ms, common {common['identify_ms']:.1f} ms "
+          f"({indep['identify_ms'] / max(1e-9, common['identify_ms']):.1f}x faster)")
+    station = docs["common"]["station"]
+    if station.get("status") == "ok":
+        t = truth["station"]
+        d_n = (station["lat_deg"] - t["lat_deg"]) * 3600
+        d_e = (station["lon_deg"] - t["lon_deg"]) * 3600 * np.cos(np.deg2rad(t["lat_deg"]))
+        print(f"station minus the simulation's truth: north {d_n:+.3f}\", east {d_e:+.3f}\" "
+              f"(sigmas {station['lat_sigma_arcsec']:.3f}\", {station['east_sigma_arcsec']:.3f}\")")
+    out = Path(out_dir)
+    doc = docs["common"]
+    doc["comparison"] = {"independent": indep}
+    write_outputs(out / "star-lists", cycle, result, doc, station_doc=station)
+    report = write_report(out / "star-lists", doc)
+    print(f"\nreport: {report}")
+    if images:
+        from .progress import Progress
+        from .simulate import CycleSpec, simulate_cycle
+        from .simulate.images import ImageSpec, write_images
+
+        spec = CycleSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in truth["spec"].items()})
+        sim = simulate_cycle(spec)
+        img_dir = out / "images"
+        bar = Progress(len(sim.frames), "demo: rendering 4096x4096 FITS frames")
+        img_manifest = write_images(sim, img_dir, ImageSpec(hot_pixels=30, cosmic_rays=8, seed=1), progress=bar.advance)
+        bar.close()
+        bar = Progress(len(sim.frames), "demo: detecting stars")
+        cycle, result, doc = solve_manifest(img_manifest, "common", compare=True, progress=bar.advance)
+        bar.close()
+        print()
+        print(f"demo: the same sky as 16 FITS frames in {img_dir} (hot pixels, cosmic rays, sky gradient)")
+        print(format_summary(doc, cycle))
+        print(f"detection: {doc['stats']['detect_ms'] / len(cycle.frames):.0f} ms per frame")
+        write_outputs(out / "images-result", cycle, result, doc, station_doc=doc.get("station"))
+        print(f"report: {write_report(out / 'images-result', doc)}")
     return 0
 
 

@@ -14,7 +14,8 @@ the background.  The noise is the clipped IQR sigma of ~1000 differences of
 horizontally adjacent binned pixels divided by sqrt(2), so a sky gradient
 inside a box does not inflate it.  Empty or
 invalid boxes are filled from their nearest valid neighbour, the mesh is
-median-filtered over 3x3 boxes (so a bright star cannot bias a box) and
+median-filtered over 3x3 boxes (so a bright star cannot bias a box; the
+border is padded by point reflection so a sloping sky stays unbiased) and
 interpolated bilinearly between box centres (extended linearly over the
 outer half boxes).  Because bilinear interpolation is separable, the full map is two
 small matrix products, and a stamp's background is ``Wy @ mesh @ Wx.T``.
@@ -225,6 +226,30 @@ def _clipped_stats(samples: np.ndarray, n_iter: int = 5, clip_sigma: float = 3.0
     return med, sig
 
 
+def _median_filter_plane_safe(mesh: np.ndarray, size: int) -> np.ndarray:
+    """Median filter whose border padding extends the mesh linearly (point reflection),
+    so a sloping sky is not pulled down (or up) in the border boxes."""
+    r = size // 2
+    p = mesh
+    for axis in (0, 1):
+        n = p.shape[axis]
+        if n >= 2:
+            first = np.take(p, [0], axis=axis)
+            last = np.take(p, [n - 1], axis=axis)
+            k = min(r, n - 1)
+            head = 2 * first - np.flip(np.take(p, np.arange(1, k + 1), axis=axis), axis=axis)
+            tail = 2 * last - np.flip(np.take(p, np.arange(n - 1 - k, n - 1), axis=axis), axis=axis)
+            if k < r:  # mesh shorter than the filter: repeat the outermost extension
+                head = np.concatenate([np.repeat(np.take(head, [0], axis=axis), r - k, axis=axis), head], axis=axis)
+                tail = np.concatenate([tail, np.repeat(np.take(tail, [-1], axis=axis), r - k, axis=axis)], axis=axis)
+        else:
+            head = np.repeat(p, r, axis=axis)
+            tail = np.repeat(p, r, axis=axis)
+        p = np.concatenate([head, p, tail], axis=axis)
+    out = ndimage.median_filter(p, size=size, mode="nearest")
+    return out[r : r + mesh.shape[0], r : r + mesh.shape[1]]
+
+
 def _fill_nearest(mesh: np.ndarray) -> np.ndarray:
     bad = ~np.isfinite(mesh)
     if not bad.any():
@@ -280,8 +305,8 @@ def estimate_background(binned: np.ndarray, box_px: int = 128, filter_size: int 
     level = _fill_nearest(med.reshape(ny, nx))
     sigma = _fill_nearest(sig.reshape(ny, nx))
     if filter_size > 1 and (ny > 1 or nx > 1):
-        level = ndimage.median_filter(level, size=filter_size, mode="nearest")
-        sigma = ndimage.median_filter(sigma, size=filter_size, mode="nearest")
+        level = _median_filter_plane_safe(level, filter_size)
+        sigma = _median_filter_plane_safe(sigma, filter_size)
     centres_v = np.arange(ny) * bh + (bh - 1) / 2.0
     centres_u = np.arange(nx) * bw + (bw - 1) / 2.0
     return BackgroundMesh(level, sigma, centres_u, centres_v, (hb, wb))

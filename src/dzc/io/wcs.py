@@ -51,11 +51,14 @@ def frame_wcs(solution: FrameSolution, camera: CameraModel, tilt_rad: tuple[floa
     world = SkyCoord(ra * u.rad, dec * u.rad, frame="icrs")
     centre_ra, centre_dec = pixels_to_icrs(camera.center_px[None], solution, camera, tilt_rad, instant, site, corrections)
     centre = SkyCoord(centre_ra[0] * u.rad, centre_dec[0] * u.rad, frame="icrs")
-    fits_xy = (xy[:, 0] + 1.0, xy[:, 1] + 1.0)  # FITS pixels are 1-based: converted here, once
-    wcs = fit_wcs_from_points(fits_xy, world, proj_point=centre, projection="TAN")
+    # fit_wcs_from_points takes 0-based pixels (it adds 1 itself, whatever its docstring
+    # says); the WCS it returns has 1-based CRPIX as FITS wants. Pinned by
+    # tests/test_outputs.py with all_pix2world(..., origin=1).
+    pix = (xy[:, 0], xy[:, 1])
+    wcs = fit_wcs_from_points(pix, world, proj_point=centre, projection="TAN")
     back = np.column_stack(wcs.world_to_pixel_values(np.rad2deg(ra), np.rad2deg(dec)))
     if np.max(np.abs(back - xy)) > 1e-3:
-        wcs = fit_wcs_from_points(fits_xy, world, proj_point=centre, projection="TAN", sip_degree=2)
+        wcs = fit_wcs_from_points(pix, world, proj_point=centre, projection="TAN", sip_degree=2)
     return wcs
 
 

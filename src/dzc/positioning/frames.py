@@ -141,26 +141,8 @@ def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
 
 
 def astrom_with(instant: Instant, site: Site, corrections: Corrections) -> np.ndarray:
-    """ERFA star-independent parameters with the corrections honoured.
-
-    ``erfa.apco13`` folds the diurnal aberration into the observer's velocity
-    (``astrom["v"]``) and leaves ``astrom["diurab"] = 0``, so zeroing
-    ``diurab`` alone does not switch it off. When the switch is off and
-    :func:`dzc.astrometry.astrom_for` left the velocity unchanged, the
-    geocentric velocity of :func:`erfa.apci13` (Earth only) is put back.
-    """
-    astrom = astrom_for(instant, site, corrections)
-    if corrections.diurnal_aberration:
-        return astrom
-    full = astrom_for(instant, site, replace(corrections, diurnal_aberration=True))
-    if not np.array_equal(full["v"], astrom["v"]):
-        return astrom  # astrom_for already removed it
-    tt = erfa.taitt(*erfa.utctai(instant.utc1, instant.utc2))
-    geocentric, _eo = erfa.apci13(*tt)
-    astrom = astrom.copy()
-    astrom["v"] = geocentric["v"]
-    astrom["bm1"] = geocentric["bm1"]
-    return astrom
+    """ERFA star-independent parameters with the corrections honoured (see :func:`dzc.astrometry.astrom_for`)."""
+    return astrom_for(instant, site, corrections)
 
 
 def observed_tangent(prep: PreparedFrames, trial: Site, corrections: Corrections, focal_length_px: float) -> np.ndarray:

@@ -125,7 +125,10 @@ def combine_frames(fits: FrameFits, focal_length_px: float, config: PositioningC
                                 float(sb[1] * scale), float(beta[0]), float(beta[1]), spread, cond)
     else:
         offset = OffsetEstimate(False, reason, rotation_spread=spread, condition_number=cond)
-    full = lambda a, fill: _scatter(a, idx, len(fits.ok), fill)  # noqa: E731
+
+    def full(values, fill):
+        return _scatter(values, idx, len(fits.ok), fill)
+
     return CycleFit(x=x, cov=cov, design=full(design, np.nan), residual=full(resid, np.nan),
                     normalised=full(nz, np.nan), used=full(used, False), rejected=tuple(rejected), chi2=chi2,
                     dof=dof, scale2=scale2, sigma_basis=basis, offset=offset)

@@ -360,7 +360,10 @@ def zenith_offsets_arcsec(station: dict) -> list[dict]:
     coslat = math.cos(math.radians(lat0))
     out = []
     for fr in station.get("frames") or []:
-        lat, lon = _num(fr.get("zenith_lat_deg")), _num(fr.get("zenith_lon_deg"))
+        # the offset-corrected zenith where positioning gives it: the raw one carries
+        # the offset that turns with the camera (a circle of tens of arcsec)
+        lat = _num(fr.get("corrected_lat_deg", fr.get("zenith_lat_deg")))
+        lon = _num(fr.get("corrected_lon_deg", fr.get("zenith_lon_deg")))
         if lat is None or lon is None:
             continue
         dlon = (lon - lon0 + 180.0) % 360.0 - 180.0

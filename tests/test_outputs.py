@@ -1,0 +1,124 @@
+"""The output folder of ``dzc solve --out`` (issue 6): files read back, WCS round trip, atomic writes, exit codes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dzc.astrometry import instant_from_iso, observed_enu_propagated
+from dzc.camera import unlevel_pixels
+from dzc.cli import main
+from dzc.cycle import _tilt, solve_cycle
+from dzc.identification import tangent_about
+from dzc.io.load import load_cycle
+from dzc.io.output import write_outputs
+from dzc.io.results import cycle_document
+from dzc.units import PX
+
+
+@pytest.fixture(scope="module")
+def solved(tmp_path_factory):
+    sim_dir = tmp_path_factory.mktemp("sim")
+    assert main(["simulate", str(sim_dir), "--seed", "5", "--tilt", "8", "--false", "0.2", "--parity", "-1"]) == 0
+    cycle, _m, _io = load_cycle(sim_dir / "manifest.json")
+    result = solve_cycle(cycle, "common")
+    out = tmp_path_factory.mktemp("out")
+    write_outputs(out, cycle, result, cycle_document(cycle, result))
+    return sim_dir, cycle, result, out
+
+
+def test_result_json_and_frame_csvs_read_back(solved):
+    _sim, cycle, result, out = solved
+    doc = json.loads((out / "result.json").read_text())
+    assert len(doc["frames"]) == len(cycle.frames) == 16
+    for fin, fres in zip(cycle.frames, result.frames):
+        rows = list(csv.DictReader((out / "frames" / f"frame_{fin.position:02d}.csv").open()))
+        assert len(rows) == len(fin.xy_px)
+        assert set(rows[0]) == {"position", "x", "y", "flux", "id", "mag", "method", "residual_px"}
+        ids = [int(r["id"]) if r["id"] else 0 for r in rows]
+        assert ids == fres.ids.tolist()
+        for r in rows:
+            if r["id"]:
+                assert r["method"] in ("anchor", "common", "new") and float(r["mag"]) < 13
+        assert np.allclose([float(r["x"]) for r in rows], fin.xy_px[:, 0], atol=1e-4)
+
+
+def test_wcs_round_trips_pixel_sky_pixel_against_the_frame_transform(solved):
+    from astropy.io import fits
+    from astropy.wcs import WCS
+
+    _sim, cycle, result, out = solved
+    rng = np.random.default_rng(0)
+    for fin, fres in list(zip(cycle.frames, result.frames))[::5]:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # header-only file: "more axes than the image"
+            wcs = WCS(fits.getheader(out / "wcs" / f"frame_{fin.position:02d}.wcs"))
+        xy = rng.uniform(0, 4095, (50, 2))
+        ra_deg, dec_deg = wcs.all_pix2world(xy[:, 0] + 1, xy[:, 1] + 1, 1)  # FITS pixels are 1-based
+        # back to pixels through the frame's own model: observed place -> tangent plane -> affine -> tilt
+        sol = fres.solution
+        instant = instant_from_iso(fin.time_utc)
+        enu = observed_enu_propagated(np.deg2rad(ra_deg), np.deg2rad(dec_deg), np.zeros(50), instant, cycle.site)
+        level = sol.transform.apply(tangent_about(enu, sol.field.center_enu) * sol.field.focal_length_px)
+        t1, t2 = _tilt(fin, cycle.camera)
+        back = unlevel_pixels(level, t1, t2, cycle.camera.focal_length_px, cycle.camera.principal_px)
+        assert np.max(np.hypot(*(back - xy).T)) < 0.01 * PX
+
+
+def test_exit_status_zero_when_all_identified_one_when_a_frame_failed(solved, tmp_path, capsys):
+    sim_dir, *_ = solved
+    assert main(["solve", str(sim_dir / "manifest.json"), "--quiet"]) == 0
+    manifest = json.loads((sim_dir / "manifest.json").read_text())
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y,flux\n" + "\n".join(f"{x},{y},1" for x, y in np.random.default_rng(1).uniform(0, 4095, (30, 2))))
+    manifest["frames"][3]["stars"] = str(bad)
+    for f in manifest["frames"]:
+        if f["stars"] != str(bad):
+            f["stars"] = str(sim_dir / f["stars"])
+    (tmp_path / "m.json").write_text(json.dumps(manifest))
+    assert main(["solve", str(tmp_path / "m.json"), "--quiet"]) == 1
+    assert "failed" in capsys.readouterr().out
+
+
+def _complete_or_absent(out: Path) -> None:
+    """Every file under its final name is complete: JSON parses, CSVs have their header, FITS opens."""
+    from astropy.io import fits
+
+    for path in out.rglob("*"):
+        if not path.is_file() or path.name.startswith("."):
+            continue  # temporary files are hidden and never look final
+        if path.suffix == ".json":
+            json.loads(path.read_text())
+        elif path.suffix == ".csv":
+            assert path.read_text().startswith("position,x,y,flux,id,mag,method,residual_px\n")
+            assert path.read_text().endswith("\n")
+        elif path.suffix == ".wcs":
+            fits.getheader(path)
+        elif path.suffix == ".png":
+            assert path.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
+        elif path.suffix == ".html":
+            assert path.read_text().rstrip().endswith("</html>")
+
+
+@pytest.mark.parametrize("delay_s", [1.0, 2.0, 3.5])
+def test_killed_run_leaves_nothing_half_written(solved, tmp_path, delay_s):
+    sim_dir, *_ = solved
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "dzc.cli", "solve", str(sim_dir / "manifest.json"), "--out", str(out),
+                             "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(delay_s)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    if out.exists():
+        _complete_or_absent(out)
+        if (out / "result.json").exists():  # result.json is written after the frames and WCS files
+            assert len(list((out / "frames").glob("frame_*.csv"))) == 16
