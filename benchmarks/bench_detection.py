@@ -89,6 +89,27 @@ def _memory_child(n_frames: int, size_px: int, n_stars: int, hot: int, cosmic: i
     print(f"MEMORY {base_kib} {peak_kib} {n_det}")
 
 
+def _run_memory_child(args) -> str:
+    """Peak RSS of a fresh child process (started before this process holds any frame,
+    since Linux children inherit the parent's high-water mark)."""
+    child = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), "--memory-child", "--memory-frames", str(args.memory_frames),
+         "--size", str(args.size), "--stars", str(args.stars), "--hot", str(args.hot), "--cosmic", str(args.cosmic)],
+        capture_output=True, text=True, check=False, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
+    )
+    line = [ln for ln in child.stdout.splitlines() if ln.startswith("MEMORY")]
+    if not line:
+        tail = child.stderr.strip().splitlines()[-1:] if child.stderr else [f"exit {child.returncode}"]
+        return f"\nmemory child failed: {tail}"
+    base_kib, peak_kib, n_det = (int(v) for v in line[0].split()[1:])
+    frame_mib = args.size * args.size * 4 / 2**20
+    return (
+        f"\npeak memory (ru_maxrss), {args.memory_frames} frames rendered + detected one at a time: "
+        f"{peak_kib / 1024:.0f} MiB (at start of the child {base_kib / 1024:.0f} MiB; one float32 frame = "
+        f"{frame_mib:.0f} MiB; {n_det} detections)"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print the figures; returns 0."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -111,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         print("sep is not installed (pip install sep); nothing to compare against")
         return 1
 
+    memory_line = _run_memory_child(args) if args.memory_frames > 0 else ""
     rng = np.random.default_rng(args.seed)
     print(f"rendering {args.frames} frames {args.size}x{args.size}, {args.stars} stars (mag 4-11), "
           f"{args.hot} hot pixels, {args.cosmic} cosmic rays, sky gradient ...")
@@ -178,20 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  detections not matching a star: ours {n_false_ours}/{n_det_ours}, sep {n_false_sep}/{n_det_sep} "
           "(sep keeps hot pixels and cosmic rays)")
 
-    child = subprocess.run(
-        [sys.executable, os.path.abspath(__file__), "--memory-child", "--memory-frames", str(args.memory_frames),
-         "--size", str(args.size), "--stars", str(args.stars), "--hot", str(args.hot), "--cosmic", str(args.cosmic)],
-        capture_output=True, text=True, check=False, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
-    )
-    line = [ln for ln in child.stdout.splitlines() if ln.startswith("MEMORY")]
-    if line:
-        base_kib, peak_kib, n_det = (int(v) for v in line[0].split()[1:])
-        frame_mib = args.size * args.size * 4 / 2**20
-        print(f"\npeak memory (ru_maxrss), {args.memory_frames} frames rendered + detected one at a time: "
-              f"{peak_kib / 1024:.0f} MiB (after imports {base_kib / 1024:.0f} MiB; one float32 frame = {frame_mib:.0f} MiB; "
-              f"{n_det} detections)")
-    else:
-        print("\nmemory child failed:", child.stderr.strip().splitlines()[-1:] if child.stderr else child.returncode)
+    print(memory_line)
     return 0
 
 

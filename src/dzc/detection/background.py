@@ -226,6 +226,24 @@ def _clipped_stats(samples: np.ndarray, n_iter: int = 5, clip_sigma: float = 3.0
     return med, sig
 
 
+def _diff_sigma(diffs: np.ndarray) -> np.ndarray:
+    """Per-row noise from pixel differences: IQR sigma / sqrt(2) (no clipping needed:
+    the differences are centred on 0 and stars are a small tail on both sides)."""
+    if not np.isfinite(diffs).all():
+        _, sig = _clipped_stats(diffs)
+        return sig / np.sqrt(2.0)
+    n = diffs.shape[1]
+    if n < _MIN_SAMPLES:
+        return np.full(diffs.shape[0], np.nan)
+    k1, k3 = n // 4, (3 * n) // 4
+    srt = np.sort(diffs, axis=1)  # SIMD sort: faster than np.partition for this
+    sig = (srt[:, k3] - srt[:, k1]).astype(float) * _IQR_TO_SIGMA / np.sqrt(2.0)
+    zero = sig <= 0
+    if zero.any():  # quantised, nearly noise-free data
+        sig[zero] = diffs[zero].astype(float).std(axis=1) / np.sqrt(2.0)
+    return sig
+
+
 def _median_filter_plane_safe(mesh: np.ndarray, size: int) -> np.ndarray:
     """Median filter whose border padding extends the mesh linearly (point reflection),
     so a sloping sky is not pulled down (or up) in the border boxes."""
@@ -296,8 +314,7 @@ def estimate_background(binned: np.ndarray, box_px: int = 128, filter_size: int 
         left = view[:, ::step, :, 0:last:step]
         right = view[:, ::step, :, 1 : last + 1 : step]
         diffs = (left - right).transpose(0, 2, 1, 3).reshape(ny * nx, -1)
-        _, sig = _clipped_stats(diffs)
-        sig = sig / np.sqrt(2.0)
+        sig = _diff_sigma(diffs)
     else:
         _, sig = _clipped_stats(samples)
     if not np.isfinite(med).any():

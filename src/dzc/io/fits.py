@@ -21,7 +21,6 @@ is.  ``TIMESYS`` (default UTC) gives the scale of these keywords.
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -30,6 +29,8 @@ from typing import Any
 
 import numpy as np
 from astropy.io import fits
+
+from .atomic import atomic_write_with
 
 __all__ = ["FitsError", "FitsFrame", "read_fits_image", "write_fits_image", "frame_time_utc"]
 
@@ -268,13 +269,4 @@ def write_fits_image(path: str | os.PathLike, data_uint16: np.ndarray, header_di
     for key, value in (header_dict or {}).items():
         header[key] = tuple(value) if isinstance(value, (tuple, list)) else value
     hdu = fits.PrimaryHDU(data=arr, header=header)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent if str(out.parent) else ".")
-    os.close(fd)
-    try:
-        hdu.writeto(tmp, overwrite=True, checksum=False)
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return out
+    return atomic_write_with(out, lambda fh: hdu.writeto(fh, checksum=False))

@@ -2,20 +2,10 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from ..cycle import CycleInput, CycleResult
-
-
-def _num(v, digits: int | None = None):
-    if v is None:
-        return None
-    v = float(v)
-    if not math.isfinite(v):
-        return None
-    return round(v, digits) if digits is not None else v
+from ..numbers import json_number as _num
 
 
 def cycle_document(cycle: CycleInput, result: CycleResult, extra_stats: dict | None = None) -> dict:

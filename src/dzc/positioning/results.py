@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..numbers import json_number as _num
+
 import math
 from dataclasses import asdict, dataclass, field
 
@@ -69,16 +71,6 @@ class PositioningConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"PositioningConfig: {message}")
-
-
-def _num(v, digits: int | None = None):
-    """A JSON number, or None for a missing or non-finite value."""
-    if v is None:
-        return None
-    v = float(v)
-    if not math.isfinite(v):
-        return None
-    return round(v, digits) if digits is not None else v
 
 
 def _cov_doc(sigma_north: float, sigma_east: float, corr: float):
