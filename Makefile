@@ -20,6 +20,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 demo: $(VENV)/.installed
 	$(BIN)/dzc demo
+	@mkdir -p docs/img && cp demo-out/star-lists/plots/common_02.png docs/img/demo-common-stars.png
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

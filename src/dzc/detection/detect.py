@@ -26,7 +26,10 @@ __all__ = ["detect_stars"]
 #: Unsaturated fits broader than this times the PSF sigma are not point sources.
 _MAX_BROAD = 2.0
 
+#: At most this many above-threshold regions are examined (the largest).
 _MAX_REGIONS = 20000
+#: Detections closer than this many PSF sigmas are flagged BLENDED.
+_BLEND_RADIUS_SIGMA = 4.0
 
 
 def _check_params(threshold_sigma, saturation_adu, max_stars, box_px, psf_sigma_px, gain_e_per_adu, min_snr):
@@ -142,30 +145,7 @@ def detect_stars(
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_streak=n_streak, **diag)
 
-    lvl = grid.level_points(cands.x_px, cands.y_px)
-    sig = grid.sigma_points(cands.x_px, cands.y_px)
-    pre_sharp, xpk, ypk = sharp_peaks(img, lvl, sig, cands.x_px, cands.y_px)
-    art = artefact_mask(img.shape, img, lvl[pre_sharp], sig[pre_sharp], xpk[pre_sharp], ypk[pre_sharp])
-    # a star under a hot pixel / cosmic ray: keep a candidate on its unmasked light
-    sel = np.flatnonzero(pre_sharp)
-    under, xu, yu = light_beside_artefacts(img, art, lvl[sel], sig[sel], xpk[sel], ypk[sel])
-    n_sharp_pre = int(pre_sharp.sum())
-    keep_c = ~pre_sharp
-    keep_c[sel[under]] = True
-    x_new, y_new = cands.x_px.copy(), cands.y_px.copy()
-    x_new[sel[under]], y_new[sel[under]] = xu[under], yu[under]
-    if under.any() and (~pre_sharp).any():
-        # a rescued peak next to another candidate is that candidate's light
-        near, _ = cKDTree(np.column_stack([cands.x_px, cands.y_px])[~pre_sharp]).query(
-            np.column_stack([xu[under], yu[under]]), distance_upper_bound=3.0
-        )
-        keep_c[sel[under][np.isfinite(near)]] = False
-    # peaks lying on another candidate's artefact pixels are part of that artefact
-    on_art = art[cands.y_px, cands.x_px] & ~pre_sharp
-    n_sharp_pre += int(on_art.sum())
-    keep_c &= ~on_art
-    cands = _subset(Candidates(x_new, y_new, cands.height_adu, cands.region, cands.n_regions, cands.n_streak_regions), keep_c)
-    cands = _subset(cands, _dedupe_candidates(cands, min_dist_px=2.0))
+    cands, art, n_sharp_pre = _screen_artefacts(img, grid, cands)
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_sharp=n_sharp_pre, n_rejected_streak=n_streak, **diag)
     sat_peak = img[cands.y_px, cands.x_px] >= saturation_adu
@@ -194,8 +174,50 @@ def detect_stars(
     idx = np.flatnonzero(valid)
     idx = idx[np.argsort(-out["flux"][idx], kind="stable")]
     idx = _dedupe(out["x"][idx], out["y"][idx], idx, min_dist_px=1.0)
+    counts = dict(n_rejected_sharp=n_sharp, n_rejected_streak=n_streak, n_rejected_broad=n_broad, **diag)
     if idx.size == 0:
-        return Detections.empty(n_rejected_sharp=n_sharp, n_rejected_streak=n_streak, n_rejected_broad=n_broad, **diag)
+        return Detections.empty(**counts)
+    det = _assemble(out, idx, img.shape, counts)
+    if max_stars is not None and len(det) > max_stars:
+        det = det.select(np.arange(int(max_stars)))
+    return det
+
+
+def _screen_artefacts(img: np.ndarray, grid, cands: Candidates) -> tuple[Candidates, np.ndarray, int]:
+    """Reject sharp candidates before fitting, mask their pixels, rescue stars under them.
+
+    Returns the remaining candidates, the artefact pixel mask and the number rejected.
+    """
+    lvl = grid.level_points(cands.x_px, cands.y_px)
+    sig = grid.sigma_points(cands.x_px, cands.y_px)
+    pre_sharp, xpk, ypk = sharp_peaks(img, lvl, sig, cands.x_px, cands.y_px)
+    art = artefact_mask(img.shape, img, lvl[pre_sharp], sig[pre_sharp], xpk[pre_sharp], ypk[pre_sharp])
+    n_rejected = int(pre_sharp.sum())
+    keep = ~pre_sharp
+    x_new, y_new = cands.x_px.copy(), cands.y_px.copy()
+    # a star under a hot pixel / cosmic ray: keep a candidate on its unmasked light
+    sel = np.flatnonzero(pre_sharp)
+    under, xu, yu = light_beside_artefacts(img, art, lvl[sel], sig[sel], xpk[sel], ypk[sel])
+    keep[sel[under]] = True
+    x_new[sel[under]], y_new[sel[under]] = xu[under], yu[under]
+    if under.any() and (~pre_sharp).any():
+        # a rescued peak next to another candidate is that candidate's light
+        near, _ = cKDTree(np.column_stack([cands.x_px, cands.y_px])[~pre_sharp]).query(
+            np.column_stack([xu[under], yu[under]]), distance_upper_bound=3.0
+        )
+        keep[sel[under][np.isfinite(near)]] = False
+    # peaks lying on another candidate's artefact pixels are part of that artefact
+    on_art = art[cands.y_px, cands.x_px] & ~pre_sharp
+    n_rejected += int(on_art.sum())
+    keep &= ~on_art
+    moved = Candidates(x_new, y_new, cands.height_adu, cands.region, cands.n_regions, cands.n_streak_regions)
+    out = _subset(moved, keep)
+    return _subset(out, _dedupe_candidates(out, min_dist_px=2.0)), art, n_rejected
+
+
+def _assemble(out: dict, idx: np.ndarray, shape: tuple[int, int], counts: dict) -> Detections:
+    """Detections from the fit results ``out`` at indices ``idx`` (sorted), with flags."""
+    h, w = shape
     xy = np.column_stack([out["x"][idx], out["y"][idx]])
     sig = out["sigma"][idx]
     flags = np.where(out["saturated"][idx], SATURATED, 0)
@@ -203,27 +225,19 @@ def detect_stars(
     at_edge = (xy[:, 0] - margin < -0.5) | (xy[:, 0] + margin > w - 0.5) | (xy[:, 1] - margin < -0.5) | (xy[:, 1] + margin > h - 0.5)
     flags |= np.where(at_edge | out["masked_core"][idx], EDGE, 0)
     if len(idx) > 1:
-        tree = cKDTree(xy)
-        r = 4.0 * float(np.median(sig))
-        pairs = tree.query_pairs(r, output_type="ndarray")
+        pairs = cKDTree(xy).query_pairs(_BLEND_RADIUS_SIGMA * float(np.median(sig)), output_type="ndarray")
         blended = np.zeros(len(idx), dtype=bool)
         blended[pairs.ravel()] = True
         flags |= np.where(blended, BLENDED, 0)
-    det = Detections(
+    return Detections(
         xy_px=xy,
         flux=out["flux"][idx],
         snr=out["snr"][idx],
         flags=flags.astype(np.int64),
         xy_err_px=np.column_stack([out["ex"][idx], out["ey"][idx]]),
         sigma_px=sig,
-        n_rejected_sharp=n_sharp,
-        n_rejected_streak=n_streak,
-        n_rejected_broad=n_broad,
-        **diag,
+        **counts,
     )
-    if max_stars is not None and len(det) > max_stars:
-        det = det.select(np.arange(int(max_stars)))
-    return det
 
 
 def _split_blends(ctx, out, keep, psf_sigma_px, min_snr):
