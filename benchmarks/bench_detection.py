@@ -78,15 +78,23 @@ def _rms(a: np.ndarray) -> float:
 
 
 def _memory_child(n_frames: int, size_px: int, n_stars: int, hot: int, cosmic: int, seed: int) -> None:
+    import tracemalloc
+
     rng = np.random.default_rng(seed)
     base_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     n_det = 0
+    det_peak_b = 0
+    tracemalloc.start()
     for _ in range(n_frames):
         data, _, _ = _make_frame(rng, size_px, n_stars, hot, cosmic)
+        tracemalloc.reset_peak()
+        before_b = tracemalloc.get_traced_memory()[0]
         n_det += len(detect_stars(data))
+        det_peak_b = max(det_peak_b, tracemalloc.get_traced_memory()[1] - before_b)
         del data
+    tracemalloc.stop()
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(f"MEMORY {base_kib} {peak_kib} {n_det}")
+    print(f"MEMORY {base_kib} {peak_kib} {n_det} {det_peak_b}")
 
 
 def _run_memory_child(args) -> str:
@@ -101,12 +109,13 @@ def _run_memory_child(args) -> str:
     if not line:
         tail = child.stderr.strip().splitlines()[-1:] if child.stderr else [f"exit {child.returncode}"]
         return f"\nmemory child failed: {tail}"
-    base_kib, peak_kib, n_det = (int(v) for v in line[0].split()[1:])
+    base_kib, peak_kib, n_det, det_b = (int(v) for v in line[0].split()[1:])
     frame_mib = args.size * args.size * 4 / 2**20
     return (
         f"\npeak memory (ru_maxrss), {args.memory_frames} frames rendered + detected one at a time: "
         f"{peak_kib / 1024:.0f} MiB (at start of the child {base_kib / 1024:.0f} MiB; one float32 frame = "
-        f"{frame_mib:.0f} MiB; {n_det} detections)"
+        f"{frame_mib:.0f} MiB; the renderer's temporaries dominate; {n_det} detections)\n"
+        f"detect_stars working memory beyond its input frame (tracemalloc peak): {det_b / 2**20:.0f} MiB"
     )
 
 

@@ -58,7 +58,7 @@ def test_pixel_convention_survives_fits_round_trip(tmp_path):
     assert np.hypot(*(det.xy_px[0] - [x_true, y_true])) < 0.03 * PX
 
 
-@settings(max_examples=12, deadline=None)
+@settings(max_examples=12, deadline=None, derandomize=True)
 @given(
     x=st.floats(20.0, 180.0),
     y=st.floats(15.0, 105.0),
@@ -100,14 +100,18 @@ def test_no_artefact_reported_as_star(busy_frame):
 
 
 def test_detections_api(busy_frame):
-    _, _, _, det = busy_frame
+    det = busy_frame[3]
     assert isinstance(det, Detections)
     assert np.all(np.diff(det.flux) <= 0)  # brightest first
     x, y, flux = det.to_star_table()
     np.testing.assert_array_equal(np.column_stack([x, y]), det.xy_px)
     rel = det.reliable()
     assert np.all(rel.flags == 0) and len(rel) <= len(det)
-    assert np.all(det.flags[det.flags & SATURATED > 0] & SATURATED)
+    fr, _, _, _ = busy_frame
+    ix, iy = np.rint(det.xy_px).astype(int).T
+    saturated_peak = fr.data_adu[iy, ix] >= 65535
+    assert saturated_peak.any()
+    np.testing.assert_array_equal((det.flags & SATURATED) > 0, saturated_peak)
     assert 1700 < det.background_adu < 1800 and 35 < det.noise_adu < 50
     with pytest.raises(ValueError):
         det.xy_px[0, 0] = 1.0  # read-only
@@ -169,8 +173,7 @@ def test_nan_pixels_and_dead_column():
     det = detect_stars(img)
     j, _ = _match(det, xy, radius_px=0.5 * PX)
     assert set(j) == {0, 1, 2}
-    assert len(det) == 3
-    assert np.all(np.abs(det.xy_px[:, 0] - 220) > 1.0) or np.all(j >= 0)
+    assert len(det) == 3  # nothing spurious along the dead / NaN columns or around the NaN block
     assert det.flags[np.flatnonzero(j == 1)[0]] & EDGE  # masked pixel in the core
 
 

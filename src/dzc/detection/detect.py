@@ -107,6 +107,23 @@ def detect_stars(
     ------
     DetectionError
         Not a 2-D array, smaller than 8x8, all NaN or constant; bad parameters.
+        A frame without stars (or behind clouds) is no error: zero detections.
+
+    Notes
+    -----
+    1. 2x2 binning (the only full-resolution pass), sky and noise mesh
+       (:mod:`.background`), 3x3 binomial smoothing and one threshold
+       comparison, connected regions (:mod:`.segment`).
+    2. Peaks per region on full-resolution stamps, deblending by profile dips.
+    3. Hot pixels / cosmic rays rejected before fitting by a neighbour test,
+       their pixels masked; a star under one is kept (:mod:`.shapes`).
+    4. Joint fit of pixel-integrated Gaussians per group of neighbours, sharp
+       outliers clipped and refitted (:mod:`.measure`, :mod:`.centroid`);
+       unresolved pairs found in the residual are refitted as two stars.
+    5. Shape tests (too sharp, thin, elongated, too broad), flags SATURATED
+       (peak pixel >= ``saturation_adu``; centroid from the wings), EDGE (core
+       within 2 sigma of the border or on masked pixels), BLENDED (another
+       detection within 4 sigma).
     """
     _check_params(threshold_sigma, saturation_adu, max_stars, box_px, psf_sigma_px, gain_e_per_adu, min_snr)
     img = np.asarray(image)

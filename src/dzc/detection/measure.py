@@ -29,7 +29,7 @@ from scipy.special import erf
 from .background import FullResolutionGrid
 from .centroid import NPAR_STAR, fit_gaussians
 from .segment import Candidates
-from .shapes import saturated_core_shape, windowed_moments
+from .shapes import saturated_core, saturated_core_shape, windowed_moments
 
 __all__ = ["DEFAULT_SIGMA_PX", "FitContext", "measure_candidates", "psf_sigma_from_fits", "split_blends"]
 
@@ -121,10 +121,11 @@ def measure_candidates(
     n = cands.x_px.size
     half = int(half_px if half_px is not None else max(6, int(np.ceil(4.0 * sigma0_px))))
     core_r = np.zeros(n)
+    core_xy = np.zeros((n, 2))
     for i in np.flatnonzero(sat_peak):
-        y, x = cands.y_px[i], cands.x_px[i]
-        win = img[max(y - 25, 0) : y + 26, max(x - 25, 0) : x + 26]
-        core_r[i] = np.sqrt(np.count_nonzero(win >= ctx.saturation_adu) / np.pi)
+        xs_c, ys_c = saturated_core(img, int(cands.x_px[i]), int(cands.y_px[i]), ctx.saturation_adu)
+        core_r[i] = np.sqrt(xs_c.size / np.pi)
+        core_xy[i] = (xs_c.mean(), ys_c.mean()) if xs_c.size else (cands.x_px[i], cands.y_px[i])
     half_i = half + np.ceil(core_r).astype(int)
     group = _groups(cands, radius_px=2.0 * half) if grouping else np.arange(n)
 
@@ -156,7 +157,7 @@ def measure_candidates(
 
     p0 = _peak_fraction(sigma0_px)
     for (k, hh, ww), stamps in batches.items():
-        _measure_batch(ctx, cands, sat_peak, core_r, sigma0_px, p0, k, hh, ww, stamps, res, clip, shapes)
+        _measure_batch(ctx, cands, sat_peak, core_r, core_xy, sigma0_px, p0, k, hh, ww, stamps, res, clip, shapes)
     if grouping:
         # a joint fit that failed (e.g. two peaks of one star): fit its members one by one
         multi = np.bincount(group)[group] > 1
@@ -171,7 +172,8 @@ def measure_candidates(
     return res
 
 
-def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, res, clip, shapes):
+def _measure_batch(ctx, cands, sat_peak, core_r, core_xy, sigma0, p0, k, hh, ww, stamps, res, clip, shapes):
+    """Fit one batch of same-shape stamps with ``k`` stars each; write into ``res``."""
     img, sat_level = ctx.image, ctx.saturation_adu
     nb = len(stamps)
     data = np.zeros((nb, hh, ww))
@@ -204,9 +206,7 @@ def _measure_batch(ctx, cands, sat_peak, core_r, sigma0, p0, k, hh, ww, stamps, 
         for j, i in enumerate(members):
             cx, cy = int(cands.x_px[i] - x0), int(cands.y_px[i] - y0)
             if sat_peak[i]:
-                wy0, wx0 = max(cy - 25, 0), max(cx - 25, 0)
-                yy, xx = np.nonzero(raw[wy0 : cy + 26, wx0 : cx + 26] >= sat_level)
-                init_xy[b, j] = (xx.mean() + wx0 + x0, yy.mean() + wy0 + y0)
+                init_xy[b, j] = core_xy[i]
                 peak = (sat_level - bk[cy, cx]) * np.exp(min(core_r[i] ** 2 / (2.0 * sigma0**2), 30.0))
                 init_f[b, j] = peak / p0
             else:

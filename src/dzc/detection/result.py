@@ -26,7 +26,7 @@ class DetectionError(ValueError):
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.ascontiguousarray(a)
+    a = np.array(a, copy=True)  # never freeze the caller's array
     a.setflags(write=False)
     return a
 

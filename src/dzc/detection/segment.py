@@ -27,7 +27,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .background import BackgroundMesh, FullResolutionGrid
+from .background import BackgroundMesh, FullResolutionGrid, interpolation_matrix
 
 __all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "Region", "smooth121", "label_regions", "find_candidates"]
 
@@ -96,7 +96,9 @@ def label_regions(
     ``scipy.ndimage.label``.  At most ``max_regions`` (the largest) are returned.
     """
     thr_mesh = 16.0 * (mesh.level_binned + threshold_sigma * SMOOTH_NOISE_FACTOR * mesh.sigma_binned)
-    mask = np.greater(smoothed16_binned, mesh.map_binned(thr_mesh))
+    thr = mesh.map_binned(thr_mesh)
+    _raise_border_threshold(thr, mesh, 16.0 * threshold_sigma * SMOOTH_NOISE_FACTOR)
+    mask = np.greater(smoothed16_binned, thr)
     idx = np.flatnonzero(mask)
     hb, wb = mask.shape
     if idx.size == 0:
@@ -111,6 +113,32 @@ def label_regions(
         keep = np.sort(np.argsort(-areas, kind="stable")[:max_regions])
         regions = [regions[i] for i in keep]
     return regions
+
+
+def _raise_border_threshold(thr: np.ndarray, mesh: BackgroundMesh, k16: float) -> None:
+    """Raise the threshold on the outer rows/columns (in place).
+
+    With replicated edges the smoothing averages fewer independent pixels
+    there: its noise is ``sqrt(10)/4`` instead of ``sqrt(6)/4`` of the input
+    along each axis at the border, so the noise part of the threshold grows by
+    ``sqrt(10/6)`` (``10/6`` in the corners).
+    """
+    h, w = thr.shape
+    if h < 2 or w < 2:
+        return
+    f = np.sqrt(10.0 / 6.0)
+    fy = np.ones(h)
+    fx = np.ones(w)
+    fy[[0, -1]] = f
+    fx[[0, -1]] = f
+    wy = interpolation_matrix(np.arange(h), mesh.centres_v)
+    wx = interpolation_matrix(np.arange(w), mesh.centres_u)
+    sig_rows = wy[[0, -1]] @ mesh.sigma_binned @ wx.T  # (2, w)
+    sig_cols = wy @ mesh.sigma_binned @ wx[[0, -1]].T  # (h, 2)
+    extra_rows = k16 * sig_rows * (fy[[0, -1], None] * fx[None, :] - 1.0)
+    extra_cols = k16 * sig_cols * (fy[:, None] * fx[None, [0, -1]] - 1.0)
+    thr[[0, -1], :] += extra_rows.astype(thr.dtype)
+    thr[1:-1, [0, -1]] += extra_cols[1:-1].astype(thr.dtype)
 
 
 def _sparse_regions(idx: np.ndarray, hb: int, wb: int) -> list[Region]:
@@ -220,8 +248,8 @@ def find_candidates(
     grid : FullResolutionGrid
         Per-pixel background and noise.
     threshold_sigma : float
-        Peak significance needed on the smoothed full-resolution stamp is
-        ``threshold_sigma / 2`` (the region is already significant).
+        Further peaks of a region (beyond its highest) must exceed
+        ``threshold_sigma`` noise of the smoothed full-resolution stamp.
 
     Returns
     -------
@@ -298,7 +326,7 @@ def find_candidates(
     return Candidates(
         x_px=x_px,
         y_px=y_px,
-        height_adu=image[y_px, x_px] - grid.level_points(x_px, y_px),
+        height_adu=np.nan_to_num(image[y_px, x_px] - grid.level_points(x_px, y_px), nan=0.0),
         region=np.asarray(rs_, dtype=np.int64),
         n_regions=len(regions),
         n_streak_regions=n_streak,

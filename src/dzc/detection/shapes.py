@@ -27,7 +27,7 @@ neighbours fitted jointly do not disturb it):
 
 The windowed moments use a Gaussian window of the fitted sigma (at least
 1 px) centred on the fitted position, on background-subtracted values; they
-are only trusted when the windowed flux is significant (> 5 noise).
+are only trusted for fits with SNR >= 10.
 """
 
 from __future__ import annotations
@@ -35,7 +35,16 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["windowed_moments", "classify_shapes", "saturated_core_shape", "sharp_peaks", "artefact_mask", "light_beside_artefacts", "pair_neighbour_level"]
+__all__ = [
+    "artefact_mask",
+    "classify_shapes",
+    "light_beside_artefacts",
+    "pair_neighbour_level",
+    "saturated_core",
+    "saturated_core_shape",
+    "sharp_peaks",
+    "windowed_moments",
+]
 
 
 def windowed_moments(
@@ -70,6 +79,23 @@ def windowed_moments(
         l2 = tr - disc
         theta = 0.5 * np.arctan2(2.0 * ixy, ixx - iyy)
     return np.sqrt(np.maximum(l1, 0.0)), np.sqrt(np.maximum(l2, 0.0)), s0, theta
+
+
+def saturated_core(image: np.ndarray, x_px: int, y_px: int, saturation_adu: float, radius_px: int = 25):
+    """Saturated pixels connected to (x_px, y_px) within a box of ``radius_px``.
+
+    Returns ``(xs, ys)`` absolute integer coordinates (empty if the pixel
+    itself is not saturated).
+    """
+    h, w = image.shape
+    y0, x0 = max(y_px - radius_px, 0), max(x_px - radius_px, 0)
+    with np.errstate(invalid="ignore"):
+        sat = image[y0 : y_px + radius_px + 1, x0 : x_px + radius_px + 1] >= saturation_adu
+    if not sat[y_px - y0, x_px - x0]:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    lab, _ = ndimage.label(sat, structure=np.ones((3, 3), dtype=bool))
+    yy, xx = np.nonzero(lab == lab[y_px - y0, x_px - x0])
+    return xx + x0, yy + y0
 
 
 def saturated_core_shape(raw: np.ndarray, peak_yx: tuple[int, int], saturation_adu: float, background_adu: float) -> tuple[int, float, float]:

@@ -246,7 +246,7 @@ def write_fits_image(path: str | os.PathLike, data_uint16: np.ndarray, header_di
     Parameters
     ----------
     path : str or os.PathLike
-        Output file; its directory must exist.
+        Output file (its directory is created if missing).
     data_uint16 : numpy.ndarray
         2-D (or 3-D cube) array of uint16, or integers within 0..65535.
     header_dict : Mapping, optional

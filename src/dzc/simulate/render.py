@@ -45,6 +45,7 @@ ZERO_POINT_MAG = 19.3
 #: Sky level (e/px) from which the sky shot noise is drawn as a normal variate.
 SKY_NORMAL_MIN_E = 20.0
 _UINT16_MAX = 65535
+_ROW_BLOCK = 256  # rows per block of sky noise (bounds the temporaries)
 
 
 class RenderError(ValueError):
@@ -214,24 +215,25 @@ def render_frame(
         raise RenderError(f"hot_pixels and cosmic_rays must be >= 0, got {hot_pixels!r}, {cosmic_rays!r}")
     gx, gy = (float(v) for v in sky_gradient)
 
-    # --- sky (+ shot noise + read noise), float32 electrons -------------------
+    # --- sky (+ shot noise + read noise), float32 electrons, in row blocks ---
     xs = (np.arange(width_px, dtype=np.float32) - np.float32((width_px - 1) / 2)) * np.float32(gx)
     ys = (np.arange(height_px, dtype=np.float32) - np.float32((height_px - 1) / 2)) * np.float32(gy)
     sky_row = np.float32(sky_e) + xs
-    sky = ys[:, None] + sky_row[None, :]
-    np.maximum(sky, 0.0, out=sky)
-    if sky_e >= SKY_NORMAL_MIN_E:
-        sd = sky + np.float32(read_noise_e**2)
-        np.sqrt(sd, out=sd)
-        img = rng.standard_normal((height_px, width_px), dtype=np.float32)
-        img *= sd
-        img += sky
-        del sd
-    else:
-        img = rng.poisson(sky).astype(np.float32)
-        if read_noise_e > 0:
-            img += np.float32(read_noise_e) * rng.standard_normal((height_px, width_px), dtype=np.float32)
-    del sky
+    img = np.empty((height_px, width_px), dtype=np.float32)
+    rn2 = np.float32(read_noise_e**2)
+    for r0 in range(0, height_px, _ROW_BLOCK):
+        r1 = min(r0 + _ROW_BLOCK, height_px)
+        sky = ys[r0:r1, None] + sky_row[None, :]
+        np.maximum(sky, 0.0, out=sky)
+        block = img[r0:r1]
+        if sky_e >= SKY_NORMAL_MIN_E:
+            rng.standard_normal(out=block, dtype=np.float32)
+            block *= np.sqrt(sky + rn2)
+            block += sky
+        else:
+            block[...] = rng.poisson(sky)
+            if read_noise_e > 0:
+                block += np.float32(read_noise_e) * rng.standard_normal(sky.shape, dtype=np.float32)
 
     # --- stars: exact Poisson on +-6 sigma pixel-integrated stamps ------------
     half = int(np.ceil(6.0 * psf_sigma_px))
