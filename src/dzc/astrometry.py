@@ -281,9 +281,13 @@ def enu_to_azzd(enu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return az, zd
 
 
-def zenith_icrs(instant: Instant, site: Site, corrections: Corrections = Corrections()) -> np.ndarray:
-    """ICRS unit vector (astrometric place) of the site's zenith: the prior pointing of a DZC."""
-    astrom = astrom_for(instant, site, corrections)
+def zenith_icrs(instant: Instant, site: Site, corrections: Corrections = Corrections(), astrom=None) -> np.ndarray:
+    """ICRS unit vector (astrometric place) of the site's zenith: the prior pointing of a DZC.
+
+    ``astrom`` (from :func:`astrom_for` for the same instant and site) saves recomputing it.
+    """
+    if astrom is None:
+        astrom = astrom_for(instant, site, corrections)
     ri, di = erfa.atoiq("A", 0.0, 0.0, astrom)
     rc, dc = erfa.aticq(ri, di, astrom)
     cd = np.cos(dc)

@@ -83,7 +83,7 @@ class FrameResult:
     solution: FrameSolution | None
     stats: dict = field(default_factory=dict)
     anchor: int | None = None
-    common_residual_px: np.ndarray | None = None  # (n_common, 2) after refit
+    common_residual_px: np.ndarray | None = None  # (n_common, 2) measured minus the refitted frame transform
     common_det_index: np.ndarray | None = None  # detections found as common stars
     common_anchor_xy_px: np.ndarray | None = None  # their level pixels in the anchor frame
     common_predicted_xy_px: np.ndarray | None = None  # the reduction model's prediction (before refit)
@@ -176,11 +176,15 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
     levels = {f.position: _level(f, camera) for f in frames}
     times_s = _elapsed_s(instants)
     fields = {}
+    # a frame predicted from an anchor has a known pointing (within the ~100 px the
+    # rotation-axis pixel may be off): its field needs only a small margin
+    narrow_rad = camera.half_diagonal_rad + np.deg2rad(0.2)
 
-    def field_of(pos):
-        if pos not in fields:
-            fields[pos] = patch.field(instants[pos], camera)
-        return fields[pos]
+    def field_of(pos, narrow=False):
+        key = (pos, narrow)
+        if key not in fields:
+            fields[key] = patch.field(instants[pos], camera, narrow_rad if narrow else None)
+        return fields[key]
 
     results: dict[int, FrameResult] = {}
     frame_ms: dict[int, float] = {}
@@ -236,7 +240,8 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
                     continue
                 t0 = time.perf_counter()
                 results[f.position] = _solve_by_common_stars(
-                    f, anchors, results, by_pos, levels, field_of(f.position), model, shape, config, independent,
+                    f, anchors, results, by_pos, levels, field_of(f.position, narrow=True), model, shape, config,
+                    independent,
                     times_s)
                 frame_ms.setdefault(f.position, (time.perf_counter() - t0) * 1000)
         else:
@@ -320,10 +325,12 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
     found = _match_prediction(pred, det, shape, config)
     if not found:
         return independent(frame, "new", f"the common-star prediction from frame {anchor} did not fit: {found.reason}")
-    pi, di, common_resid, raw_resid = found
-    # the frame transform from the common stars' catalog places, then eq. 7 for all field stars
-    id_to_field = {int(i): k for k, i in enumerate(fld.ids)}
-    fidx = np.array([id_to_field.get(int(i), -1) for i in src_ids[pi]])
+    pi, di = found
+    # the frame transform refitted from the common stars' catalog places, then eq. 7 for all field stars
+    order = np.argsort(fld.ids)
+    pos = np.clip(np.searchsorted(fld.ids[order], src_ids[pi]), 0, max(0, len(order) - 1))
+    found_in_field = fld.ids[order][pos] == src_ids[pi] if len(order) else np.zeros(len(pi), bool)
+    fidx = np.where(found_in_field, order[pos] if len(order) else -1, -1)
     ok = fidx >= 0
     if ok.sum() < config.min_common:
         return independent(frame, "new", f"only {int(ok.sum())} common stars are in the frame's catalog field")
@@ -335,27 +342,29 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
                           recenter=False)
     if not sol:
         return independent(frame, "new", f"common stars did not verify: {sol.reason}")
-    # a common star keeps its id only where eq. 7 agrees with the prediction
-    common_det = {int(d): int(i) for d, i in zip(di[ok], src_ids[pi][ok])}
     res = _result_from_solution(frame, det, sol, "new", stats)
-    n_common = 0
-    for d in np.nonzero(res.ids)[0]:
-        if common_det.get(int(d)) == int(res.ids[d]):
-            res.methods[d] = "common"
-            n_common += 1
+    # a common star keeps its id only where eq. 7 with the refitted transform agrees
+    agree = res.ids[di] == src_ids[pi]
+    pi, di = pi[agree], di[agree]
+    res.methods[di] = "common"
+    row = np.full(len(det), -1)
+    row[sol.det_index] = np.arange(len(sol.det_index))
+    common_resid = sol.residual_px[row[di]]  # measured minus the refitted frame transform
+    raw_resid = det[di] - pred[pi]  # measured minus the reduction model
     res.anchor = anchor
     res.common_residual_px = common_resid
     res.common_det_index = di
     res.common_anchor_xy_px = src_xy[pi]
     res.common_predicted_xy_px = pred[pi]
-    abs_r = np.abs(common_resid)
+    n = max(1, len(di))
     res.stats.update({
         "anchor": anchor,
-        "n_common": n_common,
+        "n_common": int(len(di)),
         "n_new": int((res.methods == "new").sum()),
-        "common_residual_max_px": float(abs_r.max()) if len(abs_r) else 0.0,
-        "common_residual_rms_px": float(np.sqrt(np.mean(np.sum(common_resid**2, axis=1)))) if len(abs_r) else 0.0,
-        "prediction_rms_px": float(np.sqrt(np.mean(np.sum(raw_resid**2, axis=1)))) if len(raw_resid) else 0.0,
+        "common_residual_max_px": float(np.abs(common_resid).max()) if len(di) else 0.0,
+        "common_residual_rms_px": float(np.sqrt(np.einsum("ij,ij->", common_resid, common_resid) / n)),
+        "prediction_max_px": float(np.abs(raw_resid).max()) if len(di) else 0.0,
+        "prediction_rms_px": float(np.sqrt(np.einsum("ij,ij->", raw_resid, raw_resid) / n)),
     })
     return res
 
@@ -377,9 +386,11 @@ class _PredictionFailure:
 
 
 def _match_prediction(pred, det, shape, config):
-    """Coarse shift by voting, match, refit a similarity, then the eq. 25 test.
+    """Coarse match (shift by voting where needed), refit a similarity, then the eq. 25 test.
 
-    Returns (pred_index, det_index, residual_after_refit (n, 2), residual_before (n, 2)) or a falsy failure.
+    When every coarse match already passes eq. 25 as predicted, no refit is
+    needed. Returns (pred_index, det_index) of the common stars or a falsy
+    failure.
     """
     w, h = shape
     margin = 150.0
@@ -399,9 +410,13 @@ def _match_prediction(pred, det, shape, config):
             return _PredictionFailure("no consistent shift between predicted and detected stars")
         moved = pred[cand] + shift
         pi, di, _ = match_unique(moved, det, config.coarse_radius_px)
-    # the errors left (rotation-axis pixel, rotation angle) make a similarity: one refit removes them
     if len(pi) < config.min_common:
         return _PredictionFailure(f"only {len(pi)} common stars within {config.coarse_radius_px:.0f} px")
+    raw = det[di] - pred[cand][pi]
+    if np.all(np.abs(raw) <= config.common_radius_px):
+        # every coarse match passes eq. 25 as predicted: nothing to refit here
+        return cand[pi], di
+    # the errors left (rotation-axis pixel, rotation angle) make a similarity: one refit removes them
     transform = fit_similarity(pred[cand][pi], det[di], 1)
     if not transform:
         return _PredictionFailure(transform.reason)
@@ -410,11 +425,10 @@ def _match_prediction(pred, det, shape, config):
     pi, di, _ = match_unique(refined, det, config.common_radius_px * np.sqrt(2.0))
     resid = det[di] - refined[pi]
     box = np.all(np.abs(resid) <= config.common_radius_px, axis=1)
-    pi, di, resid = pi[box], di[box], resid[box]
+    pi, di = pi[box], di[box]
     if len(pi) < config.min_common:
         return _PredictionFailure(f"only {len(pi)} common stars pass the {config.common_radius_px} px test")
-    raw = det[di] - pred[cand][pi]
-    return cand[pi], di, resid, raw
+    return cand[pi], di
 
 
 def _vote_shift(diffs: np.ndarray, cell_px: float) -> np.ndarray | None:

@@ -116,7 +116,7 @@ def rotation_pixel_from_anchors(
     if ang < 30 * DEG:
         return None
     t = np.zeros(2)
-    for _ in range(3):  # nearly linear: converges to < 1e-6 px in 2-3 steps
+    for _ in range(2):  # nearly linear: the second step is below 1e-6 px
         r = pixel(transform_a, center_a, t) - pixel(transform_b, center_b, t)
         jac = np.empty((2, 2))
         h = 1e-6

@@ -81,14 +81,19 @@ class SkyPatch:
     site: Site
     radius_rad: float
     corrections: Corrections
-    astrom: np.ndarray  # ERFA star-independent parameters at the first instant
+    astrom: np.ndarray  # ERFA star-independent parameters at the middle instant
+    zenith_unit: np.ndarray  # ICRS zenith at the middle instant
+    unit: np.ndarray  # ICRS unit vectors of the stars
 
     @property
     def _zeros(self) -> np.ndarray:
         return np.zeros_like(self.ra_rad)
 
-    def field(self, instant: Instant, camera: CameraModel) -> FieldStars:
-        """The stars of this patch within ``radius_rad`` of the zenith at ``instant``.
+    def field(self, instant: Instant, camera: CameraModel, radius_rad: float | None = None) -> FieldStars:
+        """The stars of this patch within ``radius_rad`` (default: the patch's) of the zenith at ``instant``.
+
+        A frame whose pointing is already known (common stars) needs only the
+        sensor's half-diagonal plus a small margin.
 
         The ERFA star-independent parameters are computed once for the patch and
         only the Earth rotation angle is updated per frame (``erfa.aper13``):
@@ -99,12 +104,22 @@ class SkyPatch:
         astrom = self.astrom.copy()
         ut1 = instant.utc2 + instant.dut1_s / 86400.0 if self.corrections.dut1 else instant.utc2
         astrom = erfa.aper13(instant.utc1, ut1, astrom)
-        ri, di = erfa.atciq(self.ra_rad, self.dec_rad, self._zeros, self._zeros, self.parallax_arcsec, self._zeros, astrom)
+        # the zenith of this instant: the patch's middle zenith turned about the pole by the
+        # change of the Earth rotation angle; stars clearly outside the field skip ERFA
+        turn = float(astrom["eral"] - self.astrom["eral"])
+        c, s_ = np.cos(turn), np.sin(turn)
+        zx, zy, zz = self.zenith_unit
+        zenith = np.array([c * zx - s_ * zy, s_ * zx + c * zy, zz])
+        radius = self.radius_rad if radius_rad is None else min(radius_rad, self.radius_rad)
+        near = self.unit @ zenith >= np.cos(radius + 0.01)
+        ri, di = erfa.atciq(self.ra_rad[near], self.dec_rad[near], self._zeros[near], self._zeros[near],
+                            self.parallax_arcsec[near], self._zeros[near], astrom)
         az, zd, _ha, _dec, _ra = erfa.atioq(ri, di, astrom)
         sz = np.sin(zd)
         enu = np.stack([sz * np.sin(az), sz * np.cos(az), np.cos(zd)], axis=-1)
-        keep = enu[:, 2] >= np.cos(self.radius_rad)
-        enu = enu[keep]
+        inside = enu[:, 2] >= np.cos(radius)
+        keep = np.flatnonzero(near)[inside]
+        enu = enu[inside]
         f = camera.focal_length_px
         return FieldStars(
             catalog_index=self.catalog_index[keep],
@@ -133,15 +148,17 @@ def sky_patch(
     # half the duration bound the whole path
     ordered = sorted(instants, key=lambda i: i.utc1 + i.utc2)
     middle = ordered[len(ordered) // 2]
-    mid = zenith_icrs(middle, site, corrections)
+    astrom = astrom_for(middle, site, corrections)
+    mid = zenith_icrs(middle, site, corrections, astrom)
     span_s = max(abs((i.utc1 - middle.utc1) + (i.utc2 - middle.utc2)) for i in ordered) * 86400.0
     spread = EARTH_ROTATION_RAD_S * 1.0028 * span_s * abs(np.cos(site.lat_rad)) + 1e-5
     idx = catalog.cone(mid, radius + spread, mag_limit=mag_limit)
     stars = catalog.stars[idx]
     jyear = float(np.mean([i.jyear for i in instants]))
     ra, dec, px = propagate(stars, catalog.epoch_jyear, jyear)
+    unit = np.column_stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)])
     return SkyPatch(idx, np.asarray(stars["id"], np.int64), np.asarray(stars["mag"], float), ra, dec, px, site,
-                    radius, corrections, astrom_for(middle, site, corrections))
+                    radius, corrections, astrom, mid, unit)
 
 
 def field_stars(
