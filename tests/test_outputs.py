@@ -22,6 +22,7 @@ from dzc.identification import tangent_about
 from dzc.io.load import load_cycle
 from dzc.io.output import write_outputs
 from dzc.io.results import cycle_document
+from dzc.positioning import position_cycle
 from dzc.units import PX
 
 
@@ -32,14 +33,22 @@ def solved(tmp_path_factory):
     cycle, _m, _io = load_cycle(sim_dir / "manifest.json")
     result = solve_cycle(cycle, "common")
     out = tmp_path_factory.mktemp("out")
-    write_outputs(out, cycle, result, cycle_document(cycle, result))
+    station = position_cycle(cycle, result).to_document()
+    doc = cycle_document(cycle, result)
+    doc["station"] = station
+    write_outputs(out, cycle, result, doc, station_doc=station)
     return sim_dir, cycle, result, out
 
 
-def test_result_json_and_frame_csvs_read_back(solved):
-    _sim, cycle, result, out = solved
+def test_result_json_station_json_and_frame_csvs_read_back(solved):
+    sim_dir, cycle, result, out = solved
     doc = json.loads((out / "result.json").read_text())
     assert len(doc["frames"]) == len(cycle.frames) == 16
+    station = json.loads((out / "station.json").read_text())
+    assert station == doc["station"] and station["status"] == "ok" and station["n_frames"] == 16
+    truth = json.loads((sim_dir / "truth.json").read_text())["station"]
+    assert abs(station["lat_deg"] - truth["lat_deg"]) * 3600 < 0.2
+    assert len(station["frames"]) == 16 and all("zenith_lat_deg" in f for f in station["frames"])
     for fin, fres in zip(cycle.frames, result.frames):
         rows = list(csv.DictReader((out / "frames" / f"frame_{fin.position:02d}.csv").open()))
         assert len(rows) == len(fin.xy_px)

@@ -17,7 +17,6 @@ from .camera import CameraModel, inclinometer_to_tilt, level_pixels
 from .catalog import load_catalog
 from .identification import (
     FrameSolution,
-    IdentificationFailure,
     IdentifyConfig,
     IdentifyStats,
     fit_affine,

@@ -6,7 +6,7 @@ All frames of a cycle are handled at once on padded (frames, stars) arrays.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import erfa
 import numpy as np

@@ -209,7 +209,7 @@ def _summary_section(doc: dict) -> str:
         cls = ' class="failed"' if failed else ""
         rows.append(
             f"<tr{cls}>{_cell(fr.get('position'))}<td>{esc(fr.get('status', '?'))}</td>{_cell(n_det)}{_cell(n_id)}"
-            + (f'<td class="n">anchor</td><td></td>' if anchor_frame else f"{_cell(s.get('n_common'))}{_cell(s.get('n_new'))}")
+            + ('<td class="n">anchor</td><td></td>' if anchor_frame else f"{_cell(s.get('n_common'))}{_cell(s.get('n_new'))}")
             + f"{_cell(fr.get('anchor'))}{_cell(s.get('common_residual_max_px'), 3)}"
               f"{_cell(s.get('common_residual_rms_px'), 3)}{_cell(s.get('rms_px'), 3)}{_cell(fr.get('azimuth_deg'), 3)}"
               f"{_cell(s.get('triangle_comparisons'))}{_cell(s.get('identify_ms'), 2)}<td>{esc(note)}</td></tr>")
