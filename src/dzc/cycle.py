@@ -385,10 +385,9 @@ class _PredictionFailure:
 
 
 def _match_prediction(pred, det, shape, config):
-    """Coarse match (shift by voting where needed), refit a similarity, then the eq. 25 test.
+    """The common stars of a frame: eq. 25 on the prediction, else coarse match, refit, eq. 25.
 
-    When every coarse match already passes eq. 25 as predicted, no refit is
-    needed. Returns (pred_index, det_index) of the common stars or a falsy
+    When the prediction matches to the noise level, no refit is needed. Returns (pred_index, det_index) of the common stars or a falsy
     failure.
     """
     w, h = shape
@@ -397,13 +396,21 @@ def _match_prediction(pred, det, shape, config):
     cand = np.nonzero(inside)[0]
     if len(cand) < config.min_common or len(det) < config.min_common:
         return _PredictionFailure(f"{len(cand)} predicted stars fall on the sensor")
+    tight = config.common_radius_px * np.sqrt(2.0)
     # 1. fast path: when the model is good (rotation pixel known from opposite
-    # anchors) the prediction is within the coarse radius as it stands
+    # anchors, rotation angles right) the prediction passes eq. 25 as it stands
+    # (every match within half the eq. 25 threshold: residuals at the noise level, so
+    # a systematic error that would push other stars out of the test is ruled out)
+    pi, di, _ = match_unique(pred[cand], det, tight)
+    if len(pi) >= max(config.min_common, len(cand) // 3) and \
+            np.all(np.abs(det[di] - pred[cand][pi]) <= 0.5 * config.common_radius_px):
+        return cand[pi], di
+    # 2. coarse match, with a shift found by voting when the prediction is far off:
+    # the densest cell of detection-minus-prediction vectors, counted on two grids
+    # offset by half a cell so a cluster is never split
     pi, di, _ = match_unique(pred[cand], det, config.coarse_radius_px)
     moved = pred[cand]
     if len(pi) < max(config.min_common, len(cand) // 3):
-        # 2. coarse shift: the densest cell of detection-minus-prediction vectors,
-        # counted on two grids offset by half a cell so a cluster is never split
         shift = _vote_shift(det[None, :, :] - pred[cand][:, None, :], 2.0 * config.coarse_radius_px)
         if shift is None:
             return _PredictionFailure("no consistent shift between predicted and detected stars")
@@ -411,19 +418,14 @@ def _match_prediction(pred, det, shape, config):
         pi, di, _ = match_unique(moved, det, config.coarse_radius_px)
     if len(pi) < config.min_common:
         return _PredictionFailure(f"only {len(pi)} common stars within {config.coarse_radius_px:.0f} px")
-    raw = det[di] - pred[cand][pi]
-    if np.all(np.abs(raw) <= config.common_radius_px):
-        # every coarse match passes eq. 25 as predicted: nothing to refit here
-        return cand[pi], di
-    # the errors left (rotation-axis pixel, rotation angle) make a similarity: one refit removes them
+    # 3. the errors left (rotation-axis pixel, rotation angle) make a similarity: one refit
+    # removes them; then eq. 25: |dx| <= eps and |dy| <= eps
     transform = fit_similarity(pred[cand][pi], det[di], 1)
     if not transform:
         return _PredictionFailure(transform.reason)
-    # 3. eq. 25: |dx| <= eps and |dy| <= eps after the refit
     refined = transform.apply(pred[cand])
-    pi, di, _ = match_unique(refined, det, config.common_radius_px * np.sqrt(2.0))
-    resid = det[di] - refined[pi]
-    box = np.all(np.abs(resid) <= config.common_radius_px, axis=1)
+    pi, di, _ = match_unique(refined, det, tight)
+    box = np.all(np.abs(det[di] - refined[pi]) <= config.common_radius_px, axis=1)
     pi, di = pi[box], di[box]
     if len(pi) < config.min_common:
         return _PredictionFailure(f"only {len(pi)} common stars pass the {config.common_radius_px} px test")

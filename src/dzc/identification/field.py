@@ -7,8 +7,9 @@ from dataclasses import dataclass, replace
 import erfa
 import numpy as np
 
-from ..astrometry import CONE_MARGIN_RAD, Corrections, Instant, Site, astrom_for, propagate, zenith_icrs
-from ..camera import CameraModel
+from ..astrometry import (CONE_MARGIN_RAD, Corrections, Instant, Site, astrom_for, observed_enu_propagated, propagate,
+                          zenith_icrs)
+from ..camera import CameraModel, rotation_about
 from ..catalog import Catalog
 from ..units import DEG, EARTH_ROTATION_RAD_S
 
@@ -82,12 +83,7 @@ class SkyPatch:
     radius_rad: float
     corrections: Corrections
     astrom: np.ndarray  # ERFA star-independent parameters at the middle instant
-    zenith_unit: np.ndarray  # ICRS zenith at the middle instant
-    unit: np.ndarray  # ICRS unit vectors of the stars
-
-    @property
-    def _zeros(self) -> np.ndarray:
-        return np.zeros_like(self.ra_rad)
+    enu_mid: np.ndarray  # observed places (ENU unit vectors) at the middle instant
 
     def field(self, instant: Instant, camera: CameraModel, radius_rad: float | None = None) -> FieldStars:
         """The stars of this patch within ``radius_rad`` (default: the patch's) of the zenith at ``instant``.
@@ -95,31 +91,23 @@ class SkyPatch:
         A frame whose pointing is already known (common stars) needs only the
         sensor's half-diagonal plus a small margin.
 
-        The ERFA star-independent parameters are computed once for the patch and
-        only the Earth rotation angle is updated per frame (``erfa.aper13``):
-        over +-15 min the neglected change of annual aberration and
-        precession-nutation stays below 5 mas, 0.002 px, far inside the
-        identification tolerances. Positioning recomputes exact places.
+        The observed places are computed with ERFA once, at the patch's middle
+        instant (``enu_mid``); a frame's places are those turned about the
+        Earth's axis by the change of the Earth rotation angle (``erfa.aper13``
+        gives it exactly). Over +-15 min the neglected changes (annual
+        aberration, precession-nutation, diurnal aberration turning with the
+        stars) stay below 10 mas, 0.003 px, far inside the identification
+        tolerances. Positioning and the WCS recompute exact places per frame.
         """
         astrom = self.astrom.copy()
         ut1 = instant.utc2 + instant.dut1_s / 86400.0 if self.corrections.dut1 else instant.utc2
-        astrom = erfa.aper13(instant.utc1, ut1, astrom)
-        # the zenith of this instant: the patch's middle zenith turned about the pole by the
-        # change of the Earth rotation angle; stars clearly outside the field skip ERFA
-        turn = float(astrom["eral"] - self.astrom["eral"])
-        c, s_ = np.cos(turn), np.sin(turn)
-        zx, zy, zz = self.zenith_unit
-        zenith = np.array([c * zx - s_ * zy, s_ * zx + c * zy, zz])
+        turn = float(erfa.aper13(instant.utc1, ut1, astrom)["eral"] - self.astrom["eral"])
+        # a fixed star's ENU direction turns by -turn about the axis (0, cos lat, sin lat)
+        axis = np.array([0.0, np.cos(self.site.lat_rad), np.sin(self.site.lat_rad)])
+        enu = self.enu_mid @ rotation_about(axis, -turn).T
         radius = self.radius_rad if radius_rad is None else min(radius_rad, self.radius_rad)
-        near = self.unit @ zenith >= np.cos(radius + 0.01)
-        ri, di = erfa.atciq(self.ra_rad[near], self.dec_rad[near], self._zeros[near], self._zeros[near],
-                            self.parallax_arcsec[near], self._zeros[near], astrom)
-        az, zd, _ha, _dec, _ra = erfa.atioq(ri, di, astrom)
-        sz = np.sin(zd)
-        enu = np.stack([sz * np.sin(az), sz * np.cos(az), np.cos(zd)], axis=-1)
-        inside = enu[:, 2] >= np.cos(radius)
-        keep = np.flatnonzero(near)[inside]
-        enu = enu[inside]
+        keep = np.flatnonzero(enu[:, 2] >= np.cos(radius))
+        enu = enu[keep]
         f = camera.focal_length_px
         return FieldStars(
             catalog_index=self.catalog_index[keep],
@@ -156,9 +144,9 @@ def sky_patch(
     stars = catalog.stars[idx]
     jyear = float(np.mean([i.jyear for i in instants]))
     ra, dec, px = propagate(stars, catalog.epoch_jyear, jyear)
-    unit = np.column_stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)])
+    enu_mid = observed_enu_propagated(ra, dec, px, middle, site, corrections)
     return SkyPatch(idx, np.asarray(stars["id"], np.int64), np.asarray(stars["mag"], float), ra, dec, px, site,
-                    radius, corrections, astrom, mid, unit)
+                    radius, corrections, astrom, enu_mid)
 
 
 def field_stars(
