@@ -52,7 +52,7 @@ def identify_sim(sim, config=IdentifyConfig()):
     fr = sim.frames[0]
     cat = load_catalog(sim.spec.catalog)
     fld = field_stars(cat, sim.camera, instant_from_iso(fr.time_utc), sim.manifest_site, mag_limit=sim.spec.mag_limit)
-    return fr, identify_frame(fr.xy_px, fld, SHAPE, config)
+    return fr, identify_frame(fr.xy_px, fld, SHAPE, config, fr.flux)
 
 
 def sweep(n_frames: int, seed: int):
@@ -74,7 +74,7 @@ def sweep(n_frames: int, seed: int):
 
 
 def test_stress_sweep_identifies_frames_and_never_a_wrong_star():
-    n = 400
+    n = 1000
     identified, wrong, n_true, n_correct, failures = sweep(n, seed=11)
     assert wrong == 0
     assert identified >= 0.99 * n, failures
@@ -83,7 +83,7 @@ def test_stress_sweep_identifies_frames_and_never_a_wrong_star():
 
 @pytest.mark.slow
 def test_stress_sweep_large():
-    n = 1000
+    n = 5000
     identified, wrong, n_true, n_correct, failures = sweep(n, seed=12)
     assert wrong == 0
     assert identified >= 0.99 * n, failures

@@ -85,7 +85,7 @@ def bench_identify(repeats: int) -> None:
             t0 = time.perf_counter()
             fld = field_stars(cat, sim.camera, inst, sim.manifest_site, mag_limit=sim.spec.mag_limit)
             t1 = time.perf_counter()
-            identify_frame(fr.xy_px, fld, (sim.camera.width_px, sim.camera.height_px))
+            identify_frame(fr.xy_px, fld, (sim.camera.width_px, sim.camera.height_px), det_flux=fr.flux)
             t2 = time.perf_counter()
             per_frame.append((t2 - t0) * 1000)
             id_only.append((t2 - t1) * 1000)

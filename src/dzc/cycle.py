@@ -190,7 +190,7 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
 
     def independent(frame: FrameInput, method: str, why: str | None = None) -> FrameResult:
         t0 = time.perf_counter()
-        sol = identify_frame(levels[frame.position], field_of(frame.position), shape, config.identify)
+        sol = identify_frame(levels[frame.position], field_of(frame.position), shape, config.identify, frame.flux)
         st = _stats_dict(sol.stats)
         if why:
             st["fallback_reason"] = why
@@ -338,7 +338,7 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
         return independent(frame, "new", f"common stars: {start.reason}")
     st = IdentifyStats()
     sol = refine_solution(start, det, fld, shape, config.identify, n_trials=1, stats=st,
-                          recenter=False)
+                          recenter=False, det_flux=frame.flux)
     if not sol:
         return independent(frame, "new", f"common stars did not verify: {sol.reason}")
     res = _result_from_solution(frame, det, sol, "new", stats)

@@ -134,12 +134,16 @@ def refine_solution(
     n_trials: int = 1,
     stats: IdentifyStats | None = None,
     recenter: bool = True,
+    det_flux: np.ndarray | None = None,
 ) -> FrameSolution | IdentificationFailure:
-    """From a rough transform: predict every field star (eq. 7), match, refit, verify.
+    """From a rough transform: predict every field star (eq. 7), match, refit, screen, verify.
 
     With ``recenter`` the tangent plane is moved to the frame centre before the
     last refit (needed when the prior pointing is far off); without it, one
-    match-and-refit at the eq. 7 radius follows the given transform.
+    match-and-refit at the eq. 7 radius follows the given transform. The
+    matches are then screened star by star (:func:`screen_matches`) with the
+    residual scatter the fit itself shows and, given ``det_flux``, with the
+    catalog magnitudes.
     """
     stats = stats or IdentifyStats()
     tree = det_tree  # match_unique builds one only for large sets
@@ -168,6 +172,11 @@ def refine_solution(
             current_field = current_field.about(new_center)
             transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
     pi, di = matches
+    keep = screen_matches(det_xy[di] - transform.apply(current_field.XY[pi]), radius,
+                          None if det_flux is None else np.asarray(det_flux, float)[di], current_field.mag[pi])
+    if not keep.all() and keep.sum() >= 4:
+        pi, di = pi[keep], di[keep]
+        transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
     pred = transform.apply(current_field.XY)
     inside = _inside(pred, shape_px)
     n_pred = int(inside.sum())
@@ -187,11 +196,51 @@ def refine_solution(
     return FrameSolution(transform, current_field, di, pi, residual, n_pred, lfa, stats)
 
 
+#: A true star lies beyond this many sigma (2-D Gaussian) with probability exp(-k^2/2) = 0.4 %.
+SCREEN_SIGMAS = 3.3
+#: Smallest screening radius: leaves room for optics beyond the affine model.
+SCREEN_FLOOR_PX = 0.3
+#: Largest accepted magnitude mismatch (mag) beyond 6 robust sigma of the frame's photometry.
+SCREEN_MAG_FLOOR = 2.5
+
+
+def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray | None,
+                   catalog_mag: np.ndarray) -> np.ndarray:
+    """Which matches to keep: the last guard against a false detection near a missing star.
+
+    A catalog star that is not detected can still "match" a false detection
+    (hot pixel, uncatalogued star) that happens to lie within the eq. 7 radius.
+    True matches scatter like the centroid noise, which the fit measures
+    (robust sigma per axis from the median absolute residual): a match farther
+    than ``SCREEN_SIGMAS`` sigma (at least ``SCREEN_FLOOR_PX``) is dropped, which
+    shrinks the area open to chance matches several times while losing <1 % of
+    true stars. With fluxes, a match whose instrumental magnitude disagrees with
+    the catalog by more than ``max(SCREEN_MAG_FLOOR, 6 sigma)`` is dropped too
+    (generous: fluxes may be any brightness measure and bright stars saturate).
+    """
+    r = np.asarray(residual_px, float)
+    keep = np.ones(len(r), bool)
+    if len(r) >= 6:
+        sigma = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)))
+        limit = min(radius_px, max(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma))
+        keep &= np.hypot(r[:, 0], r[:, 1]) <= limit
+    if flux is not None and len(r) >= 6:
+        good = flux > 0
+        if good.sum() >= 6:
+            inst = np.where(good, -2.5 * np.log10(np.where(good, flux, 1.0)), np.nan)
+            delta = np.asarray(catalog_mag, float) - inst
+            zero = np.nanmedian(delta[good])
+            spread = 1.4826 * np.nanmedian(np.abs(delta[good] - zero))
+            keep &= ~good | (np.abs(delta - zero) <= max(SCREEN_MAG_FLOOR, 6.0 * spread))
+    return keep
+
+
 def identify_frame(
     det_xy: np.ndarray,
     field: FieldStars,
     shape_px: tuple[int, int],
     config: IdentifyConfig = IdentifyConfig(),
+    det_flux: np.ndarray | None = None,
 ) -> FrameSolution | IdentificationFailure:
     """Identify the stars of one frame on its own (seed section 2).
 
@@ -202,6 +251,8 @@ def identify_frame(
     field : catalog stars around the prior pointing, brightest first
     shape_px : (width, height) of the sensor
     config : tuning, the same for every frame
+    det_flux : (N,) brightness of the detections (larger = brighter), optional:
+        used to screen matches photometrically
 
     Returns
     -------
@@ -222,7 +273,7 @@ def identify_frame(
         else:
             near = np.flatnonzero(cos_off >= np.cos(half_diag_rad + np.deg2rad(margin_deg)))
             candidates = near[:n_cat]
-        result = _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats)
+        result = _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats, det_flux)
         if result:
             return result
         failure = result
@@ -231,7 +282,7 @@ def identify_frame(
     return failure
 
 
-def _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats):
+def _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats, det_flux=None):
     """One attempt: triangles of the ``n_det`` brightest detections against those of the
     ``candidates`` field stars, clustering of the similarity hypotheses, refinement."""
     eps = 2.0 * config.match_radius_px
@@ -284,7 +335,7 @@ def _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats):
         return IdentificationFailure(start.reason, stats)
     coarse = max(4.0 * config.match_radius_px, 6.0)
     return refine_solution(start, det_xy, field, shape_px, config, coarse_radius_px=coarse,
-                           n_trials=max(1, stats.triangle_comparisons), stats=stats)
+                           n_trials=max(1, stats.triangle_comparisons), stats=stats, det_flux=det_flux)
 
 
 def _cluster(params: np.ndarray, parity: int, shape_px: tuple[int, int]) -> tuple[int, np.ndarray]:
