@@ -184,7 +184,7 @@ def refine_solution(
     n = len(pi)
     area = float(shape_px[0] * shape_px[1])
     lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, n_trials)
-    rms = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
+    rms = float(np.sqrt(np.einsum("ij,ij->", residual, residual) / max(1, len(residual))))
     diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa}
     if n < config.min_matches:
         return IdentificationFailure(f"only {n} stars identified (need {config.min_matches})", stats, diag)
@@ -204,6 +204,14 @@ SCREEN_FLOOR_PX = 0.3
 SCREEN_MAG_FLOOR = 2.5
 
 
+def _median(x: np.ndarray) -> np.ndarray:
+    """Median along the first axis by sorting: for the few dozen values here, several times
+    faster than ``np.median``'s general machinery."""
+    s = np.sort(x, axis=0)
+    n = len(s)
+    return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+
+
 def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray | None,
                    catalog_mag: np.ndarray) -> np.ndarray:
     """Which matches to keep: the last guard against a false detection near a missing star.
@@ -220,18 +228,18 @@ def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray |
     """
     r = np.asarray(residual_px, float)
     keep = np.ones(len(r), bool)
-    if len(r) >= 6:
-        sigma = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)))
-        limit = min(radius_px, max(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma))
-        keep &= np.hypot(r[:, 0], r[:, 1]) <= limit
-    if flux is not None and len(r) >= 6:
+    if len(r) < 6:
+        return keep
+    sigma = 1.4826 * _median(np.abs(r - _median(r)).ravel())
+    limit = min(radius_px, max(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma))
+    keep = r[:, 0] ** 2 + r[:, 1] ** 2 <= limit * limit
+    if flux is not None:
         good = flux > 0
         if good.sum() >= 6:
-            inst = np.where(good, -2.5 * np.log10(np.where(good, flux, 1.0)), np.nan)
-            delta = np.asarray(catalog_mag, float) - inst
-            zero = np.nanmedian(delta[good])
-            spread = 1.4826 * np.nanmedian(np.abs(delta[good] - zero))
-            keep &= ~good | (np.abs(delta - zero) <= max(SCREEN_MAG_FLOOR, 6.0 * spread))
+            delta = np.asarray(catalog_mag, float)[good] + 2.5 * np.log10(flux[good])
+            offset = delta - _median(delta)
+            spread = 1.4826 * _median(np.abs(offset))
+            keep[good] &= np.abs(offset) <= max(SCREEN_MAG_FLOOR, 6.0 * spread)
     return keep
 
 

@@ -113,8 +113,8 @@ def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int) -> AffineTransfo
     if n < 2:
         return FitFailure(f"a similarity fit needs 2 stars, got {n}", n)
     X, Y = XY[:, 0], XY[:, 1] * parity
-    mX, mY = X.mean(), Y.mean()
-    mx, my = xy[:, 0].mean(), xy[:, 1].mean()
+    mX, mY = X.sum() / n, Y.sum() / n
+    mx, my = xy[:, 0].sum() / n, xy[:, 1].sum() / n
     P, Q, p, q = X - mX, Y - mY, xy[:, 0] - mx, xy[:, 1] - my
     denom = P @ P + Q @ Q
     if denom == 0:
