@@ -151,6 +151,20 @@ def bench_memory(repeats: int) -> None:
             json.loads(out.stdout)
             peaks.append(float(out.stderr.strip().splitlines()[-1]))
     print(f"  peak RSS: median {statistics.median(peaks):.0f} MB (min {min(peaks):.0f}, max {max(peaks):.0f})")
+    print("memory: peak resident size of `dzc solve` on a 16-frame cycle of 4096x4096 FITS frames (target <= 1.5 GB)")
+    from .simulate.images import write_images
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sim = simulate_cycle(CycleSpec(seed=3))
+        manifest = write_images(sim, tmp)
+        code = ("import resource, sys, json; from dzc.cli import main; "
+                f"rc = main(['solve', {str(manifest)!r}, '--json', '--quiet']); "
+                "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, file=sys.stderr)")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        doc = json.loads(out.stdout)
+        peak = float(out.stderr.strip().splitlines()[-1])
+    print(f"  peak RSS: {peak:.0f} MB; detection {doc['stats']['detect_ms'] / 16:.0f} ms per frame, "
+          f"{doc['stats']['n_frames_identified']}/16 frames identified")
 
 
 def bench_detect(repeats: int) -> None:
