@@ -57,7 +57,7 @@ def test_result_json_station_json_and_frame_csvs_read_back(solved):
         assert ids == fres.ids.tolist()
         for r in rows:
             if r["id"]:
-                assert r["method"] in ("anchor", "common", "new") and float(r["mag"]) < 13
+                assert r["method"] in ("anchor", "common", "new", "independent") and float(r["mag"]) < 13
         assert np.allclose([float(r["x"]) for r in rows], fin.xy_px[:, 0], atol=1e-4)
 
 

@@ -210,7 +210,7 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
     model = None
     if mode == "independent":
         for f in usable:
-            results[f.position] = independent(f, "new")
+            results[f.position] = independent(f, "independent")
     else:
         candidates, anchors_chosen = _choose_anchors(usable, cycle.anchors)
         by_pos = {f.position: f for f in usable}
@@ -246,7 +246,7 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
         else:
             for f in usable:
                 if f.position not in results:
-                    results[f.position] = independent(f, "new", "no anchor frame could be identified")
+                    results[f.position] = independent(f, "independent", "no anchor frame could be identified")
 
     ordered = [results[f.position] for f in frames]
     for r in ordered:
@@ -323,7 +323,7 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
     stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
     found = _match_prediction(pred, det, shape, config)
     if not found:
-        return independent(frame, "new", f"the common-star prediction from frame {anchor} did not fit: {found.reason}")
+        return independent(frame, "independent", f"the common-star prediction from frame {anchor} did not fit: {found.reason}")
     pi, di = found
     # the frame transform refitted from the common stars' catalog places, then eq. 7 for all field stars
     order = np.argsort(fld.ids)
@@ -332,15 +332,15 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
     fidx = np.where(found_in_field, order[pos] if len(order) else -1, -1)
     ok = fidx >= 0
     if ok.sum() < config.min_common:
-        return independent(frame, "new", f"only {int(ok.sum())} common stars are in the frame's catalog field")
+        return independent(frame, "independent", f"only {int(ok.sum())} common stars are in the frame's catalog field")
     start = fit_affine(fld.XY[fidx[ok]], det[di[ok]])
     if not start:
-        return independent(frame, "new", f"common stars: {start.reason}")
+        return independent(frame, "independent", f"common stars: {start.reason}")
     st = IdentifyStats()
     sol = refine_solution(start, det, fld, shape, config.identify, n_trials=1, stats=st,
                           recenter=False, det_flux=frame.flux)
     if not sol:
-        return independent(frame, "new", f"common stars did not verify: {sol.reason}")
+        return independent(frame, "independent", f"common stars did not verify: {sol.reason}")
     res = _result_from_solution(frame, det, sol, "new", stats)
     # a common star keeps its id only where eq. 7 with the refitted transform agrees
     agree = res.ids[di] == src_ids[pi]

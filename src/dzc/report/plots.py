@@ -27,7 +27,7 @@ from ._files import atomic_savefig
 
 DEFAULT_CAMERA = (4096, 4096)
 DPI = 100
-METHOD_COLORS = {"anchor": "tab:blue", "common": "tab:orange", "new": "tab:green"}
+METHOD_COLORS = {"anchor": "tab:blue", "common": "tab:orange", "new": "tab:green", "independent": "tab:purple"}
 OTHER_COLOR = "tab:purple"
 X_LABEL = "x (px, 0-based, column, grows right)"
 Y_LABEL = "y (px, 0-based, row, grows down)"
