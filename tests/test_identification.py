@@ -195,3 +195,19 @@ def test_false_alarm_probability_behaves():
     strong = log10_false_alarm(15, 30, 40, 1.5, area, 1000)
     assert strong < -30 < weak <= 0
     assert log10_false_alarm(15, 30, 40, 1.5, area, 10) < strong  # fewer trials, smaller
+
+
+def test_star_lists_with_another_origin_and_y_up_are_identified():
+    """A star list measured from the sensor centre with y pointing up (another lab's convention)."""
+    cat = load_catalog("hip2")
+    for k in range(8):
+        sim = simulate_cycle(CycleSpec(n_frames=1, rotations_deg=(k * 37.0,), seed=k, site_error_deg=0.3,
+                                       false_fraction=0.2))
+        fr = sim.frames[0]
+        xy = fr.xy_px - 2047.5
+        xy[:, 1] *= -1
+        fld = field_stars(cat, sim.camera, instant_from_iso(fr.time_utc), sim.manifest_site)
+        sol = identify_frame(xy, fld, SHAPE, det_flux=fr.flux)
+        assert sol and sol.transform.parity == -1
+        assert np.all(sol.ids == fr.true_id[sol.det_index])
+        assert sol.n_matched >= 0.95 * np.sum(fr.true_id > 0)

@@ -164,9 +164,10 @@ def refine_solution(
         transform = fit
         matches = (pi, di)
         if recenter and step == len(radii) - 2:
-            # re-centre the tangent plane on the frame centre: a prior pointing
-            # off by 0.5 deg would otherwise leave ~0.5 px of projective error
-            centre_xy = np.array([(shape_px[0] - 1) / 2.0, (shape_px[1] - 1) / 2.0])
+            # re-centre the tangent plane on the matched stars: a prior pointing off
+            # by 0.5 deg would otherwise leave ~0.5 px of projective error (their mean,
+            # not the sensor centre, so star lists with another origin work too)
+            centre_xy = det_xy[di].mean(axis=0)
             c_tan = transform.inverse_apply(centre_xy[None])[0] / current_field.focal_length_px
             new_center = tangent_basis(current_field.center_enu).T @ np.array([c_tan[0], c_tan[1], 1.0])
             current_field = current_field.about(new_center)
