@@ -191,3 +191,21 @@ def test_latitude_from_anchor_common_stars_when_site_is_not_trusted():
     assert abs(result.model.lat_rad - sim.true_site.lat_rad) < 0.2 * DEG
     assert all(r.status == "identified" for r in result.frames)
     assert score(sim, result)[0] == 0
+
+
+def test_star_lists_from_the_centre_with_y_up_turn_the_other_way_and_still_solve():
+    """Another lab's star lists: origin at the sensor centre, y up. The image then turns against
+    the manifest's rotation sense; every frame is still found by common stars, with a note."""
+    sim = simulate_cycle(CycleSpec(seed=3, **HARD))
+    frames = []
+    for f in sim.frames:
+        xy = f.xy_px - 2047.5
+        xy[:, 1] *= -1
+        frames.append(FrameInput(f.position, f.time_utc, f.rotation_deg, xy, f.flux, None))
+    result = solve_cycle(CycleInput(sim.manifest_site, sim.camera, tuple(frames), mag_limit=10.5), "common")
+    assert all(r.status == "identified" for r in result.frames)
+    wrong, frac = score(sim, result)
+    assert wrong == 0 and frac >= 0.95
+    assert result.stats["n_fallbacks"] == 0 and result.stats["n_common"] > result.stats["n_new"]
+    noted = [r for r in result.frames if "note" in r.stats]
+    assert noted and all("reversed" in r.stats["note"] for r in noted)

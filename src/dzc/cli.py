@@ -292,7 +292,7 @@ def format_summary(doc: dict, cycle=None) -> str:
         if fr.get("anchor") is None and fr["status"] == "identified" and doc["mode"] == "common" and "fallback_reason" not in s:
             common, new = "anchor", ""
         res = s.get("common_residual_max_px")
-        note = fr.get("reason") or s.get("fallback_reason") or ""
+        note = fr.get("reason") or s.get("fallback_reason") or s.get("note") or ""
         az = fr.get("azimuth_deg")
         lines.append(
             f"{fr['position']:>3} {fr['status']:<10} {n_det:>4} {n_id:>4} {str(common):>6} {str(new):>4} "

@@ -26,6 +26,7 @@ from .identification import (
     refine_solution,
 )
 from .identification.field import sky_patch
+from .identification.solve import detection_box
 from .reduction import ReductionModel, psi_from_matrix, rotation_pixel_from_anchors
 from .units import EARTH_ROTATION_RAD_S
 
@@ -322,6 +323,15 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
     det = levels[frame.position]
     stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
     found = _match_prediction(pred, det, shape, config)
+    if not found and abs(np.sin(np.deg2rad(drot))) > 0.05:
+        # a star list whose pixel axes turn the other way (another lab's convention, or a
+        # rotation sign flipped in the manifest): try the opposite sense and say so
+        reversed_pred = model.predict(src_xy, psi, dt, -drot)
+        again = _match_prediction(reversed_pred, det, shape, config)
+        if again:
+            found, pred = again, reversed_pred
+            stats["note"] = ("the image turned against the manifest's rotation sense (conventions.md); "
+                             "predicted with the sense reversed")
     if not found:
         return independent(frame, "independent", f"the common-star prediction from frame {anchor} did not fit: {found.reason}")
     pi, di = found
@@ -390,9 +400,9 @@ def _match_prediction(pred, det, shape, config):
     When the prediction matches to the noise level, no refit is needed. Returns (pred_index, det_index) of the common stars or a falsy
     failure.
     """
-    w, h = shape
+    lo, hi = detection_box(det, shape)
     margin = 150.0
-    inside = (pred[:, 0] > -margin) & (pred[:, 0] < w - 1 + margin) & (pred[:, 1] > -margin) & (pred[:, 1] < h - 1 + margin)
+    inside = np.all((pred > lo - margin) & (pred < hi + margin), axis=1)
     cand = np.nonzero(inside)[0]
     if len(cand) < config.min_common or len(det) < config.min_common:
         return _PredictionFailure(f"{len(cand)} predicted stars fall on the sensor")

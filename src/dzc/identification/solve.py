@@ -118,9 +118,18 @@ class IdentificationFailure:
         return False
 
 
-def _inside(xy: np.ndarray, shape_px: tuple[int, int], margin_px: float = 0.0) -> np.ndarray:
-    w, h = shape_px
-    return (xy[:, 0] >= -margin_px) & (xy[:, 0] <= w - 1 + margin_px) & (xy[:, 1] >= -margin_px) & (xy[:, 1] <= h - 1 + margin_px)
+def detection_box(det_xy: np.ndarray, shape_px: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The area the detections cover: the sensor, or their bounding box when they lie elsewhere
+    (a star list measured from another origin)."""
+    lo, hi = np.zeros(2), np.array([shape_px[0] - 1.0, shape_px[1] - 1.0])
+    if len(det_xy) and (np.any(det_xy.min(axis=0) < -0.5) or np.any(det_xy.max(axis=0) > hi + 0.5)):
+        lo, hi = det_xy.min(axis=0), det_xy.max(axis=0)
+    return lo, hi
+
+
+def _inside(xy: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    lo, hi = box
+    return (xy[:, 0] >= lo[0]) & (xy[:, 0] <= hi[0]) & (xy[:, 1] >= lo[1]) & (xy[:, 1] <= hi[1])
 
 
 def refine_solution(
@@ -179,11 +188,12 @@ def refine_solution(
         pi, di = pi[keep], di[keep]
         transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
     pred = transform.apply(current_field.XY)
-    inside = _inside(pred, shape_px)
+    box = detection_box(det_xy, shape_px)
+    inside = _inside(pred, box)
     n_pred = int(inside.sum())
     residual = det_xy[di] - pred[pi]
     n = len(pi)
-    area = float(shape_px[0] * shape_px[1])
+    area = float(np.prod(np.maximum(box[1] - box[0], 1.0)))
     lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, n_trials)
     rms = float(np.sqrt(np.einsum("ij,ij->", residual, residual) / max(1, len(residual))))
     diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa}
