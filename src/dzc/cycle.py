@@ -20,14 +20,11 @@ from .identification import (
     IdentifyConfig,
     IdentifyStats,
     fit_affine,
-    fit_similarity,
     identify_frame,
-    match_unique,
     refine_solution,
 )
 from .identification.field import sky_patch
-from .identification.solve import detection_box
-from .reduction import ReductionModel, psi_from_matrix, rotation_pixel_from_anchors
+from .reduction import ReductionModel, match_common_stars, psi_from_matrix, rotation_pixel_from_anchors
 from .units import EARTH_ROTATION_RAD_S
 
 MODES = ("common", "independent")
@@ -322,12 +319,12 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
     pred = model.predict(src_xy, psi, dt, drot)
     det = levels[frame.position]
     stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
-    found = _match_prediction(pred, det, shape, config)
+    found = match_common_stars(pred, det, shape, **_match_options(config))
     if not found and abs(np.sin(np.deg2rad(drot))) > 0.05:
         # a star list whose pixel axes turn the other way (another lab's convention, or a
         # rotation sign flipped in the manifest): try the opposite sense and say so
         reversed_pred = model.predict(src_xy, psi, dt, -drot)
-        again = _match_prediction(reversed_pred, det, shape, config)
+        again = match_common_stars(reversed_pred, det, shape, **_match_options(config))
         if again:
             found, pred = again, reversed_pred
             stats["note"] = ("the image turned against the manifest's rotation sense (conventions.md); "
@@ -386,75 +383,6 @@ def _anchor_cost(frame, anchor_frame, model, times_s) -> float:
     return shift_px + np.deg2rad(drot) * 1500.0
 
 
-@dataclass(frozen=True)
-class _PredictionFailure:
-    reason: str
-
-    def __bool__(self) -> bool:
-        return False
-
-
-def _match_prediction(pred, det, shape, config):
-    """The common stars of a frame: eq. 25 on the prediction, else coarse match, refit, eq. 25.
-
-    When the prediction matches to the noise level, no refit is needed. Returns (pred_index, det_index) of the common stars or a falsy
-    failure.
-    """
-    lo, hi = detection_box(det, shape)
-    margin = 150.0
-    inside = np.all((pred > lo - margin) & (pred < hi + margin), axis=1)
-    cand = np.nonzero(inside)[0]
-    if len(cand) < config.min_common or len(det) < config.min_common:
-        return _PredictionFailure(f"{len(cand)} predicted stars fall on the sensor")
-    tight = config.common_radius_px * np.sqrt(2.0)
-    # 1. fast path: when the model is good (rotation pixel known from opposite
-    # anchors, rotation angles right) the prediction passes eq. 25 as it stands
-    # (every match within half the eq. 25 threshold: residuals at the noise level, so
-    # a systematic error that would push other stars out of the test is ruled out)
-    pi, di, _ = match_unique(pred[cand], det, tight)
-    if len(pi) >= max(config.min_common, len(cand) // 3) and \
-            np.all(np.abs(det[di] - pred[cand][pi]) <= 0.5 * config.common_radius_px):
-        return cand[pi], di
-    # 2. coarse match, with a shift found by voting when the prediction is far off:
-    # the densest cell of detection-minus-prediction vectors, counted on two grids
-    # offset by half a cell so a cluster is never split
-    pi, di, _ = match_unique(pred[cand], det, config.coarse_radius_px)
-    moved = pred[cand]
-    if len(pi) < max(config.min_common, len(cand) // 3):
-        shift = _vote_shift(det[None, :, :] - pred[cand][:, None, :], 2.0 * config.coarse_radius_px)
-        if shift is None:
-            return _PredictionFailure("no consistent shift between predicted and detected stars")
-        moved = pred[cand] + shift
-        pi, di, _ = match_unique(moved, det, config.coarse_radius_px)
-    if len(pi) < config.min_common:
-        return _PredictionFailure(f"only {len(pi)} common stars within {config.coarse_radius_px:.0f} px")
-    # 3. the errors left (rotation-axis pixel, rotation angle) make a similarity: one refit
-    # removes them; then eq. 25: |dx| <= eps and |dy| <= eps
-    transform = fit_similarity(pred[cand][pi], det[di], 1)
-    if not transform:
-        return _PredictionFailure(transform.reason)
-    refined = transform.apply(pred[cand])
-    pi, di, _ = match_unique(refined, det, tight)
-    box = np.all(np.abs(det[di] - refined[pi]) <= config.common_radius_px, axis=1)
-    pi, di = pi[box], di[box]
-    if len(pi) < config.min_common:
-        return _PredictionFailure(f"only {len(pi)} common stars pass the {config.common_radius_px} px test")
-    return cand[pi], di
-
-
-def _vote_shift(diffs: np.ndarray, cell_px: float) -> np.ndarray | None:
-    """The most common shift among detection-minus-prediction vectors (median of the densest cell)."""
-    diffs = diffs.reshape(-1, 2)
-    lo = diffs.min(axis=0)
-    best_count, best = 0, None
-    for offset in (0.0, 0.5 * cell_px):
-        cells = np.floor((diffs - lo + offset) / cell_px).astype(np.intp)
-        n_y = int(cells[:, 1].max()) + 1
-        flat = cells[:, 0] * n_y + cells[:, 1]
-        counts = np.bincount(flat)
-        k = int(np.argmax(counts))
-        if counts[k] > best_count:
-            best_count, best = int(counts[k]), flat == k
-    if best_count < 3:
-        return None
-    return np.median(diffs[best], axis=0)
+def _match_options(config: CycleConfig) -> dict:
+    return {"common_radius_px": config.common_radius_px, "coarse_radius_px": config.coarse_radius_px,
+            "min_common": config.min_common}

@@ -24,6 +24,8 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .camera import rotation_about
+from .identification import fit_similarity, match_unique
+from .identification.solve import detection_box
 from .units import DEG, EARTH_ROTATION_RAD_S
 
 
@@ -126,3 +128,86 @@ def rotation_pixel_from_anchors(
             jac[:, j] = (pixel(transform_a, center_a, t + dt) - pixel(transform_b, center_b, t + dt) - r) / h
         t = t - np.linalg.solve(jac, r)
     return 0.5 * (pixel(transform_a, center_a, t) + pixel(transform_b, center_b, t))
+
+
+@dataclass(frozen=True)
+class PredictionFailure:
+    """Falsy: the prediction does not fit the frame, and why."""
+
+    reason: str
+
+    def __bool__(self) -> bool:
+        return False
+
+
+def match_common_stars(pred: np.ndarray, det: np.ndarray, shape_px: tuple[int, int], *, common_radius_px: float = 3.0,
+                       coarse_radius_px: float = 25.0, min_common: int = 5):
+    """The common stars of a frame: eq. 25 on the prediction, else coarse match, refit, eq. 25.
+
+    ``pred`` are the reduction model's predictions (level pixels) of an anchor's
+    identified stars, ``det`` the frame's level detections. When the prediction
+    matches to the noise level no refit is needed; otherwise a coarse match
+    (with a shift found by voting where the prediction is far off: the
+    rotation-axis pixel unknown by up to ~100 px) and a similarity refit come
+    before the eq. 25 test ``|dx|, |dy| <= common_radius_px``. Returns
+    ``(pred_index, det_index)`` of the common stars, or a falsy
+    :class:`PredictionFailure` with the reason.
+    """
+    lo, hi = detection_box(det, shape_px)
+    margin = 150.0
+    inside = np.all((pred > lo - margin) & (pred < hi + margin), axis=1)
+    cand = np.nonzero(inside)[0]
+    if len(cand) < min_common or len(det) < min_common:
+        return PredictionFailure(f"{len(cand)} predicted stars fall on the sensor")
+    tight = common_radius_px * np.sqrt(2.0)
+    # 1. fast path: when the model is good (rotation pixel known from opposite
+    # anchors, rotation angles right) the prediction passes eq. 25 as it stands
+    # (every match within half the eq. 25 threshold: residuals at the noise level, so
+    # a systematic error that would push other stars out of the test is ruled out)
+    pi, di, _ = match_unique(pred[cand], det, tight)
+    if len(pi) >= max(min_common, len(cand) // 3) and \
+            np.all(np.abs(det[di] - pred[cand][pi]) <= 0.5 * common_radius_px):
+        return cand[pi], di
+    # 2. coarse match, with a shift found by voting when the prediction is far off:
+    # the densest cell of detection-minus-prediction vectors, counted on two grids
+    # offset by half a cell so a cluster is never split
+    pi, di, _ = match_unique(pred[cand], det, coarse_radius_px)
+    moved = pred[cand]
+    if len(pi) < max(min_common, len(cand) // 3):
+        shift = vote_shift(det[None, :, :] - pred[cand][:, None, :], 2.0 * coarse_radius_px)
+        if shift is None:
+            return PredictionFailure("no consistent shift between predicted and detected stars")
+        moved = pred[cand] + shift
+        pi, di, _ = match_unique(moved, det, coarse_radius_px)
+    if len(pi) < min_common:
+        return PredictionFailure(f"only {len(pi)} common stars within {coarse_radius_px:.0f} px")
+    # 3. the errors left (rotation-axis pixel, rotation angle) make a similarity: one refit
+    # removes them; then eq. 25: |dx| <= eps and |dy| <= eps
+    transform = fit_similarity(pred[cand][pi], det[di], 1)
+    if not transform:
+        return PredictionFailure(transform.reason)
+    refined = transform.apply(pred[cand])
+    pi, di, _ = match_unique(refined, det, tight)
+    box = np.all(np.abs(det[di] - refined[pi]) <= common_radius_px, axis=1)
+    pi, di = pi[box], di[box]
+    if len(pi) < min_common:
+        return PredictionFailure(f"only {len(pi)} common stars pass the {common_radius_px} px test")
+    return cand[pi], di
+
+
+def vote_shift(diffs: np.ndarray, cell_px: float) -> np.ndarray | None:
+    """The most common shift among detection-minus-prediction vectors (median of the densest cell)."""
+    diffs = diffs.reshape(-1, 2)
+    lo = diffs.min(axis=0)
+    best_count, best = 0, None
+    for offset in (0.0, 0.5 * cell_px):
+        cells = np.floor((diffs - lo + offset) / cell_px).astype(np.intp)
+        n_y = int(cells[:, 1].max()) + 1
+        flat = cells[:, 0] * n_y + cells[:, 1]
+        counts = np.bincount(flat)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best_count, best = int(counts[k]), flat == k
+    if best_count < 3:
+        return None
+    return np.median(diffs[best], axis=0)
