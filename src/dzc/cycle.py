@@ -24,6 +24,7 @@ from .identification import (
     refine_solution,
 )
 from .identification.field import sky_patch
+from .identification.solve import detection_box
 from .reduction import ReductionModel, match_common_stars, psi_from_matrix, rotation_pixel_from_anchors
 from .units import EARTH_ROTATION_RAD_S
 
@@ -319,12 +320,13 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
     pred = model.predict(src_xy, psi, dt, drot)
     det = levels[frame.position]
     stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
-    found = match_common_stars(pred, det, shape, **_match_options(config))
+    box = detection_box(det, shape)
+    found = match_common_stars(pred, det, shape, box=box, **_match_options(config))
     if not found and abs(np.sin(np.deg2rad(drot))) > 0.05:
         # a star list whose pixel axes turn the other way (another lab's convention, or a
         # rotation sign flipped in the manifest): try the opposite sense and say so
         reversed_pred = model.predict(src_xy, psi, dt, -drot)
-        again = match_common_stars(reversed_pred, det, shape, **_match_options(config))
+        again = match_common_stars(reversed_pred, det, shape, box=box, **_match_options(config))
         if again:
             found, pred = again, reversed_pred
             stats["note"] = ("the image turned against the manifest's rotation sense (conventions.md); "
@@ -345,7 +347,7 @@ def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, 
         return independent(frame, "independent", f"common stars: {start.reason}")
     st = IdentifyStats()
     sol = refine_solution(start, det, fld, shape, config.identify, n_trials=1, stats=st,
-                          recenter=False, det_flux=frame.flux)
+                          recenter=False, det_flux=frame.flux, box=box)
     if not sol:
         return independent(frame, "independent", f"common stars did not verify: {sol.reason}")
     res = _result_from_solution(frame, det, sol, "new", stats)

@@ -141,7 +141,7 @@ class PredictionFailure:
 
 
 def match_common_stars(pred: np.ndarray, det: np.ndarray, shape_px: tuple[int, int], *, common_radius_px: float = 3.0,
-                       coarse_radius_px: float = 25.0, min_common: int = 5):
+                       coarse_radius_px: float = 25.0, min_common: int = 5, box=None):
     """The common stars of a frame: eq. 25 on the prediction, else coarse match, refit, eq. 25.
 
     ``pred`` are the reduction model's predictions (level pixels) of an anchor's
@@ -149,11 +149,12 @@ def match_common_stars(pred: np.ndarray, det: np.ndarray, shape_px: tuple[int, i
     matches to the noise level no refit is needed; otherwise a coarse match
     (with a shift found by voting where the prediction is far off: the
     rotation-axis pixel unknown by up to ~100 px) and a similarity refit come
-    before the eq. 25 test ``|dx|, |dy| <= common_radius_px``. Returns
+    before the eq. 25 test ``|dx|, |dy| <= common_radius_px``. ``box`` is the
+    frame's :func:`detection_box` when the caller has it. Returns
     ``(pred_index, det_index)`` of the common stars, or a falsy
     :class:`PredictionFailure` with the reason.
     """
-    lo, hi = detection_box(det, shape_px)
+    lo, hi = detection_box(det, shape_px) if box is None else box
     margin = 150.0
     inside = np.all((pred > lo - margin) & (pred < hi + margin), axis=1)
     cand = np.nonzero(inside)[0]
@@ -165,20 +166,19 @@ def match_common_stars(pred: np.ndarray, det: np.ndarray, shape_px: tuple[int, i
     # (every match within half the eq. 25 threshold: residuals at the noise level, so
     # a systematic error that would push other stars out of the test is ruled out)
     pi, di, _ = match_unique(pred[cand], det, tight)
-    if len(pi) >= max(min_common, len(cand) // 3) and \
-            np.all(np.abs(det[di] - pred[cand][pi]) <= 0.5 * common_radius_px):
+    enough = len(pi) >= max(min_common, len(cand) // 3)
+    if enough and np.all(np.abs(det[di] - pred[cand][pi]) <= 0.5 * common_radius_px):
         return cand[pi], di
-    # 2. coarse match, with a shift found by voting when the prediction is far off:
-    # the densest cell of detection-minus-prediction vectors, counted on two grids
-    # offset by half a cell so a cluster is never split
-    pi, di, _ = match_unique(pred[cand], det, coarse_radius_px)
-    moved = pred[cand]
+    # 2. when few stars are that close: a coarse match, with a shift found by voting when
+    # the prediction is far off (the densest cell of detection-minus-prediction vectors,
+    # counted on two grids offset by half a cell so a cluster is never split)
+    if not enough:
+        pi, di, _ = match_unique(pred[cand], det, coarse_radius_px)
     if len(pi) < max(min_common, len(cand) // 3):
         shift = vote_shift(det[None, :, :] - pred[cand][:, None, :], 2.0 * coarse_radius_px)
         if shift is None:
             return PredictionFailure("no consistent shift between predicted and detected stars")
-        moved = pred[cand] + shift
-        pi, di, _ = match_unique(moved, det, coarse_radius_px)
+        pi, di, _ = match_unique(pred[cand] + shift, det, coarse_radius_px)
     if len(pi) < min_common:
         return PredictionFailure(f"only {len(pi)} common stars within {coarse_radius_px:.0f} px")
     # 3. the errors left (rotation-axis pixel, rotation angle) make a similarity: one refit

@@ -144,6 +144,7 @@ def refine_solution(
     stats: IdentifyStats | None = None,
     recenter: bool = True,
     det_flux: np.ndarray | None = None,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> FrameSolution | IdentificationFailure:
     """From a rough transform: predict every field star (eq. 7), match, refit, screen, verify.
 
@@ -188,7 +189,7 @@ def refine_solution(
         pi, di = pi[keep], di[keep]
         transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
     pred = transform.apply(current_field.XY)
-    box = detection_box(det_xy, shape_px)
+    box = detection_box(det_xy, shape_px) if box is None else box
     inside = _inside(pred, box)
     n_pred = int(inside.sum())
     residual = det_xy[di] - pred[pi]
