@@ -209,3 +209,14 @@ def test_star_lists_from_the_centre_with_y_up_turn_the_other_way_and_still_solve
     assert result.stats["n_fallbacks"] == 0 and result.stats["n_common"] > result.stats["n_new"]
     noted = [r for r in result.frames if "note" in r.stats]
     assert noted and all("reversed" in r.stats["note"] for r in noted)
+
+
+def test_gaia_dr3_catalog_through_the_same_pipeline():
+    sim = simulate_cycle(CycleSpec(seed=6, n_frames=4, rotations_deg=(0.0, 90.0, 180.0, 270.0), catalog="gaia-dr3",
+                                   mag_limit=9.5, false_fraction=0.2))
+    result = solve_cycle(cycle_input(sim, catalog="gaia-dr3"), "common")
+    assert all(r.status == "identified" for r in result.frames)
+    wrong, frac = score(sim, result)
+    assert wrong == 0 and frac >= 0.95
+    ids = np.concatenate([r.ids[r.ids != 0] for r in result.frames])
+    assert np.all(np.abs(ids) > 0) and np.any(ids > 10**9)  # Gaia source_ids (and -HIP for the brightest)
