@@ -234,8 +234,13 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
         if anchors:
             model = _reduction_model(anchors, results, by_pos, camera, cycle.site, config)
             for f in usable:
-                if f.position in results:
+                if f.position in anchors:
                     continue
+                if f.position in results and f.position not in tried:
+                    continue
+                # frames never tried, and frames that failed as anchor candidates: the
+                # common stars need fewer detections than identification on its own
+                frame_ms.pop(f.position, None)
                 t0 = time.perf_counter()
                 results[f.position] = _solve_by_common_stars(
                     f, anchors, results, by_pos, levels, field_of(f.position, narrow=True), model, shape, config,
