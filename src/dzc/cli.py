@@ -187,7 +187,7 @@ def solve_manifest(path: Path, mode: str, compare: bool = False, progress=None):
     extra["position_ms"] = (time.perf_counter() - t1) * 1000
     doc = cycle_document(cycle, result, extra)
     doc["station"] = station.to_document()  # {"status": "failed", "reason": ...} when it failed
-    doc["manifest"] = str(path)
+    doc["manifest"] = str(getattr(path, "path", path))
     if compare:
         other = "independent" if mode == "common" else "common"
         doc["comparison"] = {other: solve_cycle(cycle, other).stats}
@@ -226,6 +226,14 @@ def _solve(args) -> int:
             if len(paths) == 1:
                 raise
             msg = str(exc).splitlines()[0]
+            print(f"dzc: error: {msg}", file=sys.stderr)
+            failures.append((path, msg))
+            continue
+        except Exception as exc:  # a bug of ours: one cycle must not stop the night's others
+            bar.close()
+            if len(paths) == 1:
+                raise
+            msg = f"{path}: internal error {exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
             print(f"dzc: error: {msg}", file=sys.stderr)
             failures.append((path, msg))
             continue
