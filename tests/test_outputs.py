@@ -131,3 +131,12 @@ def test_killed_run_leaves_nothing_half_written(solved, tmp_path, delay_s):
         _complete_or_absent(out)
         if (out / "result.json").exists():  # result.json is written after the frames and WCS files
             assert len(list((out / "frames").glob("frame_*.csv"))) == 16
+
+
+def test_dzc_report_rebuilds_the_report_from_result_json(solved, capsys):
+    _sim, _cycle, _result, out = solved
+    assert main(["report", str(out)]) == 0
+    html = (out / "report.html").read_text()
+    assert html.rstrip().endswith("</html>") and "plots/" in html
+    assert main(["report", str(out / "nowhere")]) == 2
+    assert "no result.json" in capsys.readouterr().err
