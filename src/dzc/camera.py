@@ -250,3 +250,42 @@ def seed_tilt_correction(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float
     y_s = -f * y_f / denom
     out = np.stack([ca * x_s - sa * y_s, sa * x_s + ca * y_s], axis=-1)
     return out + np.asarray(principal_px, float)
+
+
+def level_pixels_many(xy_list: list[np.ndarray], tilts_rad: list[tuple[float, float]], focal_length_px: float,
+                      principal_px) -> list[np.ndarray]:
+    """:func:`level_pixels` for many frames at once (one vectorised pass over all their pixels)."""
+    if not xy_list:
+        return []
+    t = np.asarray(tilts_rad, float).reshape(-1, 2)
+    s1, s2 = np.sin(t[:, 0]), np.sin(t[:, 1])
+    sin_theta = np.hypot(s1, s2)
+    if np.any(sin_theta >= 1.0):
+        raise CameraError(f"tilt of {np.rad2deg(np.arcsin(min(sin_theta.max(), 1)))} deg is impossible")
+    level = sin_theta >= 1e-15
+    # Rodrigues about the unit axis (s2, -s1, 0) / sin(theta) by theta (see leveling_rotation)
+    ax = np.where(level, s2 / np.where(level, sin_theta, 1.0), 0.0)
+    ay = np.where(level, -s1 / np.where(level, sin_theta, 1.0), 0.0)
+    c = np.sqrt(1.0 - sin_theta**2)
+    s, k = sin_theta, 1.0 - np.sqrt(1.0 - sin_theta**2)
+    rot = np.empty((len(t), 3, 3))
+    rot[:, 0, 0] = c + ax * ax * k
+    rot[:, 0, 1] = ax * ay * k
+    rot[:, 0, 2] = ay * s
+    rot[:, 1, 0] = ax * ay * k
+    rot[:, 1, 1] = c + ay * ay * k
+    rot[:, 1, 2] = -ax * s
+    rot[:, 2, 0] = -ay * s
+    rot[:, 2, 1] = ax * s
+    rot[:, 2, 2] = c
+    counts = [len(x) for x in xy_list]
+    xy = np.concatenate([np.asarray(x, float).reshape(-1, 2) for x in xy_list])
+    r = np.repeat(rot, counts, axis=0)
+    pp = np.asarray(principal_px, float)
+    f = focal_length_px
+    dx, dy = pp[0] - xy[:, 0], pp[1] - xy[:, 1]
+    rx = r[:, 0, 0] * dx + r[:, 0, 1] * dy + r[:, 0, 2] * f
+    ry = r[:, 1, 0] * dx + r[:, 1, 1] * dy + r[:, 1, 2] * f
+    rz = r[:, 2, 0] * dx + r[:, 2, 1] * dy + r[:, 2, 2] * f
+    out = np.column_stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz])
+    return np.split(out, np.cumsum(counts)[:-1])

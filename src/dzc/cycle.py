@@ -13,7 +13,7 @@ import erfa
 import numpy as np
 
 from .astrometry import Corrections, Site, instant_from_iso, seconds_between
-from .camera import CameraModel, inclinometer_to_tilt, level_pixels
+from .camera import CameraModel, inclinometer_to_tilt, level_pixels_many
 from .catalog import load_catalog
 from .identification import (
     FrameSolution,
@@ -107,13 +107,6 @@ def _tilt(frame: FrameInput, camera: CameraModel) -> tuple[float, float]:
     return inclinometer_to_tilt(frame.tilt_arcsec[0], frame.tilt_arcsec[1], camera.inclinometer_angle_deg)
 
 
-def _level(frame: FrameInput, camera: CameraModel) -> np.ndarray:
-    t1, t2 = _tilt(frame, camera)
-    if len(frame.xy_px) == 0:
-        return np.empty((0, 2))
-    return level_pixels(frame.xy_px, t1, t2, camera.focal_length_px, camera.principal_px)
-
-
 def _empty_result(frame: FrameInput, level_xy: np.ndarray, reason: str, stats: dict | None = None) -> FrameResult:
     n = len(frame.xy_px)
     return FrameResult(frame.position, "failed", reason, np.zeros(n, np.int64), np.full(n, "", dtype=object),
@@ -171,7 +164,8 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
                       prior_error_rad=np.deg2rad(config.prior_error_deg), mag_limit=cycle.mag_limit,
                       corrections=config.corrections) if usable else None
 
-    levels = {f.position: _level(f, camera) for f in frames}
+    levels = dict(zip([f.position for f in frames], level_pixels_many(
+        [f.xy_px for f in frames], [_tilt(f, camera) for f in frames], camera.focal_length_px, camera.principal_px)))
     times_s = _elapsed_s(instants)
     fields = {}
     # a frame predicted from an anchor has a known pointing (within the ~100 px the
