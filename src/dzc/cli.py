@@ -399,10 +399,15 @@ def _demo(out_dir: str = "demo-out", images: bool = True) -> int:
            if f["stats"].get("n_common") is not None]
     print("  frame  " + " ".join(f"{p:>3}" for p, _ in row))
     print("  common " + " ".join(f"{c:>3}" for _, c in row))
+    from .cycle import solve_cycle
+
+    medians = {}
+    for mode in ("independent", "common"):  # a fair time: the median of repeated runs
+        medians[mode] = float(np.median([solve_cycle(cycle, mode).stats["identify_ms"] for _ in range(7)]))
     print(f"triangle comparisons: independent {indep['triangle_comparisons']}, common {common['triangle_comparisons']} "
           f"({indep['triangle_comparisons'] / max(1, common['triangle_comparisons']):.1f}x fewer); identification "
-          f"time: independent {indep['identify_ms']:.1f} ms, common {common['identify_ms']:.1f} ms "
-          f"({indep['identify_ms'] / max(1e-9, common['identify_ms']):.1f}x faster)")
+          f"time (median of 7 runs): independent {medians['independent']:.1f} ms, common {medians['common']:.1f} ms "
+          f"({medians['independent'] / max(1e-9, medians['common']):.1f}x faster)")
     station = docs["common"]["station"]
     if station.get("status") == "ok":
         t = truth["station"]
