@@ -31,6 +31,7 @@ class IdentifyConfig:
     min_side_px : shortest triangle side used (short sides carry little shape)
     min_matches : fewest matched stars accepted for a solution
     max_log10_false_alarm : largest accepted log10 chance-match probability
+    max_hypotheses : most triangle-pair hypotheses clustered per parity (best-fitting first)
     """
 
     triangle_tiers: tuple[tuple[int, int, float | None], ...] = (
@@ -55,11 +56,6 @@ class IdentifyStats:
     triangles_built: int = 0
     triangle_comparisons: int = 0
     hypotheses: int = 0
-
-    def add(self, other: "IdentifyStats") -> None:
-        self.triangles_built += other.triangles_built
-        self.triangle_comparisons += other.triangle_comparisons
-        self.hypotheses += other.hypotheses
 
 
 @dataclass(frozen=True)
