@@ -188,11 +188,18 @@ def _station_section(doc: dict, fig: str | None, problems: dict) -> str:
         se_f = math.sqrt(cov[1, 1]) if cov is not None else None
         r = float(cov[0, 1] / math.sqrt(cov[0, 0] * cov[1, 1])) if cov is not None and cov[0, 0] * cov[1, 1] > 0 else None
         cls = ' class="outlier"' if f.get("outlier") else ""
-        rows.append(f"<tr{cls}>{_cell(f.get('position'))}{_cell(f.get('zenith_lat_deg'), 7)}"
-                    f"{_cell(f.get('zenith_lon_deg'), 7)}{_cell(p.get('north'), 3)}{_cell(p.get('east'), 3)}"
+        # the offset-corrected zenith where positioning gives it (the raw one carries the
+        # offset that turns with the camera), as the plot above shows it
+        lat = f.get("corrected_lat_deg", f.get("zenith_lat_deg"))
+        lon = f.get("corrected_lon_deg", f.get("zenith_lon_deg"))
+        rows.append(f"<tr{cls}>{_cell(f.get('position'))}{_cell(lat, 7)}"
+                    f"{_cell(lon, 7)}{_cell(p.get('north'), 3)}{_cell(p.get('east'), 3)}"
                     f"{_cell(sn_f, 3)}{_cell(se_f, 3)}{_cell(r, 2)}<td>{'outlier' if f.get('outlier') else ''}</td></tr>")
     if rows:
         out.append("<h3>Per-frame zenith</h3>")
+        if any("corrected_lat_deg" in f for f in st.get("frames") or []):
+            out.append("<p>Each frame's zenith corrected for the offset that turns with the camera "
+                       "(principal point and inclinometer zero), as fitted by the cycle.</p>")
         out.append(_table(["frame", "zenith φ (°)", "zenith λ (°)", "north (″)", "east (″)", "σ N (″)", "σ E (″)",
                            "corr", "flag"], rows))
     return "".join(out)
