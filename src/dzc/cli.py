@@ -18,7 +18,7 @@ EXIT_BAD_INPUT = 2
 EXIT_SOME_FAILED = 1
 
 TOP_EPILOG = """examples:
-  dzc demo                                       simulate and solve a cycle, print the result
+  dzc demo                                       solve a bundled simulated cycle, print the result
   dzc simulate sim/ && dzc solve sim/manifest.json
   dzc solve night/ --out results/                every manifest in night/, with a report each
   dzc bench                                      speed and memory figures
@@ -60,12 +60,14 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("solve", help="identify the stars of one or more cycles", epilog=SOLVE_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter,
-                       description="Identify every star of a positioning cycle given by a manifest.")
+                       description="Identify every star of a positioning cycle given by a manifest, and compute the "
+                                   "station: astronomical latitude and longitude, deflection of the vertical.")
     s.add_argument("manifests", nargs="+", metavar="MANIFEST", help="cycle manifest (JSON or TOML) or a folder of them")
     s.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     s.add_argument("--mode", choices=("common", "independent"), default="common",
                    help="common: anchors + common-star prediction (default); independent: every frame on its own")
-    s.add_argument("--out", metavar="DIR", help="write result.json (and more) into DIR")
+    s.add_argument("--out", metavar="DIR", help="write result.json, station.json, frames/*.csv, wcs/*.wcs and "
+                                                "report.html into DIR (one subfolder per cycle for several)")
     s.add_argument("--no-report", action="store_true", help="with --out: skip report.html and its plots")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.add_argument("--verbose", action="store_true", help="log each frame to stderr")
@@ -103,7 +105,8 @@ def _parser() -> argparse.ArgumentParser:
                        description="Draw the plots and write report.html of a solved cycle's output folder.")
     r.add_argument("folder", metavar="DIR", help="a folder written by 'dzc solve --out DIR'")
 
-    sub.add_parser("demo", help="solve a bundled simulated cycle (star lists and images), print the result and write a report")
+    sub.add_parser("demo", help="solve a bundled simulated cycle (star lists, then rendered FITS frames), "
+                                "print the results and write reports into demo-out/")
 
     b = sub.add_parser("bench", help="measure speed and memory", epilog=BENCH_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
