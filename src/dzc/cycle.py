@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import erfa
 import numpy as np
 
-from .astrometry import Corrections, Site, instant_from_iso, seconds_between
+from .astrometry import Corrections, Site, instant_from_iso
 from .camera import CameraModel, inclinometer_to_tilt, level_pixels_many
 from .catalog import load_catalog
 from .identification import (
@@ -226,7 +226,7 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
             if res.status == "identified":
                 anchors.append(pos)
         if anchors:
-            model = _reduction_model(anchors, results, by_pos, camera, cycle.site, config)
+            model = _reduction_model(anchors, results, by_pos, camera, cycle.site, config, times_s)
             for f in usable:
                 if f.position in anchors:
                     continue
@@ -278,7 +278,7 @@ def _stats_dict(st: IdentifyStats) -> dict:
             "hypotheses": st.hypotheses}
 
 
-def _reduction_model(anchors, results, by_pos, camera, site, config) -> ReductionModel:
+def _reduction_model(anchors, results, by_pos, camera, site, config, times_s) -> ReductionModel:
     sols = [results[a].solution for a in anchors]
     f_fit = float(np.mean([s.transform.scale for s in sols])) * camera.focal_length_px
     parity = sols[0].transform.parity
@@ -300,7 +300,7 @@ def _reduction_model(anchors, results, by_pos, camera, site, config) -> Reductio
             xb = rb.level_xy_px[np.nonzero(rb.ids)[0][ib]]
             m0 = ReductionModel(f_fit, z, lat, parity)
             lat = estimate_latitude(xa, xb, m0, psi_from_matrix(ra.solution.transform.matrix, parity),
-                                    seconds_between(by_pos[a].time_utc, by_pos[b].time_utc),
+                                    times_s[b] - times_s[a],
                                     by_pos[b].rotation_deg - by_pos[a].rotation_deg, lat)
     return ReductionModel(f_fit, np.asarray(z, float), lat, parity)
 

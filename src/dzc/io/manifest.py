@@ -111,23 +111,15 @@ def _load_document(path: Path) -> dict:
     if path.suffix.lower() == ".toml":
         import tomllib
 
-        try:
-            doc = tomllib.loads(raw.decode("utf-8-sig"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(path, f"not valid TOML ({str(exc).splitlines()[0]})") from None
-        except RecursionError:
-            raise InputError(path, "not valid TOML (nested too deeply)") from None
-        except ValueError as exc:  # an integer literal beyond Python's digit limit
-            raise InputError(path, f"not valid TOML ({str(exc).splitlines()[0]})") from None
+        kind, parse = "TOML", tomllib.loads
     else:
-        try:
-            doc = json.loads(raw.decode("utf-8-sig"), parse_constant=lambda c: float("nan"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(path, f"not valid JSON ({str(exc).splitlines()[0]})") from None
-        except RecursionError:
-            raise InputError(path, "not valid JSON (nested too deeply)") from None
-        except ValueError as exc:  # an integer literal beyond Python's digit limit
-            raise InputError(path, f"not valid JSON ({str(exc).splitlines()[0]})") from None
+        kind, parse = "JSON", lambda text: json.loads(text, parse_constant=lambda c: float("nan"))
+    try:
+        doc = parse(raw.decode("utf-8-sig"))
+    except RecursionError:
+        raise InputError(path, f"not valid {kind} (nested too deeply)") from None
+    except ValueError as exc:  # syntax and decoding errors, integer literals beyond Python's digit limit
+        raise InputError(path, f"not valid {kind} ({str(exc).splitlines()[0]})") from None
     if not isinstance(doc, dict):
         raise InputError(path, f"expected a JSON object at the top, got {type(doc).__name__}")
     return doc

@@ -16,7 +16,7 @@ from __future__ import annotations
 import erfa
 import numpy as np
 
-from ..astrometry import Corrections, Instant, Site, astrom_for
+from ..astrometry import Corrections, Instant, Site, astrom_for, enu_to_azzd
 from ..camera import CameraModel, level_pixels
 from ..identification import FrameSolution, tangent_basis
 
@@ -28,9 +28,7 @@ def pixels_to_icrs(xy_px: np.ndarray, solution: FrameSolution, camera: CameraMod
     tan = solution.transform.inverse_apply(level) / solution.field.focal_length_px
     local = np.column_stack([tan, np.ones(len(tan))])
     enu = local @ tangent_basis(solution.field.center_enu)
-    enu /= np.linalg.norm(enu, axis=1, keepdims=True)
-    az = np.mod(np.arctan2(enu[:, 0], enu[:, 1]), 2 * np.pi)
-    zd = np.arctan2(np.hypot(enu[:, 0], enu[:, 1]), enu[:, 2])
+    az, zd = enu_to_azzd(enu)
     astrom = astrom_for(instant, site, corrections)
     ri, di = erfa.atoiq("A", az, zd, astrom)
     rc, dc = erfa.aticq(ri, di, astrom)
@@ -47,10 +45,11 @@ def frame_wcs(solution: FrameSolution, camera: CameraModel, tilt_rad: tuple[floa
     w, h = camera.width_px, camera.height_px
     gx, gy = np.meshgrid(np.linspace(0, w - 1, grid), np.linspace(0, h - 1, grid))
     xy = np.column_stack([gx.ravel(), gy.ravel()])
-    ra, dec = pixels_to_icrs(xy, solution, camera, tilt_rad, instant, site, corrections)
+    # the grid and the sensor centre (the tangent point) through one ERFA chain
+    ra, dec = pixels_to_icrs(np.vstack([xy, camera.center_px]), solution, camera, tilt_rad, instant, site, corrections)
+    centre = SkyCoord(ra[-1] * u.rad, dec[-1] * u.rad, frame="icrs")
+    ra, dec = ra[:-1], dec[:-1]
     world = SkyCoord(ra * u.rad, dec * u.rad, frame="icrs")
-    centre_ra, centre_dec = pixels_to_icrs(camera.center_px[None], solution, camera, tilt_rad, instant, site, corrections)
-    centre = SkyCoord(centre_ra[0] * u.rad, centre_dec[0] * u.rad, frame="icrs")
     # fit_wcs_from_points takes 0-based pixels (it adds 1 itself, whatever its docstring
     # says); the WCS it returns has 1-based CRPIX as FITS wants. Pinned by
     # tests/test_outputs.py with all_pix2world(..., origin=1).

@@ -59,8 +59,8 @@ Modelled and not modelled
   the result when the inclinometer reads the CCD axes.
 * Diurnal aberration: ``erfa.apco13`` puts it into the observer's velocity
   (``astrom["v"]``, ``diurab = 0``); switching it off
-  (``Corrections(diurnal_aberration=False)``) puts the geocentric velocity
-  back (:func:`dzc.positioning.frames.astrom_with`).
+  (``Corrections(diurnal_aberration=False)``) redoes the ICRS-GCRS step with
+  the observer's velocity set to zero (:func:`dzc.astrometry.astrom_for`).
 * Not modelled: anomalous and lateral refraction (tilted air layers shift the
   zenith directly), seeing beyond what the residuals show, optical distortion
   beyond affine, inclinometer scale errors and zero drift within a cycle,

@@ -140,14 +140,9 @@ def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
     return prepared, skipped
 
 
-def astrom_with(instant: Instant, site: Site, corrections: Corrections) -> np.ndarray:
-    """ERFA star-independent parameters with the corrections honoured (see :func:`dzc.astrometry.astrom_for`)."""
-    return astrom_for(instant, site, corrections)
-
-
 def observed_tangent(prep: PreparedFrames, trial: Site, corrections: Corrections, focal_length_px: float) -> np.ndarray:
     """Tangent-plane coordinates (F, S, 2) about the trial zenith of every star, times the focal length."""
-    astroms = np.stack([astrom_with(i, trial, corrections) for i in prep.instants])
+    astroms = np.stack([astrom_for(i, trial, corrections) for i in prep.instants])
     per_star = astroms[prep.star_frame]
     ra = prep.ra_rad[prep.star_frame, prep.star_slot]
     dec = prep.dec_rad[prep.star_frame, prep.star_slot]
