@@ -1,215 +1,190 @@
-"""Benchmark: dzc.detection.detect_stars against sep on rendered 4096 x 4096 frames.
+"""Benchmark: dzc.detection.detect_stars against sep.extract + sep.winpos on every PSF family.
 
-Run ``.venv/bin/python benchmarks/bench_detection.py`` (or call ``main(argv)``).
+Run ``.venv/bin/python benchmarks/bench_detection.py`` (or ``dzc bench detect``).
 
-Both detectors get the same float32 frames; sep runs with its defaults as
-``sep.Background(data)`` + ``sep.extract(data - bkg, 1.5, err=bkg.globalrms)``
-and its ``x, y`` are used as centroids (0-based, pixel centres at integers: the
-same convention as ours, x = column, y = row).  Timings are interleaved
-(ours, sep, ours, sep, ...) so machine load affects both alike.  Centroid
-errors are radial, against the rendered truth, for stars matched within 1 px;
-the SNR >= 50 subset is chosen by the *true* PSF SNR of the rendered star
-(the same stars for both detectors), saturated stars excluded.  Peak memory is
-``ru_maxrss`` of a fresh child process that renders and detects 16 frames one
-at a time.
+Frames: 4096 x 4096 uint16 from the independent renderer ``tests/psf_families.py``
+(analytic Gaussian / Moffat / elliptical / comatic profiles on an oversampled
+grid, Earth-rotation trails, saturated cores, 2x2 binning; sky gradient,
+Poisson + read noise, hot pixels, cosmic rays, a bright star with a halo) at
+the star positions of a simulated cycle frame, so each frame can also be
+identified against the catalog.
+
+sep, as its users run it: ``sep.Background(data)``, ``sep.extract(data - bkg,
+1.5, err=bkg.globalrms)``, ``sep.flux_radius`` (half-light radius) and
+``sep.winpos(data - bkg, x, y, 2 / 2.35 * r_half)``; sep's coordinates are
+0-based with pixel centres at integers, like ours.  Ours: ``detect_stars(data)``
+with its defaults (``saturation_adu`` where the frame saturates below 65535).
+Both get the same float32 frame; timings are interleaved (ours, sep, ours,
+...) so machine load affects both alike.
+
+Accuracy (per family, over all its frames): completeness = true stars with a
+detection within the match radius (1 px, or the PSF sigma for wide Gaussian
+PSFs); centroid rms = radial rms over the unsaturated stars of true SNR >= 50
+(the same stars for both; comatic frames after removing each frame's mean
+offset, which the plate fit absorbs: the truth is the PSF's light barycentre);
+CRLB = the Cramer-Rao bound of those stars (the best any centroider can do);
+ids = stars identified by ``identify_frame`` from our detections, right / wrong.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import resource
-import subprocess
 import sys
 import time
 
-import numpy as np
+# one thread for numpy's BLAS, as sep runs on one core (set before numpy is imported)
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
+import numpy as np  # noqa: E402
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
 try:  # run from a checkout without installing
     import dzc  # noqa: F401
 except ImportError:  # pragma: no cover
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+    sys.path.insert(0, os.path.join(_HERE, "..", "src"))
+sys.path.insert(0, os.path.join(_HERE, "..", "tests"))
 
-from scipy.spatial import cKDTree
+from scipy.spatial import cKDTree  # noqa: E402
 
-from dzc.detection import detect_stars
-from dzc.simulate.render import magnitude_to_electrons, render_frame
+from dzc.detection import detect_stars  # noqa: E402
 
-SKY_E = 1000.0
-READ_NOISE_E = 10.0
-PSF_SIGMA_PX = 1.7
+SHAPE = (4096, 4096)
 
 
-def _make_frame(rng: np.random.Generator, size_px: int, n_stars: int, hot: int, cosmic: int):
-    xy = rng.uniform(8, size_px - 8, (n_stars, 2))
-    mag = rng.uniform(4.0, 11.0, n_stars)
-    flux_e = magnitude_to_electrons(mag)
-    grad = tuple(rng.uniform(-0.1, 0.1, 2))
-    fr = render_frame(
-        xy, flux_e, width_px=size_px, height_px=size_px, psf_sigma_px=PSF_SIGMA_PX, sky_e=SKY_E,
-        read_noise_e=READ_NOISE_E, sky_gradient=grad, hot_pixels=hot, cosmic_rays=cosmic, rng=rng,
-    )
-    true_snr = flux_e / np.sqrt(flux_e + 4 * np.pi * PSF_SIGMA_PX**2 * (SKY_E + READ_NOISE_E**2))
-    return fr.data_adu.astype(np.float32), xy, true_snr
-
-
-def _sep_detect(data: np.ndarray):
+def sep_winpos(data: np.ndarray) -> np.ndarray:
+    """sep.Background + sep.extract + sep.flux_radius + sep.winpos: (N, 2) centroids."""
     import sep
 
     bkg = sep.Background(data)
-    return sep.extract(data - bkg, 1.5, err=bkg.globalrms)
+    sub = data - bkg
+    obj = sep.extract(sub, 1.5, err=bkg.globalrms)
+    r, _ = sep.flux_radius(sub, obj["x"], obj["y"], 6.0 * obj["a"], 0.5, normflux=obj["flux"], subpix=5)
+    x, y, _ = sep.winpos(sub, obj["x"], obj["y"], 2.0 / 2.35 * r)
+    return np.column_stack([x, y])
 
 
-def _match_errors(found_xy: np.ndarray, true_xy: np.ndarray, radius_px: float = 1.0):
-    """Radial error per true star (NaN if unmatched) and number of unmatched detections."""
-    err = np.full(len(true_xy), np.nan)
-    if len(found_xy) == 0:
-        return err, 0
-    d, j = cKDTree(found_xy).query(true_xy)
-    ok = d < radius_px
-    err[ok] = d[ok]
-    d2, _ = cKDTree(true_xy).query(found_xy)
-    return err, int((d2 >= radius_px).sum())
+def _errors(xy_found, fr, radius_px, remove_mean):
+    err = np.full(fr.true_xy_px.shape, np.nan)
+    if len(xy_found):
+        d, j = cKDTree(xy_found).query(fr.true_xy_px)
+        ok = d < radius_px
+        err[ok] = xy_found[j[ok]] - fr.true_xy_px[ok]
+        if remove_mean:
+            err -= np.nanmean(err[(fr.true_snr >= 50) & ok], axis=0)
+    return err
 
 
-def _rms(a: np.ndarray) -> float:
-    a = a[np.isfinite(a)]
-    return float(np.sqrt(np.mean(a**2))) if a.size else float("nan")
+def _identify(sim, det):
+    """(right, wrong, n_true) ids from our detections of a simulated frame."""
+    from dzc.astrometry import instant_from_iso
+    from dzc.catalog import load_catalog
+    from dzc.identification import field_stars, identify_frame
+
+    frame = sim.frames[0]
+    fld = field_stars(load_catalog(sim.spec.catalog), sim.camera, instant_from_iso(frame.time_utc), sim.manifest_site,
+                      mag_limit=sim.spec.mag_limit)
+    real = frame.true_id > 0
+    truth = {int(i): xy for i, xy in zip(frame.true_id[real], frame.true_xy_px[real])}
+    sol = identify_frame(det.xy_px, fld, SHAPE, det_flux=det.flux)
+    if not sol:
+        return 0, 0, len(truth)
+    ok = [int(i) in truth and np.hypot(*(xy - truth[int(i)])) < 2.0 for i, xy in zip(sol.ids, det.xy_px[sol.det_index])]
+    return int(np.sum(ok)), int(len(ok) - np.sum(ok)), len(truth)
 
 
-def _memory_child(n_frames: int, size_px: int, n_stars: int, hot: int, cosmic: int, seed: int) -> None:
-    import tracemalloc
-
-    rng = np.random.default_rng(seed)
-    base_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    n_det = 0
-    det_peak_b = 0
-    tracemalloc.start()
-    for _ in range(n_frames):
-        data, _, _ = _make_frame(rng, size_px, n_stars, hot, cosmic)
-        tracemalloc.reset_peak()
-        before_b = tracemalloc.get_traced_memory()[0]
-        n_det += len(detect_stars(data))
-        det_peak_b = max(det_peak_b, tracemalloc.get_traced_memory()[1] - before_b)
-        del data
-    tracemalloc.stop()
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(f"MEMORY {base_kib} {peak_kib} {n_det} {det_peak_b}")
+def _time_pair(data, kw, repeats, clock):
+    """Interleaved runs of ours and sep on one frame; (det, sep_xy, our ms, sep ms)."""
+    to, ts = [], []
+    det = sxy = None
+    for _ in range(repeats):
+        t0 = clock()
+        det = detect_stars(data, **kw)
+        t1 = clock()
+        sxy = sep_winpos(data)
+        t2 = clock()
+        to.append(1e3 * (t1 - t0))
+        ts.append(1e3 * (t2 - t1))
+    return det, sxy, to, ts
 
 
-def _run_memory_child(args) -> str:
-    """Peak RSS of a fresh child process (started before this process holds any frame,
-    since Linux children inherit the parent's high-water mark)."""
-    child = subprocess.run(
-        [sys.executable, os.path.abspath(__file__), "--memory-child", "--memory-frames", str(args.memory_frames),
-         "--size", str(args.size), "--stars", str(args.stars), "--hot", str(args.hot), "--cosmic", str(args.cosmic)],
-        capture_output=True, text=True, check=False, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
-    )
-    line = [ln for ln in child.stdout.splitlines() if ln.startswith("MEMORY")]
-    if not line:
-        tail = child.stderr.strip().splitlines()[-1:] if child.stderr else [f"exit {child.returncode}"]
-        return f"\nmemory child failed: {tail}"
-    base_kib, peak_kib, n_det, det_b = (int(v) for v in line[0].split()[1:])
-    frame_mib = args.size * args.size * 4 / 2**20
-    return (
-        f"\npeak memory (ru_maxrss), {args.memory_frames} frames rendered + detected one at a time: "
-        f"{peak_kib / 1024:.0f} MiB (at start of the child {base_kib / 1024:.0f} MiB; one float32 frame = "
-        f"{frame_mib:.0f} MiB; the renderer's temporaries dominate; {n_det} detections)\n"
-        f"detect_stars working memory beyond its input frame (tracemalloc peak): {det_b / 2**20:.0f} MiB"
-    )
+def run_family(fam, n_frames: int, repeats: int, seed: int, clock=time.process_time) -> dict:
+    """Render, time and score ``n_frames`` frames of one family."""
+    from psf_families import family_truth, render_family_frame
+
+    kw = {} if fam.saturation_adu == 65535.0 else {"saturation_adu": fam.saturation_adu}
+    radius = max(1.0, fam.sigma_px) if fam.profile == "gauss" else 1.0
+    acc = dict(to=[], ts=[], eo=[], es=[], hi=[], crlb=[], right=0, wrong=0, n_true=0, false_o=0, n_o=0, n_s=0)
+    for k in range(n_frames):
+        sim, xy, mag, trail = family_truth(fam, seed + k)
+        fr = render_family_frame(fam, xy, mag, trail, SHAPE, seed + k)
+        data = fr.data_adu.astype(np.float32)
+        det, sxy, to, ts = _time_pair(data, kw, repeats, clock)
+        acc["to"] += to
+        acc["ts"] += ts
+        acc["eo"].append(_errors(det.xy_px, fr, radius, fam.profile == "coma"))
+        acc["es"].append(_errors(sxy, fr, radius, fam.profile == "coma"))
+        acc["hi"].append((fr.true_snr >= 50) & ~fr.saturated)
+        acc["crlb"].append(fr.crlb_px)
+        right, wrong, n_true = _identify(sim, det)
+        acc["right"] += right
+        acc["wrong"] += wrong
+        acc["n_true"] += n_true
+        d_star = cKDTree(fr.true_xy_px).query(det.xy_px)[0] if len(det) else np.zeros(0)
+        d_halo = np.hypot(*(det.xy_px - fr.halo_xy_px[0]).T) if len(det) else np.zeros(0)
+        acc["false_o"] += int(np.sum((d_star > 2 * radius) & (d_halo > 2.0)))
+        acc["n_o"] += len(det)
+        acc["n_s"] += len(sxy)
+    return acc
+
+
+def _rms(err, mask):
+    e = err[mask & np.isfinite(err[:, 0])]
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else float("nan")
+
+
+def _row(name, acc) -> str:
+    eo, es = np.vstack(acc["eo"]), np.vstack(acc["es"])
+    hi, crlb = np.concatenate(acc["hi"]), np.concatenate(acc["crlb"])
+    to, ts = np.array(acc["to"]), np.array(acc["ts"])
+    comp_o, comp_s = np.isfinite(eo[:, 0]).mean(), np.isfinite(es[:, 0]).mean()
+    bound = float(np.sqrt(np.nanmean(crlb[hi] ** 2)))
+    return (f"{name:<11} {np.median(to):6.0f} [{to.min():4.0f}-{to.max():4.0f}] {np.median(ts):6.0f} [{ts.min():4.0f}-{ts.max():4.0f}]"
+            f" {np.median(ts) / np.median(to):5.2f}x | {comp_o:5.3f} {comp_s:5.3f} | {_rms(eo, hi):6.4f} {_rms(es, hi):6.4f}"
+            f" {bound:6.4f} | {acc['right']:3d}/{acc['n_true']:<3d} {acc['wrong']:2d} | {acc['false_o']:3d}/{acc['n_o']:<4d} {acc['n_s']:5d}")
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark and print the figures; returns 0."""
+    """Run the benchmark and print the figures; returns 0 (1 when sep is missing)."""
+    from psf_families import FAMILIES
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--frames", type=int, default=6)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--size", type=int, default=4096, help="frame side in pixels")
-    p.add_argument("--stars", type=int, default=40)
-    p.add_argument("--hot", type=int, default=200, help="hot pixels per frame")
-    p.add_argument("--cosmic", type=int, default=30, help="cosmic rays per frame")
+    p.add_argument("--frames", type=int, default=2, help="frames per family")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per frame")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--memory-frames", type=int, default=16)
-    p.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--families", nargs="*", default=None, help="subset of: " + " ".join(f.name for f in FAMILIES))
+    p.add_argument("--wall", action="store_true", help="wall-clock times (default: CPU time of this process, "
+                   "robust to other jobs on a shared machine; both run on one thread)")
     args = p.parse_args(argv)
-    if args.memory_child:
-        _memory_child(args.memory_frames, args.size, args.stars, args.hot, args.cosmic, args.seed)
-        return 0
     try:
         import sep  # noqa: F401
     except ImportError:
         print("sep is not installed (pip install sep); nothing to compare against")
         return 1
-
-    memory_line = _run_memory_child(args) if args.memory_frames > 0 else ""
-    rng = np.random.default_rng(args.seed)
-    print(f"rendering {args.frames} frames {args.size}x{args.size}, {args.stars} stars (mag 4-11), "
-          f"{args.hot} hot pixels, {args.cosmic} cosmic rays, sky gradient ...")
-    frames = [_make_frame(rng, args.size, args.stars, args.hot, args.cosmic) for _ in range(args.frames)]
-    detect_stars(frames[0][0])  # warm-up (imports, BLAS threads)
-    _sep_detect(frames[0][0])
-
-    t_ours, t_sep = [], []
-    err_ours, err_sep, snr_true, sat_true = [], [], [], []
-    n_false_ours = n_false_sep = n_det_ours = n_det_sep = 0
-    print(f"\n{'frame':>5} | {'ours median [min, max] ms':>28} | {'sep median [min, max] ms':>28} | ratio | N ours / sep")
-    for k, (data, xy, snr) in enumerate(frames):
-        to, ts = [], []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            det = detect_stars(data)
-            t1 = time.perf_counter()
-            obj = _sep_detect(data)
-            t2 = time.perf_counter()
-            to.append(t1 - t0)
-            ts.append(t2 - t1)
-        to_ms, ts_ms = 1e3 * np.array(to), 1e3 * np.array(ts)
-        t_ours.extend(to_ms)
-        t_sep.extend(ts_ms)
-        print(
-            f"{k:>5} | {np.median(to_ms):8.1f} [{to_ms.min():7.1f}, {to_ms.max():7.1f}]    | "
-            f"{np.median(ts_ms):8.1f} [{ts_ms.min():7.1f}, {ts_ms.max():7.1f}]    | "
-            f"{np.median(ts_ms) / np.median(to_ms):5.2f} | {len(det)} / {len(obj)}"
-        )
-        e_o, f_o = _match_errors(det.xy_px, xy)
-        e_s, f_s = _match_errors(np.column_stack([obj["x"], obj["y"]]), xy)
-        # truth stars that saturate: the peak pixel of the rendered star is at the clip level
-        ix = np.clip(np.rint(xy[:, 0]).astype(int), 0, args.size - 1)
-        iy = np.clip(np.rint(xy[:, 1]).astype(int), 0, args.size - 1)
-        sat_true.append(data[iy, ix] >= 65535)
-        err_ours.append(e_o)
-        err_sep.append(e_s)
-        snr_true.append(snr)
-        n_false_ours += f_o
-        n_false_sep += f_s
-        n_det_ours += len(det)
-        n_det_sep += len(obj)
-        del det
-
-    t_ours, t_sep = np.array(t_ours), np.array(t_sep)
-    print(
-        f"\nall runs: ours median {np.median(t_ours):.1f} ms (min {t_ours.min():.1f}, max {t_ours.max():.1f}); "
-        f"sep median {np.median(t_sep):.1f} ms (min {t_sep.min():.1f}, max {t_sep.max():.1f})"
-    )
-    print(f"speed ratio sep / ours (medians): {np.median(t_sep) / np.median(t_ours):.2f}x")
-
-    e_o, e_s = np.concatenate(err_ours), np.concatenate(err_sep)
-    snr, sat = np.concatenate(snr_true), np.concatenate(sat_true)
-    n_true = len(snr)
-    hi = (snr >= 50) & ~sat
-    both = np.isfinite(e_o) & np.isfinite(e_s)
-    print("\ncentroid error vs truth (radial rms, matched within 1 px):")
-    print(f"  true SNR >= 50, unsaturated ({hi.sum()} stars): ours {_rms(e_o[hi]):.4f} px "
-          f"(found {np.isfinite(e_o[hi]).sum()}), sep {_rms(e_s[hi]):.4f} px (found {np.isfinite(e_s[hi]).sum()})")
-    print(f"  same stars found by both, SNR >= 50 unsat. ({(hi & both).sum()}): ours {_rms(e_o[hi & both]):.4f} px, "
-          f"sep {_rms(e_s[hi & both]):.4f} px")
-    print(f"  all matched stars: ours {_rms(e_o):.4f} px ({np.isfinite(e_o).sum()}/{n_true} found), "
-          f"sep {_rms(e_s):.4f} px ({np.isfinite(e_s).sum()}/{n_true} found)")
-    print(f"  same stars found by both ({both.sum()}): ours {_rms(e_o[both]):.4f} px, sep {_rms(e_s[both]):.4f} px")
-    print(f"  detections not matching a star: ours {n_false_ours}/{n_det_ours}, sep {n_false_sep}/{n_det_sep} "
-          "(sep keeps hot pixels and cosmic rays)")
-
-    print(memory_line)
+    fams = [f for f in FAMILIES if args.families is None or f.name in args.families]
+    clock = time.perf_counter if args.wall else time.process_time
+    print(f"detect: {len(fams)} PSF families, {args.frames} frames each of {SHAPE[1]}x{SHAPE[0]}, {args.repeats} timed runs "
+          f"per frame; BLAS threads {os.environ.get('OMP_NUM_THREADS')}, {os.cpu_count()} cores")
+    print(f"time: {'wall-clock' if args.wall else 'CPU'} ms per frame, median [min-max]; ratio = sep/ours (medians); "
+          "completeness; centroid rms (px) at true SNR >= 50 "
+          "unsaturated, CRLB = Cramer-Rao bound; ids right/true and wrong (ours); false = our detections on no star "
+          "(bright halo star excluded) / all; sep N (sep keeps hot pixels and cosmic rays)")
+    print(f"{'family':<11} {'ours ms':>17} {'sep+winpos ms':>17} {'ratio':>6} | {'compl':>5} {'sep':>5} | "
+          f"{'rms':>6} {'sep':>6} {'CRLB':>6} | {'ids':>7} {'wr':>2} | {'false':>8} {'sep N':>5}")
+    detect_stars(np.random.default_rng(0).normal(100, 5, (512, 512)).astype(np.float32))  # warm-up
+    for fam in fams:
+        print(_row(fam.name, run_family(fam, args.frames, args.repeats, args.seed, clock)), flush=True)
     return 0
 
 

@@ -1,6 +1,15 @@
-"""Test-suite settings: no hypothesis deadlines (CI machines are shared and timing is not what we test)."""
+"""Test-suite settings: no hypothesis deadlines (CI machines are shared and timing is not what we test).
+
+With ``CI`` set in the environment (``CI=true``, as CI services do) the ``ci``
+profile is loaded: ``derandomize=True`` makes every run draw the same examples
+(a fixed seed derived from each test), so a CI failure is reproducible and a
+green run stays green; locally the ``dzc`` profile keeps drawing new examples.
+"""
+
+import os
 
 from hypothesis import settings
 
 settings.register_profile("dzc", deadline=None, print_blob=True)
-settings.load_profile("dzc")
+settings.register_profile("ci", deadline=None, print_blob=True, derandomize=True, database=None)
+settings.load_profile("ci" if os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no") else "dzc")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from dzc.cli import main
@@ -32,6 +32,7 @@ def test_random_bytes_are_a_fits_error(tmp_path, data):
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(cut=st.integers(min_value=0, max_value=20000), flips=st.lists(st.tuples(st.integers(0, 19999), st.integers(0, 255)), max_size=8))
+@example(cut=13120, flips=[(410, 0)])  # a NUL in the DATE-OBS card: astropy's VerifyError escaped (issue 9)
 def test_truncated_or_corrupted_fits_is_a_fits_error_or_reads(tmp_path, cut, flips):
     raw = bytearray(_valid_fits_bytes(tmp_path))
     for pos, value in flips:
@@ -42,7 +43,7 @@ def test_truncated_or_corrupted_fits_is_a_fits_error_or_reads(tmp_path, cut, fli
     try:
         frame = read_fits_image(path)
     except FitsError as exc:
-        assert str(path) in str(exc)
+        assert str(exc).startswith(str(path)) and "\n" not in str(exc)
     else:
         assert frame.data.ndim == 2
 

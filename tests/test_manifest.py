@@ -77,6 +77,7 @@ def test_frames_sorted_by_position_and_defaults(tmp_path):
     del doc["camera"]["inclinometer_angle_deg"]
     for fr in doc["frames"]:
         del fr["tilt_arcsec"]
+    doc["tilt"] = "none"  # without it a frame without tilt is an error (test_manifest_schema.py)
     m = load_manifest(_write(tmp_path, doc))
     assert [f.position for f in m.frames] == [1, 2, 3]
     assert m.anchors is None and m.mag_limit is None and m.catalog == "hip2"
@@ -87,7 +88,8 @@ def test_frames_sorted_by_position_and_defaults(tmp_path):
 def test_image_frames_and_principal_point(tmp_path):
     doc = _doc(2)
     doc["camera"]["principal_point_px"] = [2077.5, 2027]
-    doc["frames"][0] = {"position": 1, "rotation_deg": 0.0, "image": "img/f1.fits", "hdu": "SCI", "plane": 0}
+    doc["frames"][0] = {"position": 1, "rotation_deg": 0.0, "tilt_arcsec": [0.5, 0.25], "image": "img/f1.fits",
+                        "hdu": "SCI", "plane": 0}
     doc["catalog"] = "gaia-dr3"
     doc["anchors"] = [2]
     m = load_manifest(_write(tmp_path, doc))
@@ -117,6 +119,7 @@ height_px = 480
 position = 9
 time_utc = "2025-11-15T13:00:00Z"
 rotation_deg = 0
+tilt_arcsec = [0, 0]
 stars = "a.csv"
 
 [[frames]]

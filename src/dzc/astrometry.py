@@ -26,10 +26,11 @@ from functools import lru_cache
 import erfa
 import numpy as np
 
+from .errors import DzcError
 from .units import ARCSEC, MAS
 
 
-class TimeError(ValueError):
+class TimeError(DzcError, ValueError):
     """A time string could not be understood or lies outside the IERS tables."""
 
 

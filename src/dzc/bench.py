@@ -172,7 +172,8 @@ def bench_detect(repeats: int) -> None:
     if not script.exists():
         print("detect: benchmarks/bench_detection.py is not in this installation (run from a source checkout)")
         return
-    subprocess.run([sys.executable, str(script)], check=False)
+    # every PSF family, ours vs sep.extract + sep.winpos (timings, completeness, centroid rms, ids)
+    subprocess.run([sys.executable, str(script), "--repeats", str(max(3, min(repeats, 5)))], check=False)
 
 
 def run_benchmarks(which: list[str], repeats: int = 7) -> int:

@@ -19,10 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import DzcError
 from .units import ARCSEC
 
 
-class CameraError(ValueError):
+class CameraError(DzcError, ValueError):
     """Impossible camera parameters."""
 
 

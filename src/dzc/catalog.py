@@ -2,7 +2,8 @@
 
 The bundled text catalogs are parsed once and cached as a compact ``.npy``
 structured array under the user cache directory (``$DZC_CACHE_DIR`` or
-``$XDG_CACHE_HOME/dzc`` or ``~/.cache/dzc``); later loads memory-map it.
+``$XDG_CACHE_HOME/dzc`` or ``~/.cache/dzc``); later loads memory-map it and check its
+CRC-32 (a damaged cache is rebuilt).
 A cone search by unit vectors uses a :class:`scipy.spatial.cKDTree`.
 
 Positions are ICRS at the catalog epoch, in radians; proper motions are in
@@ -13,8 +14,10 @@ from __future__ import annotations
 
 import os
 import tempfile
+import time
+import zlib
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -38,11 +41,10 @@ STAR_DTYPE = np.dtype(
     ]
 )
 
-_CACHE_FORMAT = 2
+_CACHE_FORMAT = 3  # 3: CRC-32 of the data in the file name
 
 
-class CatalogError(ValueError):
-    """A catalog could not be found, read or understood."""
+from .errors import CatalogError  # noqa: E402  (defined with the other errors; importable from here)
 
 
 def cache_dir() -> Path:
@@ -128,28 +130,68 @@ def _source_path(name: str) -> Path:
     raise CatalogError(f"unknown catalog {name!r}; choose one of {', '.join(CATALOG_NAMES)}")
 
 
+def _checksum(stars: np.ndarray) -> int:
+    """CRC-32 of the array's bytes (~1 ms for Hipparcos-2): a damaged cache must not be used."""
+    return zlib.crc32(np.ascontiguousarray(stars).view(np.uint8))
+
+
 def _load_cached(name: str, source: Path) -> np.ndarray:
+    """The parsed catalog from the cache, or parsed from ``source`` and cached.
+
+    The cache file's name carries the source's size and mtime and the CRC-32 of the
+    array (``NAME-vF-SIZE-MTIME-CRC.npy``); a file whose data do not match its CRC
+    (damaged on disk, truncated, overwritten) is discarded and rebuilt.
+    """
     stat = source.stat()
-    key = f"{name}-v{_CACHE_FORMAT}-{stat.st_size}-{int(stat.st_mtime)}.npy"
-    cached = cache_dir() / key
-    if cached.exists():
+    stem = f"{name}-v{_CACHE_FORMAT}-{stat.st_size}-{int(stat.st_mtime)}"
+    folder = cache_dir()
+    try:
+        candidates = sorted(folder.glob(f"{stem}-*.npy"))
+    except OSError:
+        candidates = []
+    for cached in candidates:
         try:
             arr = np.load(cached, mmap_mode="r")
-            if arr.dtype == STAR_DTYPE:
+            if arr.dtype == STAR_DTYPE and arr.ndim == 1 and f"{_checksum(arr):08x}" == cached.stem[len(stem) + 1:]:
                 return arr
         except (OSError, ValueError, EOFError):
             pass  # a damaged or empty cache is rebuilt below
+        try:
+            cached.unlink()
+        except OSError:
+            pass
     stars = parse_hip2(source) if name == "hip2" else parse_gaia_bin(source)
     stars = stars[np.isfinite(stars["ra_rad"]) & np.isfinite(stars["dec_rad"])]
+    _remove_stale_temporaries(folder, name)
+    _write_cache(folder / f"{stem}-{_checksum(stars):08x}.npy", stars)
+    return stars
+
+
+def _remove_stale_temporaries(folder: Path, name: str, age_s: float = 600.0) -> None:
+    """Temporary files of cache writes killed midway (older than ``age_s``: not another process's)."""
     try:
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=cached.parent, suffix=".npy.tmp")
+        stale = [p for p in folder.glob(f".{name}-v*.tmp") if time.time() - p.stat().st_mtime > age_s]
+        for p in stale:
+            p.unlink()
+    except OSError:
+        pass
+
+
+def _write_cache(path: Path, stars: np.ndarray) -> None:
+    """Write the cache atomically (temporary file, then rename); a read-only home works uncached."""
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as fh:
             np.save(fh, stars)
-        os.replace(tmp, cached)
+        os.replace(tmp, path)
     except OSError:
-        pass  # read-only home: work uncached
-    return stars
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
 
 
 # --------------------------------------------------------------------------- catalog
@@ -194,12 +236,32 @@ class Catalog:
         return idx[np.argsort(mags, kind="stable")]
 
     def index_of_id(self, ids: np.ndarray) -> np.ndarray:
-        """Row indices of catalog ids (``-1`` where not found)."""
-        order = np.argsort(self.stars["id"])
-        sorted_ids = self.stars["id"][order]
-        pos = np.clip(np.searchsorted(sorted_ids, ids), 0, len(order) - 1)
-        found = sorted_ids[pos] == ids
-        return np.where(found, order[pos], -1)
+        """Row indices of catalog ids (``-1`` where not found); the id order is computed once per catalog."""
+        order, sorted_ids = self._id_order
+        return rows_of_ids(order, sorted_ids, ids)
+
+    @cached_property
+    def has_proper_motions(self) -> bool:
+        """Whether any star has a proper motion (a catalog without them adds an epoch error)."""
+        return bool(np.any(self.stars["pm_ra_cosdec_mas_yr"] != 0) or np.any(self.stars["pm_dec_mas_yr"] != 0))
+
+    @cached_property
+    def _id_order(self) -> tuple[np.ndarray, np.ndarray]:
+        # cached on the object (a frozen dataclass keeps its __dict__): no module-level cache keyed by name
+        order = np.argsort(self.stars["id"], kind="stable")
+        return order, np.asarray(self.stars["id"])[order]
+
+
+def rows_of_ids(order: np.ndarray, sorted_ids: np.ndarray, ids) -> np.ndarray:
+    """Rows of ``ids`` in an array whose ids sorted are ``sorted_ids = all_ids[order]``; ``-1`` where absent.
+
+    The one id lookup of dzc (catalogs, catalog fields of a frame).
+    """
+    ids = np.asarray(ids)
+    if len(order) == 0:
+        return np.full(ids.shape, -1, dtype=np.intp)
+    pos = np.clip(np.searchsorted(sorted_ids, ids), 0, len(order) - 1)
+    return np.where(sorted_ids[pos] == ids, order[pos], -1)
 
 
 @lru_cache(maxsize=4)

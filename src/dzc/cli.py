@@ -8,14 +8,31 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .errors import DzcError, SolveError
+from .io.errors import OutputError
+
 EXIT_BAD_INPUT = 2
+EXIT_INTERNAL = 4
 EXIT_SOME_FAILED = 1
+EXIT_SUSPECT = 3
+
+EXIT_STATUS_HELP = """exit status:
+  0  every cycle solved, every station passed the quality gates
+  1  some frames or manifests failed (the other results are good)
+  2  bad input (manifest, star list, image) or output that could not be written
+  3  some station is suspect: a quality gate fired (reduced chi-square, outlying or second group of
+     frames, an offset the turns cannot separate, a deflection beyond the plausible bound, clock
+     drift or stuck clock, tilt readings inconsistent, mirrored star lists, a catalog without proper
+     motions); the first line on stderr names the probable cause; --accept-suspect returns 0/1 instead
+  4  internal error: dzc itself failed (not the input); the line on stderr says where
+"""
 
 TOP_EPILOG = """examples:
   dzc demo                                       solve a bundled simulated cycle, print the result
@@ -23,13 +40,25 @@ TOP_EPILOG = """examples:
   dzc solve night/ --out results/                every manifest in night/, with a report each
   dzc bench                                      speed and memory figures
 run 'dzc COMMAND --help' for the options of each command
-"""
+
+""" + EXIT_STATUS_HELP
 
 SOLVE_EPILOG = """examples:
   dzc solve cycle/manifest.json                 readable summary, common-star mode
   dzc solve cycle/manifest.json --json > r.json one JSON document on stdout
   dzc solve cycle/manifest.json --mode independent
   dzc solve cycle/manifest.json --out results/
+  dzc solve frames/ --instrument dzc-sim        a folder of FITS frames, cycles found from their headers
+  dzc solve cycle/manifest.json --accept-suspect  a suspect station does not change the exit status
+
+""" + EXIT_STATUS_HELP
+
+MANIFEST_EPILOG = """examples:
+  dzc simulate sim/ --images && dzc manifest sim/ --instrument dzc-sim -o sim/from-headers.json
+  dzc manifest night/ --instrument my-camera.toml -o night/cycle.json   cycle-01.json, cycle-02.json, ...
+a new cycle starts after a pause longer than the profile's cycles.max_gap_s, when the header's
+position does not increase (keywords.position), when the turn angle is not the next of
+cycles.turn_sequence_deg, or after cycles.frames_per_cycle frames; see README 'Instrument profiles'
 """
 
 SIMULATE_EPILOG = """examples:
@@ -52,7 +81,6 @@ BENCH_EPILOG = """examples:
 class CliError(Exception):
     """An error to print as one line and exit with status 2."""
 
-
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dzc", description="Processing toolkit for digital zenith cameras (DZC).",
                                 epilog=TOP_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -71,6 +99,23 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-report", action="store_true", help="with --out: skip report.html and its plots")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.add_argument("--verbose", action="store_true", help="log each frame to stderr")
+    s.add_argument("--accept-suspect", action="store_true",
+                   help="exit 0 (or 1) even when a station is suspect (its warnings are still printed and written)")
+    s.add_argument("--instrument", metavar="PROFILE", help="instrument profile (TOML, or a shipped name: "
+                   f"{_shipped_profile_names()}): MANIFEST may then be a folder of FITS frames, solved cycle by cycle; "
+                   "the profile's detection settings underlie a manifest's own")
+
+    mf = sub.add_parser("manifest", help="write cycle manifests from a folder of FITS frames and an instrument profile",
+                        epilog=MANIFEST_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+                        description="Read the frames' headers through an instrument profile (time, exposure, turn "
+                                    "angle, tilt or a tilt log, site), split the stream into cycles and write one "
+                                    "manifest per cycle.")
+    mf.add_argument("folder", metavar="FITS_DIR")
+    mf.add_argument("--instrument", metavar="PROFILE", required=True,
+                    help=f"instrument profile: a TOML file, or a shipped name ({_shipped_profile_names()})")
+    mf.add_argument("-o", "--output", metavar="MANIFEST.json", help="where to write (default FITS_DIR/manifest.json); "
+                    "several cycles: STEM-01.json, STEM-02.json, ... in time order")
+    mf.add_argument("--force", action="store_true", help="overwrite existing manifests of those names")
 
     m = sub.add_parser("simulate", help="write a synthetic cycle (manifest, star lists, truth)",
                        epilog=SIMULATE_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -126,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
             return _solve(args)
         if args.command == "simulate":
             return _simulate(args)
+        if args.command == "manifest":
+            return _manifest(args)
         if args.command == "demo":
             return _demo()
         if args.command == "report":
@@ -137,17 +184,43 @@ def main(argv: list[str] | None = None) -> int:
     except CliError as exc:
         print(f"dzc: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except ValueError as exc:  # InputError and the library's own ValueError subclasses
-        print(f"dzc: error: {str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__}", file=sys.stderr)
+    except SolveError as exc:  # dzc's own failure: said so, never blamed on the input
+        return _internal_error(exc)
+    except DzcError as exc:  # InputError, CatalogError, OutputError and the library's input errors
+        print(f"dzc: error: {_first_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except BrokenPipeError:  # stdout closed early (| head): not an error of ours
         sys.stderr.close()
         return 0
+    except OutputError as exc:  # an output folder that cannot be written (busy, a file, read-only, full)
+        print(f"dzc: error: {_first_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as exc:  # any other write failure: one line, not a traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"dzc: error: {where}{exc.strerror or _first_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("dzc: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug of ours (a bare ValueError included): not the user's input
+        return _internal_error(exc)
     parser.error(f"unknown command {args.command}")
     return EXIT_BAD_INPUT
+
+
+def _internal_error(exc: BaseException) -> int:
+    """One line saying dzc failed (exit status 4); ``DZC_TRACEBACK=1`` re-raises for the traceback."""
+    if os.environ.get("DZC_TRACEBACK"):
+        raise exc
+    what = _first_line(exc) if isinstance(exc, SolveError) else f"{exc.__class__.__name__}: {_first_line(exc)}"
+    print(f"dzc: internal error (a bug of dzc, not of the input; DZC_TRACEBACK=1 shows where): {what}",
+          file=sys.stderr)
+    return EXIT_INTERNAL
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc)
+    return text.splitlines()[0] if text.strip() else exc.__class__.__name__
 
 
 def _manifest_paths(items: list[str]) -> list[Path]:
@@ -165,36 +238,82 @@ def _manifest_paths(items: list[str]) -> list[Path]:
     return out
 
 
-def solve_manifest(path: Path, mode: str, compare: bool = False, progress=None):
-    """Load and solve one manifest; returns (cycle, result, document).
+def _shipped_profile_names() -> str:
+    from .io.instrument import shipped_profiles
 
-    With ``compare`` the cycle is also solved in the other mode and its counts
-    stored under ``doc["comparison"]`` (for the report's side-by-side table).
+    return ", ".join(sorted(shipped_profiles())) or "none"
+
+
+def _instrument_paths(args) -> list[Path]:
+    """``solve --instrument``: folders of FITS frames become their cycles' manifests (built in memory,
+    named as ``dzc manifest`` would write them); manifests and folders of manifests stay as they are."""
+    from .io.instrument import resolve_profile
+    from .io.sequence import build_manifests, frame_files
+
+    profile = resolve_profile(args.instrument)
+    args.instrument_profile, args.built_manifests = profile, {}
+    paths = []
+    for item in args.manifests:
+        folder = Path(item)
+        if folder.is_dir() and frame_files(folder, profile):
+            for path, doc in build_manifests(folder, profile):
+                args.built_manifests[path] = doc
+                paths.append(path)
+        else:
+            paths.extend(_manifest_paths([item]))
+    return paths
+
+
+def _instrument_manifest(args, path: Path):
+    """The manifest of ``path`` under ``--instrument``: built from headers, or read with the profile's
+    detection settings under the manifest's own ``detection`` keys."""
+    import dataclasses
+
+    from .io.manifest import load_manifest, manifest_from_document
+
+    if path in args.built_manifests:
+        return manifest_from_document(args.built_manifests[path], path)
+    manifest = load_manifest(path)
+    return dataclasses.replace(manifest, detection=args.instrument_profile.detection.merged(manifest.detection_doc))
+
+
+def _manifest(args) -> int:
+    """``dzc manifest FITS_DIR --instrument PROFILE [-o OUT]``: one manifest per cycle found."""
+    import json as _json
+
+    from .io.atomic import atomic_write_text
+    from .io.instrument import resolve_profile
+    from .io.manifest import manifest_from_document
+    from .io.sequence import build_manifests
+
+    folder = Path(args.folder)
+    if not folder.is_dir():
+        raise CliError(f"{folder}: not a folder of FITS frames")
+    out = Path(args.output) if args.output else None
+    if out is not None and out.suffix.lower() != ".json":
+        raise CliError(f"{out}: the manifest is written as JSON (name it *.json)")
+    built = build_manifests(folder, resolve_profile(args.instrument), out)
+    for path, doc in built:
+        manifest_from_document(doc, path)  # what solve will read: checked before anything is written
+        if path.exists() and not args.force:
+            raise CliError(f"{path}: exists (a hand-written manifest?); choose another -o or pass --force")
+    for path, doc in built:
+        atomic_write_text(path, _json.dumps(doc, indent=1) + "\n")
+        frames = doc["frames"]
+        print(f"wrote {path} ({len(frames)} frames, {frames[0]['time_utc']} .. {frames[-1]['time_utc']})")
+    return 0
+
+
+def solve_manifest(path, mode: str, compare: bool = False, progress=None):
+    """Load and solve one manifest through the public API; returns (cycle, result, document).
+
+    ``path`` is a manifest file or a loaded manifest; with ``compare`` the cycle is also solved in
+    the other mode and its counts stored under ``doc["comparison"]`` (the report's side-by-side table).
     """
-    from .catalog import load_catalog
-    from .cycle import solve_cycle
-    from .io.load import load_cycle
-    from .io.results import cycle_document
-    from .positioning import position_cycle
+    from .api import solve
 
-    t0 = time.perf_counter()
-    cycle, _manifest, io_stats = load_cycle(path, progress=progress)
-    load_catalog(cycle.catalog)  # warm: catalog loading is not identification time
-    load_ms = (time.perf_counter() - t0) * 1000
-    result = solve_cycle(cycle, mode)
-    extra = {"load_ms": load_ms}
-    if io_stats.get("n_images"):
-        extra["detect_ms"] = io_stats["detect_ms"]
-    t1 = time.perf_counter()
-    station = position_cycle(cycle, result)
-    extra["position_ms"] = (time.perf_counter() - t1) * 1000
-    doc = cycle_document(cycle, result, extra)
-    doc["station"] = station.to_document()  # {"status": "failed", "reason": ...} when it failed
-    doc["manifest"] = str(getattr(path, "path", path))
-    if compare:
-        other = "independent" if mode == "common" else "common"
-        doc["comparison"] = {other: solve_cycle(cycle, other).stats}
-    return cycle, result, doc
+    sol = solve(path, mode=mode, compare=compare, progress=progress)
+    return sol.cycle, sol.result, sol.to_dict()
 
 
 def _log_frames(doc: dict) -> None:
@@ -209,34 +328,106 @@ def _log_frames(doc: dict) -> None:
 
 
 def _solve(args) -> int:
-    from .io.errors import InputError
+    """``dzc solve``. With ``--out`` the output folder is locked for the whole run (a second run on it is
+    refused at once, before any work) and written whole or not at all: one cycle's folder when it is
+    solved, the folder of several cycles once all are. An output failure is one line on stderr and exit
+    status 2; the results are still solved and printed."""
+    paths = _instrument_paths(args) if getattr(args, "instrument", None) else _manifest_paths(args.manifests)
+    state = _OutputState(multi=len(paths) > 1)
+    if args.out:
+        from .io.errors import OutputBusy
+        from .io.output import OutputFolder
+
+        try:  # one cycle: the folder itself; several: the folder of their subfolders
+            state.lock = OutputFolder(args.out, inputs=paths).acquire()
+            state.lock.check_replaceable(nested=state.multi)  # said before the work; the work still runs
+        except OutputBusy:
+            raise
+        except OutputError as exc:  # a file, read-only, holding inputs or foreign files
+            state.fail(exc)
+    try:
+        rc = _solve_cycles(args, paths, state)
+        if state.staging is not None and not state.failed:
+            try:
+                state.lock.commit(state.staging, nested=True)
+            except OutputError as exc:
+                state.fail(exc)
+            else:
+                from .io.output import emit_warnings
+
+                emit_warnings(state.held)
+    finally:
+        if state.staging is not None and state.staging.exists():
+            import shutil
+
+            shutil.rmtree(state.staging, ignore_errors=True)
+        if state.lock is not None:
+            state.lock.release()
+    return EXIT_BAD_INPUT if state.failed else rc
+
+
+class _OutputState:
+    """The output folder's lock, the staging folder of several cycles, and whether the output failed."""
+
+    def __init__(self, multi: bool):
+        self.multi = multi
+        self.lock = None
+        self.staging: Path | None = None
+        self.held: list = []
+        self.failed = False
+
+    def fail(self, exc: BaseException) -> None:
+        print(f"dzc: error: {_first_line(exc)}; results not written", file=sys.stderr)
+        self.failed = True
+
+
+def _write_cycle_output(args, out: Path, cycle, result, doc: dict, manifest, state: _OutputState):
+    """Write one cycle's folder (report included, never over its inputs); after a failure nothing more."""
+    from .io.output import write_cycle_folder, write_outputs
+
+    if state.failed:  # said once; the folder stays as it was
+        return
+    inputs = [manifest.path] + [e.stars_path or e.image_path for e in manifest.frames
+                                if (e.stars_path or e.image_path) is not None]
+    try:
+        if not state.multi:
+            write_outputs(out, cycle, result, doc, station_doc=doc.get("station"), report=not args.no_report,
+                          inputs=inputs, folder=state.lock)
+            return
+        state.lock.add_inputs(inputs)  # checked again when the folder is swapped in
+        if state.staging is None:
+            state.staging = state.lock.stage()
+        state.held += write_cycle_folder(state.staging / out.name, cycle, result, doc, doc.get("station"),
+                                         report=not args.no_report)
+    except OutputError as exc:
+        state.fail(exc)
+    except OSError as exc:
+        state.fail(OutputError(f"{out}: cannot write the output ({exc.strerror or exc})"))
+
+
+def _solve_cycles(args, paths: list[Path], state: _OutputState) -> int:
     from .progress import Progress
 
-    paths = _manifest_paths(args.manifests)
     docs, failures = [], []
     show = None if not args.quiet else False
-    for path in paths:
+    for path, folder_name in zip(paths, _cycle_folder_names(paths)):
         bar = Progress(1, f"{path.parent.name or path.name}", enabled=show)
         try:
             from .io.manifest import load_manifest
 
-            manifest = load_manifest(path)
+            manifest = _instrument_manifest(args, path) if getattr(args, "instrument", None) else load_manifest(path)
             bar = Progress(len(manifest.frames), f"{path.parent.name or path.name}", enabled=show)
             cycle, result, doc = solve_manifest(manifest, args.mode, compare=bool(args.out), progress=bar.advance)
             doc["manifest"] = str(path)
-        except (InputError, ValueError) as exc:
+        except Exception as exc:  # one cycle's failure (bad input, or a bug of ours) must not stop the others
             bar.close()
             if len(paths) == 1:
                 raise
-            msg = str(exc).splitlines()[0]
-            print(f"dzc: error: {msg}", file=sys.stderr)
-            failures.append((path, msg))
-            continue
-        except Exception as exc:  # a bug of ours: one cycle must not stop the night's others
-            bar.close()
-            if len(paths) == 1:
-                raise
-            msg = f"{path}: internal error {exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            if isinstance(exc, DzcError) and not isinstance(exc, SolveError):
+                msg = _first_line(exc)
+            else:
+                what = _first_line(exc) if isinstance(exc, SolveError) else f"{exc.__class__.__name__}: {_first_line(exc)}"
+                msg = f"{path}: internal error: {what}"
             print(f"dzc: error: {msg}", file=sys.stderr)
             failures.append((path, msg))
             continue
@@ -245,14 +436,8 @@ def _solve(args) -> int:
         if args.verbose:
             _log_frames(doc)
         if args.out:
-            from .io.output import write_outputs
-
-            out = Path(args.out) if len(paths) == 1 else Path(args.out) / _cycle_folder_name(path, paths)
-            write_outputs(out, cycle, result, doc, station_doc=doc.get("station"))
-            if not args.no_report:
-                from .report import write_report
-
-                write_report(out, doc)
+            out = Path(args.out) if len(paths) == 1 else Path(args.out) / folder_name
+            _write_cycle_output(args, out, cycle, result, doc, manifest, state)
         if not args.json:
             print(format_summary(doc, cycle))
             if len(paths) > 1:
@@ -262,14 +447,66 @@ def _solve(args) -> int:
             {"manifest": str(p), "error": m} for p, m in failures]}, indent=1))
     elif len(paths) > 1:
         print(format_cycles_table(docs, failures))
+    return _exit_status(args, docs, failures)
+
+
+def _exit_status(args, docs: list[dict], failures: list) -> int:
+    """3 when some station is suspect (unless --accept-suspect; its cause printed first on stderr), 1 when some
+    frame or manifest failed, else 0."""
+    suspect = [d for d in docs if (d.get("station") or {}).get("quality") == "suspect"]
+    for d in suspect:
+        warnings = d["station"].get("warnings") or [{"message": "a quality gate fired"}]
+        print(f"dzc: suspect: {d.get('manifest', 'cycle')}: {warnings[0]['message']}", file=sys.stderr)
+    if suspect and not getattr(args, "accept_suspect", False):
+        return EXIT_SUSPECT
     n_failed_frames = sum(f["status"] != "identified" for d in docs for f in d["frames"])
     return EXIT_SOME_FAILED if failures or n_failed_frames else 0
 
 
-def _cycle_folder_name(path: Path, paths: list[Path]) -> str:
-    """A distinct output folder per manifest: its folder name, or its file stem when folders repeat."""
-    parents = [p.parent.name for p in paths]
-    return path.parent.name if parents.count(path.parent.name) == 1 and path.parent.name else path.stem
+def _cycle_folder_names(paths: list[Path]) -> list[str]:
+    """A distinct output subfolder name per manifest, in order.
+
+    Each manifest gets its folder name; where names repeat (compared case-insensitively, for
+    case-insensitive file systems), the colliding ones take their file stem, then more of their
+    path (``night1-c1``, ``night1-c1-manifest``, ...), and a manifest given twice a ``-2`` suffix.
+    """
+
+    def candidates(path: Path) -> list[str]:
+        full = Path(os.path.abspath(path))
+        dirs = [d for d in full.parent.parts if d not in (full.anchor, "")]
+        out = [dirs[-1] if dirs else full.stem, full.stem]
+        for k in range(2, len(dirs) + 1):
+            out += ["-".join(dirs[-k:]), "-".join(dirs[-k:] + [full.stem])]
+        out.append("-".join(dirs + [full.name]))
+        # a leading dot would hide the folder (and collide with the hidden staging folders)
+        return [c.lstrip(".") or "cycle" for c in out]
+
+    cands = [candidates(p) for p in paths]
+    where = [os.path.abspath(p) for p in paths]
+    level = [0] * len(paths)
+    for _round in range(max((len(c) for c in cands), default=0)):
+        names = [c[min(k, len(c) - 1)] for c, k in zip(cands, level)]
+        keys = [n.casefold() for n in names]
+        # a clash is a name shared with another manifest (the same manifest twice is suffixed below)
+        clash = [i for i, k in enumerate(keys) if level[i] < len(cands[i]) - 1
+                 and any(keys[j] == k and where[j] != where[i] for j in range(len(keys)))]
+        if not clash:
+            break
+        for i in clash:
+            level[i] += 1
+    names = [c[min(k, len(c) - 1)] for c, k in zip(cands, level)]
+    taken = {n.casefold() for n in names}
+    unique: list[str] = []
+    for n in names:  # the same manifest twice: still two folders
+        name, count = n, 1
+        while name.casefold() in {u.casefold() for u in unique}:
+            count += 1
+            name = f"{n}-{count}"
+            while name.casefold() in taken:
+                count += 1
+                name = f"{n}-{count}"
+        unique.append(name)
+    return unique
 
 
 def format_cycles_table(docs: list[dict], failures: list[tuple[Path, str]]) -> str:
@@ -280,7 +517,8 @@ def format_cycles_table(docs: list[dict], failures: list[tuple[Path, str]]) -> s
         ok = st["n_frames_identified"] == st["n_frames"]
         lines.append(f"{d['manifest'][-40:]:<40} {st['n_frames_identified']:>3}/{st['n_frames']:<3} "
                      f"{st['n_identified_stars']:>6} {st['n_common']:>6} {st['n_new']:>5} {st['identify_ms']:>7.1f}  "
-                     f"{'ok' if ok else 'some frames failed'}")
+                     f"{'ok' if ok else 'some frames failed'}"
+                     f"{'; station SUSPECT' if (d.get('station') or {}).get('quality') == 'suspect' else ''}")
     for p, msg in failures:
         lines.append(f"{str(p)[-40:]:<40} {'-':>7} {'-':>6} {'-':>6} {'-':>5} {'-':>7}  failed: {msg}")
     lines.append(f"{len(docs)} cycle(s) solved, {len(failures)} failed")
@@ -288,12 +526,13 @@ def format_cycles_table(docs: list[dict], failures: list[tuple[Path, str]]) -> s
 
 
 def format_summary(doc: dict, cycle=None) -> str:
-    """A readable summary of a solved cycle."""
+    """A readable summary of a solved cycle: the station's quality first, then the frames and the station."""
     st = doc["stats"]
-    lines = [f"{doc.get('manifest', 'cycle')}: mode {doc['mode']}, anchors {doc['anchors']}"
-             f"{' (chosen)' if doc.get('anchors_chosen') else ''}",
-             f"{'pos':>3} {'status':<10} {'det':>4} {'id':>4} {'common':>6} {'new':>4} {'from':>4} "
-             f"{'res.max':>7} {'rms':>5} {'azimuth':>9} {'tri.cmp':>7}  note"]
+    lines = _quality_lines(doc.get("station"))
+    lines += [f"{doc.get('manifest', 'cycle')}: mode {doc['mode']}, anchors {doc['anchors']}"
+              f"{' (chosen)' if doc.get('anchors_chosen') else ''}",
+              f"{'pos':>3} {'status':<10} {'det':>4} {'id':>4} {'common':>6} {'new':>4} {'from':>4} "
+              f"{'res.max':>7} {'rms':>5} {'azimuth':>9} {'tri.cmp':>7}  note"]
     for fr in doc["frames"]:
         s = fr["stats"]
         n_det = len(fr["stars"])
@@ -304,6 +543,9 @@ def format_summary(doc: dict, cycle=None) -> str:
             common, new = "anchor", ""
         res = s.get("common_residual_max_px")
         note = fr.get("reason") or s.get("fallback_reason") or s.get("note") or ""
+        if fr.get("outlier_stars"):  # matched unambiguously, far off the fit: reported, not used
+            note = "; ".join(filter(None, [note, "outlier stars " + ", ".join(
+                f"{o['id']} ({o['residual_px']:.2f} px)" for o in fr["outlier_stars"])]))
         az = fr.get("azimuth_deg")
         lines.append(
             f"{fr['position']:>3} {fr['status']:<10} {n_det:>4} {n_id:>4} {str(common):>6} {str(new):>4} "
@@ -320,7 +562,9 @@ def format_summary(doc: dict, cycle=None) -> str:
             f"station: Phi = {_dms(station['lat_deg'])} +- {station['lat_sigma_arcsec']:.3f}\", "
             f"Lambda = {_dms(station['lon_deg'])} +- {station['lon_sigma_arcsec']:.3f}\" "
             f"({station['n_frames']} frames, {station['n_stars']} stars); "
-            f"deflection xi = {station['xi_arcsec']:+.3f}\", eta = {station['eta_arcsec']:+.3f}\"")
+            f"deflection xi = {station['xi_arcsec']:+.3f}\"{_pm(station.get('xi_sigma_arcsec'))}, "
+            f"eta = {station['eta_arcsec']:+.3f}\"{_pm(station.get('eta_sigma_arcsec'))}"
+            + (f" (corr {station['xi_eta_correlation']:+.2f})" if station.get("xi_eta_correlation") is not None else ""))
         if station.get("outliers"):
             lines.append(f"station: outlying frames {station['outliers']} left out of the fit")
     elif station:
@@ -328,12 +572,26 @@ def format_summary(doc: dict, cycle=None) -> str:
     return "\n".join(lines)
 
 
+def _quality_lines(station) -> list[str]:
+    """The station's quality, for the top of the summary: one line, and one per warning when suspect."""
+    if not station or station.get("status") != "ok" or "quality" not in station:
+        return []
+    warnings = station.get("warnings") or []
+    if station["quality"] == "ok":
+        return ["quality: ok (every quality gate passed)"]
+    return ([f"quality: SUSPECT: {warnings[0]['message'] if warnings else 'a quality gate fired'}"]
+            + [f"  also: {w['message']}" for w in warnings[1:]])
+
+
+def _pm(sigma) -> str:
+    return f" +- {sigma:.3f}\"" if isinstance(sigma, (int, float)) else ""
+
+
 def _dms(deg: float) -> str:
-    sign = "-" if deg < 0 else "+"
-    a = abs(deg) * 3600.0
-    d, rem = divmod(a, 3600.0)
-    m, sec = divmod(rem, 60.0)
-    return f"{sign}{int(d)}d{int(m):02d}'{sec:06.3f}\""
+    """Degrees as +DDdMM'SS.sss" (the one formatter of :mod:`dzc.angles`: right at every carry)."""
+    from .angles import format_dms
+
+    return format_dms(deg, 3)
 
 
 def _simulate(args) -> int:
@@ -366,13 +624,14 @@ def _simulate(args) -> int:
 
 
 def _report(args) -> int:
-    from .report import report_from_dir
+    """``dzc report DIR``: the report is drawn into a copy of DIR that is swapped in whole (DIR locked)."""
+    from .io.output import rebuild_report
 
     folder = Path(args.folder)
     if not (folder / "result.json").is_file():
         raise CliError(f"{folder}: no result.json (run 'dzc solve MANIFEST --out {folder}' first)")
     try:
-        path = report_from_dir(folder)
+        path = rebuild_report(folder)
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise CliError(f"{folder / 'result.json'}: not a dzc result ({exc.__class__.__name__}: {exc})") from None
     print(f"wrote {path}")

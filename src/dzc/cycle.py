@@ -7,14 +7,14 @@ Pure: takes star lists already read (``CycleInput``) and returns a
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import erfa
 import numpy as np
 
 from .astrometry import Corrections, Site, instant_from_iso
 from .camera import CameraModel, inclinometer_to_tilt, level_pixels_many
-from .catalog import load_catalog
+from .catalog import Catalog, load_catalog
 from .identification import (
     FrameSolution,
     IdentifyConfig,
@@ -46,12 +46,25 @@ class FrameInput:
 
 @dataclass(frozen=True)
 class CycleInput:
+    """A cycle's measurements and what the manifest says about the instrument.
+
+    ``tilt_mode`` is ``"inclinometer"`` (frames carry inclinometer readings) or ``"none"`` (a camera without
+    inclinometer: the sigmas carry the unknown tilt); ``inclinometer_sigma_arcsec`` the reading noise
+    (None: the positioning default); ``parity`` the image parity the camera description implies (None:
+    not checked); ``quality`` the quality-gate limits (a :class:`dzc.positioning.QualityLimits`, None:
+    the defaults).
+    """
+
     site: Site
     camera: CameraModel
     frames: tuple[FrameInput, ...]
     catalog: str = "hip2"
     anchors: tuple[int, ...] | None = None
     mag_limit: float | None = None
+    tilt_mode: str = "inclinometer"
+    inclinometer_sigma_arcsec: float | None = None
+    parity: int | None = None
+    quality: object | None = None
 
 
 @dataclass(frozen=True)
@@ -65,6 +78,7 @@ class CycleConfig:
     trust_site_latitude: bool = True
     prior_error_deg: float = 0.5
     corrections: Corrections = Corrections()
+    max_frame_time_offset_s: float = 3600.0  # a frame further from the cycle's middle frame is not of this cycle
 
 
 @dataclass
@@ -85,6 +99,8 @@ class FrameResult:
     common_det_index: np.ndarray | None = None  # detections found as common stars
     common_anchor_xy_px: np.ndarray | None = None  # their level pixels in the anchor frame
     common_predicted_xy_px: np.ndarray | None = None  # the reduction model's prediction (before refit)
+    outlier_ids: np.ndarray | None = None  # per detection: catalog id of an outlier star (far off the fit), else 0
+    outlier_residual_px: np.ndarray | None = None  # per detection: its |measured - predicted|, NaN otherwise
 
     @property
     def azimuth_deg(self) -> float | None:
@@ -121,7 +137,14 @@ def _result_from_solution(frame, level_xy, sol: FrameSolution, method: str, stat
     ids[sol.det_index] = sol.ids
     methods[sol.det_index] = method
     resid[sol.det_index] = np.hypot(*sol.residual_px.T)
-    return FrameResult(frame.position, "identified", None, ids, methods, resid, level_xy, sol, stats)
+    # stars that match their catalog star unambiguously but sit far off the fit: reported, not used
+    out_ids = np.zeros(n, np.int64)
+    out_res = np.full(n, np.nan)
+    out_ids[sol.outlier_det_index] = sol.outlier_ids
+    out_res[sol.outlier_det_index] = np.hypot(*sol.outlier_residual_px.T) if len(sol.outlier_det_index) else []
+    stats = {**stats, "n_outlier_stars": int(len(sol.outlier_det_index))}
+    return FrameResult(frame.position, "identified", None, ids, methods, resid, level_xy, sol, stats,
+                       outlier_ids=out_ids, outlier_residual_px=out_res)
 
 
 def _choose_anchors(frames: list[FrameInput], requested: tuple[int, ...] | None) -> tuple[list[int], bool]:
@@ -143,21 +166,64 @@ def _choose_anchors(frames: list[FrameInput], requested: tuple[int, ...] | None)
     return [first.position] + [f.position for f in rest[:1]], True
 
 
-def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = CycleConfig()) -> CycleResult:
+def _fail_far_off_times(frames: list[FrameInput], limit_s: float) -> list[FrameInput]:
+    """Frames whose time is more than ``limit_s`` from the cycle's middle frame are failed, with the reason.
+
+    One frame a day off would otherwise widen the catalog patch of the whole cycle past
+    a hemisphere and stop every frame; it fails alone and the rest goes on. The
+    reference is a frame's own time (the lower median), so a cycle split in two groups
+    keeps the group holding its middle frame.
+    """
+    usable = [f for f in frames if f.failure is None]
+    if len(usable) < 2:
+        return frames
+    days = {}  # days since J2000, small enough to keep sub-ms resolution in one float
+    for f in usable:
+        inst = instant_from_iso(f.time_utc)
+        days[id(f)] = (inst.utc1 - 2451545.0) + inst.utc2
+    middle = sorted(days.values())[(len(days) - 1) // 2]
+    out = []
+    for f in frames:
+        dt_s = (days[id(f)] - middle) * 86400.0 if f.failure is None else 0.0
+        if abs(dt_s) > limit_s:
+            f = replace(f, failure=f"time_utc {f.time_utc} is {dt_s / 3600:+.2f} h from the cycle's middle frame "
+                                   f"(more than {limit_s / 3600:g} h): not a frame of this cycle")
+        out.append(f)
+    return out
+
+
+def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = CycleConfig(), *,
+                catalog: Catalog | None = None) -> CycleResult:
     """Identify the stars of every frame of a cycle.
 
     ``mode="independent"`` identifies each frame on its own (seed section 2);
     ``mode="common"`` identifies the anchors on their own, predicts their stars
     into the other frames with the reduction model, finds the common stars and
     identifies only the new ones (seed sections 3-4).
+
+    Parameters
+    ----------
+    cycle : CycleInput
+        The measurements (:func:`dzc.io.load.load_cycle` reads them from a manifest).
+    mode : {"common", "independent"}
+    config : CycleConfig
+    catalog : dzc.catalog.Catalog, optional
+        The star catalog; :func:`dzc.catalog.load_catalog` of ``cycle.catalog`` when not given.
+
+    Returns
+    -------
+    CycleResult
+        Per frame the catalog id of every detection (0: unidentified), how it was found,
+        and the frame's transform; ``stats`` counts triangles and times the identification.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    catalog = load_catalog(cycle.catalog)  # warm after the first call: not part of identify_ms
+    if catalog is None:
+        catalog = load_catalog(cycle.catalog)  # loaded before the clock starts: not part of identify_ms
     t_start = time.perf_counter()
     camera = cycle.camera
     shape = (camera.width_px, camera.height_px)
-    frames = list(cycle.frames)
+    frames = _fail_far_off_times(list(cycle.frames), config.max_frame_time_offset_s)
     usable = [f for f in frames if f.failure is None]
     instants = {f.position: instant_from_iso(f.time_utc) for f in usable}
     patch = sky_patch(catalog, camera, list(instants.values()), cycle.site,
@@ -210,8 +276,13 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
         # identify anchors on their own; a failed anchor is replaced by the next best frame
         tried = set()
         queue = list(candidates)
-        while len(anchors) < 2 and (queue or len(tried) < len(usable)):
+        # the requested anchors are honoured as given (one is enough: the common stars measure the
+        # turn and shift a wrong rotation axis makes); others are tried only when none of them works
+        wanted = len(candidates) if cycle.anchors and candidates else 2
+        while len(anchors) < wanted and (queue or len(tried) < len(usable)):
             if not queue:
+                if cycle.anchors and anchors:
+                    break
                 rest = sorted((f for f in usable if f.position not in tried), key=lambda f: -len(f.xy_px))
                 if not rest:
                     break

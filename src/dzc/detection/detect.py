@@ -16,15 +16,34 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .background import BackgroundMesh, bin2x2, estimate_background
-from .measure import DEFAULT_SIGMA_PX, FitContext, measure_candidates, psf_sigma_from_fits, split_blends
+from .measure import FitContext, measure_candidates, psf_sigma_from_fits, split_blends
+from .psf import MIN_PSF_STARS, PsfModel, measure_psf
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
-from .segment import Candidates, find_candidates, label_regions, smooth121
+from .segment import Candidates, find_candidates, label_regions, smooth121, trail_filter, trail_noise_factor
 from .shapes import artefact_mask, classify_shapes, light_beside_artefacts, sharp_peaks
+from .windowed import in_saturated_wings, measure_windowed, shape_tests_windowed
 
 __all__ = ["detect_stars"]
 
 #: Unsaturated fits broader than this times the PSF sigma are not point sources.
 _MAX_BROAD = 2.0
+
+#: Fits with a sigma below this fraction of the PSF's are hot pixels / cosmic rays
+#: (0.41 x 1.7 px = the former fixed 0.7 px).
+SHARP_FRACTION = 0.41
+#: Windowed minor axis below this fraction of the PSF's: a track or hot pixel
+#: (0.42 x 1.2 px = the former fixed 0.5 px for a 1.7 px PSF).
+THIN_FRACTION = 0.42
+
+#: A saturated core of <= 3 px is a saturated hot pixel when its ring is below
+#: this fraction of the PSF's neighbour ratio (at most SAT_RING_MAX of the height).
+PSF_RING_FRACTION = 0.5
+SAT_RING_MAX = 0.3
+
+#: Elongated PSFs: two peaks of a region are two stars only this many major-axis sigmas apart
+#: and with a dip of this fraction between them.
+TRAIL_SEPARATION_MAJOR = 2.0
+TRAIL_DIP_FRACTION = 0.2
 
 #: At most this many above-threshold regions are examined (the largest).
 _MAX_REGIONS = 20000
@@ -32,7 +51,7 @@ _MAX_REGIONS = 20000
 _BLEND_RADIUS_SIGMA = 4.0
 
 
-def _check_params(threshold_sigma, saturation_adu, max_stars, box_px, psf_sigma_px, gain_e_per_adu, min_snr):
+def _check_params(threshold_sigma, saturation_adu, max_stars, box_px, psf_sigma_px, gain_e_per_adu, min_snr, border_px):
     if not (np.isfinite(threshold_sigma) and threshold_sigma > 0):
         raise DetectionError(f"threshold_sigma must be > 0, got {threshold_sigma!r}")
     if not saturation_adu > 0:
@@ -47,6 +66,8 @@ def _check_params(threshold_sigma, saturation_adu, max_stars, box_px, psf_sigma_
         raise DetectionError(f"gain_e_per_adu must be > 0, got {gain_e_per_adu!r}")
     if min_snr is not None and not min_snr >= 0:
         raise DetectionError(f"min_snr must be >= 0, got {min_snr!r}")
+    if int(border_px) != border_px or border_px < 0:
+        raise DetectionError(f"border_px must be a whole number >= 0, got {border_px!r}")
 
 
 def detect_stars(
@@ -59,9 +80,10 @@ def detect_stars(
     box_px: int = 128,
     psf_sigma_px: float | None = None,
     gain_e_per_adu: float | None = None,
-    sharp_sigma_px: float = 0.7,
+    sharp_sigma_px: float | None = None,
     max_elongation: float = 2.5,
     deblend: bool = True,
+    border_px: int = 0,
 ) -> Detections:
     """Find stars in a frame and measure sub-pixel centroids.
 
@@ -81,21 +103,23 @@ def detect_stars(
     max_stars : int, optional
         Keep only the brightest ``max_stars`` detections.
     min_snr : float, optional
-        Drop fitted stars with SNR below this (default ``threshold_sigma``).
+        Drop stars with SNR below this (default ``threshold_sigma``).
     box_px : int
         Background mesh box size in pixels.
     psf_sigma_px : float, optional
-        Initial PSF sigma (sets the stamp size, 4 sigma).  By default 1.7 px,
-        and the candidates are refitted with the median fitted sigma of the
-        good stars when that differs by more than 30 %.
+        A hint for the PSF's Gaussian sigma, used only when the frame has too
+        few bright clean stars to measure its PSF (default 1.7 px then).
     gain_e_per_adu : float, optional
         Adds the stars' Poisson noise to the flux errors (SNR) when given.
-    sharp_sigma_px : float
-        Candidates with a fitted sigma below this are hot pixels / cosmic rays.
+    sharp_sigma_px : float, optional
+        Fixed limit for the fitted sigma below which a candidate is a hot pixel
+        / cosmic ray; by default ``SHARP_FRACTION`` of the measured PSF sigma.
     max_elongation : float
-        Candidates with windowed moment axis ratio above this are streaks.
+        Round PSFs: candidates with windowed moment axis ratio above this are streaks.
     deblend : bool
         Split regions with several significant peaks into separate stars.
+    border_px : int
+        Drop detections whose centroid lies within this many pixels of the border.
 
     Returns
     -------
@@ -113,31 +137,84 @@ def detect_stars(
     -----
     1. 2x2 binning (the only full-resolution pass), sky and noise mesh
        (:mod:`.background`), 3x3 binomial smoothing and one threshold
-       comparison, connected regions (:mod:`.segment`).
-    2. Peaks per region on full-resolution stamps, deblending by profile dips.
-    3. Hot pixels / cosmic rays rejected before fitting by a neighbour test,
-       their pixels masked; a star under one is kept (:mod:`.shapes`).
-    4. Joint fit of pixel-integrated Gaussians per group of neighbours, sharp
-       outliers clipped and refitted (:mod:`.measure`, :mod:`.centroid`);
-       unresolved pairs found in the residual are refitted as two stars.
-    5. Shape tests (too sharp, thin, elongated, too broad), flags SATURATED
-       (peak pixel >= ``saturation_adu``; centroid from the wings), EDGE (core
-       within 2 sigma of the border or on masked pixels), BLENDED (another
-       detection within 4 sigma).
+       comparison, connected regions, peaks (:mod:`.segment`); an elongated
+       PSF (trail) adds a pass of the smoothed image shifted and summed along
+       the trail (the matched filter of the trail) before thresholding.
+    2. The frame's PSF (width, ellipticity, trail length and direction,
+       neighbour ratios) from its brightest clean stars (:mod:`.psf`).
+    3. Hot pixels / cosmic rays: peaks much sharper than *this* PSF are
+       rejected before the fits and their pixels masked; a star under one is
+       kept (:mod:`.shapes`).
+    4. Round PSFs: joint fits of pixel-integrated Gaussians per group of
+       neighbours (:mod:`.measure`), sharp outliers clipped, unresolved pairs
+       split; elongated PSFs (trails): matched-window centroids
+       (:mod:`.windowed`), the centroid of a trail being the star at
+       mid-exposure.
+    5. Shape tests relative to the PSF, flags SATURATED, EDGE (core within 2
+       sigma of the border or on masked pixels), BLENDED (another detection
+       within 4 sigma).
     """
-    _check_params(threshold_sigma, saturation_adu, max_stars, box_px, psf_sigma_px, gain_e_per_adu, min_snr)
+    _check_params(threshold_sigma, saturation_adu, max_stars, box_px, psf_sigma_px, gain_e_per_adu, min_snr, border_px)
+    img, binned, spread = _as_frame(image)
+    try:
+        mesh = estimate_background(binned, box_px=int(box_px))
+    except ValueError as exc:
+        raise DetectionError(f"background estimate failed: {exc}") from exc
+    mesh = _floor_noise(mesh, spread)
+    diag = dict(background_adu=mesh.level_adu, noise_adu=mesh.noise_adu, image_shape=img.shape)
+    smoothed = smooth121(binned, normalise=False)
+    del binned
+    regions = label_regions(smoothed, mesh, threshold_sigma, max_regions=_MAX_REGIONS)
+    grid = mesh.full_resolution(*img.shape)
+    # the brightest pixel of each region is enough to measure the PSF; peaks are searched once it is known
+    psf = measure_psf(img, grid, find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=1),
+                      float(saturation_adu), psf_sigma_px)
+    if not psf.elongated:
+        cands = find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1)
+    else:
+        regions = label_regions(trail_filter(smoothed, psf), mesh, threshold_sigma, max_regions=_MAX_REGIONS,
+                                noise_factor=trail_noise_factor(psf))
+        # peaks of one trail are not separate stars: deblend only well beyond the trail's own extent
+        cands = find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1,
+                                min_separation_px=TRAIL_SEPARATION_MAJOR * psf.major_px, dip_fraction=TRAIL_DIP_FRACTION)
+    del smoothed
+    n_streak = cands.n_streak_regions
+    if cands.x_px.size == 0:
+        return Detections.empty(n_rejected_streak=n_streak, **diag)
+    cands, art, n_sharp_pre = _screen_artefacts(img, grid, cands, psf)
+    if cands.x_px.size == 0:
+        return Detections.empty(n_rejected_sharp=n_sharp_pre, n_rejected_streak=n_streak, **diag)
+    sat_peak = img[cands.y_px, cands.x_px] >= saturation_adu
+    gain_eff = gain_e_per_adu if gain_e_per_adu is not None else _effective_gain(mesh)
+    ctx = FitContext(img, grid, art, float(saturation_adu), gain_e_per_adu, gain_eff)
+    min_snr = threshold_sigma if min_snr is None else float(min_snr)
+    if psf.elongated:
+        out, keep, n_sharp, n_str, n_broad = _measure_elongated(ctx, cands, sat_peak, psf)
+    else:
+        out, keep, n_sharp, n_str, n_broad = _measure_round(ctx, cands, sat_peak, psf, psf_sigma_px, sharp_sigma_px,
+                                                            max_elongation, deblend, min_snr)
+    counts = dict(n_rejected_sharp=n_sharp + n_sharp_pre, n_rejected_streak=n_streak + n_str, n_rejected_broad=n_broad,
+                  **diag)
+    det = _select(out, keep, img.shape, min_snr, int(border_px), counts)
+    if max_stars is not None and len(det) > max_stars:
+        det = det.select(np.arange(int(max_stars)))
+    return det
+
+
+def _as_frame(image) -> tuple[np.ndarray, np.ndarray, float]:
+    """The frame (integer frames as they are, others as float32), its 2x2-binned float32 sum (NaNs
+    replaced by the median there) and that sum's range."""
     img = np.asarray(image)
     if img.ndim != 2:
         raise DetectionError(f"image must be 2-D, got shape {img.shape}")
     if img.shape[0] < 8 or img.shape[1] < 8:
         raise DetectionError(f"image must be at least 8x8 pixels, got shape {img.shape}")
-    if img.dtype != np.float32:
+    if np.issubdtype(img.dtype, np.integer):
+        pass  # no NaN possible; stamps are converted where they are cut (saves a full-frame copy)
+    elif img.dtype != np.float32:
         img = img.astype(np.float32)
-    min_snr = threshold_sigma if min_snr is None else float(min_snr)
-
     binned = bin2x2(img)
-    has_bad = not np.isfinite(binned).all()
-    if has_bad:
+    if not np.isfinite(binned).all():
         finite = np.isfinite(img)
         if not finite.any():
             raise DetectionError("image is all NaN (or infinite)")
@@ -147,68 +224,69 @@ def detect_stars(
     bmin, bmax = float(binned.min()), float(binned.max())
     if bmin == bmax:
         raise DetectionError(f"image is constant (value {bmin / 4.0:g}); no noise to detect against")
-    try:
-        mesh = estimate_background(binned, box_px=int(box_px))
-    except ValueError as exc:
-        raise DetectionError(f"background estimate failed: {exc}") from exc
-    mesh = _floor_noise(mesh, bmax - bmin)
-    diag = dict(background_adu=mesh.level_adu, noise_adu=mesh.noise_adu, image_shape=img.shape)
+    return img, binned, bmax - bmin
 
-    regions = label_regions(smooth121(binned, normalise=False), mesh, threshold_sigma, max_regions=_MAX_REGIONS)
-    del binned
-    grid = mesh.full_resolution(*img.shape)
-    cands = find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1)
-    n_streak = cands.n_streak_regions
-    if cands.x_px.size == 0:
-        return Detections.empty(n_rejected_streak=n_streak, **diag)
 
-    cands, art, n_sharp_pre = _screen_artefacts(img, grid, cands)
-    if cands.x_px.size == 0:
-        return Detections.empty(n_rejected_sharp=n_sharp_pre, n_rejected_streak=n_streak, **diag)
-    sat_peak = img[cands.y_px, cands.x_px] >= saturation_adu
-    gain_eff = gain_e_per_adu if gain_e_per_adu is not None else _effective_gain(mesh)
-    ctx = FitContext(img, grid, art, float(saturation_adu), gain_e_per_adu, gain_eff)
-    sigma0 = DEFAULT_SIGMA_PX if psf_sigma_px is None else float(psf_sigma_px)
+def _measure_round(ctx, cands, sat_peak, psf, psf_sigma_px, sharp_sigma_px, max_elongation, deblend, min_snr):
+    """Gaussian fits of a round PSF; returns (out, keep, n_sharp, n_streak, n_broad)."""
+    sigma0 = psf.sigma_px
     out = measure_candidates(ctx, cands, sat_peak, sigma0)
-    if psf_sigma_px is None:
-        # PSF much wider or narrower than the default guess: refit with the measured sigma
-        sigma_meas = psf_sigma_from_fits(out)
-        if sigma_meas is not None and abs(sigma_meas / sigma0 - 1.0) > 0.3:
-            sigma0 = sigma_meas
-            out = measure_candidates(ctx, cands, sat_peak, sigma0)
-    n_sharp, n_str, keep = _shape_filter(out, sharp_sigma_px, max_elongation)
-    n_sharp += n_sharp_pre
-    n_streak += n_str
+    # fitted PSF much wider or narrower than the moments suggest: refit with the fitted sigma
+    sigma_meas = psf_sigma_from_fits(out, min_count=MIN_PSF_STARS)
+    if sigma_meas is not None and abs(sigma_meas / sigma0 - 1.0) > 0.3:
+        sigma0 = sigma_meas
+        out = measure_candidates(ctx, cands, sat_peak, sigma0)
+    sharp_px = SHARP_FRACTION * sigma0 if sharp_sigma_px is None else float(sharp_sigma_px)
+    ring = min(SAT_RING_MAX, PSF_RING_FRACTION * psf.orth_ratio)
+    n_sharp, n_str, keep = _shape_filter(out, sharp_px, _thin_limit(psf, sigma0), max_elongation, ring)
     if deblend:
         out, keep = _split_blends(ctx, out, keep, psf_sigma_px, min_snr)
+    broad = ~out["saturated"] & (out["sigma"] > _MAX_BROAD * sigma0) & keep & out["ok"]
+    return out, keep & ~broad, n_sharp, n_str, int(broad.sum())
+
+
+def _thin_limit(psf: PsfModel, sigma_fit_px: float) -> float:
+    """Windowed minor axis below which a candidate is a track / hot pixel: ``THIN_FRACTION`` of the
+    PSF's own, windowed by the window :func:`.measure.measure_candidates` uses (sigma >= 1 px)."""
+    c, w = psf.minor_px**2, max(sigma_fit_px, 1.0) ** 2
+    return THIN_FRACTION * float(np.sqrt(c * w / (c + w)))
+
+
+def _measure_elongated(ctx, cands, sat_peak, psf):
+    """Matched-window centroids of a trailed / elongated PSF; returns (out, keep, n_sharp, n_streak, n_broad);
+    the light in a saturated star's wings counts as broad."""
+    out = measure_windowed(ctx, cands, sat_peak, psf)
+    sharp, streak = shape_tests_windowed(out, psf)
+    ok = out["ok"] & (out["flux"] > 0)
+    wings = in_saturated_wings(out, psf)
+    return out, ~(sharp | streak | wings), int((sharp & ok).sum()), int((streak & ok).sum()), int((wings & ok).sum())
+
+
+def _select(out, keep, shape, min_snr, border_px, counts) -> Detections:
+    """Valid, deduplicated detections inside the border, brightest first."""
+    h, w = shape
     valid = keep & out["ok"] & (out["flux"] > 0) & (out["snr"] >= min_snr)
-    h, w = img.shape
-    valid &= (out["x"] > -0.5) & (out["x"] < w - 0.5) & (out["y"] > -0.5) & (out["y"] < h - 0.5)
+    lo = -0.5 + border_px
+    valid &= (out["x"] > lo) & (out["x"] < w - 0.5 - border_px) & (out["y"] > lo) & (out["y"] < h - 0.5 - border_px)
     valid &= out["shift"] <= out["max_shift"]
-    broad = ~out["saturated"] & (out["sigma"] > _MAX_BROAD * sigma0) & valid
-    n_broad = int(broad.sum())
-    valid &= ~broad
     idx = np.flatnonzero(valid)
     idx = idx[np.argsort(-out["flux"][idx], kind="stable")]
     idx = _dedupe(out["x"][idx], out["y"][idx], idx, min_dist_px=1.0)
-    counts = dict(n_rejected_sharp=n_sharp, n_rejected_streak=n_streak, n_rejected_broad=n_broad, **diag)
     if idx.size == 0:
         return Detections.empty(**counts)
-    det = _assemble(out, idx, img.shape, counts)
-    if max_stars is not None and len(det) > max_stars:
-        det = det.select(np.arange(int(max_stars)))
-    return det
+    return _assemble(out, idx, shape, counts)
 
 
-def _screen_artefacts(img: np.ndarray, grid, cands: Candidates) -> tuple[Candidates, np.ndarray, int]:
-    """Reject sharp candidates before fitting, mask their pixels, rescue stars under them.
+def _screen_artefacts(img: np.ndarray, grid, cands: Candidates, psf: PsfModel) -> tuple[Candidates, np.ndarray, int]:
+    """Reject candidates sharper than the PSF before fitting, mask their pixels, rescue stars under them.
 
     Returns the remaining candidates, the artefact pixel mask and the number rejected.
     """
     lvl = grid.level_points(cands.x_px, cands.y_px)
     sig = grid.sigma_points(cands.x_px, cands.y_px)
-    pre_sharp, xpk, ypk = sharp_peaks(img, lvl, sig, cands.x_px, cands.y_px)
-    art = artefact_mask(img.shape, img, lvl[pre_sharp], sig[pre_sharp], xpk[pre_sharp], ypk[pre_sharp])
+    ratios = psf.ratios
+    pre_sharp, xpk, ypk = sharp_peaks(img, lvl, sig, cands.x_px, cands.y_px, psf_ratios=ratios)
+    art = artefact_mask(img.shape, img, lvl[pre_sharp], sig[pre_sharp], xpk[pre_sharp], ypk[pre_sharp], psf_ratios=ratios)
     n_rejected = int(pre_sharp.sum())
     keep = ~pre_sharp
     x_new, y_new = cands.x_px.copy(), cands.y_px.copy()
@@ -337,7 +415,7 @@ def _effective_gain(mesh: BackgroundMesh) -> float:
     return 1.0
 
 
-def _shape_filter(res, sharp_sigma_px, max_elongation):
+def _shape_filter(res, sharp_sigma_px, thin_sigma_px, max_elongation, sat_ring_limit):
     """Apply the shape tests; returns (n_sharp, n_streak, keep mask)."""
     significant = res["snr"] >= 10.0
     sharp, streak = classify_shapes(
@@ -350,7 +428,9 @@ def _shape_filter(res, sharp_sigma_px, max_elongation):
         res["sat_ring"],
         res["sat_elong"],
         sharp_sigma_px=sharp_sigma_px,
+        thin_sigma_px=thin_sigma_px,
         max_elongation=max_elongation,
+        sat_ring_limit=sat_ring_limit,
     )
     ok = res["ok"] & (res["flux"] > 0)
     return int((sharp & ok).sum()), int((streak & ok).sum()), ~(sharp | streak)

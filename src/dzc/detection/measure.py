@@ -40,6 +40,10 @@ _CLIP_SHARPNESS = 0.5
 _DEAD_SIGMA = 6.0
 #: A fitted star with a centroid error above this (px) is not usable (degenerate fit).
 _MAX_ERR_PX = 2.0
+#: A fit may move this far from its start (the peak pixel), px or PSF sigmas, whichever is more
+#: (the peak pixel of a faint wide star wanders by a few px).
+_MAX_SHIFT_PX = 3.0
+_MAX_SHIFT_SIGMAS = 1.5
 
 
 @dataclass(frozen=True)
@@ -138,7 +142,7 @@ def measure_candidates(
     res["ok"] = np.zeros(n, dtype=bool)
     res["saturated"] = np.asarray(sat_peak, dtype=bool).copy()
     res["masked_core"] = np.zeros(n, dtype=bool)
-    res["max_shift"] = 3.0 + core_r
+    res["max_shift"] = max(_MAX_SHIFT_PX, _MAX_SHIFT_SIGMAS * sigma0_px) + core_r
     res["sat_npix"] = np.zeros(n, dtype=np.int64)
     res["sat_ring"] = np.ones(n)
     res["sat_elong"] = np.ones(n)

@@ -29,11 +29,16 @@ from scipy.sparse.csgraph import connected_components
 
 from .background import BackgroundMesh, FullResolutionGrid, interpolation_matrix
 
-__all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "Region", "smooth121", "label_regions", "find_candidates"]
+__all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "Region", "find_candidates", "label_regions", "smooth121", "trail_filter",
+           "trail_noise_factor"]
 
 #: rms of the normalised 3x3 binomial kernel: noise(smoothed) / noise(input) for white noise.
 SMOOTH_NOISE_FACTOR = 0.375
 _EIGHT = np.ones((3, 3), dtype=bool)
+#: Blocks (binned px) sharing one threshold value (the mesh boxes are ~64 binned px).
+THRESHOLD_BLOCK = 4
+#: Spacing (binned px) of the shifted copies summed by :func:`trail_filter`.
+TRAIL_STEP_BINNED = 1.5
 #: Regions of at most this many binned pixels hold one peak (no deblending search).
 _SMALL_AREA = 9
 
@@ -85,20 +90,65 @@ class Region:
         return int(np.count_nonzero(self.mask))
 
 
+def _trail_offsets(psf) -> np.ndarray:
+    """Integer binned-pixel offsets (n, 2) (dx, dy) spread along the trail, centred on 0."""
+    length_b = 0.5 * psf.trail_px
+    # steps of ~TRAIL_STEP_BINNED: the binomial smoothing (+-1 binned px) fills the gaps
+    n = max(int(round(length_b / TRAIL_STEP_BINNED)) + 1, 1)
+    t = (np.arange(n) - 0.5 * (n - 1)) * (length_b / max(n - 1, 1))
+    off = np.rint(np.column_stack([t * np.cos(psf.theta_rad), t * np.sin(psf.theta_rad)])).astype(int)
+    return np.unique(off, axis=0)
+
+
+def trail_filter(smoothed16_binned: np.ndarray, psf) -> np.ndarray:
+    """The smoothed binned image averaged along the PSF's trail (edges replicated).
+
+    Together with the 3x3 binomial this is the matched filter of a trail of
+    ``psf.trail_px`` at ``psf.theta_rad``: a faint trailed star's light,
+    spread along the trail, is summed before the threshold.
+    """
+    off = _trail_offsets(psf)
+    r = int(np.abs(off).max())
+    if r == 0:
+        return smoothed16_binned
+    h, w = smoothed16_binned.shape
+    p = np.pad(smoothed16_binned, r, mode="edge")
+    out = np.zeros_like(smoothed16_binned)
+    for dx, dy in off:
+        out += p[r + dy : r + dy + h, r + dx : r + dx + w]
+    out *= np.float32(1.0 / len(off))
+    return out
+
+
+def trail_noise_factor(psf) -> float:
+    """rms of the combined (binomial x trail) kernel: noise(filtered) / noise(binned) for white noise."""
+    off = _trail_offsets(psf)
+    r = int(np.abs(off).max()) + 1
+    k = np.zeros((2 * r + 1, 2 * r + 1))
+    b = np.outer([1, 2, 1], [1, 2, 1]) / 16.0
+    for dx, dy in off:
+        k[r + dy - 1 : r + dy + 2, r + dx - 1 : r + dx + 2] += b / len(off)
+    return float(np.sqrt((k * k).sum()))
+
+
 def label_regions(
-    smoothed16_binned: np.ndarray, mesh: BackgroundMesh, threshold_sigma: float, max_regions: int = 20000
+    smoothed16_binned: np.ndarray,
+    mesh: BackgroundMesh,
+    threshold_sigma: float,
+    max_regions: int = 20000,
+    noise_factor: float = SMOOTH_NOISE_FACTOR,
 ) -> list[Region]:
     """Connected regions (8-connectivity) of the smoothed binned image above threshold.
 
-    ``smoothed16_binned`` is :func:`smooth121` with ``normalise=False``.  When
-    few pixels are above threshold (the usual case) the regions are found as
-    connected components of the sparse pixel-adjacency graph, otherwise with
-    ``scipy.ndimage.label``.  At most ``max_regions`` (the largest) are returned.
+    ``smoothed16_binned`` is :func:`smooth121` with ``normalise=False`` (or
+    :func:`trail_filter` of it, whose noise is ``noise_factor`` of the binned
+    noise).  When few pixels are above threshold (the usual case) the regions
+    are found as connected components of the sparse pixel-adjacency graph,
+    otherwise with ``scipy.ndimage.label``.  At most ``max_regions`` (the
+    largest) are returned.
     """
-    thr_mesh = 16.0 * (mesh.level_binned + threshold_sigma * SMOOTH_NOISE_FACTOR * mesh.sigma_binned)
-    thr = mesh.map_binned(thr_mesh)
-    _raise_border_threshold(thr, mesh, 16.0 * threshold_sigma * SMOOTH_NOISE_FACTOR)
-    mask = np.greater(smoothed16_binned, thr)
+    thr_mesh = 16.0 * (mesh.level_binned + threshold_sigma * noise_factor * mesh.sigma_binned)
+    mask = _threshold_mask(smoothed16_binned, mesh, thr_mesh, 16.0 * threshold_sigma * noise_factor)
     idx = np.flatnonzero(mask)
     hb, wb = mask.shape
     if idx.size == 0:
@@ -115,6 +165,48 @@ def label_regions(
     return regions
 
 
+def _threshold_mask(sm: np.ndarray, mesh: BackgroundMesh, thr_mesh: np.ndarray, k16: float) -> np.ndarray:
+    """``sm > threshold``, the threshold interpolated from the mesh.
+
+    The mesh boxes are ~64 binned px, so inside blocks of ``THRESHOLD_BLOCK``
+    binned px the threshold is taken at the block centre (a full-resolution
+    map costs more than the comparison); the outer rows and columns, whose
+    threshold is raised (:func:`_raise_border_threshold`), are compared exactly.
+    """
+    hb, wb = sm.shape
+    b = THRESHOLD_BLOCK
+    if hb % b or wb % b or hb < 2 * b or wb < 2 * b:
+        thr = mesh.map_binned(thr_mesh)
+        _raise_border_threshold(thr, mesh, k16)
+        return np.greater(sm, thr)
+    wy = interpolation_matrix(np.arange(hb // b) * b + 0.5 * (b - 1), mesh.centres_v)
+    wx = interpolation_matrix(np.arange(wb // b) * b + 0.5 * (b - 1), mesh.centres_u)
+    thr_c = (wy @ thr_mesh @ wx.T).astype(np.float32)
+    mask = np.greater(sm.reshape(hb // b, b, wb // b, b), thr_c[:, None, :, None]).reshape(hb, wb)
+    wy_f = interpolation_matrix(np.arange(hb), mesh.centres_v)
+    wx_f = interpolation_matrix(np.arange(wb), mesh.centres_u)
+    rows = wy_f[[0, -1]] @ thr_mesh @ wx_f.T  # (2, wb)
+    cols = wy_f @ thr_mesh @ wx_f[[0, -1]].T  # (hb, 2)
+    extra_rows, extra_cols = _border_extras(mesh, hb, wb, k16)
+    mask[[0, -1], :] = sm[[0, -1], :] > rows + extra_rows
+    mask[1:-1, [0, -1]] = sm[1:-1][:, [0, -1]] > (cols + extra_cols)[1:-1]
+    return mask
+
+
+def _border_extras(mesh: BackgroundMesh, h: int, w: int, k16: float) -> tuple[np.ndarray, np.ndarray]:
+    """Threshold increments of the outer rows (2, w) and columns (h, 2) (see below)."""
+    f = np.sqrt(10.0 / 6.0)
+    fy = np.ones(h)
+    fx = np.ones(w)
+    fy[[0, -1]] = f
+    fx[[0, -1]] = f
+    wy = interpolation_matrix(np.arange(h), mesh.centres_v)
+    wx = interpolation_matrix(np.arange(w), mesh.centres_u)
+    sig_rows = wy[[0, -1]] @ mesh.sigma_binned @ wx.T  # (2, w)
+    sig_cols = wy @ mesh.sigma_binned @ wx[[0, -1]].T  # (h, 2)
+    return k16 * sig_rows * (fy[[0, -1], None] * fx[None, :] - 1.0), k16 * sig_cols * (fy[:, None] * fx[None, [0, -1]] - 1.0)
+
+
 def _raise_border_threshold(thr: np.ndarray, mesh: BackgroundMesh, k16: float) -> None:
     """Raise the threshold on the outer rows/columns (in place).
 
@@ -126,17 +218,7 @@ def _raise_border_threshold(thr: np.ndarray, mesh: BackgroundMesh, k16: float) -
     h, w = thr.shape
     if h < 2 or w < 2:
         return
-    f = np.sqrt(10.0 / 6.0)
-    fy = np.ones(h)
-    fx = np.ones(w)
-    fy[[0, -1]] = f
-    fx[[0, -1]] = f
-    wy = interpolation_matrix(np.arange(h), mesh.centres_v)
-    wx = interpolation_matrix(np.arange(w), mesh.centres_u)
-    sig_rows = wy[[0, -1]] @ mesh.sigma_binned @ wx.T  # (2, w)
-    sig_cols = wy @ mesh.sigma_binned @ wx[[0, -1]].T  # (h, 2)
-    extra_rows = k16 * sig_rows * (fy[[0, -1], None] * fx[None, :] - 1.0)
-    extra_cols = k16 * sig_cols * (fy[:, None] * fx[None, [0, -1]] - 1.0)
+    extra_rows, extra_cols = _border_extras(mesh, h, w, k16)
     thr[[0, -1], :] += extra_rows.astype(thr.dtype)
     thr[1:-1, [0, -1]] += extra_cols[1:-1].astype(thr.dtype)
 

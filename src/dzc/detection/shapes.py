@@ -40,11 +40,21 @@ __all__ = [
     "classify_shapes",
     "light_beside_artefacts",
     "pair_neighbour_level",
+    "ring_sum",
     "saturated_core",
     "saturated_core_shape",
     "sharp_peaks",
     "windowed_moments",
 ]
+
+
+#: A peak is sharper than the PSF when a neighbour level is below this fraction of the PSF's.
+PSF_SHORTFALL = 0.5
+#: ... and below it by more than this many noise sigmas of a neighbour-pair mean.
+SHORTFALL_NOISE = 3.0
+#: The 8-neighbour sum (4x less noisy than a pair): a real star falls below the limit
+#: only ~3 sigma below its expected ring, at the PSF's sharpest phase.
+RING_SHORTFALL_NOISE = 1.0
 
 
 def windowed_moments(
@@ -144,8 +154,14 @@ def classify_shapes(
     sharp_sigma_px: float = 0.7,
     thin_sigma_px: float = 0.5,
     max_elongation: float = 2.5,
+    sat_ring_limit: float = 0.3,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Boolean (sharp, streak) arrays for fitted candidates (see module docstring)."""
+    """Boolean (sharp, streak) arrays for fitted candidates (see module docstring).
+
+    ``sat_ring_limit``: a saturated core of <= 3 pixels whose ring is below this
+    fraction of the saturated height is a saturated hot pixel (the detector
+    sets it from the measured PSF: an undersampled star has a faint ring).
+    """
     sharp = np.zeros(sigma_fit_px.shape, dtype=bool)
     streak = np.zeros_like(sharp)
     uns = ~saturated
@@ -156,7 +172,7 @@ def classify_shapes(
     sharp |= uns & (sigma_fit_px < sharp_sigma_px)
     sharp |= mom & (minor_px < thin_sigma_px) & ~streak
     # saturated candidates: judge the saturated core itself
-    small = saturated & (sat_npix <= 3) & (sat_ring_ratio < 0.3)
+    small = saturated & (sat_npix <= 3) & (sat_ring_ratio < sat_ring_limit)
     line = saturated & (sat_npix >= 4) & (sat_elongation > 3.0)
     sharp |= small
     streak |= line & ~small
@@ -173,6 +189,7 @@ def sharp_peaks(
     *,
     min_significance: float = 8.0,
     max_neighbour_ratio: float = 0.45,
+    psf_ratios: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pre-fit sharpness test at candidate peaks (vectorised).
 
@@ -182,6 +199,13 @@ def sharp_peaks(
     level_adu, sigma_adu : (N,) background and noise at the candidates.
     x_px, y_px : (N,) integer candidate positions; the brightest pixel of the
         3x3 box around each is tested.
+    psf_ratios : (orth, diag, ring), optional
+        The measured PSF's neighbour ratios (its sharpest stars).  When given, a
+        peak is sharp if an orthogonal or diagonal neighbour level, or the sum
+        of all 8 neighbours, falls below ``PSF_SHORTFALL`` of what the PSF
+        gives, by more than ``SHORTFALL_NOISE`` noise of that pair mean / sum
+        (so a faint star of an undersampled PSF is not judged on noise); otherwise ``max_neighbour_ratio`` (orthogonal) and its
+        square (diagonal) are the fixed limits.
 
     Returns
     -------
@@ -199,9 +223,24 @@ def sharp_peaks(
     peak = image[yp, xp] - level_adu
     orth, diag = pair_neighbour_level(image, xp, yp, level_adu)
     with np.errstate(invalid="ignore", divide="ignore"):
-        sharp = (orth / peak < max_neighbour_ratio) | (diag / peak < max_neighbour_ratio**2)
+        if psf_ratios is None:
+            sharp = (orth / peak < max_neighbour_ratio) | (diag / peak < max_neighbour_ratio**2)
+        else:
+            slack = SHORTFALL_NOISE * sigma_adu / np.sqrt(2.0)
+            sharp = (orth < PSF_SHORTFALL * psf_ratios[0] * peak - slack) | (diag < PSF_SHORTFALL * psf_ratios[1] * peak - slack)
+            # all 8 neighbours together: the power to tell a faint undersampled star from a hot pixel
+            ring = ring_sum(image, xp, yp, level_adu)
+            sharp |= ring < PSF_SHORTFALL * psf_ratios[2] * peak - RING_SHORTFALL_NOISE * np.sqrt(8.0) * sigma_adu
     sharp &= peak > min_significance * sigma_adu
     return sharp, xp, yp
+
+
+def ring_sum(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, level_adu) -> np.ndarray:
+    """Sum of the 8 neighbours of each pixel minus 8 times ``level_adu`` (pixels 1 px inside the frame)."""
+    h, w = image.shape
+    xc, yc = np.clip(x_px, 1, w - 2), np.clip(y_px, 1, h - 2)
+    tot = sum(image[yc + dy, xc + dx].astype(float) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
+    return tot - 8.0 * np.asarray(level_adu, float)
 
 
 def pair_neighbour_level(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, level_adu) -> tuple[np.ndarray, np.ndarray]:
@@ -248,6 +287,7 @@ def artefact_mask(
     radius_px: int = 3,
     k_sigma: float = 4.0,
     sharpness: float = 0.5,
+    psf_ratios: tuple[float, float] | None = None,
 ) -> np.ndarray:
     """Boolean image of the artefact pixels around each artefact peak (x_px, y_px).
 
@@ -256,7 +296,8 @@ def artefact_mask(
     neighbour level (:func:`pair_neighbour_level`) below ``1 - sharpness`` of
     its height, or the diagonal one below ``(1 - sharpness)**2`` (a hot pixel
     or a pixel of a 1-px wide track ~0; a star of sigma 1.7 px 0.84 / 0.71),
-    so the light of a star under a cosmic ray stays usable.
+    so the light of a star under a cosmic ray stays usable.  With the measured
+    PSF's neighbour ratios ``psf_ratios`` the limits are ``PSF_SHORTFALL`` of them.
     """
     mask = np.zeros(shape, dtype=bool)
     if len(x_px) == 0:
@@ -271,8 +312,10 @@ def artefact_mask(
     lvl = level_adu[:, None]
     v = image[yy, xx] - lvl
     orth, diag = pair_neighbour_level(image, xx, yy, np.broadcast_to(lvl, v.shape))
+    lim_o, lim_d = (1.0 - sharpness, (1.0 - sharpness) ** 2) if psf_ratios is None else (
+        PSF_SHORTFALL * psf_ratios[0], PSF_SHORTFALL * psf_ratios[1])
     with np.errstate(invalid="ignore"):
-        sharp = (orth < (1.0 - sharpness) * v) | (diag < (1.0 - sharpness) ** 2 * v)
+        sharp = (orth < lim_o * v) | (diag < lim_d * v)
         hot = inside & (v > k_sigma * sigma_adu[:, None]) & sharp
     centre = radius_px * (2 * radius_px + 1) + radius_px
     hot[:, centre] = True  # the peak itself

@@ -71,6 +71,9 @@ class FrameSolution:
     n_predicted : field stars predicted inside the sensor
     log10_false_alarm : chance probability of a match this good (log10)
     stats : counters
+    outlier_det_index, outlier_field_index : detections that match a field star unambiguously but lie
+        too far off the fit to be used (a double star, a poor catalog motion): reported, not used
+    outlier_residual_px : (m, 2) their measured minus predicted pixels
     """
 
     transform: AffineTransform
@@ -81,6 +84,9 @@ class FrameSolution:
     n_predicted: int
     log10_false_alarm: float
     stats: IdentifyStats = field(default_factory=IdentifyStats)
+    outlier_det_index: np.ndarray = field(default_factory=lambda: np.empty(0, np.intp))
+    outlier_field_index: np.ndarray = field(default_factory=lambda: np.empty(0, np.intp))
+    outlier_residual_px: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))
 
     def __bool__(self) -> bool:
         return True
@@ -88,6 +94,11 @@ class FrameSolution:
     @property
     def ids(self) -> np.ndarray:
         return self.field.ids[self.field_index]
+
+    @property
+    def outlier_ids(self) -> np.ndarray:
+        """Catalog ids of the outlier stars (``outlier_det_index``)."""
+        return self.field.ids[self.outlier_field_index]
 
     @property
     def n_matched(self) -> int:
@@ -201,7 +212,35 @@ def refine_solution(
                                      f"{config.centroid_sigma_px} px", stats, diag)
     if lfa > config.max_log10_false_alarm:
         return IdentificationFailure(f"chance-match probability 10^{lfa:.1f} is too high", stats, diag)
-    return FrameSolution(transform, current_field, di, pi, residual, n_pred, lfa, stats)
+    oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius)
+    return FrameSolution(transform, current_field, di, pi, residual, n_pred, lfa, stats, od, oi, ores)
+
+
+#: An outlier star may lie this many eq. 7 radii from its prediction (4.5 px at the default 0.3 px noise).
+OUTLIER_RADIUS_FACTOR = 3.0
+
+
+def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.ndarray, inside: np.ndarray,
+                radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted field stars left unmatched whose one detection within ``radius_px`` is unambiguous.
+
+    A star of a double, or one whose catalog motion is poor, sits beyond the eq. 7 radius or the
+    screen (a real frame: 2 px off while the rest fit at 0.2 px). When it is the only detection
+    within ``radius_px`` of its prediction, that detection is near no other prediction, and it is
+    not already matched, it is the star: reported (with its id) instead of dropped without a word,
+    and kept out of the fits. Returns ``(field_index, det_index, residual_px)``.
+    """
+    empty = (np.empty(0, np.intp), np.empty(0, np.intp), np.empty((0, 2)))
+    cand = np.nonzero(inside)[0]
+    if len(cand) == 0 or len(det_xy) == 0:
+        return empty
+    # every prediction on the sensor takes part, so a detection near a matched star is ambiguous
+    a, b, _d = match_unique(pred_xy[cand], det_xy, radius_px)
+    free_field = ~np.isin(cand[a], pi)
+    free_det = ~np.isin(b, di)
+    ok = free_field & free_det
+    fi, dj = cand[a][ok], b[ok]
+    return fi, dj, det_xy[dj] - pred_xy[fi]
 
 
 #: A true star lies beyond this many sigma (2-D Gaussian) with probability exp(-k^2/2) = 0.4 %.

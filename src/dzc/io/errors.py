@@ -1,20 +1,11 @@
-"""The one exception type of bad input files."""
+"""Input and output errors of files (the hierarchy is :mod:`dzc.errors`)."""
 
-import re
-
-_LINE_BREAKS = re.compile(r"\s*[\r\n\v\f\x1c-\x1e\x85\u2028\u2029]+\s*")
+from ..errors import DzcError, InputError, one_line as _one_line  # noqa: F401  (InputError re-exported)
 
 
-def _one_line(text) -> str:
-    return _LINE_BREAKS.sub(" ", str(text)).strip()
+class OutputError(DzcError):
+    """An output folder could not be written: one line naming the folder (exit status 2)."""
 
 
-class InputError(ValueError):
-    """Bad input: the message names the file, the field and the problem, on one line."""
-
-    def __init__(self, path, problem: str, field: str | None = None):
-        self.path = str(path)
-        self.field = field
-        self.problem = _one_line(problem)
-        where = f"{self.path}: {field}: " if field else f"{self.path}: "
-        super().__init__(_one_line(where + self.problem))
+class OutputBusy(OutputError):
+    """Another run holds the output folder's lock."""

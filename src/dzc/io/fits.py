@@ -15,7 +15,15 @@ Priority: ``DATE-MID`` (ISO), then ``MJD-MID``, then ``DATE-OBS`` (or
 ``MJD-OBS``): when ``EXPTIME`` (or ``EXPOSURE``) is present DATE-OBS is taken
 as the exposure start and EXPTIME/2 is added; without it DATE-OBS is used as
 is.  ``TIMESYS`` (default UTC) gives the scale of these keywords.
-``time_note`` says which rule applied.
+``time_note`` says which rule applied.  With an instrument profile the
+keywords, the shutter delay and the start convention are the profile's:
+:func:`exposure_time` (mid = start + shutter delay + EXPTIME/2).
+
+Errors: every problem is a :class:`FitsError` naming the file, on one line.
+A corrupt header card (astropy's ``VerifyError``, raised lazily when a value
+is first used) is caught when the header is read, every card parsed there,
+and becomes :class:`FitsHeaderError`: bad input (``dzc solve`` exit 2), where
+unreadable pixel data make a failed frame.
 """
 
 from __future__ import annotations
@@ -29,17 +37,48 @@ from typing import Any
 
 import numpy as np
 from astropy.io import fits
+from astropy.io.fits.verify import VerifyError
 
+from ..errors import DzcError
 from .atomic import atomic_write_with
 
-__all__ = ["FitsError", "FitsFrame", "read_fits_image", "write_fits_image", "frame_time_utc"]
+__all__ = ["FitsError", "FitsHeaderError", "FitsFrame", "read_fits_image", "read_fits_header", "write_fits_image",
+           "frame_time_utc", "ExposureTime", "exposure_time"]
 
 _IMAGE_HDUS = (fits.PrimaryHDU, fits.ImageHDU, fits.CompImageHDU)
 _TIME_SCALES = {"UTC": "utc", "TT": "tt", "TAI": "tai", "TDB": "tdb", "TCG": "tcg", "TCB": "tcb", "UT1": "ut1"}
 
 
-class FitsError(ValueError):
+class FitsError(DzcError, ValueError):
     """A FITS file cannot be used as a frame; the message names the file and the problem."""
+
+
+class FitsHeaderError(FitsError):
+    """A header card is corrupt (astropy's ``VerifyError``) or a keyword the instrument needs is missing or bad.
+
+    Bad input, not a bad frame: ``dzc solve`` stops with exit status 2.
+    ``path`` is the file, ``problem`` the message without it.
+    """
+
+    def __init__(self, path, problem: str):
+        self.path = str(path)
+        self.problem = " ".join(str(problem).split())
+        super().__init__(f"{self.path}: {self.problem}")
+
+
+def _verify_message(exc: Exception) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    text = text.split(", fix it first")[0]  # astropy's advice is for its own API, not for a dzc user
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def _parse_all_cards(header: fits.Header, name: str) -> None:
+    """Parse every card now: astropy parses values lazily and raises ``VerifyError`` on first use."""
+    for index, card in enumerate(header.cards):
+        try:
+            card.value  # noqa: B018 (the parse is the point)
+        except VerifyError as exc:
+            raise FitsHeaderError(name, f"corrupt FITS header card {index + 1} ({_verify_message(exc)})") from None
 
 
 @dataclass(frozen=True)
@@ -119,6 +158,7 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
             with fits.open(name, memmap=True, do_not_scale_image_data=True, mode="readonly") as hdul:
                 chosen = _select_hdu(hdul, hdu, name)
                 header = chosen.header.copy()
+                _parse_all_cards(header, name)
                 raw = chosen.data
                 if raw is None:
                     raise FitsError(f"{name}: selected HDU has no data")
@@ -126,6 +166,8 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
                 data = _scale(data, header)
     except FitsError:
         raise
+    except VerifyError as exc:  # a mandatory card (NAXISn, BITPIX) that astropy cannot parse
+        raise FitsHeaderError(name, f"corrupt FITS header ({_verify_message(exc)})") from None
     except Exception as exc:  # astropy raises OSError, TypeError, ValueError for broken files
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise FitsError(f"{name}: not a readable FITS image (truncated or corrupt?): {msg}") from exc
@@ -136,6 +178,104 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
         raise FitsError(f"{name}: all pixels are zero")
     time_utc, note = frame_time_utc(header)
     return FitsFrame(data=data, header=header, time_utc=time_utc, time_note=note)
+
+
+def read_fits_header(path: str | os.PathLike, hdu: int | str | None = None) -> fits.Header:
+    """The header of the image HDU :func:`read_fits_image` would read, every card parsed (no pixel data read).
+
+    Raises
+    ------
+    FitsHeaderError
+        A corrupt card.
+    FitsError
+        Missing, non-FITS or truncated file, no image HDU.
+    """
+    name = os.fspath(path)
+    if not os.path.isfile(name):
+        raise FitsError(f"{name}: no such file")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with fits.open(name, memmap=True, do_not_scale_image_data=True, mode="readonly") as hdul:
+                header = _select_hdu(hdul, hdu, name).header.copy()
+                _parse_all_cards(header, name)
+                return header
+    except FitsError:
+        raise
+    except VerifyError as exc:
+        raise FitsHeaderError(name, f"corrupt FITS header ({_verify_message(exc)})") from None
+    except Exception as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise FitsError(f"{name}: not a readable FITS file (truncated or corrupt?): {msg}") from exc
+
+
+@dataclass(frozen=True)
+class ExposureTime:
+    """When a frame was exposed (ISO 8601 UTC strings with microseconds).
+
+    Attributes
+    ----------
+    start_utc : str
+        Exposure start: the header's start keyword plus the shutter delay.
+    exposure_s : float
+        Exposure length.
+    mid_utc : str
+        Mid-exposure, ``start_utc + exposure_s / 2``: the instant of a star's centroid.
+    """
+
+    start_utc: str
+    exposure_s: float
+    mid_utc: str
+
+
+def exposure_time(header: Mapping[str, Any], name: str, date_key: str = "DATE-OBS", time_key: str | None = None,
+                  exptime_key: str = "EXPTIME", shutter_delay_s: float = 0.0) -> ExposureTime:
+    """Exposure start and mid-exposure from an instrument's header keywords (FITS: DATE-OBS is the start).
+
+    ``mid = DATE-OBS + shutter_delay_s + EXPTIME / 2``: the shutter opens
+    ``shutter_delay_s`` after the time stamp the camera writes.  ``time_key``
+    (e.g. ``TIME-OBS``) is appended when ``date_key`` holds only the date.
+    ``TIMESYS`` (default UTC) gives the scale.
+
+    Raises
+    ------
+    FitsHeaderError
+        A keyword missing, empty or unparseable, naming the file and the keyword.
+    """
+    from astropy.time import Time, TimeDelta
+
+    def need(key):
+        if key not in header or not str(header[key]).strip():
+            raise FitsHeaderError(name, f"missing header keyword {key}")
+        return header[key]
+
+    value = _iso(str(need(date_key)))
+    if time_key is not None:
+        value = f"{value.split('T')[0]}T{str(need(time_key)).strip()}"
+    scale = _TIME_SCALES.get(str(header.get("TIMESYS", "UTC")).strip().upper() or "UTC")
+    if scale is None:
+        raise FitsHeaderError(name, f"TIMESYS {header['TIMESYS']!r} is not a time scale dzc knows")
+    try:
+        start = Time(value, format="isot", scale=scale) + TimeDelta(shutter_delay_s, format="sec")
+    except ValueError:
+        raise FitsHeaderError(name, f"{date_key}{' + ' + time_key if time_key else ''} {value[:40]!r} is not "
+                              "an ISO 8601 date and time") from None
+    raw = need(exptime_key)
+    try:
+        exposure_s = float(raw)
+    except (TypeError, ValueError):
+        exposure_s = float("nan")
+    if isinstance(raw, bool) or not (np.isfinite(exposure_s) and 0 <= exposure_s <= 86400):
+        raise FitsHeaderError(name, f"{exptime_key} {raw!r} is not an exposure in seconds")
+    mid = start + TimeDelta(exposure_s / 2.0, format="sec")
+    return ExposureTime(_iso_utc(start), exposure_s, _iso_utc(mid))
+
+
+def _iso_utc(t) -> str:
+    """ISO 8601 UTC with microseconds (astropy's default ``isot`` keeps milliseconds only)."""
+    t = t.utc
+    t.precision = 6
+    return t.isot
 
 
 def _plane(raw: np.ndarray, plane: int | None, name: str) -> np.ndarray:
@@ -191,10 +331,7 @@ def frame_time_utc(header: Mapping[str, Any]) -> tuple[str | None, str]:
     if scale is None:
         scale, sys_note = "utc", f"; unknown TIMESYS {timesys!r} taken as UTC"
 
-    def fmt(t: Time) -> str:
-        t = t.utc
-        t.precision = 6
-        return t.isot
+    fmt = _iso_utc
 
     try:
         if "DATE-MID" in header and str(header["DATE-MID"]).strip():
@@ -224,7 +361,7 @@ def frame_time_utc(header: Mapping[str, Any]) -> tuple[str | None, str]:
                     mid = start + TimeDelta(exptime_s / 2.0, format="sec")
                     return fmt(mid), f"{key} taken as exposure start, + {ekey}/2 = {exptime_s / 2.0:g} s" + sys_note
         return fmt(start), f"{key} used as mid-exposure (no EXPTIME)" + sys_note
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError, VerifyError) as exc:
         return None, f"unparseable time keywords: {exc}".splitlines()[0]
 
 

@@ -16,11 +16,13 @@ from .starlist import read_star_csv
 def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, float]:
     """Detect the stars of a FITS frame; a frame that cannot be read or has no stars is a failed frame."""
     from ..detection import DetectionError, detect_stars
-    from .fits import FitsError, read_fits_image
+    from .fits import FitsError, FitsHeaderError, read_fits_image
 
     t0 = time.perf_counter()
     try:
         img = read_fits_image(entry.image_path, hdu=entry.image_hdu, plane=entry.image_plane)
+    except FitsHeaderError as exc:  # a corrupt header is bad input (exit 2), not a cloudy frame
+        raise InputError(exc.path, exc.problem) from None
     except FitsError as exc:
         return FrameInput(entry.position, entry.time_utc or "", entry.rotation_deg, np.empty((0, 2)), np.empty(0),
                           entry.tilt_arcsec, failure=str(exc)), (time.perf_counter() - t0) * 1000
@@ -32,7 +34,7 @@ def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, flo
         raise InputError(entry.image_path, f"image is {img.data.shape[1]}x{img.data.shape[0]} px but the camera is "
                          f"{manifest.camera.width_px}x{manifest.camera.height_px}")
     try:
-        det = detect_stars(img.data)
+        det = detect_stars(img.data, **manifest.detection.detect_kwargs())
     except DetectionError as exc:
         return FrameInput(entry.position, time_utc, entry.rotation_deg, np.empty((0, 2)), np.empty(0),
                           entry.tilt_arcsec, failure=f"{entry.image_path}: {exc}"), (time.perf_counter() - t0) * 1000
@@ -43,6 +45,47 @@ def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, flo
         return FrameInput(entry.position, time_utc, entry.rotation_deg, xy.reshape(0, 2), flux, entry.tilt_arcsec,
                           failure=f"{entry.image_path}: no stars detected"), ms
     return FrameInput(entry.position, time_utc, entry.rotation_deg, xy, flux, entry.tilt_arcsec), ms
+
+
+def _exposure_s(entry: FrameEntry) -> float | None:
+    """The exposure length: the manifest's, else the image header's EXPTIME (or EXPOSURE)."""
+    if entry.exposure_s is not None or entry.image_path is None:
+        return entry.exposure_s
+    from .fits import FitsError, read_fits_header
+
+    try:
+        header = read_fits_header(entry.image_path, hdu=entry.image_hdu)
+    except FitsError:  # the frame itself has already failed (or will) with its own reason
+        return None
+    for key in ("EXPTIME", "EXPOSURE"):
+        value = header.get(key)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 86400:
+            return float(value)
+    return None
+
+
+def frame_times(cycle: CycleInput, manifest: Manifest) -> dict:
+    """Per frame: mid-exposure (``time_utc``) and, where the exposure is known, its start and length.
+
+    Returns ``{position: {"mid_utc", "start_utc"?, "exposure_s"?}}`` (ISO 8601 UTC, microseconds).
+    """
+    from astropy.time import Time, TimeDelta
+
+    entries = {e.position: e for e in manifest.frames}
+    out = {}
+    for frame in cycle.frames:
+        if not frame.time_utc:
+            continue
+        mid = Time(frame.time_utc.replace("Z", ""), format="isot", scale="utc")
+        mid.precision = 6
+        doc = {"mid_utc": mid.isot}
+        exposure_s = _exposure_s(entries[frame.position]) if frame.position in entries else None
+        if exposure_s is not None:
+            start = mid - TimeDelta(exposure_s / 2, format="sec")
+            start.precision = 6
+            doc.update(start_utc=start.isot, exposure_s=exposure_s)
+        out[frame.position] = doc
+    return out
 
 
 def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[CycleInput, Manifest, dict]:
@@ -69,5 +112,8 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[
         if progress is not None:
             progress(f"frame {entry.position}")
     cycle = CycleInput(manifest.site, manifest.camera, tuple(frames), manifest.catalog, manifest.anchors,
-                       manifest.mag_limit)
-    return cycle, manifest, {"detect_ms": detect_ms, "n_images": sum(e.image_path is not None for e in manifest.frames)}
+                       manifest.mag_limit, tilt_mode=manifest.tilt_mode,
+                       inclinometer_sigma_arcsec=manifest.inclinometer_sigma_arcsec, parity=manifest.parity,
+                       quality=manifest.quality)
+    return cycle, manifest, {"detect_ms": detect_ms, "n_images": sum(e.image_path is not None for e in manifest.frames),
+                             "frame_times": frame_times(cycle, manifest)}

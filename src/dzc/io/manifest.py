@@ -7,7 +7,8 @@
                 "inclinometer_angle_deg"?, "principal_point_px"?},
      "catalog": "hip2" | "gaia-dr3",
      "mag_limit"?: float,
-     "frames": [{"position", "time_utc", "rotation_deg", "tilt_arcsec"?: [m, n],
+     "detection"?: {DetectionSettings fields},
+     "frames": [{"position", "time_utc", "rotation_deg", "tilt_arcsec"?: [m, n], "exposure_s"?,
                  "stars": "file.csv" | "image": "file.fits", "hdu"?, "plane"?}],
      "anchors"?: [positions]}
 """
@@ -17,13 +18,16 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..astrometry import Site, TimeError, instant_from_iso
 from ..camera import CameraError, CameraModel
 from ..catalog import CATALOG_NAMES
+from ..detection.settings import DetectionSettings
 from .errors import InputError
+from .schema import check_consistency, check_schema, check_unknown_keys
+from .inputs import read_input_bytes
 
 
 @dataclass(frozen=True)
@@ -38,6 +42,7 @@ class FrameEntry:
     image_path: Path | None
     image_hdu: str | int | None = None
     image_plane: int | None = None
+    exposure_s: float | None = None  # exposure length; the WCS's DATE-OBS is time_utc - exposure_s / 2
 
 
 @dataclass(frozen=True)
@@ -51,6 +56,12 @@ class Manifest:
     frames: tuple[FrameEntry, ...]
     anchors: tuple[int, ...] | None
     mag_limit: float | None = None
+    detection: DetectionSettings = DetectionSettings()
+    detection_doc: dict = field(default_factory=dict)  # the keys the manifest set (they win over a profile's)
+    tilt_mode: str = "inclinometer"  # "none": a camera without inclinometer (see _tilt_settings)
+    inclinometer_sigma_arcsec: float | None = None
+    parity: int = 1  # the image parity the camera description implies (camera.parity)
+    quality: object | None = None  # dzc.positioning.QualityLimits from the "quality" section, None: defaults
 
 
 def _number(path, obj: dict, key: str, where: str, required: bool = True, default=None) -> float | None:
@@ -100,14 +111,7 @@ def _time_string(value):
 
 
 def _load_document(path: Path) -> dict:
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, "manifest not found") from None
-    except OSError as exc:
-        raise InputError(path, f"cannot read manifest ({exc.strerror or exc})") from None
-    except ValueError as exc:  # a NUL byte in the name
-        raise InputError(path, f"cannot read manifest ({exc})") from None
+    raw = read_input_bytes(path, "manifest")  # a regular file, within the size limit (not /dev/zero, a FIFO)
     if path.suffix.lower() == ".toml":
         import tomllib
 
@@ -133,6 +137,30 @@ def _section(path, doc: dict, key: str) -> dict:
     return doc[key]
 
 
+def detection_section(path, section, where: str = "detection") -> tuple[DetectionSettings, dict]:
+    """Validate a ``detection`` section (of a manifest or a profile): the settings and the keys it set.
+
+    Raises
+    ------
+    InputError
+        An unknown key, or a bad value, naming the field.
+    """
+    if section is None:
+        return DetectionSettings(), {}
+    if not isinstance(section, dict):
+        raise InputError(path, f"expected an object, got {type(section).__name__}", where)
+    known = DetectionSettings.field_names()
+    for key in section:
+        if key not in known:
+            raise InputError(path, f"unknown key {_short(key)} (known: {', '.join(known)})", where)
+    try:
+        return DetectionSettings().merged(section), dict(section)
+    except ValueError as exc:  # DetectionError: "detection.<name> must be ..., got ..."
+        name, _, problem = str(exc).partition(" ")
+        key = name.partition(".")[2]
+        raise InputError(path, problem, f"{where}.{key}" if key in known else where) from None
+
+
 def load_manifest(path: str | Path) -> Manifest:
     """Read and validate a manifest.
 
@@ -142,8 +170,17 @@ def load_manifest(path: str | Path) -> Manifest:
         With the file, the field and the problem, for anything malformed.
     """
     path = Path(path)
-    doc = _load_document(path)
+    return manifest_from_document(_load_document(path), path)
+
+
+def manifest_from_document(doc: dict, path: str | Path) -> Manifest:
+    """Validate a manifest already parsed (``dzc manifest`` builds them in memory).
+
+    ``path`` names the document in errors; relative file names are relative to its folder.
+    """
+    path = Path(path)
     base = path.parent
+    check_unknown_keys(path, doc)
 
     s = _section(path, doc, "site")
     lat = _number(path, s, "lat_deg", "site")
@@ -184,6 +221,7 @@ def load_manifest(path: str | Path) -> Manifest:
     if not isinstance(catalog, str) or catalog not in CATALOG_NAMES:
         raise InputError(path, f"unknown catalog {_short(catalog)} (choose {', '.join(CATALOG_NAMES)})", "catalog")
     mag_limit = _number(path, doc, "mag_limit", "manifest", required=False)
+    detection, detection_doc = detection_section(path, doc.get("detection"))
 
     frames_doc = doc.get("frames")
     if not isinstance(frames_doc, list) or not frames_doc:
@@ -209,6 +247,9 @@ def load_manifest(path: str | Path) -> Manifest:
             except TimeError as exc:
                 raise InputError(path, str(exc), f"{where}.time_utc") from None
         rot = _number(path, fd, "rotation_deg", where)
+        exposure_s = _number(path, fd, "exposure_s", where, required=False)
+        if exposure_s is not None and not 0 <= exposure_s <= 86400:
+            raise InputError(path, f"{exposure_s} s is not an exposure length", f"{where}.exposure_s")
         tilt = fd.get("tilt_arcsec")
         if tilt is not None:
             if not (isinstance(tilt, list) and len(tilt) == 2):
@@ -239,6 +280,7 @@ def load_manifest(path: str | Path) -> Manifest:
                 image_path=(base / image) if image is not None else None,
                 image_hdu=hdu,
                 image_plane=plane,
+                exposure_s=exposure_s,
             )
         )
     anchors = doc.get("anchors")
@@ -249,4 +291,50 @@ def load_manifest(path: str | Path) -> Manifest:
         if unknown:
             raise InputError(path, f"position(s) {unknown} are not frames of this manifest", "anchors")
         anchors = tuple(anchors)
-    return Manifest(path, site, camera, catalog, tuple(sorted(frames, key=lambda f: f.position)), anchors, mag_limit)
+    check_consistency(path, doc, camera.width_px, camera.height_px)
+    check_schema(path, doc)
+    return Manifest(path, site, camera, catalog, tuple(sorted(frames, key=lambda f: f.position)), anchors, mag_limit,
+                    detection, detection_doc, **_tilt_settings(path, doc), **_quality_settings(path, doc))
+
+
+def _tilt_settings(path, doc: dict) -> dict:
+    """``"tilt"`` ("inclinometer" | "none"), ``inclinometer.sigma_arcsec`` and ``camera.parity`` (+1 | -1)."""
+    mode = doc.get("tilt", "inclinometer")
+    if mode not in ("inclinometer", "none"):
+        raise InputError(path, f"{_short(mode)} must be \"inclinometer\" or \"none\" (a camera without one)", "tilt")
+    out = {"tilt_mode": mode}
+    incl = doc.get("inclinometer")
+    if incl is not None:
+        if not isinstance(incl, dict):
+            raise InputError(path, f"expected an object, got {type(incl).__name__}", "inclinometer")
+        sigma = _number(path, incl, "sigma_arcsec", "inclinometer", required=False)
+        if sigma is not None:
+            if not 0 <= sigma <= 3600:
+                raise InputError(path, f"{sigma} arcsec is not a reading noise", "inclinometer.sigma_arcsec")
+            out["inclinometer_sigma_arcsec"] = sigma
+    camera = doc.get("camera") if isinstance(doc.get("camera"), dict) else {}
+    parity = camera.get("parity", 1)
+    if isinstance(parity, bool) or parity not in (1, -1):
+        raise InputError(path, f"{_short(parity)} must be 1 or -1 (-1: a mirrored readout)", "camera.parity")
+    out["parity"] = int(parity)
+    return out
+
+
+def _quality_settings(path, doc: dict) -> dict:
+    """The ``quality`` section (limits of the quality gates, :class:`dzc.positioning.QualityLimits`)."""
+    section = doc.get("quality")
+    if section is None:
+        return {}
+    from ..positioning.quality import QualityLimits
+
+    if not isinstance(section, dict):
+        raise InputError(path, f"expected an object, got {type(section).__name__}", "quality")
+    known = set(QualityLimits.__dataclass_fields__)
+    for key in section:
+        if key not in known:
+            raise InputError(path, f"unknown setting (known: {', '.join(sorted(known))})", f"quality.{key}")
+    values = {key: _number(path, section, key, "quality") for key in section}
+    try:
+        return {"quality": QualityLimits(**values)}
+    except ValueError as exc:
+        raise InputError(path, str(exc).split(": ", 1)[-1], "quality") from None

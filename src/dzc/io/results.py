@@ -23,12 +23,19 @@ def cycle_document(cycle: CycleInput, result: CycleResult, extra_stats: dict | N
                 "method": (fr.methods[i] or None) if sid else None,
                 "residual_px": _num(fr.residual_px[i], 4) if sid else None,
             })
+            oid = int(fr.outlier_ids[i]) if fr.outlier_ids is not None and i < len(fr.outlier_ids) else 0
+            if oid:  # matches its catalog star unambiguously, far off the fit: flagged, left out of the fits
+                stars[-1]["outlier"] = {"id": oid, "residual_px": _num(fr.outlier_residual_px[i], 4)}
         stats = {k: (_num(v, 4) if isinstance(v, float) else v) for k, v in fr.stats.items()}
         sol = fr.solution
         if sol:
             stats.update({"n_identified": int((fr.ids != 0).sum()), "rms_px": _num(sol.rms_px, 4),
                           "log10_false_alarm": _num(sol.log10_false_alarm, 2), "n_predicted": sol.n_predicted})
         entry = {"position": fr.position, "status": fr.status}
+        outliers = [{"id": x["outlier"]["id"], "x": x["x"], "y": x["y"], "residual_px": x["outlier"]["residual_px"]}
+                    for x in stars if "outlier" in x]
+        if outliers:
+            entry["outlier_stars"] = outliers
         if fr.reason:
             entry["reason"] = fr.reason
         common = []

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .inputs import excerpt, read_input_bytes
 
 REQUIRED_COLUMNS = ("x", "y", "flux")
 
@@ -25,22 +26,25 @@ def _numbered_rows(path: Path, reader):
         yield reader.line_num, row
 
 
-def read_star_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+def read_star_csv(path: str | Path, max_bytes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Read a star list; returns ``xy_px`` (N, 2) and ``flux`` (N,), brightest first.
+
+    Only a regular file is read, up to ``max_bytes`` (default ``$DZC_MAX_INPUT_MIB``, 64 MiB; see
+    :mod:`dzc.io.inputs`); messages quote at most a short printable excerpt of the file.
 
     Raises
     ------
     InputError
-        For a missing file, a missing column, a non-numeric or non-finite value
+        For a missing file, a device, FIFO or directory, a file over the size limit, a missing
+        column, a non-numeric or non-finite value
         (with its line), or an empty list.
     """
     path = Path(path)
+    raw = read_input_bytes(path, "star list", max_bytes)
     try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError(path, "star list not found") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:  # ValueError: a NUL byte in the name
-        raise InputError(path, f"cannot read star list ({exc.__class__.__name__})") from None
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(path, f"cannot read star list (not UTF-8 text: byte {exc.start})") from None
     lines = text.splitlines()
     if not lines or not lines[0].strip():
         raise InputError(path, "empty star list (expected a header x,y,flux)")
@@ -51,7 +55,8 @@ def read_star_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(path, f"line 1: {exc}", "header") from None
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
-        raise InputError(path, f"missing column(s) {', '.join(missing)} in header {','.join(header)!r}", "header")
+        raise InputError(path, f"missing column(s) {', '.join(missing)} in header {excerpt(','.join(header))}",
+                         "header")
     cols = [header.index(c) for c in REQUIRED_COLUMNS]
     rows = []
     for lineno, row in _numbered_rows(path, reader):
@@ -65,9 +70,9 @@ def read_star_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             try:
                 v = float(raw)
             except ValueError:
-                raise InputError(path, f"line {lineno}: {raw!r} is not a number", name) from None
+                raise InputError(path, f"line {lineno}: {excerpt(raw)} is not a number", name) from None
             if not math.isfinite(v):
-                raise InputError(path, f"line {lineno}: {raw!r} is not finite", name)
+                raise InputError(path, f"line {lineno}: {excerpt(raw)} is not finite", name)
             values.append(v)
         rows.append(values)
     if not rows:

@@ -9,6 +9,12 @@ added only when the plain TAN leaves more than 1 mpx.
 
 Sky coordinates are ICRS astrometric places at the epoch of the frame (the
 catalog moved by proper motion to that date).
+
+Time cards (FITS standard, WCS Paper VII): ``DATE-OBS`` is the exposure start
+and ``EXPTIME`` its length (written only when the exposure is known: image
+frames, or a manifest's ``exposure_s``), ``DATE-AVG`` / ``MJD-AVG`` the
+mid-exposure instant the frame's model was computed for, ``TIMESYS = 'UTC'``.
+All to the microsecond.
 """
 
 from __future__ import annotations
@@ -62,9 +68,60 @@ def frame_wcs(solution: FrameSolution, camera: CameraModel, tilt_rad: tuple[floa
 
 
 def wcs_header(wcs, extra: dict | None = None):
-    """A FITS header with the WCS (relax=True keeps SIP keywords) and provenance cards."""
+    """A FITS header with the WCS (relax=True keeps SIP keywords) and provenance cards.
+
+    ``fit_wcs_from_points`` gives no inverse SIP polynomial, yet ``to_header``
+    writes ``AP_ORDER`` / ``BP_ORDER`` for it: an order without coefficients,
+    which some readers take as an identity inverse and others reject.  They
+    are dropped (readers invert the forward SIP themselves).
+    """
     header = wcs.to_header(relax=True)
+    for axis in ("A", "B"):
+        for prefix in (axis, f"{axis}P"):
+            order = f"{prefix}_ORDER"
+            if order in header and not any(k.startswith(f"{prefix}_") and k != order and
+                                           k[len(prefix) + 1:len(prefix) + 2].isdigit() for k in header):
+                del header[order]
     header["RADESYS"] = "ICRS"
     for key, value in (extra or {}).items():
         header[key] = value
     return header
+
+
+def time_cards(mid_utc: str, start_utc: str | None = None, exposure_s: float | None = None) -> list[tuple]:
+    """FITS time cards ``(keyword, value, comment)`` of a frame: DATE-OBS the start, DATE-AVG/MJD-AVG the middle.
+
+    Parameters
+    ----------
+    mid_utc : str
+        Mid-exposure, ISO 8601 UTC (the frame's ``time_utc``).
+    start_utc, exposure_s : str and float, optional
+        Exposure start and length; without them DATE-OBS and EXPTIME are left out
+        rather than filled with the mid-exposure instant.
+    """
+    from ..astrometry import instant_from_iso
+
+    instant = instant_from_iso(mid_utc)
+    # two-part UTC quasi-JD from ERFA: MJD to ~1e-11 d (1 us), leap-second days honoured
+    mjd = (instant.utc1 - 2400000.5) + instant.utc2
+    cards = [("TIMESYS", "UTC", "time scale of the time cards")]
+    if start_utc is not None and exposure_s is not None:
+        cards += [("DATE-OBS", _iso6(start_utc), "UTC at exposure start"),
+                  ("EXPTIME", float(exposure_s), "[s] exposure time")]
+    cards += [("DATE-AVG", _iso6(mid_utc), "UTC at mid-exposure"),
+              ("MJD-AVG", float(mjd), "[d] MJD (UTC) at mid-exposure")]
+    return cards
+
+
+def _iso6(time_utc: str) -> str:
+    """``YYYY-MM-DDThh:mm:ss.ssssss``: the ISO string with exactly six decimals (no rounding of what it holds)."""
+    text = str(time_utc).strip().rstrip("Z")
+    date, _, clock = text.partition("T")
+    whole, _, frac = clock.partition(".")
+    if len(frac) > 6:  # more digits than a microsecond: round through astropy, once
+        from astropy.time import Time
+
+        t = Time(text, format="isot", scale="utc")
+        t.precision = 6
+        return t.isot
+    return f"{date}T{whole}.{frac.ljust(6, '0')}"

@@ -40,12 +40,22 @@ Method (what a digital zenith camera does)
    Where the orientations do not span enough (:attr:`OffsetEstimate.rotation_spread`
    below ``min_rotation_spread``) only ``d`` is estimated and the result says
    so. Frames whose leverage-corrected, robustly scaled 2-D residual exceeds
-   ``outlier_sigma`` are rejected one at a time (worst first) and reported.
+   ``outlier_sigma`` are rejected one at a time (worst first) and reported;
+   the fit starts from the largest consistent set of frames (least median of
+   squares over pairs), so even half the frames bad do not pull it. The offset
+   has a stated prior (``offset_prior_px``, mean 0) that keeps its estimate and
+   sigma honest when the turns separate it only weakly (half a cycle); below
+   ``min_rotation_spread`` it is not estimated and the prior enters the sigma.
    The covariance is the inverse weighted normal matrix times
    ``max(1, chi2/dof)`` (never below the formal one; with ``dof = 0`` it is
    the formal covariance and ``sigma_basis`` says so).
 3. **Iteration.** The trial station is set to the new ``(Phi, Lambda)`` and
    everything is recomputed until it moves by less than ``convergence_mas``.
+
+4. **Quality.** :mod:`dzc.positioning.quality` checks the result for the
+   everyday mistakes that leave a plausible but wrong station (tilt readings,
+   clock, site, mixed nights, mirrored lists, weak offsets, catalogs without
+   proper motions) and marks it ``"suspect"`` with the likely cause.
 
 Modelled and not modelled
 -------------------------
@@ -76,10 +86,12 @@ from .results import (
     PositioningFailure,
     StationResult,
 )
+from .quality import QualityLimits, QualityWarning
 from .solve import position_cycle
 from .geometry import enu_basis_itrs, latlon_of_itrs, station_shift_arcsec
 
 __all__ = [
-    "FramePosition", "OffsetEstimate", "PositioningConfig", "PositioningFailure", "StationResult",
+    "FramePosition", "OffsetEstimate", "PositioningConfig", "PositioningFailure", "QualityLimits", "QualityWarning",
+    "StationResult",
     "enu_basis_itrs", "latlon_of_itrs", "position_cycle", "station_shift_arcsec",
 ]

@@ -46,6 +46,7 @@ class PreparedFrames:
     tilt_arcsec: tuple
     star_frame: np.ndarray
     star_slot: np.ndarray
+    ids: np.ndarray | None = None  # (F, S) catalog ids (0 where padded)
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -64,20 +65,6 @@ class PreparedFrames:
                 out[k, :n] = level_pixels(self.xy_px[k, :n], tilt[0] * ARCSEC, tilt[1] * ARCSEC,
                                           focal_length_px, principal_px)
         return out
-
-
-_ID_INDEX: dict = {}
-
-
-def _catalog_rows(catalog: Catalog, ids: np.ndarray) -> np.ndarray:
-    """Row indices of catalog ids (-1 where absent), with the id order computed once per catalog."""
-    key = (catalog.name, catalog.size)
-    if key not in _ID_INDEX:
-        order = np.argsort(catalog.stars["id"], kind="stable")
-        _ID_INDEX[key] = (order, np.asarray(catalog.stars["id"])[order])
-    order, sorted_ids = _ID_INDEX[key]
-    pos = np.clip(np.searchsorted(sorted_ids, ids), 0, len(order) - 1)
-    return np.where(sorted_ids[pos] == ids, order[pos], -1)
 
 
 def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
@@ -104,7 +91,7 @@ def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
             continue
         ids = np.asarray(fr.ids, np.int64)
         det = np.nonzero(ids)[0]
-        cat = _catalog_rows(catalog, ids[det])
+        cat = catalog.index_of_id(ids[det])
         det, cat = det[cat >= 0], cat[cat >= 0]
         if len(det) < config.min_stars:
             skip(f"only {len(det)} identified stars (need {config.min_stars})")
@@ -120,7 +107,7 @@ def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
             t1, t2 = inclinometer_to_tilt(frame.tilt_arcsec[0], frame.tilt_arcsec[1], camera.inclinometer_angle_deg)
             tilt = (t1 / ARCSEC, t2 / ARCSEC)
         ra, dec, px = propagate(catalog.stars[cat], catalog.epoch_jyear, instant.jyear)
-        rows.append((frame.position, instant, xy, ra, dec, px, tilt))
+        rows.append((frame.position, instant, xy, ra, dec, px, tilt, ids[det]))
     n_frames = len(rows)
     n_max = max((len(r[2]) for r in rows), default=0)
     valid = np.zeros((n_frames, n_max), bool)
@@ -128,15 +115,16 @@ def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
     ra = np.zeros((n_frames, n_max))
     dec = np.zeros((n_frames, n_max))
     px = np.zeros((n_frames, n_max))
-    for k, (_p, _i, xy, r, d, p, _t) in enumerate(rows):
+    star_ids = np.zeros((n_frames, n_max), np.int64)
+    for k, (_p, _i, xy, r, d, p, _t, sid) in enumerate(rows):
         n = len(xy)
         valid[k, :n] = True
-        xy_px[k, :n], ra[k, :n], dec[k, :n], px[k, :n] = xy, r, d, p
+        xy_px[k, :n], ra[k, :n], dec[k, :n], px[k, :n], star_ids[k, :n] = xy, r, d, p, sid
     star_frame, star_slot = np.nonzero(valid)
     prepared = PreparedFrames(
         positions=np.array([r[0] for r in rows], int), instants=tuple(r[1] for r in rows), valid=valid,
         xy_px=xy_px, ra_rad=ra, dec_rad=dec, parallax_arcsec=px, tilt_arcsec=tuple(r[6] for r in rows),
-        star_frame=star_frame, star_slot=star_slot)
+        star_frame=star_frame, star_slot=star_slot, ids=star_ids)
     return prepared, skipped
 
 

@@ -8,6 +8,7 @@ import math
 from dataclasses import asdict, dataclass, field
 
 from ..astrometry import Corrections
+from .quality import QualityLimits, QualityWarning
 
 
 @dataclass(frozen=True)
@@ -38,9 +39,16 @@ class PositioningConfig:
         Fewest frames a result may rest on (>= 2).
     min_rotation_spread : float
         Smallest spread of the frames' orientations (0: all alike, 1: balanced, e.g. opposite pairs)
-        for which the offset ``b`` is estimated.
+        for which the offset ``b`` is estimated. Below it the offset stays in the station and its stated
+        prior (``offset_prior_px``) is added to the station covariance.
     inclinometer_sigma_arcsec : float
-        Reading noise of the inclinometer (per axis), added to each frame's zenith covariance (0: none).
+        Reading noise of the inclinometer (per axis), added to each frame's zenith covariance (0: none);
+        a cycle's own ``inclinometer_sigma_arcsec`` (manifest ``inclinometer.sigma_arcsec``) overrides it.
+    offset_prior_px : float
+        Stated prior of the offset ``b`` (per axis, pixels, mean 0): it keeps the estimate and its sigma
+        honest when the turns separate the offset only weakly (a half cycle).
+    quality : QualityLimits
+        Thresholds of the quality gates (:mod:`dzc.positioning.quality`); a cycle's own ``quality`` overrides.
     """
 
     corrections: Corrections = Corrections()
@@ -53,8 +61,10 @@ class PositioningConfig:
     max_clip_rounds: int = 6
     min_stars: int = 5
     min_frames: int = 2
-    min_rotation_spread: float = 0.1
+    min_rotation_spread: float = 0.01
     inclinometer_sigma_arcsec: float = 0.0
+    offset_prior_px: float = 50.0
+    quality: QualityLimits = QualityLimits()
 
     def __post_init__(self) -> None:
         checks = [
@@ -67,6 +77,7 @@ class PositioningConfig:
             (self.min_frames >= 2, "min_frames must be >= 2"),
             (0 <= self.min_rotation_spread <= 1, "min_rotation_spread must be in [0, 1]"),
             (self.inclinometer_sigma_arcsec >= 0, "inclinometer_sigma_arcsec must be >= 0"),
+            (self.offset_prior_px > 0, "offset_prior_px must be > 0"),
         ]
         for ok, message in checks:
             if not ok:
@@ -100,6 +111,7 @@ class FramePosition:
     normalised_residual : 2-D residual in (robustly scaled) sigmas, compared with ``outlier_sigma``
     tilt_arcsec : (theta1, theta2) used for the tilt correction, None when not corrected
     rotation_deg : rotation angle of the frame's affine map (counterclockwise in pixels)
+    clipped_ids : catalog ids of the identified stars clipped from the frame's affine fit (far off it)
     """
 
     position: int
@@ -120,10 +132,17 @@ class FramePosition:
     normalised_residual: float = math.nan
     tilt_arcsec: tuple[float, float] | None = None
     rotation_deg: float = math.nan
+    clipped_ids: tuple[int, ...] = ()
 
     @property
     def used(self) -> bool:
         return self.status == "used"
+
+    def __repr__(self) -> str:  # one line, not every field
+        if self.status == "skipped":
+            return f"FramePosition({self.position}, skipped: {self.reason})"
+        return (f"FramePosition({self.position}, {self.status}, {self.n_stars} stars, rms {self.rms_px:.3f} px, "
+                f"residual E {self.residual_east_arcsec:+.3f}\" N {self.residual_north_arcsec:+.3f}\")")
 
     @property
     def outlier(self) -> bool:
@@ -152,6 +171,7 @@ class FramePosition:
             "normalised_residual": _num(self.normalised_residual, 3),
             "tilt_arcsec": [_num(t, 4) for t in self.tilt_arcsec] if self.tilt_arcsec is not None else None,
             "rotation_deg": _num(self.rotation_deg, 6),
+            "clipped_ids": [int(i) for i in self.clipped_ids],
         }
 
 
@@ -217,7 +237,11 @@ class StationResult:
     sigma_scale : ``sqrt(max(1, chi2/dof))`` applied to the formal sigmas (1 when ``dof == 0``)
     sigma_basis : in words, how the sigmas were obtained
     corrections, use_tilt : the settings used
-    stats : counters and ``position_ms``
+    stats : counters (frames fitted, stars clipped, focal lengths)
+    xi_sigma_arcsec, eta_sigma_arcsec, xi_eta_correlation : uncertainty of the deflection (the GNSS site
+        taken as exact: those of Phi and Lambda cos phi)
+    quality : ``"ok"`` or ``"suspect"`` (some quality gate fired)
+    warnings : the gates that fired, most specific cause first
     """
 
     lat_deg: float
@@ -246,18 +270,42 @@ class StationResult:
     corrections: Corrections = Corrections()
     use_tilt: bool = True
     stats: dict = field(default_factory=dict, compare=False)
+    xi_sigma_arcsec: float = math.nan
+    eta_sigma_arcsec: float = math.nan
+    xi_eta_correlation: float = math.nan
+    quality: str = "ok"
+    warnings: tuple[QualityWarning, ...] = ()
 
     def __bool__(self) -> bool:
         return True
 
     @property
+    def status(self) -> str:
+        """``"ok"``: a station was determined (see :attr:`quality` for whether to trust it)."""
+        return "ok"
+
+    @property
     def north_sigma_arcsec(self) -> float:
         return self.lat_sigma_arcsec
+
+    def __repr__(self) -> str:  # a few lines: the station, its deflection, its quality (the fields: dataclasses.fields)
+        from ..angles import format_dms
+
+        lines = [f"Station(Phi = {format_dms(self.lat_deg, 3)} +- {self.lat_sigma_arcsec:.3f}\", "
+                 f"Lambda = {format_dms(self.lon_deg, 3)} +- {self.lon_sigma_arcsec:.3f}\", "
+                 f"{self.n_frames} frames, {self.n_stars} stars,",
+                 f"        xi = {self.xi_arcsec:+.3f}\" +- {self.xi_sigma_arcsec:.3f}\", "
+                 f"eta = {self.eta_arcsec:+.3f}\" +- {self.eta_sigma_arcsec:.3f}\", quality {self.quality}"
+                 + (f", outlying frames {list(self.outliers)}" if self.outliers else "") + ")"]
+        lines += [f"  warning: {w.message}" for w in self.warnings]
+        return "\n".join(lines)
 
     def to_document(self) -> dict:
         """JSON-ready dictionary (NaN and missing values as None)."""
         return {
             "status": "ok",
+            "quality": self.quality,
+            "warnings": [w.to_document() for w in self.warnings],
             "lat_deg": _num(self.lat_deg, 10),
             "lon_deg": _num(self.lon_deg, 10),
             "height_m": _num(self.height_m, 3),
@@ -272,6 +320,9 @@ class StationResult:
             "n_stars": int(self.n_stars),
             "xi_arcsec": _num(self.xi_arcsec, 5),
             "eta_arcsec": _num(self.eta_arcsec, 5),
+            "xi_sigma_arcsec": _num(self.xi_sigma_arcsec, 5),
+            "eta_sigma_arcsec": _num(self.eta_sigma_arcsec, 5),
+            "xi_eta_correlation": _num(self.xi_eta_correlation, 4),
             "geodetic": {"lat_deg": _num(self.geodetic_lat_deg, 10), "lon_deg": _num(self.geodetic_lon_deg, 10)},
             "offset": self.offset.to_document(),
             "outliers": [int(p) for p in self.outliers],
@@ -298,6 +349,22 @@ class PositioningFailure:
 
     def __bool__(self) -> bool:
         return False
+
+    @property
+    def status(self) -> str:
+        return "failed"
+
+    @property
+    def quality(self) -> None:
+        """No station, no quality."""
+        return None
+
+    @property
+    def warnings(self) -> tuple:
+        return ()
+
+    def __repr__(self) -> str:
+        return f"PositioningFailure({self.reason!r})"
 
     def to_document(self) -> dict:
         return {"status": "failed", "reason": self.reason, "frames": [f.to_document() for f in self.frames]}

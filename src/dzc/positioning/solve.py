@@ -2,23 +2,26 @@
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
+import erfa
 import numpy as np
 
 from ..astrometry import Site
-from ..catalog import load_catalog
+from ..catalog import Catalog, load_catalog
 from ..units import ARCSEC, MAS
 from .frames import FrameFits, fit_frames, observed_tangent, prepare_frames
 from .geometry import enu_basis_itrs, tangent_to_latlon, wrap_deg
+from . import quality as Q
+from .quality import CycleDiagnostics
 from .results import FramePosition, OffsetEstimate, PositioningConfig, PositioningFailure, StationResult
 
 if TYPE_CHECKING:  # positioning sits below cycle in the import order: duck-typed at run time
     from ..cycle import CycleInput, CycleResult
 
 _LN4 = 2.0 * np.log(2.0)  # median of a chi-square with 2 degrees of freedom
+_START_REASON = "outside the largest consistent set of frames"
 
 
 @dataclass(frozen=True)
@@ -52,13 +55,18 @@ def _spread(G: np.ndarray) -> float:
     return float(np.clip(np.linalg.eigvalsh(s)[0], 0.0, 1.0))
 
 
-def _solve(y, W, C, G, used, with_offset):
-    """One weighted solve; returns x, N^-1, design, residuals, squared normalised residuals, chi2, dof."""
+def _solve(y, W, C, G, used, with_offset, prior_arcsec2=None):
+    """One weighted solve; returns x, N^-1, design, residuals, squared normalised residuals, chi2, dof.
+
+    ``prior_arcsec2`` is the offset's prior precision (2x2, mean 0), added to the normal matrix.
+    """
     n = len(y)
     eye = np.broadcast_to(np.eye(2), (n, 2, 2))
     design = np.concatenate([eye, G], axis=2) if with_offset else np.array(eye)
     A, Wu, yu = design[used], W[used], y[used]
     normal = np.einsum("kji,kjl,klm->im", A, Wu, A)
+    if with_offset and prior_arcsec2 is not None:
+        normal[2:, 2:] += prior_arcsec2
     rhs = np.einsum("kji,kjl,kl->i", A, Wu, yu)
     inv_normal = np.linalg.inv(normal)
     x = inv_normal @ rhs
@@ -86,6 +94,16 @@ def combine_frames(fits: FrameFits, focal_length_px: float, config: PositioningC
     n = len(idx)
     used = np.ones(n, bool)
     rejected = []
+    prior = offset_prior_precision(focal_length_px, config)
+    # a robust start: with more than a quarter of the frames bad (frames of another night) the
+    # least-squares fit is pulled so far that no single frame stands out; start from the largest
+    # consistent set instead and let the frames outside it back in where they fit after all
+    start = _robust_start(y, C, G, config, prior)
+    if start is not None:
+        for k in np.nonzero(~start)[0]:
+            used[k] = False
+            rejected.append((int(idx[k]), _START_REASON))
+    readmitted = start is None
     while True:
         spread = _spread(G[used]) if used.sum() >= 2 else 0.0
         reason = None
@@ -94,9 +112,9 @@ def combine_frames(fits: FrameFits, focal_length_px: float, config: PositioningC
         elif used.sum() < 2 or spread < config.min_rotation_spread:
             reason = (f"the frames' orientations span too little (spread {spread:.3f} < "
                       f"{config.min_rotation_spread}): the offset is not separated from the station "
-                      "and is in the result")
+                      f"and is in the result (its stated prior, {config.offset_prior_px:g} px, is in the sigmas)")
         with_offset = reason is None
-        x, inv_normal, normal, design, resid, z2, chi2, dof = _solve(y, W, C, G, used, with_offset)
+        x, inv_normal, normal, design, resid, z2, chi2, dof = _solve(y, W, C, G, used, with_offset, prior)
         finite = used & np.isfinite(z2)
         s_rob = max(1.0, float(np.median(z2[finite])) / _LN4) if finite.sum() >= 3 and dof > 0 else 1.0
         nz = np.sqrt(z2 / s_rob)
@@ -107,7 +125,15 @@ def combine_frames(fits: FrameFits, focal_length_px: float, config: PositioningC
             used[worst] = False
             rejected.append((int(idx[worst]), f"normalised residual {nz[worst]:.1f} > {config.outlier_sigma:g}"))
             continue
+        back = ~used & np.isfinite(nz) & (nz <= config.outlier_sigma)
+        if not readmitted and back.any():  # once: frames the robust start left out that fit after all
+            readmitted = True
+            used |= back
+            rejected = [(k, r) for k, r in rejected if not back[np.searchsorted(idx, k)]]
+            continue
         break
+    rejected = [(k, f"normalised residual {nz[np.searchsorted(idx, k)]:.1f} > {config.outlier_sigma:g} ({r})"
+                 if r == _START_REASON else r) for k, r in rejected]
     if dof > 0:
         red = chi2 / dof
         scale2 = max(1.0, red)
@@ -134,14 +160,34 @@ def combine_frames(fits: FrameFits, focal_length_px: float, config: PositioningC
                     dof=dof, scale2=scale2, sigma_basis=basis, offset=offset)
 
 
+def _robust_start(y, C, G, config: PositioningConfig, prior) -> np.ndarray | None:
+    """Frames of the largest consistent set (least median of squares over pairs of frames), or None."""
+    if len(y) < 4 or not config.estimate_offset:
+        return None
+    with_offset = _spread(G) >= config.min_rotation_spread
+    diag = CycleDiagnostics(positions=np.arange(len(y)), y=y, C=C, G=G, used=np.ones(len(y), bool),
+                            times_s=np.zeros(len(y)), u=np.zeros((len(y), 2)), with_offset=with_offset,
+                            offset_prior=prior if with_offset else np.zeros((2, 2)))
+    found = Q.consistent_set(diag)
+    if found is None or found[0].all() or found[0].sum() < max(2, len(y) // 2):
+        return None
+    return found[0]
+
+
+def offset_prior_precision(focal_length_px: float, config: PositioningConfig) -> np.ndarray:
+    """Prior precision (arcsec^-2, 2x2) of the offset ``beta = b / f`` from ``config.offset_prior_px``."""
+    sigma_arcsec = config.offset_prior_px / (ARCSEC * focal_length_px)
+    return np.eye(2) / sigma_arcsec**2
+
+
 def _scatter(values: np.ndarray, idx: np.ndarray, n: int, fill) -> np.ndarray:
     out = np.full((n,) + values.shape[1:], fill, dtype=values.dtype)
     out[idx] = values
     return out
 
 
-def position_cycle(cycle: "CycleInput", result: "CycleResult",
-                   config: PositioningConfig = PositioningConfig()) -> StationResult | PositioningFailure:
+def position_cycle(cycle: "CycleInput", result: "CycleResult", config: PositioningConfig = PositioningConfig(), *,
+                   catalog: Catalog | None = None) -> StationResult | PositioningFailure:
     """Astronomical latitude and longitude of the station from a solved cycle.
 
     Parameters
@@ -152,20 +198,26 @@ def position_cycle(cycle: "CycleInput", result: "CycleResult",
     result : dzc.cycle.CycleResult
         The identification: per frame, catalog ids per detection (0 = none).
     config : PositioningConfig
+    catalog : dzc.catalog.Catalog, optional
+        The catalog the cycle was identified with (:func:`dzc.catalog.load_catalog` of
+        ``cycle.catalog`` when not given).
 
     Returns
     -------
     StationResult
         Phi, Lambda (degrees), their sigmas, the deflection of the vertical, the
         per-frame zeniths and residuals, the estimated offset and the outliers.
+        ``quality`` ("ok" / "suspect") and ``warnings``: the gates of
+        :mod:`dzc.positioning.quality` with the likely cause of each.
     PositioningFailure
         Falsy, with the reason, when fewer than ``config.min_frames`` frames
         give a zenith.
     """
-    t_start = time.perf_counter()
+    config = _cycle_config(cycle, config)
     camera = cycle.camera
     f, pp = camera.focal_length_px, camera.principal_px
-    catalog = load_catalog(cycle.catalog)
+    if catalog is None:
+        catalog = load_catalog(cycle.catalog)
     prep, skipped = prepare_frames(cycle, result, catalog, config)
 
     def failure(reason: str, extra: dict | None = None) -> PositioningFailure:
@@ -195,16 +247,108 @@ def position_cycle(cycle: "CycleInput", result: "CycleResult",
         if change_mas < config.convergence_mas:
             converged = True
             break
-    return _station(cycle, config, prep, skipped, fits, cfit, fit_basis, trial, iterations, converged, change_mas,
-                    f_level, (time.perf_counter() - t_start) * 1000)
+    diag = _diagnostics(prep, fits, cfit, fit_frames(XY, prep.xy_px, prep, pp, f, config), f, config)
+    cov_offset, cov_epoch, extra_warnings = _extra_covariance(cycle, catalog, prep, diag, f, config)
+    run = _Iteration(fit_basis, trial, iterations, converged, change_mas, f_level)
+    station = _station(cycle, config, prep, skipped, fits, cfit, run, cov_offset + cov_epoch)
+    return _assess(cycle, result, station, cfit, diag, config, cov_offset, extra_warnings)
 
 
-def _station(cycle, config, prep, skipped, fits, cfit, basis, station, iterations, converged, change_mas, f_fit, ms):
+def _cycle_config(cycle, config: PositioningConfig) -> PositioningConfig:
+    """The settings with what the cycle's manifest states (inclinometer noise, quality limits, no inclinometer)."""
+    changes = {}
+    sigma = getattr(cycle, "inclinometer_sigma_arcsec", None)
+    if sigma is not None:
+        changes["inclinometer_sigma_arcsec"] = float(sigma)
+    if getattr(cycle, "quality", None) is not None:
+        changes["quality"] = cycle.quality
+    if getattr(cycle, "tilt_mode", "inclinometer") == "none":
+        changes["use_tilt"] = False
+    return replace(config, **changes) if changes else config
+
+
+def _elapsed_s(instants) -> np.ndarray:
+    """SI seconds of each instant since the first (leap seconds honoured)."""
+    if not instants:
+        return np.zeros(0)
+    tai1, tai2 = erfa.utctai(np.array([i.utc1 for i in instants]), np.array([i.utc2 for i in instants]))
+    return ((tai1 - tai1[0]) + (tai2 - tai2[0])) * 86400.0
+
+
+def _diagnostics(prep, fits: FrameFits, cfit: CycleFit, raw: FrameFits, f: float,
+                 config: PositioningConfig) -> CycleDiagnostics:
+    """The fitted frames' zeniths, orientations, times and applied tilt corrections, for the quality gates."""
+    idx = np.nonzero(fits.ok)[0]
+    M = fits.matrix[idx]
+    delta = np.where((raw.ok[idx])[:, None], (fits.zenith_rad[idx] - raw.zenith_rad[idx]) / ARCSEC, 0.0)
+    prior = offset_prior_precision(f, config) if cfit.offset.estimated else np.zeros((2, 2))
+    return CycleDiagnostics(
+        positions=prep.positions[idx], y=fits.zenith_rad[idx] / ARCSEC, C=fits.cov_rad2[idx] / ARCSEC**2,
+        G=-np.linalg.inv(M), used=cfit.used[idx], times_s=_elapsed_s(prep.instants)[idx],
+        u=np.einsum("kij,kj->ki", M, delta), with_offset=cfit.offset.estimated, offset_prior=prior)
+
+
+def _epoch_sigma_arcsec(catalog, prep, limits) -> tuple[float, float]:
+    """(sigma, years): the field's unknown mean motion for a catalog without proper motions, else (0, 0)."""
+    if catalog.has_proper_motions:
+        return 0.0, 0.0
+    years = abs(float(np.mean([i.jyear for i in prep.instants])) - catalog.epoch_jyear)
+    return limits.pm_sigma_mas_yr * years / 1000.0, years
+
+
+def _extra_covariance(cycle, catalog, prep, diag: CycleDiagnostics, f: float, config: PositioningConfig):
+    """Station covariances (east, north; arcsec^2) the cycle fit does not see: ``(offset, epoch, warnings)``.
+
+    The offset left in the station when the turns cannot separate it (its stated prior), and the
+    epoch error of a catalog without proper motions (with its warning).
+    """
+    cov_offset = np.zeros((2, 2))
+    if not diag.with_offset and config.estimate_offset and diag.used.any():
+        g = diag.G[diag.used].mean(axis=0)
+        sigma_b = config.offset_prior_px / (ARCSEC * f)
+        cov_offset = sigma_b**2 * g @ g.T
+    sigma_ep, years = _epoch_sigma_arcsec(catalog, prep, config.quality)
+    warnings = Q.catalog_gate(cycle.catalog, sigma_ep, years) if sigma_ep > 0 else []
+    return cov_offset, sigma_ep**2 * np.eye(2), warnings
+
+
+def _assess(cycle, result, station: StationResult, cfit: CycleFit, diag: CycleDiagnostics,
+            config: PositioningConfig, cov_offset: np.ndarray, warnings: list) -> StationResult:
+    """The station with its quality: every gate of :mod:`dzc.positioning.quality`."""
+    limits = config.quality
+    parity = result.model.parity if getattr(result, "model", None) is not None else None
+    warnings = list(warnings) + Q.station_gates(cycle, station, parity, limits)
+    warnings += Q.model_gates(diag, limits, getattr(cycle, "tilt_mode", "inclinometer"))
+    used = diag.used
+    if used.any():  # the offset's part of the station sigma: the same frames with the offset known
+        known = np.linalg.inv(np.linalg.inv(diag.C[used]).sum(axis=0)) * cfit.scale2
+        with_offset = cfit.cov[:2, :2] + cov_offset
+        warnings += Q.offset_gate(float(np.sqrt(np.trace(with_offset) / 2)), float(np.sqrt(np.trace(known) / 2)),
+                                   cfit.offset.rotation_spread, cfit.offset.estimated, config.offset_prior_px, limits)
+    ordered = Q.sort_warnings(warnings)
+    return replace(station, quality="suspect" if ordered else "ok", warnings=ordered)
+
+
+@dataclass(frozen=True)
+class _Iteration:
+    """Where the trial-station iteration ended: the last fit's ENU basis, the station, the counters."""
+
+    basis: np.ndarray
+    station: Site
+    iterations: int
+    converged: bool
+    change_mas: float
+    f_fit: float
+
+
+def _station(cycle, config, prep, skipped, fits, cfit, run: _Iteration, cov_extra) -> StationResult:
+    """The StationResult of the converged fit (``cov_extra``: east-north covariance the fit does not see)."""
+    basis, station = run.basis, run.station
     f = cycle.camera.focal_length_px
     geo = cycle.site
     lat_deg = station.lat_deg
     lon_deg = geo.lon_deg + float(wrap_deg(station.lon_deg - geo.lon_deg))
-    cov = cfit.cov[:2, :2]
+    cov = cfit.cov[:2, :2] + cov_extra
     east_sigma, north_sigma = np.sqrt(np.diag(cov))
     cos_lat = np.cos(station.lat_rad)
     # the frames: raw zeniths, and corrected ones with the fitted offset taken out
@@ -237,16 +381,16 @@ def _station(cycle, config, prep, skipped, fits, cfit, basis, station, iteration
             corr=float(fits.cov_rad2[k, 0, 1] / ARCSEC**2 / (sig[0] * sig[1])),
             residual_east_arcsec=float(cfit.residual[k, 0]), residual_north_arcsec=float(cfit.residual[k, 1]),
             normalised_residual=float(cfit.normalised[k]), tilt_arcsec=prep.tilt_arcsec[k],
-            rotation_deg=float(np.rad2deg(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))))
+            rotation_deg=float(np.rad2deg(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))),
+            clipped_ids=tuple(int(i) for i in prep.ids[k][prep.valid[k] & ~fits.keep[k]]))
     frames.update(skipped)
     ordered = tuple(frames[fr.position] for fr in cycle.frames if fr.position in frames)
     used = cfit.used & fits.ok
     stats = {
-        "position_ms": ms,
         "n_frames_fitted": int(fits.ok.sum()),
         "n_stars_clipped": int((prep.valid & ~fits.keep)[fits.ok].sum()),
         "nominal_focal_length_px": float(f),
-        "fitted_focal_length_px": float(f_fit),
+        "fitted_focal_length_px": float(run.f_fit),
     }
     return StationResult(
         lat_deg=lat_deg, lon_deg=lon_deg,
@@ -258,6 +402,10 @@ def _station(cycle, config, prep, skipped, fits, cfit, basis, station, iteration
         geodetic_lat_deg=geo.lat_deg, geodetic_lon_deg=geo.lon_deg, height_m=geo.height_m,
         frames=ordered, offset=cfit.offset,
         outliers=tuple(int(prep.positions[k]) for k, _r in cfit.rejected),
-        iterations=iterations, converged=converged, last_change_mas=change_mas,
+        iterations=run.iterations, converged=run.converged, last_change_mas=run.change_mas,
         chi2=cfit.chi2, dof=cfit.dof, sigma_scale=float(np.sqrt(cfit.scale2)), sigma_basis=cfit.sigma_basis,
-        corrections=config.corrections, use_tilt=config.use_tilt, stats=stats)
+        corrections=config.corrections, use_tilt=config.use_tilt, stats=stats,
+        # the GNSS site is exact: xi, eta carry the uncertainty of Phi and of Lambda cos(phi)
+        xi_sigma_arcsec=float(north_sigma),
+        eta_sigma_arcsec=float(east_sigma / cos_lat * np.cos(geo.lat_rad)),
+        xi_eta_correlation=float(cov[0, 1] / (east_sigma * north_sigma)))

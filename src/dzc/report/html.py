@@ -15,6 +15,7 @@ import warnings
 from pathlib import Path
 from urllib.parse import quote
 
+from ..angles import UNICODE, format_dms
 from . import plots as P
 from ._files import atomic_write_text
 
@@ -31,7 +32,7 @@ th,td{border:1px solid #ccc;padding:2px 7px;vertical-align:top}
 th{background:#eef1f5;text-align:center}td.n{text-align:right;font-variant-numeric:tabular-nums}
 tr:nth-child(even) td{background:#fafafa}tr.failed td{background:#fde8e8}tr.outlier td{background:#fff4df}
 tfoot td{font-weight:600;background:#eef1f5}
-.meta{color:#555}.note{color:#555;font-size:13px}.bad{color:#b00020;font-weight:600}
+.ok{color:#1b6e20}.meta{color:#555}.note{color:#555;font-size:13px}.bad{color:#b00020;font-weight:600}
 figure{margin:.6em 0 1.2em}figure img{max-width:100%;height:auto;border:1px solid #ddd}
 figcaption{font-size:12.5px;color:#555;max-width:900px}
 .frame{border-top:1px dashed #ccc;padding-top:.3em}.pair{display:flex;flex-wrap:wrap;gap:10px}
@@ -77,21 +78,8 @@ def _table(headers: list[str], rows: list[str], foot: str = "", caption: str = "
 
 
 def dms(deg, digits: int = 3, signs: str = "+-") -> str:
-    """Degrees as ±DD°MM′SS.sss″."""
-    if not _is_num(deg) or not math.isfinite(deg):
-        return "—"
-    sign = signs[0] if deg >= 0 else signs[1]
-    a = abs(deg)
-    d = int(a)
-    m = int((a - d) * 60)
-    s = (a - d - m / 60) * 3600
-    if round(s, digits) >= 60:
-        s -= 60
-        m += 1
-    if m >= 60:
-        m -= 60
-        d += 1
-    return f"{sign}{d}°{m:02d}′{s:0{3 + digits}.{digits}f}″"
+    """Degrees as ±DD°MM′SS.sss″ (:func:`dzc.angles.format_dms`, the one formatter: right at every carry)."""
+    return format_dms(deg, digits, signs, UNICODE)
 
 
 def _frame_label(fr: dict, i: int) -> str:
@@ -151,6 +139,19 @@ def _header(doc: dict) -> str:
             f"<table>{rows}</table>")
 
 
+def _quality_section(doc: dict) -> str:
+    """The station's quality gates, at the top of the page: ok, or suspect with each warning."""
+    st = doc.get("station")
+    if not isinstance(st, dict) or st.get("status") != "ok" or "quality" not in st:
+        return ""
+    warnings = [w for w in st.get("warnings") or [] if isinstance(w, dict)]
+    if st.get("quality") == "ok":
+        return '<p class="ok" id="quality"><b>Quality: ok</b> — every quality gate passed.</p>'
+    items = "".join(f"<li><b>{esc(w.get('gate'))}</b>: {esc(w.get('message'))}</li>" for w in warnings)
+    return (f'<div class="bad" id="quality"><p>Quality: SUSPECT — do not use this station before the cause '
+            f"is found.</p><ul>{items}</ul></div>")
+
+
 def _station_section(doc: dict, fig: str | None, problems: dict) -> str:
     st = doc.get("station")
     out = ['<h2 id="station">Station</h2>']
@@ -164,8 +165,9 @@ def _station_section(doc: dict, fig: str | None, problems: dict) -> str:
                        f"{fmt(st.get('lat_sigma_arcsec'), 3)}″"),
         ("longitude Λ", f"{dms(st.get('lon_deg'), 3, 'EW')} ({fmt(st.get('lon_deg'), 8)}°) ± "
                         f"{fmt(st.get('lon_sigma_arcsec'), 3)}″ (σ east on the sky {fmt(se, 3)}″)"),
-        ("deflection ξ (north-south)", f"{fmt(st.get('xi_arcsec'), 3)}″"),
-        ("deflection η (east-west)", f"{fmt(st.get('eta_arcsec'), 3)}″"),
+        ("deflection ξ (north-south)", f"{fmt(st.get('xi_arcsec'), 3)}″ ± {fmt(st.get('xi_sigma_arcsec'), 3)}″"),
+        ("deflection η (east-west)", f"{fmt(st.get('eta_arcsec'), 3)}″ ± {fmt(st.get('eta_sigma_arcsec'), 3)}″ "
+                                     f"(correlation with ξ {fmt(st.get('xi_eta_correlation'), 2)})"),
         ("frames used", fmt(st.get("n_frames"))),
         ("stars used", fmt(st.get("n_stars"))),
         ("outlier frames", str(sum(p["outlier"] for p in pts))),
@@ -213,6 +215,9 @@ def _summary_section(doc: dict) -> str:
         anchor_frame = _is_anchor_frame(doc, fr)
         failed = fr.get("status") != "identified"
         note = fr.get("reason") or s.get("fallback_reason") or ""
+        if fr.get("outlier_stars"):  # matched unambiguously, far off the fit: reported, not used
+            note = "; ".join(filter(None, [note, "outlier stars (not used): " + ", ".join(
+                f"{o.get('id')} at {fmt(o.get('residual_px'), 2)} px" for o in fr["outlier_stars"])]))
         cls = ' class="failed"' if failed else ""
         rows.append(
             f"<tr{cls}>{_cell(fr.get('position'))}<td>{esc(fr.get('status', '?'))}</td>{_cell(n_det)}{_cell(n_id)}"
@@ -354,7 +359,7 @@ def render_html(doc: dict, figs: dict, problems: dict | None = None) -> str:
     nav = ('<nav><a href="#station">station</a><a href="#frames">frames</a><a href="#common">common stars</a>'
            '<a href="#cost">identification cost</a><a href="#reduction">reduction</a>'
            '<a href="#gallery">frame plots</a></nav>')
-    body = "".join([_header(doc), nav, _station_section(doc, figs.get("station"), problems), _summary_section(doc),
+    body = "".join([_header(doc), _quality_section(doc), nav, _station_section(doc, figs.get("station"), problems), _summary_section(doc),
                     _common_table_section(doc), _cost_section(doc), _model_section(doc, figs.get("residuals"), problems),
                     _gallery_section(doc, figs, problems)])
     title = f"DZC report — {doc.get('manifest', 'cycle')}"
@@ -364,11 +369,13 @@ def render_html(doc: dict, figs: dict, problems: dict | None = None) -> str:
 
 
 # --------------------------------------------------------------------------- driver
-def write_report(out_dir, doc: dict) -> Path:
+def write_report(out_dir, doc: dict, *, strict_io: bool = False) -> Path:
     """Draw the plots into ``out_dir/plots/`` and write ``out_dir/report.html``; returns its path.
 
     A plot that cannot be drawn is reported in the page (and as a warning) instead of
-    stopping the report; failed frames are shown with their reason."""
+    stopping the report; failed frames are shown with their reason. With ``strict_io`` a
+    plot that cannot be *written* (``OSError``: full or read-only disk) stops the report:
+    ``dzc solve --out`` then writes no folder at all rather than one missing plots."""
     out = Path(out_dir)
     pdir = out / PLOTS_DIR
     pdir.mkdir(parents=True, exist_ok=True)
@@ -381,6 +388,8 @@ def write_report(out_dir, doc: dict) -> Path:
             fn(arg, pdir / name, **kw)
             figs[key] = f"{PLOTS_DIR}/{name}"
         except Exception as exc:  # one bad plot must not cost the whole report
+            if strict_io and isinstance(exc, OSError):
+                raise
             problems[key] = f"{type(exc).__name__}: {exc}"
             warnings.warn(f"dzc report: plot {name} failed: {exc}", RuntimeWarning, stacklevel=3)
 

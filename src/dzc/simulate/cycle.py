@@ -130,6 +130,12 @@ class SimCycle:
             "catalog": self.spec.catalog,
             "frames": frames,
         }
+        if not self.spec.write_tilts:
+            out["tilt"] = "none"  # a camera without inclinometer
+        if self.spec.parity == -1:
+            cam["parity"] = -1  # the camera description states its mirrored readout
+        if self.spec.inclinometer_noise_arcsec > 0:
+            out["inclinometer"] = {"sigma_arcsec": self.spec.inclinometer_noise_arcsec}  # the datasheet's noise
         if self.spec.anchors is not None:
             out["anchors"] = list(self.spec.anchors)
         return out
@@ -179,6 +185,7 @@ def _iso_plus(time_utc: str, seconds: float) -> str:
     from astropy.time import Time, TimeDelta
 
     t = Time(time_utc, format="isot", scale="utc") + TimeDelta(seconds, format="sec")
+    t.precision = 6  # microseconds: astropy's default isot keeps milliseconds only
     return t.isot
 
 

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import erf
 
+from ..errors import DzcError
+
 __all__ = [
     "ZERO_POINT_MAG",
     "SKY_NORMAL_MIN_E",
@@ -48,7 +50,7 @@ _UINT16_MAX = 65535
 _ROW_BLOCK = 256  # rows per block of sky noise (bounds the temporaries)
 
 
-class RenderError(ValueError):
+class RenderError(DzcError, ValueError):
     """Invalid input to the frame renderer (the message names the value)."""
 
 

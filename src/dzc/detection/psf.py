@@ -1,0 +1,316 @@
+"""The frame's PSF, measured from its brightest clean stars: width, ellipticity, trail.
+
+Pixel convention: 0-based, (0, 0) is the centre of the first pixel, x = column,
+y = row (``img[y, x]``).
+
+Each bright candidate (unsaturated peak, well above the noise, away from the
+border) gets *adaptive moments*: the background-subtracted stamp is weighted
+by an elliptical Gaussian window of covariance ``M`` centred on the current
+centroid; for a Gaussian of covariance ``C`` the windowed covariance is
+``W = (C^-1 + M^-1)^-1``, so ``C = (W^-1 - M^-1)^-1`` and the window is set to
+``M = C`` for the next iteration.  ``C`` is the pixel-level second-moment
+matrix (pixel box included: about ``sigma^2 + 1/12`` for a Gaussian); for a
+trail of length ``L`` it adds ``L^2 / 12`` along the trail.
+
+Hot pixels and cosmic rays have a minor axis of (almost) zero: candidates
+with ``minor < MIN_STAR_MINOR_PX`` are not stars.  Of the rest, the candidate
+whose axes (and direction, when elongated) agree within ``CONSENSUS_TOL`` with
+the most others defines the group of PSF stars (tracks and hits differ in
+length and direction); the PSF is the element-wise median of their ``C``, or,
+when that is elongated, the median of their axes and doubled angles (an
+element-wise median of thin tilted ellipses is not one of them).  With fewer than
+``MIN_PSF_STARS`` stars the PSF falls back to the hint (or a circular
+Gaussian of :data:`DEFAULT_SIGMA_PX`).
+
+The PSF stars' neighbour ratios (mean of opposite neighbours / peak, the
+lower of the two orthogonal and of the two diagonal pairs, see
+:func:`dzc.detection.shapes.pair_neighbour_level`) set the hot-pixel test: an
+artefact is a peak much sharper than *this* PSF.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .shapes import pair_neighbour_level, ring_sum
+
+__all__ = ["DEFAULT_SIGMA_PX", "PsfModel", "adaptive_moments", "measure_psf"]
+
+DEFAULT_SIGMA_PX = 1.7
+#: At most this many of the brightest candidates are measured.
+MAX_PSF_CANDIDATES = 80
+#: Peak significance (noise units) of a PSF star.
+MIN_PSF_PEAK_SIGMA = 15.0
+MIN_PSF_STARS = 3
+#: The 8 neighbours of a PSF star's peak hold this many noise sigmas of light at least.
+MIN_RING_SIGMA = 8.0
+#: Stars have a minor-axis moment sigma above this (px); a hot pixel ~0, a 1-px track ~0.1.
+MIN_STAR_MINOR_PX = 0.3
+CONSENSUS_TOL = 0.35
+#: Elongated PSFs: a star's major axis is within this of the median direction.
+MAX_ANGLE_OFF_RAD = np.deg2rad(20.0)
+#: Half-size of the measurement stamps (px): holds a 20 px trail of a sigma 4 px star.
+PSF_STAMP_HALF_PX = 20
+ADAPTIVE_ITERATIONS = 6
+#: Axis ratio above which the PSF is treated as elongated (trail / strong ellipticity).
+ELONGATED_RATIO = 1.4
+#: Low percentile of the PSF stars' neighbour ratios (the sharpest phase of a real star).
+RATIO_PERCENTILE = 10.0
+_MIN_EIG_PX2 = 0.02
+#: Smallest window variance (px^2) of the adaptive moments.
+MIN_WINDOW_PX2 = 1.0
+
+
+@dataclass(frozen=True)
+class PsfModel:
+    """Second moments and sharpness of the frame's PSF.
+
+    Attributes
+    ----------
+    cov_px2 : (2, 2) pixel-level second-moment matrix (x, y).
+    major_px, minor_px : square roots of its eigenvalues.
+    theta_rad : major-axis angle from +x toward +y.
+    n_stars : stars it was measured from (0: the hint or default).
+    orth_ratio, diag_ratio : low percentile of the stars' neighbour ratios.
+    ring_ratio : low percentile of the sum of the 8 neighbours over the peak.
+    """
+
+    cov_px2: np.ndarray
+    major_px: float
+    minor_px: float
+    theta_rad: float
+    n_stars: int
+    orth_ratio: float
+    diag_ratio: float
+    ring_ratio: float
+
+    @classmethod
+    def circular(cls, sigma_px: float) -> "PsfModel":
+        """A circular Gaussian of ``sigma_px`` (neighbour ratios of a centred pixel-integrated one)."""
+        from scipy.special import erf
+
+        var = sigma_px**2 + 1.0 / 12.0
+        c = lambda a, b: 0.5 * (erf(b / (np.sqrt(2) * sigma_px)) - erf(a / (np.sqrt(2) * sigma_px)))  # noqa: E731
+        r = c(0.5, 1.5) / c(-0.5, 0.5)
+        return cls(np.eye(2) * var, float(np.sqrt(var)), float(np.sqrt(var)), 0.0, 0, float(r), float(r * r),
+                   float(4 * r + 4 * r * r))
+
+    @property
+    def ratios(self) -> tuple[float, float, float]:
+        """(orth, diag, ring) neighbour ratios for :func:`dzc.detection.shapes.sharp_peaks`."""
+        return self.orth_ratio, self.diag_ratio, self.ring_ratio
+
+    @property
+    def sigma_px(self) -> float:
+        """Circular-equivalent Gaussian sigma, pixel box removed."""
+        return float(np.sqrt(max(self.major_px * self.minor_px - 1.0 / 12.0, 0.09)))
+
+    @property
+    def elongation(self) -> float:
+        return self.major_px / max(self.minor_px, 1e-6)
+
+    @property
+    def elongated(self) -> bool:
+        return self.elongation > ELONGATED_RATIO
+
+    @property
+    def trail_px(self) -> float:
+        """Trail length implied by the excess of the major over the minor axis (0 when round)."""
+        return float(np.sqrt(max(12.0 * (self.major_px**2 - self.minor_px**2), 0.0))) if self.elongated else 0.0
+
+    @property
+    def inv_cov(self) -> np.ndarray:
+        return np.linalg.inv(self.cov_px2)
+
+
+def _eig_clip(c: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Symmetric (..., 2, 2) matrices with eigenvalues clipped to [lo, hi]."""
+    w, v = np.linalg.eigh(c)
+    w = np.clip(np.nan_to_num(w, nan=lo), lo, hi)
+    return np.einsum("...ij,...j,...kj->...ik", v, w, v)
+
+
+def adaptive_moments(
+    d: np.ndarray, good: np.ndarray, origin: np.ndarray, xy0: np.ndarray, cov0: np.ndarray, n_iter: int = ADAPTIVE_ITERATIONS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Adaptive moments of (B, S, S) background-subtracted stamps.
+
+    Parameters
+    ----------
+    d, good : stamps and their usable-pixel mask.
+    origin : (B, 2) absolute (x, y) of stamp pixel [0, 0].
+    xy0 : (B, 2) start centres; cov0 : (B, 2, 2) or (2, 2) start windows.
+
+    Returns
+    -------
+    (xy, cov, flux) : (B, 2) centroids, (B, 2, 2) deconvolved covariances,
+    (B,) windowed sums.
+    """
+    b, h, w = d.shape
+    xs = origin[:, 0:1] + np.arange(w)[None, :]
+    ys = origin[:, 1:2] + np.arange(h)[None, :]
+    xy = np.asarray(xy0, float).copy()
+    m = _eig_clip(np.broadcast_to(np.asarray(cov0, float), (b, 2, 2)).copy(), MIN_WINDOW_PX2, (0.25 * min(h, w)) ** 2)
+    c = m
+    dg = np.where(good, d, 0.0)
+    lim = (0.25 * min(h, w)) ** 2
+    for _ in range(n_iter):
+        wgt, wc, s0, xy = _windowed(dg, xs, ys, xy, m)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            prec = np.linalg.inv(_eig_clip(wc, _MIN_EIG_PX2 * 0.5, lim)) - np.linalg.inv(m)
+            c = np.linalg.inv(_eig_clip(prec, 1.0 / lim, 1.0 / (_MIN_EIG_PX2 * 0.5)))
+        c = _eig_clip(c, _MIN_EIG_PX2, lim)
+        # a window narrower than ~1 px sees only the peak pixel: keep it at least that wide
+        m = _eig_clip(c, MIN_WINDOW_PX2, lim)
+    return xy, c, s0
+
+
+def _windowed(dg, xs, ys, xy, m):
+    """One windowed-moment step: window of covariance m at xy; returns new centroid and moments."""
+    inv = np.linalg.inv(m)
+    dx = xs - xy[:, 0:1]
+    dy = ys - xy[:, 1:2]
+    q = inv[:, 0, 0, None, None] * dx[:, None, :] ** 2 + 2 * inv[:, 0, 1, None, None] * dx[:, None, :] * dy[:, :, None]
+    q = q + inv[:, 1, 1, None, None] * dy[:, :, None] ** 2
+    wgt = np.exp(-0.5 * np.minimum(q, 50.0)) * dg
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s0 = wgt.sum(axis=(1, 2))
+        mx = np.einsum("bhw,bw->b", wgt, dx) / s0
+        my = np.einsum("bhw,bh->b", wgt, dy) / s0
+        ex, ey = dx - mx[:, None], dy - my[:, None]
+        cxx = np.einsum("bhw,bw->b", wgt, ex * ex) / s0
+        cyy = np.einsum("bhw,bh->b", wgt, ey * ey) / s0
+        cxy = np.einsum("bhw,bh,bw->b", wgt, ey, ex) / s0
+    wc = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
+    new = xy + np.column_stack([mx, my])
+    ok = np.isfinite(new).all(axis=1) & (s0 > 0)
+    new[~ok] = xy[~ok]
+    wc[~ok] = m[~ok]
+    return wgt, wc, s0, new
+
+
+def _stamps(img, grid, xs, ys, half, saturation_adu):
+    """(B, S, S) background-subtracted stamps around integer (xs, ys), usable-pixel masks and origins."""
+    n, size = len(xs), 2 * half + 1
+    d = np.zeros((n, size, size))
+    good = np.zeros((n, size, size), dtype=bool)
+    origin = np.column_stack([xs - half, ys - half])
+    for i, (x, y) in enumerate(zip(xs, ys)):
+        y0, x0 = y - half, x - half
+        raw = img[y0 : y0 + size, x0 : x0 + size].astype(float)
+        d[i] = raw - grid.level(y0, y0 + size, x0, x0 + size)
+        with np.errstate(invalid="ignore"):
+            good[i] = np.isfinite(raw) & (raw < saturation_adu)
+    return d, good, origin
+
+
+def _select(img, grid, cands, saturation_adu, half):
+    """Indices of candidates bright enough, unsaturated and far enough from the border."""
+    h, w = img.shape
+    x, y = cands.x_px, cands.y_px
+    inside = (x >= half) & (x < w - half) & (y >= half) & (y < h - half)
+    sig = grid.sigma_points(np.clip(x, 0, w - 1), np.clip(y, 0, h - 1))
+    with np.errstate(invalid="ignore"):
+        bright = (cands.height_adu > MIN_PSF_PEAK_SIGMA * sig) & (img[np.clip(y, 0, h - 1), np.clip(x, 0, w - 1)] < saturation_adu)
+    # light around the peak: a hot pixel has none (a real star, however sharp, has some)
+    xc, yc = np.clip(x, 1, w - 2), np.clip(y, 1, h - 2)
+    with np.errstate(invalid="ignore"):
+        lit = ring_sum(img, xc, yc, grid.level_points(xc, yc)) > MIN_RING_SIGMA * np.sqrt(8.0) * sig
+    idx = np.flatnonzero(inside & bright & lit)
+    return idx[np.argsort(-cands.height_adu[idx], kind="stable")[:MAX_PSF_CANDIDATES]]
+
+
+def _brightest_near(img, xs, ys):
+    """Brightest pixel of the 3x3 box around each (xs, ys) (all inside the frame)."""
+    offs = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+    vals = np.stack([img[ys + dy, xs + dx] for dy, dx in offs], axis=1)
+    best = np.argmax(np.nan_to_num(vals, nan=-np.inf), axis=1)
+    off = np.asarray(offs)[best]
+    return xs + off[:, 1], ys + off[:, 0]
+
+
+def _axes(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Major / minor sigma and major-axis angle of (N, 2, 2) covariances."""
+    w, v = np.linalg.eigh(cov)
+    ev = np.sqrt(np.clip(w, 0.0, None))
+    return ev[:, 1], ev[:, 0], np.arctan2(v[:, 1, 1], v[:, 0, 1])
+
+
+def _from_axes(major: float, minor: float, theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    rot = np.array([[c, -s], [s, c]])
+    return rot @ np.diag([major**2, minor**2]) @ rot.T
+
+
+def _agree(major, minor, theta, i) -> np.ndarray:
+    """Which moments agree with candidate ``i``'s (axes within CONSENSUS_TOL, direction when elongated)."""
+    dtheta = np.abs(np.angle(np.exp(2j * (theta - theta[i])))) / 2.0
+    round_i = major[i] / max(minor[i], 1e-6) < ELONGATED_RATIO
+    return (np.abs(major / major[i] - 1.0) < CONSENSUS_TOL) & (np.abs(minor / minor[i] - 1.0) < CONSENSUS_TOL) & (
+        round_i | (dtheta < MAX_ANGLE_OFF_RAD))
+
+
+def _consensus(cov: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """Median PSF covariance of the largest group of agreeing star-like moments, and that group.
+
+    Stars share one PSF; cosmic-ray tracks and L-shaped hits differ in length and direction, so the
+    candidate agreeing with most others is a star.  The median is taken of the axes and of the
+    doubled angle (an element-wise median of thin tilted ellipses is not one of them).
+    """
+    major, minor, theta = _axes(cov)
+    star = np.flatnonzero(minor >= MIN_STAR_MINOR_PX)
+    keep = np.zeros(len(cov), dtype=bool)
+    if star.size < MIN_PSF_STARS:
+        return None, keep
+    votes = [int(_agree(major[star], minor[star], theta[star], k).sum()) for k in range(star.size)]
+    best = int(np.argmax(votes))  # first of the most agreed: the brightest (candidates come brightest first)
+    keep[star[_agree(major[star], minor[star], theta[star], best)]] = True
+    med = np.median(cov[keep], axis=0)
+    ma, mb, _ = _axes(med[None])
+    if ma[0] < ELONGATED_RATIO * mb[0]:  # round: the pixel-phase scatter of the axes averages out
+        return med, keep
+    a, b = float(np.median(major[keep])), float(np.median(minor[keep]))
+    t = 0.5 * float(np.arctan2(np.median(np.sin(2 * theta[keep])), np.median(np.cos(2 * theta[keep]))))
+    return _from_axes(a, b, t), keep
+
+
+def measure_psf(img, grid, cands, saturation_adu: float, hint_sigma_px: float | None) -> PsfModel:
+    """The frame's PSF from its brightest clean candidates (see the module docstring).
+
+    Falls back to a circular Gaussian of ``hint_sigma_px`` (or
+    :data:`DEFAULT_SIGMA_PX`) when fewer than ``MIN_PSF_STARS`` stars qualify.
+    """
+    sigma0 = DEFAULT_SIGMA_PX if hint_sigma_px is None else float(hint_sigma_px)
+    fallback = PsfModel.circular(sigma0)
+    half = max(PSF_STAMP_HALF_PX, int(np.ceil(5 * sigma0)))
+    idx = _select(img, grid, cands, saturation_adu, half)
+    if idx.size < MIN_PSF_STARS:
+        return fallback
+    xs, ys = cands.x_px[idx], cands.y_px[idx]
+    d, good, origin = _stamps(img, grid, xs, ys, half, saturation_adu)
+    xy, cov, _ = adaptive_moments(d, good, origin, np.column_stack([xs, ys]).astype(float), np.eye(2) * (sigma0**2 + 1 / 12))
+    # the peaks of one trail converge to one centroid: keep one of each
+    _, first = np.unique(np.round(xy / 2.0).astype(np.int64), axis=0, return_index=True)
+    first = np.sort(first)
+    med, keep = _consensus(cov[first])
+    if med is None or keep.sum() < MIN_PSF_STARS:
+        return fallback
+    sel = first[keep]
+    xp, yp = _brightest_near(img, xs[sel], ys[sel])
+    lvl = grid.level_points(xp, yp)
+    orth, diag = pair_neighbour_level(img, xp, yp, lvl)
+    peak = img[yp, xp] - lvl
+    ring = ring_sum(img, xp, yp, lvl)
+    ev, vec = np.linalg.eigh(med)
+    return PsfModel(
+        cov_px2=med,
+        major_px=float(np.sqrt(ev[1])),
+        minor_px=float(np.sqrt(max(ev[0], _MIN_EIG_PX2))),
+        theta_rad=float(np.arctan2(vec[1, 1], vec[0, 1])),
+        n_stars=int(keep.sum()),
+        orth_ratio=float(np.nanpercentile(orth / peak, RATIO_PERCENTILE)),
+        diag_ratio=float(np.nanpercentile(diag / peak, RATIO_PERCENTILE)),
+        ring_ratio=float(np.nanpercentile(ring / peak, RATIO_PERCENTILE)),
+    )
