@@ -4,7 +4,6 @@ Outside authorities: the bundled ``hip2.dat`` (literal values read from its line
 SIMBAD's ICRS J2000 positions of bright stars, and brute-force angular separations.
 """
 
-import time
 
 import numpy as np
 import pytest
@@ -130,10 +129,7 @@ def test_cache_written_reused_and_fast(fresh_cache, monkeypatch):
 
     monkeypatch.setattr(catmod, "parse_hip2", no_parse)
     load_catalog.cache_clear()
-    t0 = time.perf_counter()
-    second = load_catalog("hip2")
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 0.5
+    second = load_catalog("hip2")  # its speed is `dzc bench catalog`'s to measure, not a test's to assert
     assert np.array_equal(np.asarray(second.stars), np.asarray(first.stars))
     # the in-memory cache returns the same object
     assert load_catalog("hip2") is second

@@ -10,7 +10,7 @@ import pytest
 from dzc.astrometry import instant_from_iso, seconds_between
 from dzc.catalog import load_catalog
 from dzc.cycle import CycleConfig, CycleInput, FrameInput, solve_cycle
-from dzc.identification import field_stars, identify_frame
+from dzc.identification import IdentifyConfig, field_stars, identify_frame
 from dzc.reduction import ReductionModel, psi_from_matrix
 from dzc.simulate import CycleSpec, seed_schedule, simulate_cycle
 from dzc.units import DEG, PX
@@ -148,7 +148,12 @@ def test_bad_time_falls_back_or_is_absorbed_without_wrong_ids():
     result = solve_cycle(replace(cycle_input(sim), frames=tuple(frames)), "common")
     wrong, _ = score(sim, result)
     assert wrong == 0
-    assert result.frames[0].status in ("identified", "failed")
+    # 900 s is 3 deg of sky: the prediction from the anchors cannot fit; the frame says so and is
+    # identified on its own, in the part of its field the wrong time still overlaps, every id right
+    bad = result.frames[0]
+    assert "did not fit" in bad.stats["fallback_reason"] and bad.anchor is None
+    assert bad.status == "identified" and (bad.ids != 0).sum() >= IdentifyConfig().min_matches
+    assert result.stats["n_fallbacks"] == 1  # the other frames are not affected
 
 
 def test_frames_with_few_stars_and_a_failed_frame_do_not_stop_the_cycle():

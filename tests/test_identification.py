@@ -114,13 +114,26 @@ def test_a_frame_of_another_sky_region_is_not_identified():
         assert not identify_frame(fr.xy_px, fld, SHAPE)
 
 
-def test_frame_with_few_stars_fails_cleanly():
-    sim = simulate_cycle(CycleSpec(n_frames=1, rotations_deg=(0.0,), missing_fraction=0.9, seed=3))
-    fr, sol = identify_sim(sim)
-    if sol:  # a lucky frame may keep enough stars; then it must be right
-        assert np.all(sol.ids == fr.true_id[sol.det_index])
-    else:
-        assert any(word in sol.reason for word in ("star", "triangle", "detection"))
+@pytest.mark.parametrize("seed", [3, 4])
+def test_frame_with_few_stars_fails_cleanly_and_with_enough_succeeds(seed):
+    """The same frame cut to its k brightest catalog stars: below ``min_matches`` it cannot be
+    identified (and says why); with 15 it must be, with every id right."""
+    sim = simulate_cycle(CycleSpec(n_frames=1, rotations_deg=(0.0,), seed=seed))
+    fr = sim.frames[0]
+    cat = load_catalog("hip2")
+    fld = field_stars(cat, sim.camera, instant_from_iso(fr.time_utc), sim.manifest_site, mag_limit=10.5)
+    true = np.nonzero(fr.true_id > 0)[0]  # brightest first
+    need = IdentifyConfig().min_matches
+    assert len(true) >= 15
+    for k in (3, need - 1):
+        keep = true[:k]
+        sol = identify_frame(fr.xy_px[keep], fld, SHAPE, IdentifyConfig(), fr.flux[keep])
+        assert not sol, k
+        assert any(word in sol.reason for word in ("star", "triangle", "detection")), sol.reason
+    keep = true[:15]
+    sol = identify_frame(fr.xy_px[keep], fld, SHAPE, IdentifyConfig(), fr.flux[keep])
+    assert sol and sol.n_matched >= need
+    assert np.array_equal(sol.ids, fr.true_id[keep][sol.det_index])
 
 
 def test_solution_reports_chance_probability_and_counts():

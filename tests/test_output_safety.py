@@ -22,7 +22,7 @@ from dzc.cli import main
 from dzc.io.output import OutputFolder
 
 REPO = Path(__file__).resolve().parents[1]
-FRAME_CSV_HEADER = "position,x,y,flux,id,mag,method,residual_px\n"
+FRAME_CSV_HEADER = "position,x_px,y_px,flux,hip,mag,method,residual_px,ra_deg,dec_deg\n"
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +76,7 @@ def assert_whole(out: Path, manifest: Path, report: bool) -> None:
     assert Path(doc["manifest"]).resolve() == manifest.resolve()
     assert len(doc["frames"]) == n_frames
     station = json.loads((out / "station.json").read_text())
+    assert station.pop("format_version") == doc["format_version"]
     assert station == doc["station"]
     assert abs(station["lat_deg"] - truth["station"]["lat_deg"]) * 3600 < 0.2  # this cycle's station
     csvs = sorted(p.name for p in (out / "frames").iterdir())

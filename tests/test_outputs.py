@@ -17,7 +17,7 @@ import pytest
 from dzc.astrometry import instant_from_iso, observed_enu_propagated
 from dzc.camera import unlevel_pixels
 from dzc.cli import main
-from dzc.cycle import _tilt, solve_cycle
+from dzc.cycle import frame_tilt, solve_cycle
 from dzc.identification import tangent_about
 from dzc.io.load import load_cycle
 from dzc.io.output import write_outputs
@@ -41,10 +41,14 @@ def solved(tmp_path_factory):
 
 
 def test_result_json_station_json_and_frame_csvs_read_back(solved):
+    from dzc.catalog import load_catalog
+
+    catalog = load_catalog("hip2")
     sim_dir, cycle, result, out = solved
     doc = json.loads((out / "result.json").read_text())
     assert len(doc["frames"]) == len(cycle.frames) == 16
     station = json.loads((out / "station.json").read_text())
+    assert station.pop("format_version") == doc["format_version"] == "1.0"
     assert station == doc["station"] and station["status"] == "ok" and station["n_frames"] == 16
     truth = json.loads((sim_dir / "truth.json").read_text())["station"]
     assert abs(station["lat_deg"] - truth["lat_deg"]) * 3600 < 0.2
@@ -52,13 +56,20 @@ def test_result_json_station_json_and_frame_csvs_read_back(solved):
     for fin, fres in zip(cycle.frames, result.frames):
         rows = list(csv.DictReader((out / "frames" / f"frame_{fin.position:02d}.csv").open()))
         assert len(rows) == len(fin.xy_px)
-        assert set(rows[0]) == {"position", "x", "y", "flux", "id", "mag", "method", "residual_px"}
-        ids = [int(r["id"]) if r["id"] else 0 for r in rows]
+        assert list(rows[0]) == ["position", "x_px", "y_px", "flux", "hip", "mag", "method", "residual_px",
+                                 "ra_deg", "dec_deg"]
+        ids = [int(r["hip"]) if r["hip"] else 0 for r in rows]
         assert ids == fres.ids.tolist()
         for r in rows:
-            if r["id"]:
+            if r["hip"]:
                 assert r["method"] in ("anchor", "common", "new", "independent") and float(r["mag"]) < 13
-        assert np.allclose([float(r["x"]) for r in rows], fin.xy_px[:, 0], atol=1e-4)
+                # the Hipparcos number's place, read from the catalog here
+                row = catalog.index_of_id([int(r["hip"])])[0]
+                assert float(r["ra_deg"]) == pytest.approx(np.rad2deg(catalog.stars["ra_rad"][row]), abs=1e-8)
+                assert float(r["dec_deg"]) == pytest.approx(np.rad2deg(catalog.stars["dec_rad"][row]), abs=1e-8)
+            else:
+                assert r["ra_deg"] == r["dec_deg"] == r["mag"] == ""
+        assert np.allclose([float(r["x_px"]) for r in rows], fin.xy_px[:, 0], atol=1e-4)
 
 
 def test_wcs_round_trips_pixel_sky_pixel_against_the_frame_transform(solved):
@@ -78,7 +89,7 @@ def test_wcs_round_trips_pixel_sky_pixel_against_the_frame_transform(solved):
         instant = instant_from_iso(fin.time_utc)
         enu = observed_enu_propagated(np.deg2rad(ra_deg), np.deg2rad(dec_deg), np.zeros(50), instant, cycle.site)
         level = sol.transform.apply(tangent_about(enu, sol.field.center_enu) * sol.field.focal_length_px)
-        t1, t2 = _tilt(fin, cycle.camera)
+        t1, t2 = frame_tilt(fin, cycle.camera)
         back = unlevel_pixels(level, t1, t2, cycle.camera.focal_length_px, cycle.camera.principal_px)
         assert np.max(np.hypot(*(back - xy).T)) < 0.01 * PX
 
@@ -108,7 +119,7 @@ def _complete_or_absent(out: Path) -> None:
         if path.suffix == ".json":
             json.loads(path.read_text())
         elif path.suffix == ".csv":
-            assert path.read_text().startswith("position,x,y,flux,id,mag,method,residual_px\n")
+            assert path.read_text().startswith("position,x_px,y_px,flux,hip,mag,method,residual_px,ra_deg,dec_deg\n")
             assert path.read_text().endswith("\n")
         elif path.suffix == ".wcs":
             fits.getheader(path)

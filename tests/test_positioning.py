@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from functools import lru_cache
 
 import erfa
@@ -390,11 +389,14 @@ def test_document_is_json_ready():
     assert {"position", "zenith_lat_deg", "zenith_lon_deg", "corrected_lat_deg", "n_stars", "rms_px",
             "residual_east_arcsec", "residual_north_arcsec", "used", "outlier"} <= set(back["frames"][0])
     assert len(back["frames"]) == 16
-    # what the report reads: sigmas on the sky, per-frame covariances [[nn, ne], [en, ee]]
-    assert back["sigma_east_arcsec"] == back["east_sigma_arcsec"] and back["sigma_north_arcsec"] > 0
+    # one encoding per quantity (format 1.0): the station's and the frames' sigmas under the same names
+    assert back["east_sigma_arcsec"] > 0 and back["lat_sigma_arcsec"] > 0
+    assert not {"sigma_east_arcsec", "sigma_north_arcsec", "cov_arcsec2"} & set(back)
     f0 = back["frames"][0]
-    assert f0["cov_arcsec2"][0][0] == pytest.approx(f0["sigma_north_arcsec"] ** 2, rel=1e-3)
-    assert f0["cov_arcsec2"][1][1] == pytest.approx(f0["sigma_east_arcsec"] ** 2, rel=1e-3)
+    assert f0["east_sigma_arcsec"] > 0 and f0["north_sigma_arcsec"] > 0 and -1 < f0["east_north_correlation"] < 1
+    assert not {"sigma_east_arcsec", "sigma_north_arcsec", "corr", "cov_arcsec2", "rotation_deg"} & set(f0)
+    # the frame's tilt reading under the manifest's name, order and signs
+    assert f0["tilt_arcsec"] == pytest.approx(list(cycle.frames[0].tilt_arcsec), abs=1e-6)
 
 
 def test_config_is_checked():
@@ -404,12 +406,4 @@ def test_config_is_checked():
         PositioningConfig(max_iterations=0)
 
 
-def test_speed_of_a_16_frame_cycle():
-    sim, cycle, result = solved(spec_of(**SITES["xian"], seed=11))
-    position_cycle(cycle, result)
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        position_cycle(cycle, result)
-        times.append(time.perf_counter() - t0)
-    assert np.median(times) < 0.2  # ~12 ms on a laptop core; generous for slow CI
+# the speed of positioning a 16-frame cycle is `dzc bench position`'s figure (no wall-clock asserts here)

@@ -4,7 +4,6 @@ Pixel convention: 0-based, (0, 0) is the centre of the first pixel, x = column,
 y = row, ``data_adu[y, x]``.  Tolerances are stated in pixels (PX).
 """
 
-import time
 
 import numpy as np
 import pytest
@@ -122,13 +121,11 @@ def test_bad_inputs_raise():
         render_frame([[1.0, 2.0]], [1.0], width_px=0, height_px=10)
 
 
-def test_full_frame_renders_fast():
+def test_full_frame_renders_at_full_size():
+    # its speed is `dzc bench render`'s figure (no wall-clock asserts in the suite)
     rng = np.random.default_rng(8)
     xy = rng.uniform(0, 4096, (60, 2))
     f = magnitude_to_electrons(rng.uniform(4, 11, 60))
-    render_frame(xy[:1], f[:1], width_px=64, height_px=64, rng=rng)  # warm-up
-    t0 = time.perf_counter()
     fr = render_frame(xy, f, hot_pixels=100, cosmic_rays=30, sky_gradient=(0.05, 0.02), rng=rng)
-    elapsed_s = time.perf_counter() - t0
-    assert fr.data_adu.shape == (4096, 4096)
-    assert elapsed_s < 2.0
+    assert fr.data_adu.shape == (4096, 4096) and fr.data_adu.dtype == np.uint16
+    assert len(fr.hot_pixel_xy_px) == 100

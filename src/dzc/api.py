@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .errors import DzcError, SolveError
+from .errors import CatalogError, DzcError, SolveError
 
 if TYPE_CHECKING:  # the heavy layers load when solve() runs, not on ``import dzc``
     from astropy.table import Table
@@ -231,10 +231,13 @@ def _manifest(manifest, base_dir) -> "Manifest":
 
 
 def _catalog(catalog, name: str) -> "Catalog":
-    from .catalog import Catalog, load_catalog
+    from .catalog import CATALOG_NAMES, Catalog, load_catalog
 
     if isinstance(catalog, Catalog):
         return catalog
+    if catalog is not None and catalog not in CATALOG_NAMES:
+        raise CatalogError(f"dzc.solve: unknown catalog {catalog!r}; choose one of {', '.join(CATALOG_NAMES)} "
+                           f"or pass a dzc.catalog.Catalog")
     return load_catalog(catalog or name)
 
 
@@ -291,6 +294,8 @@ def stars_table(frame_input: "FrameInput", frame_result: "FrameResult", catalog:
     """
     from astropy.table import Table
 
+    from .io.results import star_columns
+
     columns = star_columns(frame_input, frame_result, catalog)
     table = Table(columns, meta={"position": int(frame_input.position), "catalog": catalog.name,
                                  "catalog_epoch_jyear": catalog.epoch_jyear})
@@ -298,28 +303,3 @@ def stars_table(frame_input: "FrameInput", frame_result: "FrameResult", catalog:
                        ("mag", "mag")):
         table[name].unit = unit
     return table
-
-
-def star_columns(frame_input, frame_result, catalog) -> dict[str, np.ndarray]:
-    """The columns of :func:`stars_table` as numpy arrays (also the per-frame CSV's)."""
-    xy = np.asarray(frame_input.xy_px, float).reshape(-1, 2)
-    n = len(xy)
-    ids = np.zeros(n, np.int64)
-    ids[: len(frame_result.ids)] = np.asarray(frame_result.ids, np.int64)[:n]
-    methods = np.full(n, "", dtype="<U11")
-    got = ids != 0
-    methods[got] = [str(m) for m in np.asarray(frame_result.methods, object)[:n][got]]
-    ra = np.full(n, np.nan)
-    dec = np.full(n, np.nan)
-    mag = np.full(n, np.nan)
-    if got.any():
-        rows = catalog.index_of_id(ids[got])
-        ok = rows >= 0
-        stars = catalog.stars
-        idx = np.nonzero(got)[0][ok]
-        ra[idx] = np.rad2deg(np.asarray(stars["ra_rad"])[rows[ok]])
-        dec[idx] = np.rad2deg(np.asarray(stars["dec_rad"])[rows[ok]])
-        mag[idx] = np.asarray(stars["mag"], float)[rows[ok]]
-    residual = np.where(got, np.asarray(frame_result.residual_px, float)[:n], np.nan)
-    return {"x": xy[:, 0], "y": xy[:, 1], "flux": np.asarray(frame_input.flux, float)[:n], "id": ids,
-            "method": methods, "residual_px": residual, "ra_deg": ra, "dec_deg": dec, "mag": mag}

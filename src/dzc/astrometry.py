@@ -20,6 +20,7 @@ given astronomical latitude and longitude).
 from __future__ import annotations
 
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -87,12 +88,17 @@ class Instant:
     jyear: float
 
 
-def _astropy_iers():
+@contextmanager
+def _offline_iers():
+    """astropy's IERS tables offline (the bundled ``astropy-iers-data``), for this block only.
+
+    ``set_temp`` restores the caller's settings afterwards: importing or running dzc never changes
+    astropy's configuration for the rest of the process.
+    """
     from astropy.utils import iers
 
-    iers.conf.auto_download = False
-    iers.conf.auto_max_age = None
-    return iers
+    with iers.conf.set_temp("auto_download", False), iers.conf.set_temp("auto_max_age", None):
+        yield iers
 
 
 @lru_cache(maxsize=256)
@@ -104,7 +110,6 @@ def instant_from_iso(time_utc: str, use_polar_motion: bool = True, use_dut1: boo
     TimeError
         For an unparsable string or an instant outside the bundled IERS tables.
     """
-    iers = _astropy_iers()
     from astropy.time import Time
 
     try:
@@ -112,15 +117,16 @@ def instant_from_iso(time_utc: str, use_polar_motion: bool = True, use_dut1: boo
     except ValueError as exc:
         first = str(exc).splitlines()[0] if str(exc) else "unparsable"
         raise TimeError(f"time_utc {str(time_utc)[:60]!r} is not ISO 8601 UTC ({first})") from None
-    table = iers.earth_orientation_table.get()
-    try:
-        ut1_utc, status = table.ut1_utc(t, return_status=True)
-        xp, yp, pm_status = table.pm_xy(t, return_status=True)
-        dut1 = float(ut1_utc.to_value("s"))
-        xp_rad, yp_rad = float(xp.to_value("rad")), float(yp.to_value("rad"))
-    except (IndexError, ValueError) as exc:
-        first = str(exc).splitlines()[0] if str(exc) else "lookup failed"
-        raise TimeError(f"time_utc {time_utc!r} lies outside the bundled IERS tables ({first})") from None
+    with _offline_iers() as iers:
+        table = iers.earth_orientation_table.get()
+        try:
+            ut1_utc, status = table.ut1_utc(t, return_status=True)
+            xp, yp, pm_status = table.pm_xy(t, return_status=True)
+            dut1 = float(ut1_utc.to_value("s"))
+            xp_rad, yp_rad = float(xp.to_value("rad")), float(yp.to_value("rad"))
+        except (IndexError, ValueError) as exc:
+            first = str(exc).splitlines()[0] if str(exc) else "lookup failed"
+            raise TimeError(f"time_utc {time_utc!r} lies outside the bundled IERS tables ({first})") from None
     if int(np.min(status)) < 0 or int(np.min(pm_status)) < 0:
         raise TimeError(f"time_utc {time_utc!r} lies outside the bundled IERS tables "
                         f"(astropy-iers-data {_iers_range(table)})")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-BENCHES = ("catalog", "identify", "cycle", "memory", "detect")
+BENCHES = ("catalog", "identify", "cycle", "position", "render", "memory", "detect", "campaign")
 
 
 def _fmt(samples_ms: list[float]) -> str:
@@ -136,6 +136,41 @@ def bench_cycle(repeats: int) -> None:
           f"triangles built {np.median(ind[2]) / max(1, np.median(com[2])):.1f}x")
 
 
+def bench_position(repeats: int) -> None:
+    """Positioning of solved 16-frame cycles (the figure the test suite used to assert: < 200 ms)."""
+    from .cycle import solve_cycle
+    from .positioning import position_cycle
+
+    cycles = _cycles(4)
+    solved = [(cyc, solve_cycle(cyc, "common")) for cyc in cycles]
+    position_cycle(*solved[0])
+    ms = []
+    for _ in range(repeats):
+        for cyc, res in solved:
+            t = time.perf_counter()
+            position_cycle(cyc, res)
+            ms.append((time.perf_counter() - t) * 1000)
+    print("position: station of a solved 16-frame cycle (target <= 200 ms median)")
+    print(f"  {_fmt(ms)}")
+
+
+def bench_render(repeats: int) -> None:
+    """Rendering one 4096x4096 frame with 60 stars, hot pixels and cosmic rays (target <= 2 s)."""
+    from .simulate.render import magnitude_to_electrons, render_frame
+
+    rng = np.random.default_rng(8)
+    xy = rng.uniform(0, 4096, (60, 2))
+    flux = magnitude_to_electrons(rng.uniform(4, 11, 60))
+    render_frame(xy[:1], flux[:1], width_px=64, height_px=64, rng=rng)  # warm-up
+    ms = []
+    for _ in range(max(1, min(repeats, 3))):
+        t = time.perf_counter()
+        render_frame(xy, flux, hot_pixels=100, cosmic_rays=30, sky_gradient=(0.05, 0.02), rng=rng)
+        ms.append((time.perf_counter() - t) * 1000)
+    print("render: one 4096x4096 frame, 60 stars, 100 hot pixels, 30 cosmic rays (target <= 2000 ms)")
+    print(f"  {_fmt(ms)}")
+
+
 def bench_memory(repeats: int) -> None:
     from .simulate import CycleSpec, simulate_cycle, write_cycle
 
@@ -176,12 +211,18 @@ def bench_detect(repeats: int) -> None:
     subprocess.run([sys.executable, str(script), "--repeats", str(max(3, min(repeats, 5)))], check=False)
 
 
+def bench_campaign(repeats: int) -> None:
+    from .bench_campaign import bench_campaign as run  # 32 cycles, --jobs 1 / 2, Dask overhead
+
+    run(repeats)
+
+
 def run_benchmarks(which: list[str], repeats: int = 7) -> int:
     """Run the named benchmarks (default: all but the slow image one) and print their figures."""
     unknown = [w for w in which if w not in BENCHES]
     if unknown:
         raise ValueError(f"unknown benchmark(s) {', '.join(unknown)}; choose from {', '.join(BENCHES)}")
-    chosen = which or [b for b in BENCHES if b != "detect"]
+    chosen = which or [b for b in BENCHES if b not in ("detect", "campaign")]
     print(f"dzc bench on {os.cpu_count()} cores, python {sys.version.split()[0]}, numpy {np.__version__}")
     for name in chosen:
         globals()[f"bench_{name}"](repeats)

@@ -24,11 +24,13 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import namedtuple
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["CampaignRun", "Outcome", "default_jobs", "run_cycles", "solve_document", "solve_task"]
+__all__ = ["CampaignRun", "Outcome", "comparable", "default_jobs", "run_cycles", "solve_document", "solve_task",
+           "warm"]
 
 
 def default_jobs() -> int:
@@ -56,20 +58,30 @@ def _site_name(path: Path) -> str | None:
 
 
 def solve_document(path: str | os.PathLike, mode: str = "common", compare: bool = False,
-                   keep_objects: bool = False):
+                   keep_objects: bool = False, name: str | None = None):
     """Solve one manifest and return its JSON document (with ``site.name`` when the manifest has one).
 
-    With ``keep_objects`` returns ``(cycle, result, manifest, doc)``: what writing the cycle's folder needs.
+    ``name`` is what the document's ``manifest`` says (default: ``path``). With ``keep_objects`` returns
+    ``(cycle, result, manifest, doc)``: what writing the cycle's folder needs (not the catalog: each side
+    has its own).
     """
-    from .cli import solve_manifest
-    from .io.manifest import load_manifest
+    try:
+        from .api import solve
+    except ImportError:  # pragma: no cover - before the public API (issue 11)
+        solve = None
+    if solve is not None:
+        sol = solve(Path(path), mode=mode, compare=compare)
+        cycle, result, manifest, doc = sol.cycle, sol.result, sol.manifest, sol.document
+    else:  # pragma: no cover
+        from .cli import solve_manifest
+        from .io.manifest import load_manifest
 
-    manifest = load_manifest(Path(path)) if keep_objects else Path(path)
-    cycle, result, doc = solve_manifest(manifest, mode, compare=compare)
-    doc["manifest"] = str(path)
-    name = _site_name(Path(path))
-    if name:
-        doc["site"]["name"] = name
+        manifest = load_manifest(Path(path))
+        cycle, result, doc = solve_manifest(manifest, mode, compare=compare)
+    doc["manifest"] = str(path if name is None else name)
+    site_name = _site_name(Path(path))
+    if site_name:
+        doc.setdefault("site", {})["name"] = site_name
     return (cycle, result, manifest, doc) if keep_objects else doc
 
 
@@ -77,7 +89,9 @@ def solve_document(path: str | os.PathLike, mode: str = "common", compare: bool 
 class Outcome:
     """One cycle of a campaign: ``doc`` when solved, else ``error`` (one line); ``worker`` the process id
     that ran it and ``catalog_loads`` how many catalog loads that process had made by then; ``objects``
-    ``(cycle, result, manifest)`` when asked for."""
+    ``(cycle, result, manifest)`` when asked for. When the worker also wrote the cycle's folder: ``inputs``
+    (the cycle's input files), ``held`` (warnings of plots not drawn, as ``(message, category, filename,
+    lineno)``) and ``write_error`` (one line) if the folder could not be written."""
 
     manifest: str
     doc: dict | None
@@ -85,30 +99,62 @@ class Outcome:
     worker: int
     catalog_loads: int
     objects: tuple | None = None
+    inputs: tuple[str, ...] = ()
+    held: tuple = ()
+    write_error: str | None = None
 
     def __bool__(self) -> bool:
         return self.doc is not None
 
+    def warnings(self) -> list:
+        """``held`` as objects :func:`dzc.io.output.emit_warnings` takes."""
+        return [HeldWarning(*h) for h in self.held]
 
-def solve_task(path: str, mode: str = "common", compare: bool = False, keep_objects: bool = False) -> Outcome:
-    """One cycle, never raising: the engines' task. Bad input and internal errors alike become ``error``."""
+
+HeldWarning = namedtuple("HeldWarning", "message category filename lineno")
+
+
+def solve_task(path: str, mode: str = "common", compare: bool = False, keep_objects: bool = False,
+               name: str | None = None, output: tuple | None = None) -> Outcome:
+    """One cycle, never raising: the engines' task. Bad input and internal errors alike become ``error``;
+    ``name`` is how the cycle is called in the outcome and its document (default: ``path``).
+
+    ``output = (folder, label, report)``: also write the cycle's folder (:func:`dzc.io.output.write_cycle_folder`,
+    with its report when ``report``) into ``folder``, a part of the run's staging folder, so that the
+    reports are drawn in the workers too; ``label`` names the folder in a write error.
+    """
     from .catalog import load_catalog
     from .io.errors import InputError
 
-    objects = None
+    objects, extra = None, {}
     try:
-        got = solve_document(path, mode, compare, keep_objects)
-        if keep_objects:
-            *objects, doc = got
-            objects = tuple(objects)
-        else:
-            doc = got
+        cycle, result, manifest, doc = solve_document(path, mode, compare, True, name)
+        objects = (cycle, result, manifest) if keep_objects else None
         error = None
     except (InputError, ValueError) as exc:
         doc, error = None, _first_line(exc)
-    except Exception as exc:  # a bug of ours: reported for this cycle, the others go on
-        doc, error = None, f"{path}: internal error {exc.__class__.__name__}: {_first_line(exc)}"
-    return Outcome(str(path), doc, error, os.getpid(), load_catalog.cache_info().misses, objects)
+    except Exception as exc:  # a bug of ours (or a CatalogError, SolveError): this cycle's, the others go on
+        doc, error = None, f"{name or path}: {exc.__class__.__name__}: {_first_line(exc)}"
+    if doc is not None and output is not None:
+        extra = _write_folder(output, cycle, result, manifest, doc)
+    return Outcome(str(path if name is None else name), doc, error, os.getpid(), load_catalog.cache_info().misses,
+                   objects, **extra)
+
+
+def _write_folder(output: tuple, cycle, result, manifest, doc: dict) -> dict:
+    from .io.errors import OutputError
+    from .io.output import write_cycle_folder
+
+    folder, label, report = output
+    inputs = tuple(str(p) for p in [manifest.path] + [e.stars_path or e.image_path for e in manifest.frames]
+                   if p is not None)
+    try:
+        held = write_cycle_folder(Path(folder), cycle, result, doc, doc.get("station"), report=report)
+    except OutputError as exc:
+        return {"inputs": inputs, "write_error": _first_line(exc)}
+    except OSError as exc:
+        return {"inputs": inputs, "write_error": f"{label}: cannot write the output ({exc.strerror or exc})"}
+    return {"inputs": inputs, "held": tuple((str(w.message), w.category, w.filename, w.lineno) for w in held)}
 
 
 def _first_line(exc: BaseException) -> str:
@@ -137,7 +183,8 @@ Progress = Callable[[int, int, str], None]  # (done, total, manifest just finish
 
 
 def run_cycles(paths, jobs: int | None = None, scheduler: str | None = None, mode: str = "common",
-               compare: bool = False, keep_objects: bool = False, progress: Progress | None = None) -> CampaignRun:
+               compare: bool = False, keep_objects: bool = False, progress: Progress | None = None,
+               outputs: list | None = None) -> CampaignRun:
     """Solve every manifest of ``paths``; see the module's docstring for the engines.
 
     Parameters
@@ -150,40 +197,85 @@ def run_cycles(paths, jobs: int | None = None, scheduler: str | None = None, mod
         Also return each cycle's ``(cycle, result, manifest)`` (to write its output folder).
     progress : callable, optional
         ``progress(done, total, manifest)`` after each cycle, in completion order.
+    outputs : list, optional
+        Per path ``(folder, label, report)`` or None: the worker writes the cycle's folder (see :func:`solve_task`).
     """
-    paths = [str(Path(p).absolute()) for p in paths]
+    names = [str(p) for p in paths]
+    paths = [str(Path(p).absolute()) for p in paths]  # workers may run in another folder
     jobs = default_jobs() if jobs is None else int(jobs)
     if jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")
     args = (mode, compare, keep_objects)
+    outputs = list(outputs) if outputs is not None else [None] * len(paths)
     t0 = time.perf_counter()
     if scheduler:
-        outcomes, engine = _run_dask(paths, args, scheduler, jobs, progress)
+        outcomes, engine = _run_dask(paths, names, outputs, args, scheduler, jobs, progress)
     elif jobs == 1 or len(paths) <= 1:
         outcomes, engine = [], "serial"
-        for i, p in enumerate(paths):
-            outcomes.append(solve_task(p, *args))
+        for i, (p, n, o) in enumerate(zip(paths, names, outputs)):
+            outcomes.append(solve_task(p, *args, n, o))
             if progress:
-                progress(i + 1, len(paths), p)
+                progress(i + 1, len(paths), n)
     else:
-        outcomes, engine = _run_processes(paths, args, jobs, progress), f"{min(jobs, len(paths))} processes"
+        outcomes = _run_processes(paths, names, outputs, args, jobs, progress)
+        engine = f"{min(jobs, len(paths))} processes"
     return CampaignRun(tuple(outcomes), engine, time.perf_counter() - t0)
 
 
-def _run_processes(paths: list[str], args: tuple, jobs: int, progress: Progress | None) -> list[Outcome]:
+def _catalog_name(path: str) -> str:
+    try:
+        text = Path(path).read_bytes()
+        if Path(path).suffix.lower() == ".toml":
+            import tomllib
+
+            doc = tomllib.loads(text.decode("utf-8"))
+        else:
+            doc = json.loads(text)
+        name = doc.get("catalog", "hip2")
+        return name if isinstance(name, str) else "hip2"
+    except (OSError, ValueError, AttributeError):
+        return "hip2"
+
+
+def warm(paths, catalogs=()) -> float:
+    """Pay the one-time costs of a first cycle in this process: dzc's modules, the IERS tables (about 1 s:
+    astropy parses them as text) and the catalogs the manifests name; returns the seconds it took.
+
+    Forked workers inherit all of it, so a campaign loads each catalog once, not once per cycle or worker;
+    ``catalogs`` names more to load.
+    A catalog or table that cannot be loaded is left for the cycles to report.
+    """
+    t0 = time.perf_counter()
+    from . import api, cli  # noqa: F401
+    from .astrometry import instant_from_iso
+    from .catalog import load_catalog
+
+    instant_from_iso("2025-01-01T00:00:00")
+    for name in sorted({_catalog_name(p) for p in paths} | set(catalogs)):
+        try:
+            load_catalog(name)
+        except Exception:  # a missing or unknown catalog: each cycle says so itself
+            pass
+    return time.perf_counter() - t0
+
+
+def _run_processes(paths: list[str], names: list[str], outputs: list, args: tuple, jobs: int,
+                   progress: Progress | None) -> list[Outcome]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    warm(paths)  # once here, inherited by the forked workers
 
     # fork: a worker starts with dzc (and numpy, astropy) already imported; spawn re-imports for ~1 s
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     out: list[Outcome | None] = [None] * len(paths)
     with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=ctx) as pool:
-        futures = {pool.submit(solve_task, p, *args): i for i, p in enumerate(paths)}
+        futures = {pool.submit(solve_task, p, *args, n, o): i for i, (p, n, o) in enumerate(zip(paths, names, outputs))}
         for done, fut in enumerate(as_completed(futures), 1):
             i = futures[fut]
-            out[i] = _result_or_failure(fut, paths[i])
+            out[i] = _result_or_failure(fut, names[i])
             if progress:
-                progress(done, len(paths), paths[i])
+                progress(done, len(paths), names[i])
     return out  # type: ignore[return-value]
 
 
@@ -195,7 +287,7 @@ def _result_or_failure(fut, path: str) -> Outcome:
         return Outcome(path, None, f"{path}: worker failed ({exc.__class__.__name__}: {_first_line(exc)})", -1, 0)
 
 
-def _run_dask(paths: list[str], args: tuple, scheduler: str, jobs: int,
+def _run_dask(paths: list[str], names: list[str], outputs: list, args: tuple, scheduler: str, jobs: int,
               progress: Progress | None) -> tuple[list[Outcome], str]:
     try:
         from dask.distributed import Client, LocalCluster, as_completed
@@ -204,9 +296,9 @@ def _run_dask(paths: list[str], args: tuple, scheduler: str, jobs: int,
     cluster = None
     try:
         if scheduler == "local":
-            # loopback only, no dashboard: nothing listens beyond this machine
+            # loopback only: scheduler, workers and the HTTP status server (a free port) listen on 127.0.0.1
             cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                   dashboard_address=None, scheduler_port=0, silence_logs=40)
+                                   dashboard_address="127.0.0.1:0", scheduler_port=0, silence_logs=40)
             client = Client(cluster)
             engine = f"dask LocalCluster ({jobs} workers)"
         else:
@@ -216,15 +308,54 @@ def _run_dask(paths: list[str], args: tuple, scheduler: str, jobs: int,
                 raise ValueError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({_first_line(exc)})") from None
             engine = f"dask {scheduler}"
         with client:
-            futures = client.map(solve_task, paths, *[[a] * len(paths) for a in args], pure=False)
+            futures = client.map(solve_task, paths, *[[a] * len(paths) for a in args], names, outputs, pure=False)
             index = {f.key: i for i, f in enumerate(futures)}
             out: list[Outcome | None] = [None] * len(paths)
             for done, fut in enumerate(as_completed(futures), 1):
                 i = index[fut.key]
-                out[i] = _result_or_failure(fut, paths[i])
+                out[i] = _result_or_failure(fut, names[i])
                 if progress:
-                    progress(done, len(paths), paths[i])
+                    progress(done, len(paths), names[i])
         return out, engine  # type: ignore[return-value]
     finally:
         if cluster is not None:
             cluster.close()
+
+
+def comparable(doc):
+    """``doc`` without its timings (keys ending in ``_ms``): what must be identical whatever the engine."""
+    if isinstance(doc, dict):
+        return {k: comparable(v) for k, v in doc.items() if not k.endswith("_ms")}
+    if isinstance(doc, list):
+        return [comparable(v) for v in doc]
+    return doc
+
+
+def cli_run(args, paths, outputs: list | None = None) -> CampaignRun:
+    """``dzc solve`` of several manifests: :func:`run_cycles` with ``--jobs`` / ``--scheduler``, a progress bar
+    of cycles solved (none with ``--quiet``); ``outputs`` as :func:`run_cycles` takes them (``--out``)."""
+    from .progress import Progress
+
+    bar = Progress(len(paths), "cycles", enabled=False if args.quiet else None)
+    try:
+        return run_cycles(paths, jobs=getattr(args, "jobs", None), scheduler=getattr(args, "scheduler", None),
+                          mode=args.mode, compare=bool(args.out), outputs=outputs,
+                          progress=lambda done, total, name: bar.advance(Path(name).parent.name or name))
+    finally:
+        bar.close()
+
+
+def write_night_outputs(parent: Path, docs: list[dict], nights, folder_names: dict[str, str]) -> Path:
+    """The campaign folder under ``parent``, beside the cycles' folders: ``campaign/`` (``campaign-2/`` ... when a
+    cycle's folder has that name): pages, plots, tables. ``folder_names`` maps a document's ``manifest`` to its
+    cycle folder's name (for the links). Returns the campaign's ``report.html``."""
+    from .report.night import write_campaign
+
+    taken = {n.casefold() for n in folder_names.values()}
+    name, k = "campaign", 1
+    while name.casefold() in taken:
+        k += 1
+        name = f"campaign-{k}"
+    links = {d["manifest"]: parent / folder_names[d["manifest"]] / "report.html"
+             for d in docs if d["manifest"] in folder_names}
+    return write_campaign(parent / name, nights, links)

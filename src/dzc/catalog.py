@@ -268,6 +268,17 @@ def rows_of_ids(order: np.ndarray, sorted_ids: np.ndarray, ids) -> np.ndarray:
 def load_catalog(name: str = "hip2") -> Catalog:
     """Load a catalog by name (cached on disk and in memory).
 
+    Parameters
+    ----------
+    name : {"hip2", "gaia-dr3"}
+        Hipparcos-2 (ids: HIP numbers) or the bundled Gaia DR3 extract (ids: source ids).
+
+    Returns
+    -------
+    Catalog
+        The same object for the same name within a process (pass it to :func:`dzc.solve`,
+        :func:`dzc.cycle.solve_cycle` and :func:`dzc.positioning.position_cycle`).
+
     Raises
     ------
     CatalogError

@@ -155,7 +155,7 @@ def _parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="measure speed and memory", epilog=BENCH_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    b.add_argument("which", nargs="*", default=[], help="catalog, identify, cycle, memory, detect (default: all but detect)")
+    b.add_argument("which", nargs="*", default=[], help="catalog, identify, cycle, position, render, memory, detect, campaign (default: all but detect and campaign)")
     b.add_argument("--repeats", type=int, default=7)
     return p
 
@@ -186,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     except SolveError as exc:  # dzc's own failure: said so, never blamed on the input
         return _internal_error(exc)
-    except DzcError as exc:  # InputError, CatalogError, OutputError and the library's input errors
+    except (DzcError, ValueError) as exc:  # InputError, CatalogError, OutputError; argument checks of the commands
+        # (a ValueError from inside the solver reaches here as a SolveError, above: dzc.solve wraps it)
         print(f"dzc: error: {_first_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except BrokenPipeError:  # stdout closed early (| head): not an error of ours
@@ -202,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("dzc: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # a bug of ours (a bare ValueError included): not the user's input
+    except Exception as exc:  # a bug of ours (AttributeError, IndexError, ...): not the user's input
         return _internal_error(exc)
     parser.error(f"unknown command {args.command}")
     return EXIT_BAD_INPUT
@@ -443,7 +444,9 @@ def _solve_cycles(args, paths: list[Path], state: _OutputState) -> int:
             if len(paths) > 1:
                 print()
     if args.json:
-        print(json.dumps(docs[0] if len(paths) == 1 else {"cycles": docs, "failed": [
+        from .io.results import FORMAT_VERSION
+
+        print(json.dumps(docs[0] if len(paths) == 1 else {"format_version": FORMAT_VERSION, "cycles": docs, "failed": [
             {"manifest": str(p), "error": m} for p, m in failures]}, indent=1))
     elif len(paths) > 1:
         print(format_cycles_table(docs, failures))

@@ -19,9 +19,11 @@ from .identification import (
     FrameSolution,
     IdentifyConfig,
     IdentifyStats,
+    RefineOptions,
     fit_affine,
     identify_frame,
     refine_solution,
+    rms_px,
 )
 from .identification.field import sky_patch
 from .identification.solve import detection_box
@@ -117,7 +119,11 @@ class CycleResult:
     model: ReductionModel | None = None
 
 
-def _tilt(frame: FrameInput, camera: CameraModel) -> tuple[float, float]:
+def frame_tilt(frame: FrameInput, camera: CameraModel) -> tuple[float, float]:
+    """The frame's tilt (theta1, theta2) along the CCD axes, arcsec, from its inclinometer reading (0, 0 without).
+
+    The one conversion of seed eq. 8 the cycle, the WCS files and the station use.
+    """
     if frame.tilt_arcsec is None:
         return 0.0, 0.0
     return inclinometer_to_tilt(frame.tilt_arcsec[0], frame.tilt_arcsec[1], camera.inclinometer_angle_deg)
@@ -221,107 +227,29 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
     if catalog is None:
         catalog = load_catalog(cycle.catalog)  # loaded before the clock starts: not part of identify_ms
     t_start = time.perf_counter()
-    camera = cycle.camera
-    shape = (camera.width_px, camera.height_px)
-    frames = _fail_far_off_times(list(cycle.frames), config.max_frame_time_offset_s)
-    usable = [f for f in frames if f.failure is None]
-    instants = {f.position: instant_from_iso(f.time_utc) for f in usable}
-    patch = sky_patch(catalog, camera, list(instants.values()), cycle.site,
-                      prior_error_rad=np.deg2rad(config.prior_error_deg), mag_limit=cycle.mag_limit,
-                      corrections=config.corrections) if usable else None
-
-    levels = dict(zip([f.position for f in frames], level_pixels_many(
-        [f.xy_px for f in frames], [_tilt(f, camera) for f in frames], camera.focal_length_px, camera.principal_px)))
-    times_s = _elapsed_s(instants)
-    fields = {}
-    # a frame predicted from an anchor has a known pointing (within the ~100 px the
-    # rotation-axis pixel may be off): its field needs only a small margin
-    narrow_rad = camera.half_diagonal_rad + np.deg2rad(0.2)
-
-    def field_of(pos, narrow=False):
-        key = (pos, narrow)
-        if key not in fields:
-            fields[key] = patch.field(instants[pos], camera, narrow_rad if narrow else None)
-        return fields[key]
-
-    results: dict[int, FrameResult] = {}
-    frame_ms: dict[int, float] = {}
-
-    def independent(frame: FrameInput, method: str, why: str | None = None) -> FrameResult:
-        t0 = time.perf_counter()
-        sol = identify_frame(levels[frame.position], field_of(frame.position), shape, config.identify, frame.flux)
-        st = _stats_dict(sol.stats)
-        if why:
-            st["fallback_reason"] = why
-        if sol:
-            res = _result_from_solution(frame, levels[frame.position], sol, method, st)
-        else:
-            res = _empty_result(frame, levels[frame.position], sol.reason, st)
-        frame_ms[frame.position] = (time.perf_counter() - t0) * 1000
-        return res
-
-    for f in frames:
-        if f.failure is not None:
-            results[f.position] = _empty_result(f, levels[f.position], f.failure)
-
-    anchors: list[int] = []
-    anchors_chosen = False
-    model = None
+    solver = _CycleSolver(cycle, config, catalog)
     if mode == "independent":
-        for f in usable:
-            results[f.position] = independent(f, "independent")
+        solver.solve_independent()
     else:
-        candidates, anchors_chosen = _choose_anchors(usable, cycle.anchors)
-        by_pos = {f.position: f for f in usable}
-        # identify anchors on their own; a failed anchor is replaced by the next best frame
-        tried = set()
-        queue = list(candidates)
-        # the requested anchors are honoured as given (one is enough: the common stars measure the
-        # turn and shift a wrong rotation axis makes); others are tried only when none of them works
-        wanted = len(candidates) if cycle.anchors and candidates else 2
-        while len(anchors) < wanted and (queue or len(tried) < len(usable)):
-            if not queue:
-                if cycle.anchors and anchors:
-                    break
-                rest = sorted((f for f in usable if f.position not in tried), key=lambda f: -len(f.xy_px))
-                if not rest:
-                    break
-                queue.append(rest[0].position)
-                anchors_chosen = True
-            pos = queue.pop(0)
-            if pos in tried:
-                continue
-            tried.add(pos)
-            res = independent(by_pos[pos], "anchor")
-            results[pos] = res
-            if res.status == "identified":
-                anchors.append(pos)
-        if anchors:
-            model = _reduction_model(anchors, results, by_pos, camera, cycle.site, config, times_s)
-            for f in usable:
-                if f.position in anchors:
-                    continue
-                if f.position in results and f.position not in tried:
-                    continue
-                # frames never tried, and frames that failed as anchor candidates: the
-                # common stars need fewer detections than identification on its own
-                frame_ms.pop(f.position, None)
-                t0 = time.perf_counter()
-                results[f.position] = _solve_by_common_stars(
-                    f, anchors, results, by_pos, levels, field_of(f.position, narrow=True), model, shape, config,
-                    independent,
-                    times_s)
-                frame_ms.setdefault(f.position, (time.perf_counter() - t0) * 1000)
-        else:
-            for f in usable:
-                if f.position not in results:
-                    results[f.position] = independent(f, "independent", "no anchor frame could be identified")
-
-    ordered = [results[f.position] for f in frames]
+        solver.solve_common()
+    ordered = [solver.results[f.position] for f in solver.frames]
     for r in ordered:
-        r.stats.setdefault("identify_ms", frame_ms.get(r.position, 0.0))
-    totals = {
-        "identify_ms": (time.perf_counter() - t_start) * 1000,
+        r.stats.setdefault("identify_ms", solver.frame_ms.get(r.position, 0.0))
+    totals = _totals(ordered, (time.perf_counter() - t_start) * 1000)
+    return CycleResult(mode, ordered, tuple(solver.anchors), solver.anchors_chosen, totals, solver.model)
+
+
+#: margin of the catalog field of a frame predicted from an anchor, beyond the sensor's half-diagonal:
+#: its pointing is known within the ~100 px the rotation-axis pixel may be off
+NARROW_FIELD_MARGIN_DEG = 0.2
+#: |sin| of the turn from the anchor above which a failed prediction is tried with the turn reversed
+#: (a turn of a few degrees looks the same both ways)
+REVERSE_SENSE_MIN_SIN = 0.05
+
+
+def _totals(ordered: list[FrameResult], identify_ms: float) -> dict:
+    return {
+        "identify_ms": identify_ms,
         "triangles_built": int(sum(r.stats.get("triangles_built", 0) for r in ordered)),
         "triangle_comparisons": int(sum(r.stats.get("triangle_comparisons", 0) for r in ordered)),
         "n_common": int(sum(r.stats.get("n_common", 0) for r in ordered)),
@@ -331,7 +259,225 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
         "n_frames": len(ordered),
         "n_fallbacks": int(sum("fallback_reason" in r.stats for r in ordered)),
     }
-    return CycleResult(mode, ordered, tuple(anchors), anchors_chosen, totals, model)
+
+
+@dataclass(frozen=True)
+class _Prediction:
+    """An anchor's identified stars predicted into a frame (level pixels) by the reduction model."""
+
+    anchor: int
+    src_xy: np.ndarray  # the anchor's level pixels of its identified stars
+    src_ids: np.ndarray  # their catalog ids
+    xy: np.ndarray  # predicted level pixels in the frame
+    turn_deg: float  # the frame's turn from the anchor (manifest)
+    psi: float
+    dt_s: float
+    n_on_sensor: int
+
+
+class _CycleSolver:
+    """One call of :func:`solve_cycle`: the cycle's state, held once.
+
+    The frames (far-off times failed), their level pixels, times and catalog fields, the
+    results so far, the anchors and the reduction model; methods identify frames on their
+    own (:meth:`independent`) or by the common stars of an anchor (:meth:`by_common_stars`).
+    """
+
+    def __init__(self, cycle: CycleInput, config: CycleConfig, catalog: Catalog):
+        self.cycle, self.config, self.camera = cycle, config, cycle.camera
+        camera = cycle.camera
+        self.shape = (camera.width_px, camera.height_px)
+        self.frames = _fail_far_off_times(list(cycle.frames), config.max_frame_time_offset_s)
+        self.usable = [f for f in self.frames if f.failure is None]
+        self.by_pos = {f.position: f for f in self.usable}
+        self.instants = {f.position: instant_from_iso(f.time_utc) for f in self.usable}
+        self.patch = sky_patch(catalog, camera, list(self.instants.values()), cycle.site,
+                               prior_error_rad=np.deg2rad(config.prior_error_deg), mag_limit=cycle.mag_limit,
+                               corrections=config.corrections) if self.usable else None
+        self.levels = dict(zip([f.position for f in self.frames], level_pixels_many(
+            [f.xy_px for f in self.frames], [frame_tilt(f, camera) for f in self.frames], camera.focal_length_px,
+            camera.principal_px)))
+        self.times_s = _elapsed_s(self.instants)
+        self.narrow_rad = camera.half_diagonal_rad + np.deg2rad(NARROW_FIELD_MARGIN_DEG)
+        self._fields: dict = {}
+        self.results: dict[int, FrameResult] = {f.position: _empty_result(f, self.levels[f.position], f.failure)
+                                                for f in self.frames if f.failure is not None}
+        self.frame_ms: dict[int, float] = {}
+        self.anchors: list[int] = []
+        self.anchors_chosen = False
+        self.model: ReductionModel | None = None
+
+    # ------------------------------------------------------------------ building blocks
+    def field_of(self, pos: int, narrow: bool = False):
+        key = (pos, narrow)
+        if key not in self._fields:
+            self._fields[key] = self.patch.field(self.instants[pos], self.camera, self.narrow_rad if narrow else None)
+        return self._fields[key]
+
+    def independent(self, frame: FrameInput, method: str, why: str | None = None) -> FrameResult:
+        """Identify a frame on its own (triangles); ``why`` says why a common-star frame fell back."""
+        t0 = time.perf_counter()
+        level = self.levels[frame.position]
+        sol = identify_frame(level, self.field_of(frame.position), self.shape, self.config.identify, frame.flux)
+        st = _stats_dict(sol.stats)
+        if why:
+            st["fallback_reason"] = why
+        res = _result_from_solution(frame, level, sol, method, st) if sol else _empty_result(frame, level, sol.reason, st)
+        self.frame_ms[frame.position] = (time.perf_counter() - t0) * 1000
+        return res
+
+    # ------------------------------------------------------------------ the two modes
+    def solve_independent(self) -> None:
+        for f in self.usable:
+            self.results[f.position] = self.independent(f, "independent")
+
+    def solve_common(self) -> None:
+        """Anchors on their own, the reduction model from them, every other frame by its common stars."""
+        tried = self._identify_anchors()
+        if not self.anchors:
+            for f in self.usable:
+                if f.position not in self.results:
+                    self.results[f.position] = self.independent(f, "independent", "no anchor frame could be identified")
+            return
+        self.model = _reduction_model(self.anchors, self.results, self.by_pos, self.camera, self.cycle.site,
+                                      self.config, self.times_s)
+        for f in self.usable:
+            if f.position in self.anchors or (f.position in self.results and f.position not in tried):
+                continue
+            # frames never tried, and frames that failed as anchor candidates: the
+            # common stars need fewer detections than identification on its own
+            self.frame_ms.pop(f.position, None)
+            t0 = time.perf_counter()
+            self.results[f.position] = self.by_common_stars(f)
+            self.frame_ms.setdefault(f.position, (time.perf_counter() - t0) * 1000)
+
+    def _identify_anchors(self) -> set[int]:
+        """Identify the anchors on their own; a failed anchor is replaced by the next best frame.
+
+        The requested anchors are honoured as given (one is enough: the common stars measure the
+        turn and shift a wrong rotation axis makes); others are tried only when none of them works.
+        Returns the positions tried.
+        """
+        requested = self.cycle.anchors
+        candidates, self.anchors_chosen = _choose_anchors(self.usable, requested)
+        tried: set[int] = set()
+        queue = list(candidates)
+        wanted = len(candidates) if requested and candidates else 2
+        while len(self.anchors) < wanted and (queue or len(tried) < len(self.usable)):
+            if not queue:
+                if requested and self.anchors:
+                    break
+                rest = sorted((f for f in self.usable if f.position not in tried), key=lambda f: -len(f.xy_px))
+                if not rest:
+                    break
+                queue.append(rest[0].position)
+                self.anchors_chosen = True
+            pos = queue.pop(0)
+            if pos in tried:
+                continue
+            tried.add(pos)
+            self.results[pos] = res = self.independent(self.by_pos[pos], "anchor")
+            if res.status == "identified":
+                self.anchors.append(pos)
+        return tried
+
+    # ------------------------------------------------------------------ common stars
+    def predict(self, frame: FrameInput, anchor: int, turn_deg: float | None = None) -> _Prediction:
+        """The anchor's identified stars predicted into ``frame`` (seed eqs. 20-24)."""
+        ares = self.results[anchor]
+        src = np.nonzero(ares.ids)[0]
+        src_xy = ares.level_xy_px[src]
+        psi = psi_from_matrix(ares.solution.transform.matrix, self.model.parity)
+        dt = self.times_s[frame.position] - self.times_s[anchor]
+        turn = frame.rotation_deg - self.by_pos[anchor].rotation_deg if turn_deg is None else turn_deg
+        xy = self.model.predict(src_xy, psi, dt, turn)
+        lo, hi = detection_box(self.levels[frame.position], self.shape)
+        n_on = int(np.all((xy >= lo) & (xy <= hi), axis=1).sum())
+        return _Prediction(anchor, src_xy, ares.ids[src], xy, turn, psi, dt, n_on)
+
+    def _anchor_order(self, frame: FrameInput) -> list[_Prediction]:
+        """The anchors' predictions, the one with the most stars predicted onto the sensor first.
+
+        The overlap, not the turn, decides: on a rectangular sensor a turn of 180 deg keeps the
+        whole field while 90 deg keeps a square of the short side. Ties: the nearer in time.
+        """
+        preds = [self.predict(frame, a) for a in self.anchors]
+        return sorted(preds, key=lambda p: (-p.n_on_sensor, abs(p.dt_s)))
+
+    def _match(self, frame: FrameInput, stats: dict):
+        """The common stars: ``(prediction, (pred_index, det_index))`` from the best anchor that fits,
+        or ``(None, failure)`` with the first anchor's reason."""
+        det = self.levels[frame.position]
+        box = detection_box(det, self.shape)
+        first_failure = None
+        for pred in self._anchor_order(frame):
+            found = match_common_stars(pred.xy, det, self.shape, box=box, **_match_options(self.config))
+            if not found and abs(np.sin(np.deg2rad(pred.turn_deg))) > REVERSE_SENSE_MIN_SIN:
+                # a star list whose pixel axes turn the other way (another lab's convention, or a
+                # rotation sign flipped in the manifest): try the opposite sense and say so
+                reverse = self.predict(frame, pred.anchor, -pred.turn_deg)
+                again = match_common_stars(reverse.xy, det, self.shape, box=box, **_match_options(self.config))
+                if again:
+                    found, pred = again, reverse
+                    stats["note"] = ("the image turned against the manifest's rotation sense (conventions.md); "
+                                     "predicted with the sense reversed")
+            if found:
+                return pred, found
+            if first_failure is None:
+                first_failure = f"the common-star prediction from frame {pred.anchor} did not fit: {found.reason}"
+        return None, first_failure
+
+    def by_common_stars(self, frame: FrameInput) -> FrameResult:
+        """Common stars from an anchor, then the new stars by eq. 7; falls back to :meth:`independent`."""
+        stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
+        pred, found = self._match(frame, stats)
+        if pred is None:
+            return self.independent(frame, "independent", found)
+        pi, di = found
+        det = self.levels[frame.position]
+        fld = self.field_of(frame.position, narrow=True)
+        # the frame transform refitted from the common stars' catalog places, then eq. 7 for all field stars
+        fidx = fld.index_of_id(pred.src_ids[pi])
+        ok = fidx >= 0
+        if ok.sum() < self.config.min_common:
+            return self.independent(frame, "independent",
+                                    f"only {int(ok.sum())} common stars are in the frame's catalog field")
+        start = fit_affine(fld.XY[fidx[ok]], det[di[ok]])
+        if not start:
+            return self.independent(frame, "independent", f"common stars: {start.reason}")
+        sol = refine_solution(start, det, fld, self.shape, self.config.identify,
+                              RefineOptions(n_trials=1, recenter=False, box=detection_box(det, self.shape)),
+                              stats=IdentifyStats(), det_flux=frame.flux)
+        if not sol:
+            return self.independent(frame, "independent", f"common stars did not verify: {sol.reason}")
+        return _common_result(frame, det, sol, pred, pi, di, stats)
+
+
+def _common_result(frame, det, sol, pred: _Prediction, pi, di, stats: dict) -> FrameResult:
+    """The frame's result: a common star keeps its id only where eq. 7 with the refitted transform agrees."""
+    res = _result_from_solution(frame, det, sol, "new", stats)
+    agree = res.ids[di] == pred.src_ids[pi]
+    pi, di = pi[agree], di[agree]
+    res.methods[di] = "common"
+    row = np.full(len(det), -1)
+    row[sol.det_index] = np.arange(len(sol.det_index))
+    common_resid = sol.residual_px[row[di]]  # measured minus the refitted frame transform
+    raw_resid = det[di] - pred.xy[pi]  # measured minus the reduction model
+    res.anchor = pred.anchor
+    res.common_residual_px = common_resid
+    res.common_det_index = di
+    res.common_anchor_xy_px = pred.src_xy[pi]
+    res.common_predicted_xy_px = pred.xy[pi]
+    res.stats.update({
+        "anchor": pred.anchor,
+        "n_common": int(len(di)),
+        "n_new": int((res.methods == "new").sum()),
+        "common_residual_max_px": float(np.abs(common_resid).max()) if len(di) else 0.0,
+        "common_residual_rms_px": rms_px(common_resid),
+        "prediction_max_px": float(np.abs(raw_resid).max()) if len(di) else 0.0,
+        "prediction_rms_px": rms_px(raw_resid),
+    })
+    return res
 
 
 def _elapsed_s(instants: dict) -> dict:
@@ -374,85 +520,6 @@ def _reduction_model(anchors, results, by_pos, camera, site, config, times_s) ->
                                     times_s[b] - times_s[a],
                                     by_pos[b].rotation_deg - by_pos[a].rotation_deg, lat)
     return ReductionModel(f_fit, np.asarray(z, float), lat, parity)
-
-
-def _solve_by_common_stars(frame, anchors, results, by_pos, levels, fld, model, shape, config, independent, times_s):
-    """Common stars from the nearest anchor, then the new stars by eq. 7; fall back to independent."""
-    anchor = min(anchors, key=lambda a: _anchor_cost(frame, by_pos[a], model, times_s))
-    ares = results[anchor]
-    asol = ares.solution
-    src = np.nonzero(ares.ids)[0]
-    src_xy = ares.level_xy_px[src]
-    src_ids = ares.ids[src]
-    psi = psi_from_matrix(asol.transform.matrix, model.parity)
-    dt = times_s[frame.position] - times_s[anchor]
-    drot = frame.rotation_deg - by_pos[anchor].rotation_deg
-    pred = model.predict(src_xy, psi, dt, drot)
-    det = levels[frame.position]
-    stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
-    box = detection_box(det, shape)
-    found = match_common_stars(pred, det, shape, box=box, **_match_options(config))
-    if not found and abs(np.sin(np.deg2rad(drot))) > 0.05:
-        # a star list whose pixel axes turn the other way (another lab's convention, or a
-        # rotation sign flipped in the manifest): try the opposite sense and say so
-        reversed_pred = model.predict(src_xy, psi, dt, -drot)
-        again = match_common_stars(reversed_pred, det, shape, box=box, **_match_options(config))
-        if again:
-            found, pred = again, reversed_pred
-            stats["note"] = ("the image turned against the manifest's rotation sense (conventions.md); "
-                             "predicted with the sense reversed")
-    if not found:
-        return independent(frame, "independent", f"the common-star prediction from frame {anchor} did not fit: {found.reason}")
-    pi, di = found
-    # the frame transform refitted from the common stars' catalog places, then eq. 7 for all field stars
-    order = np.argsort(fld.ids)
-    pos = np.clip(np.searchsorted(fld.ids[order], src_ids[pi]), 0, max(0, len(order) - 1))
-    found_in_field = fld.ids[order][pos] == src_ids[pi] if len(order) else np.zeros(len(pi), bool)
-    fidx = np.where(found_in_field, order[pos] if len(order) else -1, -1)
-    ok = fidx >= 0
-    if ok.sum() < config.min_common:
-        return independent(frame, "independent", f"only {int(ok.sum())} common stars are in the frame's catalog field")
-    start = fit_affine(fld.XY[fidx[ok]], det[di[ok]])
-    if not start:
-        return independent(frame, "independent", f"common stars: {start.reason}")
-    st = IdentifyStats()
-    sol = refine_solution(start, det, fld, shape, config.identify, n_trials=1, stats=st,
-                          recenter=False, det_flux=frame.flux, box=box)
-    if not sol:
-        return independent(frame, "independent", f"common stars did not verify: {sol.reason}")
-    res = _result_from_solution(frame, det, sol, "new", stats)
-    # a common star keeps its id only where eq. 7 with the refitted transform agrees
-    agree = res.ids[di] == src_ids[pi]
-    pi, di = pi[agree], di[agree]
-    res.methods[di] = "common"
-    row = np.full(len(det), -1)
-    row[sol.det_index] = np.arange(len(sol.det_index))
-    common_resid = sol.residual_px[row[di]]  # measured minus the refitted frame transform
-    raw_resid = det[di] - pred[pi]  # measured minus the reduction model
-    res.anchor = anchor
-    res.common_residual_px = common_resid
-    res.common_det_index = di
-    res.common_anchor_xy_px = src_xy[pi]
-    res.common_predicted_xy_px = pred[pi]
-    n = max(1, len(di))
-    res.stats.update({
-        "anchor": anchor,
-        "n_common": int(len(di)),
-        "n_new": int((res.methods == "new").sum()),
-        "common_residual_max_px": float(np.abs(common_resid).max()) if len(di) else 0.0,
-        "common_residual_rms_px": float(np.sqrt(np.einsum("ij,ij->", common_resid, common_resid) / n)),
-        "prediction_max_px": float(np.abs(raw_resid).max()) if len(di) else 0.0,
-        "prediction_rms_px": float(np.sqrt(np.einsum("ij,ij->", raw_resid, raw_resid) / n)),
-    })
-    return res
-
-
-def _anchor_cost(frame, anchor_frame, model, times_s) -> float:
-    """Expected mean displacement (px) between a frame and an anchor: Earth rotation plus the turn."""
-    dt = abs(times_s[frame.position] - times_s[anchor_frame.position])
-    drot = abs((frame.rotation_deg - anchor_frame.rotation_deg + 180) % 360 - 180)
-    shift_px = EARTH_ROTATION_RAD_S * dt * abs(np.cos(model.lat_rad)) * model.focal_length_px
-    return shift_px + np.deg2rad(drot) * 1500.0
 
 
 def _match_options(config: CycleConfig) -> dict:

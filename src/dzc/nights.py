@@ -22,7 +22,7 @@ from datetime import datetime, timedelta, timezone
 
 import numpy as np
 
-__all__ = ["AllanDeviation", "CycleRecord", "Estimate", "FrameRecord", "NightResult", "allan_deviation",
+__all__ = ["AllanDeviation", "CycleRecord", "Estimate", "FrameRecord", "NightResult", "allan_deviation", "format_night",
            "combine", "cycle_record", "group_nights", "night_key", "nights_from_documents"]
 
 #: Unnamed sites closer than this are one station (GNSS sites of one pillar agree to centimetres).
@@ -119,7 +119,8 @@ def cycle_record(doc: dict) -> CycleRecord:
         FrameRecord(mid_utc=when.get(f["position"]) or _iso(mid), lat_deg=f["corrected_lat_deg"],
                     lon_deg=f["corrected_lon_deg"], xi_arcsec=(f["corrected_lat_deg"] - geo_lat) * 3600.0,
                     eta_arcsec=_wrap_deg(f["corrected_lon_deg"] - geo_lon) * 3600.0 * cos_geo, used=bool(f.get("used")))
-        for f in st.get("frames", ()) if f.get("corrected_lat_deg") is not None and f.get("corrected_lon_deg") is not None)
+        for f in st.get("frames", ())
+        if f.get("corrected_lat_deg") is not None and f.get("corrected_lon_deg") is not None)
     return CycleRecord(
         ok=True, reason=None, lat_deg=st["lat_deg"], lon_deg=st["lon_deg"], lat_sigma_arcsec=st["lat_sigma_arcsec"],
         east_sigma_arcsec=st.get("east_sigma_arcsec") or st["lon_sigma_arcsec"] * math.cos(math.radians(st["lat_deg"])),
@@ -149,7 +150,11 @@ def combine(values, sigmas) -> Estimate:
     """Paule-Mandel mean of ``values`` with formal ``sigmas``: weights ``1/(s_i^2 + tau^2)``, ``tau^2`` such that
     ``sum w (v - mean)^2 = n - 1`` (0 when the formal sigmas already explain the scatter).
 
-    With fewer than 2 values no scatter can be estimated and the formal sigma is returned.
+    With fewer than 2 values no scatter can be estimated and the formal sigma is returned. Where a scatter
+    beyond the formal sigmas was found (``tau > 0``) it is itself estimated from the ``n`` values, so the
+    mean's error follows Student's t with ``n - 1`` degrees of freedom, whose variance is ``(n-1)/(n-3)``
+    times the normal one: the sigma is scaled by its square root (``sqrt(2)`` for ``n < 5``, where that
+    variance is infinite or as large) so that the z-scores of the nights have rms 1, not more.
     """
     v = np.asarray(values, float)
     s2 = np.asarray(sigmas, float) ** 2
@@ -158,7 +163,8 @@ def combine(values, sigmas) -> Estimate:
         return Estimate(math.nan, math.nan, math.nan, math.nan, 0)
     if n == 1:
         return Estimate(float(v[0]), float(math.sqrt(s2[0])), math.nan, math.nan, 1)
-    s2 = np.where(np.isfinite(s2) & (s2 > 0), s2, np.nanmedian(np.where(s2 > 0, s2, np.nan)) if np.any(s2 > 0) else 1e-6)
+    good = np.isfinite(s2) & (s2 > 0)  # a missing sigma: the others' median (or a tiny one when none has one)
+    s2 = np.where(good, s2, float(np.median(s2[good])) if good.any() else 1e-6)
 
     def excess(tau2: float) -> tuple[float, float, float]:
         w = 1.0 / (s2 + tau2)
@@ -178,7 +184,8 @@ def combine(values, sigmas) -> Estimate:
                 break
         tau2 = 0.5 * (lo + hi)
         _, mean, wsum = excess(tau2)
-    return Estimate(mean, float(1.0 / math.sqrt(wsum)), float(math.sqrt(tau2)), float(np.std(v, ddof=1)), n)
+    t_scale = (math.sqrt((n - 1) / (n - 3)) if n >= 5 else math.sqrt(2.0)) if tau2 > 0 else 1.0
+    return Estimate(mean, float(t_scale / math.sqrt(wsum)), float(math.sqrt(tau2)), float(np.std(v, ddof=1)), n)
 
 
 @dataclass(frozen=True)
@@ -387,3 +394,19 @@ def nights_from_documents(docs: list[dict], reject_suspect: bool = True) -> list
     records = [cycle_record(d) for d in docs]
     return [night_result(st, night, group, reject_suspect) for (st, night), group in group_nights(records).items()]
 
+
+
+def format_night(doc: dict) -> str:
+    """One console line of a station-night document (:meth:`NightResult.to_document`)."""
+    from .angles import format_dms
+
+    head = f"night {doc['night']} {doc['station']}: {doc['n_cycles']} cycles"
+    if doc["rejected_cycles"]:
+        head += f" ({len(doc['rejected_cycles'])} rejected)"
+    head += f", {doc['first_utc'][11:16]}..{doc['last_utc'][11:16]} UTC"
+    if not doc["n_cycles"]:
+        return head + "; no result"
+    return (f"{head}; Phi {format_dms(doc['lat_deg'], 3)} +- {doc['lat_sigma_arcsec']:.3f}\", "
+            f"Lambda {format_dms(doc['lon_deg'], 3)} +- {doc['lon_sigma_arcsec']:.3f}\"; "
+            f"xi {doc['xi_arcsec']:+.3f}\" +- {doc['xi_sigma_arcsec']:.3f}\", "
+            f"eta {doc['eta_arcsec']:+.3f}\" +- {doc['eta_sigma_arcsec']:.3f}\"")

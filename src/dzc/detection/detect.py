@@ -19,7 +19,7 @@ from .background import BackgroundMesh, bin2x2, estimate_background
 from .measure import FitContext, measure_candidates, psf_sigma_from_fits, split_blends
 from .psf import MIN_PSF_STARS, PsfModel, measure_psf
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
-from .segment import Candidates, find_candidates, label_regions, smooth121, trail_filter, trail_noise_factor
+from .segment import Candidates, find_candidates, label_regions, smooth121, trail_regions
 from .shapes import artefact_mask, classify_shapes, light_beside_artefacts, sharp_peaks
 from .windowed import in_saturated_wings, measure_windowed, shape_tests_windowed
 
@@ -44,6 +44,14 @@ SAT_RING_MAX = 0.3
 #: and with a dip of this fraction between them.
 TRAIL_SEPARATION_MAJOR = 2.0
 TRAIL_DIP_FRACTION = 0.2
+
+#: Stars under a hot pixel / cosmic ray are looked for when the PSF's neighbour ratio is at
+#: least this (sigma >~ 0.6 px).
+RESCUE_MIN_ORTH_RATIO = 0.3
+
+#: Stride of the subsample that shows a frame is not constant (the full min/max is needed only
+#: when that subsample is flat); the range is only a floor for noise-free synthetic data.
+CONSTANT_PROBE_STEP = 7
 
 #: At most this many above-threshold regions are examined (the largest).
 _MAX_REGIONS = 20000
@@ -172,8 +180,7 @@ def detect_stars(
     if not psf.elongated:
         cands = find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1)
     else:
-        regions = label_regions(trail_filter(smoothed, psf), mesh, threshold_sigma, max_regions=_MAX_REGIONS,
-                                noise_factor=trail_noise_factor(psf))
+        regions = trail_regions(smoothed, mesh, psf, threshold_sigma, max_regions=_MAX_REGIONS)
         # peaks of one trail are not separate stars: deblend only well beyond the trail's own extent
         cands = find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1,
                                 min_separation_px=TRAIL_SEPARATION_MAJOR * psf.major_px, dip_fraction=TRAIL_DIP_FRACTION)
@@ -221,7 +228,10 @@ def _as_frame(image) -> tuple[np.ndarray, np.ndarray, float]:
         fill = np.float32(np.median(img[finite][:: max(1, int(finite.sum()) // 100000)]))
         binned = bin2x2(np.where(finite, img, fill))
         del finite
-    bmin, bmax = float(binned.min()), float(binned.max())
+    probe = binned[::CONSTANT_PROBE_STEP, ::CONSTANT_PROBE_STEP]
+    bmin, bmax = float(probe.min()), float(probe.max())
+    if bmin == bmax:  # the sparse probe is flat: look at every pixel
+        bmin, bmax = float(binned.min()), float(binned.max())
     if bmin == bmax:
         raise DetectionError(f"image is constant (value {bmin / 4.0:g}); no noise to detect against")
     return img, binned, bmax - bmin
@@ -290,8 +300,9 @@ def _screen_artefacts(img: np.ndarray, grid, cands: Candidates, psf: PsfModel) -
     n_rejected = int(pre_sharp.sum())
     keep = ~pre_sharp
     x_new, y_new = cands.x_px.copy(), cands.y_px.copy()
-    # a star under a hot pixel / cosmic ray: keep a candidate on its unmasked light
-    sel = np.flatnonzero(pre_sharp)
+    # a star under a hot pixel / cosmic ray: keep a candidate on its unmasked light (a star of an
+    # undersampled PSF has too little light beside a hit for that: its "light" is the track's)
+    sel = np.flatnonzero(pre_sharp) if psf.orth_ratio >= RESCUE_MIN_ORTH_RATIO else np.zeros(0, dtype=np.int64)
     under, xu, yu = light_beside_artefacts(img, art, lvl[sel], sig[sel], xpk[sel], ypk[sel])
     keep[sel[under]] = True
     x_new[sel[under]], y_new[sel[under]] = xu[under], yu[under]

@@ -30,15 +30,13 @@ from scipy.sparse.csgraph import connected_components
 from .background import BackgroundMesh, FullResolutionGrid, interpolation_matrix
 
 __all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "Region", "find_candidates", "label_regions", "smooth121", "trail_filter",
-           "trail_noise_factor"]
+           "trail_noise_factor", "trail_regions"]
 
 #: rms of the normalised 3x3 binomial kernel: noise(smoothed) / noise(input) for white noise.
 SMOOTH_NOISE_FACTOR = 0.375
 _EIGHT = np.ones((3, 3), dtype=bool)
 #: Blocks (binned px) sharing one threshold value (the mesh boxes are ~64 binned px).
 THRESHOLD_BLOCK = 4
-#: Spacing (binned px) of the shifted copies summed by :func:`trail_filter`.
-TRAIL_STEP_BINNED = 1.5
 #: Regions of at most this many binned pixels hold one peak (no deblending search).
 _SMALL_AREA = 9
 
@@ -91,44 +89,69 @@ class Region:
 
 
 def _trail_offsets(psf) -> np.ndarray:
-    """Integer binned-pixel offsets (n, 2) (dx, dy) spread along the trail, centred on 0."""
-    length_b = 0.5 * psf.trail_px
-    # steps of ~TRAIL_STEP_BINNED: the binomial smoothing (+-1 binned px) fills the gaps
-    n = max(int(round(length_b / TRAIL_STEP_BINNED)) + 1, 1)
-    t = (np.arange(n) - 0.5 * (n - 1)) * (length_b / max(n - 1, 1))
+    """Integer offsets (n, 2) (dx, dy) of the coarse (4x4-binned) grid spread along the trail, centred on 0."""
+    length_c = 0.25 * psf.trail_px
+    n = max(int(round(length_c)) + 1, 1)
+    t = (np.arange(n) - 0.5 * (n - 1)) * (length_c / max(n - 1, 1))
     off = np.rint(np.column_stack([t * np.cos(psf.theta_rad), t * np.sin(psf.theta_rad)])).astype(int)
     return np.unique(off, axis=0)
 
 
-def trail_filter(smoothed16_binned: np.ndarray, psf) -> np.ndarray:
-    """The smoothed binned image averaged along the PSF's trail (edges replicated).
-
-    Together with the 3x3 binomial this is the matched filter of a trail of
-    ``psf.trail_px`` at ``psf.theta_rad``: a faint trailed star's light,
-    spread along the trail, is summed before the threshold.
-    """
+def trail_filter(coarse: np.ndarray, psf) -> np.ndarray:
+    """``coarse`` averaged along the PSF's trail (edges replicated): with the binomial smoothing
+    and the 2x2 sums before it, the matched filter of a trail of ``psf.trail_px`` at
+    ``psf.theta_rad``; a faint trailed star's light, spread along the trail, is summed."""
     off = _trail_offsets(psf)
     r = int(np.abs(off).max())
     if r == 0:
-        return smoothed16_binned
-    h, w = smoothed16_binned.shape
-    p = np.pad(smoothed16_binned, r, mode="edge")
-    out = np.zeros_like(smoothed16_binned)
-    for dx, dy in off:
+        return coarse
+    h, w = coarse.shape
+    p = np.pad(coarse, r, mode="edge")
+    (dx0, dy0), rest = off[0], off[1:]
+    out = p[r + dy0 : r + dy0 + h, r + dx0 : r + dx0 + w].copy()
+    for dx, dy in rest:
         out += p[r + dy : r + dy + h, r + dx : r + dx + w]
     out *= np.float32(1.0 / len(off))
     return out
 
 
 def trail_noise_factor(psf) -> float:
-    """rms of the combined (binomial x trail) kernel: noise(filtered) / noise(binned) for white noise."""
-    off = _trail_offsets(psf)
-    r = int(np.abs(off).max()) + 1
+    """rms of the combined kernel (binomial, 2x2 sum, trail average) in binned pixels:
+    noise(filtered) / noise(binned) for white noise."""
+    off = 2 * _trail_offsets(psf)
+    r = int(np.abs(off).max()) + 3
     k = np.zeros((2 * r + 1, 2 * r + 1))
     b = np.outer([1, 2, 1], [1, 2, 1]) / 16.0
     for dx, dy in off:
-        k[r + dy - 1 : r + dy + 2, r + dx - 1 : r + dx + 2] += b / len(off)
+        for i in (0, 1):
+            for j in (0, 1):
+                y, x = r + dy + i, r + dx + j
+                k[y - 1 : y + 2, x - 1 : x + 2] += b / len(off)
     return float(np.sqrt((k * k).sum()))
+
+
+def trail_regions(smoothed16_binned: np.ndarray, mesh: BackgroundMesh, psf, threshold_sigma: float,
+                  max_regions: int = 20000) -> list[Region]:
+    """Regions of the trail-filtered image, in binned-pixel coordinates like :func:`label_regions`.
+
+    The smoothed binned image is summed over 2x2 blocks (a trail of 20 px spans 5 of them) and
+    averaged along the trail (:func:`trail_filter`), thresholded against the mesh scaled to that
+    grid, and the regions are mapped back to the binned grid (each coarse pixel = 2x2 binned).
+    """
+    from .background import bin2x2
+
+    hb, wb = smoothed16_binned.shape
+    coarse = bin2x2(smoothed16_binned)
+    mesh_c = BackgroundMesh(4.0 * mesh.level_binned, mesh.sigma_binned, (mesh.centres_u - 0.5) / 2.0,
+                            (mesh.centres_v - 0.5) / 2.0, coarse.shape)
+    regs = label_regions(trail_filter(coarse, psf), mesh_c, threshold_sigma, max_regions, trail_noise_factor(psf))
+    out = []
+    for reg in regs:
+        sl_y = slice(2 * reg.slices[0].start, min(2 * reg.slices[0].stop, hb))
+        sl_x = slice(2 * reg.slices[1].start, min(2 * reg.slices[1].stop, wb))
+        m = np.repeat(np.repeat(reg.mask, 2, axis=0), 2, axis=1)[: sl_y.stop - sl_y.start, : sl_x.stop - sl_x.start]
+        out.append(Region((sl_y, sl_x), m))
+    return out
 
 
 def label_regions(
@@ -140,9 +163,9 @@ def label_regions(
 ) -> list[Region]:
     """Connected regions (8-connectivity) of the smoothed binned image above threshold.
 
-    ``smoothed16_binned`` is :func:`smooth121` with ``normalise=False`` (or
-    :func:`trail_filter` of it, whose noise is ``noise_factor`` of the binned
-    noise).  When few pixels are above threshold (the usual case) the regions
+    ``smoothed16_binned`` is :func:`smooth121` with ``normalise=False`` (or a
+    further filtered image, see :func:`trail_regions`, whose noise is
+    ``noise_factor`` of the binned noise).  When few pixels are above threshold (the usual case) the regions
     are found as connected components of the sparse pixel-adjacency graph,
     otherwise with ``scipy.ndimage.label``.  At most ``max_regions`` (the
     largest) are returned.

@@ -16,8 +16,9 @@ comes from the PSF's minor axis and ``L`` from a chi^2 scan over the brightest
 clean stars; per star the fit has flux, centre and a constant (local sky),
 solved by Gauss-Newton on the stamp (``image[y, x]`` sampled at pixel centres,
 with ``SUBSAMPLE`` x ``SUBSAMPLE`` points per pixel when the core is sharp).
-An elliptical PSF without a trail fits the same model with a short ``L``: a
-symmetric model of a symmetric star, so the centre stays unbiased.
+An elliptical PSF without a trail is fitted as an elliptical Gaussian
+(``L = 0``, its own sigma along the major axis) when that fits the bright stars
+better; either model is symmetric, so the centre stays unbiased.
 """
 
 from __future__ import annotations
@@ -31,12 +32,14 @@ __all__ = ["TrailModel", "fit_trails", "trail_model_for"]
 
 _SQRT2 = np.sqrt(2.0)
 _INV_SQRT2PI = 1.0 / np.sqrt(2.0 * np.pi)
-GN_ITERATIONS = 6
+GN_ITERATIONS = 5
 #: Cores sharper than this (px) are sampled on a SUBSAMPLE x SUBSAMPLE grid per pixel.
 SHARP_CORE_PX = 0.8
 SUBSAMPLE = 3
 #: Trail lengths scanned, as fractions of the moment estimate, and stars used.
-LENGTH_GRID = np.linspace(0.0, 1.2, 9)
+LENGTH_GRID = np.linspace(0.0, 1.2, 7)
+#: Major-axis sigmas of the elliptical alternative, as fractions of the moment estimate.
+ALONG_GRID = np.linspace(0.8, 1.2, 5)
 LENGTH_STARS = 10
 SCAN_ITERATIONS = 3
 _MIN_LENGTH_PX = 0.05
@@ -44,11 +47,13 @@ _MIN_LENGTH_PX = 0.05
 
 @dataclass(frozen=True)
 class TrailModel:
-    """Gaussian core sigma, trail length and direction (px, rad from +x toward +y)."""
+    """Gaussian core sigma (across the trail, and along it when ``along_sigma_px`` is set: an
+    elliptical core), trail length and direction (px, rad from +x toward +y)."""
 
     core_sigma_px: float
     length_px: float
     theta_rad: float
+    along_sigma_px: float | None = None
 
 
 def _profile(dx, dy, m: TrailModel):
@@ -59,6 +64,7 @@ def _profile(dx, dy, m: TrailModel):
     s = m.core_sigma_px
     g = np.exp(-0.5 * (v / s) ** 2) * (_INV_SQRT2PI / s)
     dg_dv = -v / (s * s) * g
+    s = s if m.along_sigma_px is None else m.along_sigma_px
     if m.length_px < _MIN_LENGTH_PX:
         h = np.exp(-0.5 * (w / s) ** 2) * (_INV_SQRT2PI / s)
         dh_dw = -w / (s * s) * h
@@ -133,20 +139,32 @@ def _system(d, wt, xs, ys, xy, flux, sky, m):
 
 
 def trail_model_for(psf, d, xs, ys, wt, xy0) -> TrailModel:
-    """The trail model of the frame: core from the PSF's minor axis, length by a chi^2 scan
-    over the given (brightest clean) stars' pixels (as for :func:`fit_trails`)."""
-    core = float(np.sqrt(max(psf.minor_px**2 - (1.0 / 12.0 if psf.minor_px >= SHARP_CORE_PX else 0.0), 0.09)))
+    """The trail model of the frame, by chi^2 over the given (brightest clean) stars' pixels (as for
+    :func:`fit_trails`): a round core (from the PSF's minor axis) with the trail length scanned, or an
+    elliptical Gaussian (no trail) with its major axis scanned, whichever fits better."""
+    box = 1.0 / 12.0 if psf.minor_px >= SHARP_CORE_PX else 0.0
+    core = float(np.sqrt(max(psf.minor_px**2 - box, 0.09)))
     guess = max(psf.trail_px, float(np.sqrt(max(12.0 * (psf.major_px**2 - psf.minor_px**2), 0.0))))
     if len(xy0) == 0 or guess < _MIN_LENGTH_PX:
         return TrailModel(core, guess, psf.theta_rad)
-    lengths = LENGTH_GRID * guess
-    chi = np.array([fit_trails(d, xs, ys, wt, xy0, TrailModel(core, L, psf.theta_rad), SCAN_ITERATIONS)[3].sum()
-                    for L in lengths])
-    k = int(np.argmin(chi))
-    best = lengths[k]
-    if 0 < k < len(lengths) - 1:  # parabola through the minimum and its neighbours
+    major = float(np.sqrt(max(psf.major_px**2 - box, 0.09)))
+    trails = [TrailModel(core, float(L), psf.theta_rad) for L in LENGTH_GRID * guess]
+    ellipses = [TrailModel(core, 0.0, psf.theta_rad, float(f * major)) for f in ALONG_GRID]
+    chi = [fit_trails(d, xs, ys, wt, xy0, m, SCAN_ITERATIONS)[3].sum() for m in trails + ellipses]
+    nt = len(trails)
+    if min(chi[nt:]) < min(chi[:nt]):
+        k = int(np.argmin(chi[nt:]))
+        return TrailModel(core, 0.0, psf.theta_rad, _parabola_min(ALONG_GRID * major, chi[nt:], k))
+    k = int(np.argmin(chi[:nt]))
+    return TrailModel(core, _parabola_min(LENGTH_GRID * guess, chi[:nt], k), psf.theta_rad)
+
+
+def _parabola_min(grid: np.ndarray, chi: list, k: int) -> float:
+    """Minimum of the parabola through the scan's minimum ``k`` and its neighbours (evenly spaced grid)."""
+    best = float(grid[k])
+    if 0 < k < len(grid) - 1:
         c0, c1, c2 = chi[k - 1], chi[k], chi[k + 1]
         den = c0 - 2 * c1 + c2
         if den > 0:
-            best = lengths[k] + 0.5 * (c0 - c2) / den * (lengths[1] - lengths[0])
-    return TrailModel(core, float(max(best, 0.0)), psf.theta_rad)
+            best += 0.5 * (c0 - c2) / den * float(grid[1] - grid[0])
+    return max(best, 0.0)

@@ -57,7 +57,7 @@ SAME_STAR_RADIUS = 3.0
 WING_RADIUS = 8.0
 WING_FLUX_FRACTION = 0.02
 #: Adaptive-moment iterations for each candidate's shape (started from the PSF's: a rough shape will do).
-SHAPE_ITERATIONS = 3
+SHAPE_ITERATIONS = 2
 #: Shape tests are applied from this SNR up.
 SHAPE_MIN_SNR = 10.0
 
@@ -276,9 +276,10 @@ def in_saturated_wings(out: dict, psf: PsfModel) -> np.ndarray:
 
 
 def shape_tests_windowed(out: dict, psf: PsfModel) -> tuple[np.ndarray, np.ndarray]:
-    """(sharp, streak) masks: thinner than the PSF; longer or broader than it (SNR >= SHAPE_MIN_SNR)."""
+    """(sharp, streak) masks: thinner than the PSF (a hot pixel, a track: at any SNR, its minor axis
+    is ~0); longer or broader than it (from SNR >= SHAPE_MIN_SNR, where moments are reliable)."""
     sig = (out["snr"] >= SHAPE_MIN_SNR) & ~out["saturated"]
     with np.errstate(invalid="ignore"):
-        sharp = sig & (out["cand_minor"] < THIN_FRACTION * psf.minor_px)
+        sharp = ~out["saturated"] & (out["cand_minor"] < THIN_FRACTION * psf.minor_px)
         streak = sig & ~sharp & ((out["cand_major"] > LONG_FACTOR * psf.major_px) | (out["cand_minor"] > BROAD_FACTOR * psf.minor_px))
     return sharp, streak

@@ -10,7 +10,7 @@ import numpy as np
 from ..astrometry import (CONE_MARGIN_RAD, Corrections, Instant, Site, astrom_for, observed_enu_propagated, propagate,
                           zenith_icrs)
 from ..camera import CameraModel, rotation_about
-from ..catalog import Catalog
+from ..catalog import Catalog, rows_of_ids
 from ..units import DEG, EARTH_ROTATION_RAD_S
 
 
@@ -41,6 +41,11 @@ class FieldStars:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def index_of_id(self, ids) -> np.ndarray:
+        """Indices of catalog ids in this field (``-1`` where not in it): :func:`dzc.catalog.rows_of_ids`."""
+        order = np.argsort(self.ids, kind="stable")
+        return rows_of_ids(order, self.ids[order], ids)
 
     def about(self, center_enu: np.ndarray) -> "FieldStars":
         """The same stars with their theoretical coordinates about another tangent point."""

@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from .field import FieldStars, tangent_basis
 from .matching import match_unique
-from .transform import AffineTransform, FitFailure, fit_affine, fit_similarity, similarity_batch
+from .transform import AffineTransform, FitFailure, fit_affine, fit_similarity, rms_px, similarity_batch
 from .triangles import TriangleIndex, build_triangles
 from .verify import log10_false_alarm
 
@@ -106,7 +106,7 @@ class FrameSolution:
 
     @property
     def rms_px(self) -> float:
-        return float(np.sqrt(np.mean(np.sum(self.residual_px**2, axis=1)))) if self.n_matched else float("nan")
+        return rms_px(self.residual_px)
 
     @property
     def azimuth_deg(self) -> float:
@@ -139,38 +139,72 @@ def _inside(xy: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     return (xy[:, 0] >= lo[0]) & (xy[:, 0] <= hi[0]) & (xy[:, 1] >= lo[1]) & (xy[:, 1] <= hi[1])
 
 
-def refine_solution(
-    transform: AffineTransform,
-    det_xy: np.ndarray,
-    field: FieldStars,
-    shape_px: tuple[int, int],
-    config: IdentifyConfig,
-    det_tree: cKDTree | None = None,
-    coarse_radius_px: float | None = None,
-    n_trials: int = 1,
-    stats: IdentifyStats | None = None,
-    recenter: bool = True,
-    det_flux: np.ndarray | None = None,
-    box: tuple[np.ndarray, np.ndarray] | None = None,
-) -> FrameSolution | IdentificationFailure:
+@dataclass(frozen=True)
+class RefineOptions:
+    """How :func:`refine_solution` proceeds from its rough transform.
+
+    Attributes
+    ----------
+    coarse_radius_px : float or None
+        A first match at this radius (a transform from triangles), before the eq. 7 radius.
+    n_trials : int
+        Hypotheses tried before this one (the false-alarm probability counts them).
+    recenter : bool
+        Move the tangent plane to the matched stars before the last refit (a prior pointing far off);
+        without, one match-and-refit at the eq. 7 radius follows the given transform.
+    box : (lo, hi) or None
+        The frame's :func:`detection_box` when the caller has it.
+    det_tree : scipy.spatial.cKDTree or None
+        A tree of the detections, when the caller has one.
+    """
+
+    coarse_radius_px: float | None = None
+    n_trials: int = 1
+    recenter: bool = True
+    box: tuple[np.ndarray, np.ndarray] | None = None
+    det_tree: cKDTree | None = None
+
+
+#: the residual rms of a verified frame may be this many times the 2-D centroid noise
+MAX_RMS_OVER_NOISE = 2.5
+
+
+def refine_solution(transform: AffineTransform, det_xy: np.ndarray, field: FieldStars, shape_px: tuple[int, int],
+                    config: IdentifyConfig, options: RefineOptions = RefineOptions(), *,
+                    stats: IdentifyStats | None = None,
+                    det_flux: np.ndarray | None = None) -> FrameSolution | IdentificationFailure:
     """From a rough transform: predict every field star (eq. 7), match, refit, screen, verify.
 
-    With ``recenter`` the tangent plane is moved to the frame centre before the
-    last refit (needed when the prior pointing is far off); without it, one
-    match-and-refit at the eq. 7 radius follows the given transform. The
-    matches are then screened star by star (:func:`screen_matches`) with the
-    residual scatter the fit itself shows and, given ``det_flux``, with the
-    catalog magnitudes.
+    The matches are screened star by star (:func:`screen_matches`) with the residual scatter the
+    fit itself shows and, given ``det_flux``, with the catalog magnitudes; then the frame is
+    verified (enough stars, residuals at the noise, a small chance-match probability).
+    ``options`` (:class:`RefineOptions`) says how to start.
     """
     stats = stats or IdentifyStats()
-    tree = det_tree  # match_unique builds one only for large sets
     radius = config.match_radius_px
-    radii = ([coarse_radius_px] if coarse_radius_px else []) + [radius] + ([radius] if recenter else [])
+    fitted = _match_and_refit(transform, det_xy, field, radius, options, stats)
+    if not isinstance(fitted, tuple):
+        return fitted
+    transform, current_field, pi, di = fitted
+    keep = screen_matches(det_xy[di] - transform.apply(current_field.XY[pi]), radius,
+                          None if det_flux is None else np.asarray(det_flux, float)[di], current_field.mag[pi])
+    if not keep.all() and keep.sum() >= 4:
+        pi, di = pi[keep], di[keep]
+        transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
+    box = detection_box(det_xy, shape_px) if options.box is None else options.box
+    return _verify(transform, current_field, det_xy, (pi, di), config, box, options.n_trials, stats)
+
+
+def _match_and_refit(transform, det_xy, field, radius, options: RefineOptions, stats: IdentifyStats):
+    """Match at the coarse radius (if any), then at eq. 7's, refitting each time (and re-centring the
+    tangent plane before the last with ``recenter``). Returns ``(transform, field, pi, di)`` or a failure."""
+    radii = ([options.coarse_radius_px] if options.coarse_radius_px else []) + [radius] + (
+        [radius] if options.recenter else [])
     current_field = field
     matches = None
     for step, r in enumerate(radii):
         pred = transform.apply(current_field.XY)
-        pi, di, _d = match_unique(pred, det_xy, r, tree)
+        pi, di, _d = match_unique(pred, det_xy, r, options.det_tree)  # match_unique builds a tree for large sets
         if len(pi) < 4:
             return IdentificationFailure(
                 f"only {len(pi)} stars match the predicted field within {r:.1f} px", stats,
@@ -180,7 +214,7 @@ def refine_solution(
             return IdentificationFailure(fit.reason, stats)
         transform = fit
         matches = (pi, di)
-        if recenter and step == len(radii) - 2:
+        if options.recenter and step == len(radii) - 2:
             # re-centre the tangent plane on the matched stars: a prior pointing off
             # by 0.5 deg would otherwise leave ~0.5 px of projective error (their mean,
             # not the sensor centre, so star lists with another origin work too)
@@ -189,31 +223,32 @@ def refine_solution(
             new_center = tangent_basis(current_field.center_enu).T @ np.array([c_tan[0], c_tan[1], 1.0])
             current_field = current_field.about(new_center)
             transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
+    return (transform, current_field) + matches
+
+
+def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, n_trials: int,
+            stats: IdentifyStats) -> FrameSolution | IdentificationFailure:
+    """The frame's verdict: enough stars, an rms at the centroid noise, a small chance-match probability."""
     pi, di = matches
-    keep = screen_matches(det_xy[di] - transform.apply(current_field.XY[pi]), radius,
-                          None if det_flux is None else np.asarray(det_flux, float)[di], current_field.mag[pi])
-    if not keep.all() and keep.sum() >= 4:
-        pi, di = pi[keep], di[keep]
-        transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
-    pred = transform.apply(current_field.XY)
-    box = detection_box(det_xy, shape_px) if box is None else box
+    radius = config.match_radius_px
+    pred = transform.apply(field.XY)
     inside = _inside(pred, box)
     n_pred = int(inside.sum())
     residual = det_xy[di] - pred[pi]
     n = len(pi)
     area = float(np.prod(np.maximum(box[1] - box[0], 1.0)))
     lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, n_trials)
-    rms = float(np.sqrt(np.einsum("ij,ij->", residual, residual) / max(1, len(residual))))
+    rms = rms_px(residual)
     diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa}
     if n < config.min_matches:
         return IdentificationFailure(f"only {n} stars identified (need {config.min_matches})", stats, diag)
-    if rms > 2.5 * config.centroid_sigma_px * np.sqrt(2.0):
+    if rms > MAX_RMS_OVER_NOISE * config.centroid_sigma_px * np.sqrt(2.0):
         return IdentificationFailure(f"residual rms {rms:.2f} px is inconsistent with centroid noise "
                                      f"{config.centroid_sigma_px} px", stats, diag)
     if lfa > config.max_log10_false_alarm:
         return IdentificationFailure(f"chance-match probability 10^{lfa:.1f} is too high", stats, diag)
     oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius)
-    return FrameSolution(transform, current_field, di, pi, residual, n_pred, lfa, stats, od, oi, ores)
+    return FrameSolution(transform, field, di, pi, residual, n_pred, lfa, stats, od, oi, ores)
 
 
 #: An outlier star may lie this many eq. 7 radii from its prediction (4.5 px at the default 0.3 px noise).
@@ -359,7 +394,9 @@ def _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats, de
     for parity in (1, -1):
         params, rms = similarity_batch(cat_pts, det_pts, parity)
         scale = np.hypot(params[:, 0], params[:, 1])
-        ok = (rms <= eps) & (np.abs(scale - 1.0) <= config.focal_tolerance)
+        # sqrt(2) eps: the 3-point rms has 1 degree of freedom (residual_rms); the test is the one it
+        # always was, sum of squared residuals <= 2 eps^2
+        ok = (rms <= np.sqrt(2.0) * eps) & (np.abs(scale - 1.0) <= config.focal_tolerance)
         if not ok.any():
             continue
         idx = np.nonzero(ok)[0]
@@ -389,8 +426,9 @@ def _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats, de
     if not start:
         return IdentificationFailure(start.reason, stats)
     coarse = max(4.0 * config.match_radius_px, 6.0)
-    return refine_solution(start, det_xy, field, shape_px, config, coarse_radius_px=coarse,
-                           n_trials=max(1, stats.triangle_comparisons), stats=stats, det_flux=det_flux)
+    return refine_solution(start, det_xy, field, shape_px, config,
+                           RefineOptions(coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons)),
+                           stats=stats, det_flux=det_flux)
 
 
 def _cluster(params: np.ndarray, parity: int, shape_px: tuple[int, int]) -> tuple[int, np.ndarray]:

@@ -75,77 +75,121 @@ class AffineTransform:
         return float(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))
 
 
+#: parameters of the two fits: the degrees of freedom :func:`residual_rms` takes out
+AFFINE_PARAMS = 6
+SIMILARITY_PARAMS = 4
+#: a fit whose points' spread (determinant of the centred normal matrix) is below this fraction of
+#: its squared trace is degenerate (collinear points)
+COLLINEAR_TOLERANCE = 1e-9
+
+
+def residual_rms(sum_sq, n, n_params: int = 0):
+    """The one residual rms of dzc: 2-D rms per star, the fitted parameters' degrees of freedom taken out.
+
+    ``sqrt(sum_sq / (n - n_params / 2))`` for ``n`` stars whose squared 2-D residuals sum to
+    ``sum_sq`` (each star has 2 coordinates, so a fit of ``p`` parameters takes ``p / 2`` stars'
+    worth); ``n_params = 0`` for residuals against a transform fitted elsewhere. Works on arrays
+    (batches of fits); the denominator is at least 1 (an exact fit has rms 0).
+    """
+    return np.sqrt(np.asarray(sum_sq, float) / np.maximum(np.asarray(n, float) - n_params / 2, 1.0))
+
+
+def rms_px(residual: np.ndarray, n_params: int = 0) -> float:
+    """:func:`residual_rms` of an ``(n, 2)`` array of residuals (pixels); NaN for none."""
+    r = np.asarray(residual, float).reshape(-1, 2)
+    if len(r) == 0:
+        return float("nan")
+    return float(residual_rms(np.einsum("ij,ij->", r, r), len(r), n_params))
+
+
+def affine_batch(XY: np.ndarray, xy: np.ndarray, w: np.ndarray):
+    """Weighted affine least squares of many point sets at once (seed eq. 6).
+
+    Parameters
+    ----------
+    XY, xy : (F, S, 2) arrays
+        Tangent-plane and pixel coordinates, padded to ``S`` points per set.
+    w : (F, S) array
+        Weights (0 for padding).
+
+    Returns
+    -------
+    coef : (F, 3, 2)
+        Rows: coefficients of the centred ``X``, ``Y`` and the constant; columns ``x``, ``y``.
+    inv_normal : (F, 3, 3)
+        Inverse normal matrix (identity where degenerate).
+    center : (F, 2)
+        The weighted mean ``XY`` the design is centred on.
+    good : (F,) bool
+        At least 3 points, not collinear.
+    design : (F, S, 3)
+    """
+    n = (w > 0).sum(axis=1)
+    sw = w.sum(axis=1)
+    center = np.einsum("fs,fsi->fi", w, XY) / np.maximum(sw, 1e-300)[:, None]
+    design = np.concatenate([XY - center[:, None, :], np.ones(w.shape + (1,))], axis=-1)
+    normal = np.einsum("fsi,fs,fsj->fij", design, w, design)
+    spread = normal[:, 0, 0] * normal[:, 1, 1] - normal[:, 0, 1] ** 2
+    good = (n >= 3) & (spread > COLLINEAR_TOLERANCE * (normal[:, 0, 0] + normal[:, 1, 1]) ** 2)
+    normal[~good] = np.eye(3)
+    inv_normal = np.linalg.inv(normal)
+    coef = inv_normal @ np.einsum("fsi,fs,fsk->fik", design, w, xy)
+    return coef, inv_normal, center, good, design
+
+
 def fit_affine(XY: np.ndarray, xy: np.ndarray, weights: np.ndarray | None = None) -> AffineTransform | FitFailure:
-    """Least-squares affine transform (6 parameters) from >= 3 point pairs (seed eq. 6)."""
+    """Least-squares affine transform (6 parameters) from >= 3 point pairs (seed eq. 6).
+
+    One point set of :func:`affine_batch`; ``rms_px`` is :func:`residual_rms` with the 6 parameters.
+    """
     XY = np.asarray(XY, float)
     xy = np.asarray(xy, float)
     n = len(XY)
     if n < 3:
         return FitFailure(f"an affine fit needs 3 stars, got {n}", n)
     w = np.ones(n) if weights is None else np.asarray(weights, float)
-    sw = w.sum()
-    center = (w @ XY) / sw
-    P = XY - center
-    wP = P * w[:, None]
-    # normal equations on centred coordinates: the offset decouples, leaving a 2x2 system
-    sxx, sxy, syy = wP[:, 0] @ P[:, 0], wP[:, 0] @ P[:, 1], wP[:, 1] @ P[:, 1]
-    det = sxx * syy - sxy * sxy
-    if det <= 1e-9 * (sxx + syy) ** 2:
+    coef, _inv, center, good, _design = affine_batch(XY[None], xy[None], w[None])
+    if not good[0]:
         return FitFailure("the stars of the affine fit are collinear", n)
-    rhs = wP.T @ xy  # (2, 2): rows X, Y; columns x, y
-    inv = np.array([[syy, -sxy], [-sxy, sxx]]) / det
-    coef2 = inv @ rhs  # rows: coefficients of P_x, P_y; columns: x, y
-    mean_xy = (w @ xy) / sw
-    coef = np.vstack([coef2, mean_xy])
-    matrix = coef[:2].T
-    offset = coef[2] - matrix @ center
+    matrix = coef[0, :2].T
+    offset = coef[0, 2] - matrix @ center[0]
     resid = xy - (XY @ matrix.T + offset)
-    # 2-D rms per star with the 6 fitted parameters taken out (2n - 6 degrees of freedom)
-    rms = float(np.sqrt(np.sum(resid**2) / (n - 3))) if n > 3 else 0.0
-    return AffineTransform(matrix, offset, rms, n)
+    return AffineTransform(matrix, offset, rms_px(resid, AFFINE_PARAMS), n)
 
 
 def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int) -> AffineTransform | FitFailure:
-    """Least-squares similarity (rotation, scale, shift) with the given parity (+1 or -1)."""
+    """Least-squares similarity (rotation, scale, shift) with the given parity (+1 or -1).
+
+    One point set of :func:`similarity_batch`; ``rms_px`` is :func:`residual_rms` with the 4 parameters.
+    """
     XY = np.asarray(XY, float)
     xy = np.asarray(xy, float)
     n = len(XY)
     if n < 2:
         return FitFailure(f"a similarity fit needs 2 stars, got {n}", n)
-    X, Y = XY[:, 0], XY[:, 1] * parity
-    mX, mY = X.sum() / n, Y.sum() / n
-    mx, my = xy[:, 0].sum() / n, xy[:, 1].sum() / n
-    P, Q, p, q = X - mX, Y - mY, xy[:, 0] - mx, xy[:, 1] - my
-    denom = P @ P + Q @ Q
-    if denom == 0:
+    if not np.any(XY != XY[0]):
         return FitFailure("the stars of the similarity fit coincide", n)
-    a = (P @ p + Q @ q) / denom
-    b = (P @ q - Q @ p) / denom
-    matrix = np.array([[a, -b * parity], [b, a * parity]])
-    offset = np.array([mx - (a * mX - b * mY), my - (b * mX + a * mY)])
-    if n > 2:
-        rx, ry = p - (a * P - b * Q), q - (b * P + a * Q)
-        rms = float(np.sqrt((rx @ rx + ry @ ry) / (n - 2)))
-    else:
-        rms = 0.0
-    return AffineTransform(matrix, offset, rms, n)
+    params, rms = similarity_batch(XY[None], xy[None], parity)
+    fit = similarity_from_params(params[0], parity)
+    return AffineTransform(fit.matrix, fit.offset, float(rms[0]) if n > 2 else 0.0, n)
 
 
 def similarity_batch(XY: np.ndarray, xy: np.ndarray, parity: int) -> tuple[np.ndarray, np.ndarray]:
-    """Similarity fits of many 3-point correspondences at once.
+    """Similarity fits of many point correspondences at once (triangles: 3 points each).
 
     Parameters
     ----------
-    XY, xy : (K, 3, 2) arrays
+    XY, xy : (K, N, 2) arrays
     parity : +1 or -1
 
     Returns
     -------
     params : (K, 4) array ``[a, b, tx, ty]`` with ``x = a X - b Y' + tx``,
         ``y = b X + a Y' + ty`` and ``Y' = parity * Y``
-    rms_px : (K,) residual rms per correspondence
+    rms_px : (K,) :func:`residual_rms` of each fit (4 parameters)
     """
     XY = np.asarray(XY, float).copy()
+    xy = np.asarray(xy, float)
     XY[..., 1] *= parity
     mX = XY.mean(axis=1, keepdims=True)
     mx = xy.mean(axis=1, keepdims=True)
@@ -155,12 +199,13 @@ def similarity_batch(XY: np.ndarray, xy: np.ndarray, parity: int) -> tuple[np.nd
     b = np.sum(P[..., 0] * p[..., 1] - P[..., 1] * p[..., 0], axis=1) / denom
     px = a[:, None] * P[..., 0] - b[:, None] * P[..., 1]
     py = b[:, None] * P[..., 0] + a[:, None] * P[..., 1]
-    rms = np.sqrt(np.sum((px - p[..., 0]) ** 2 + (py - p[..., 1]) ** 2, axis=1) / 2.0)
+    rms = residual_rms(np.sum((px - p[..., 0]) ** 2 + (py - p[..., 1]) ** 2, axis=1), XY.shape[1], SIMILARITY_PARAMS)
     tx = mx[:, 0, 0] - (a * mX[:, 0, 0] - b * mX[:, 0, 1])
     ty = mx[:, 0, 1] - (b * mX[:, 0, 0] + a * mX[:, 0, 1])
     return np.column_stack([a, b, tx, ty]), rms
 
 
 def similarity_from_params(params: np.ndarray, parity: int) -> AffineTransform:
+    """The :class:`AffineTransform` of one row of :func:`similarity_batch`'s ``params``."""
     a, b, tx, ty = params
     return AffineTransform(np.array([[a, -b], [b, a]]) @ np.diag([1.0, float(parity)]), np.array([tx, ty]))

@@ -89,9 +89,23 @@ def frame_times(cycle: CycleInput, manifest: Manifest) -> dict:
 
 
 def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[CycleInput, Manifest, dict]:
-    """Read a manifest and its frames. Returns the cycle input, the manifest and I/O stats.
+    """Read a manifest and its frames: star lists read, the stars of images detected.
 
-    ``progress``, if given, is called with a note after each frame is read.
+    Parameters
+    ----------
+    path_or_manifest : path-like or dzc.io.manifest.Manifest
+        A manifest file (JSON or TOML) or one already loaded.
+    progress : callable, optional
+        Called with a note after each frame is read.
+
+    Returns
+    -------
+    cycle : dzc.cycle.CycleInput
+        The measurements (a frame that could not be read or has no stars carries its ``failure``).
+    manifest : dzc.io.manifest.Manifest
+    io_stats : dict
+        ``detect_ms`` (detection time), ``n_images``, ``frame_times`` (per position: ``mid_utc``,
+        ``start_utc``, ``exposure_s`` where known).
 
     Raises
     ------

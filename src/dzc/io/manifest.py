@@ -164,6 +164,16 @@ def detection_section(path, section, where: str = "detection") -> tuple[Detectio
 def load_manifest(path: str | Path) -> Manifest:
     """Read and validate a manifest.
 
+    Parameters
+    ----------
+    path : path-like
+        A JSON or TOML manifest (``README.md``, schema ``dzc/data/manifest.schema.json``); the files
+        it names are relative to its folder.
+
+    Returns
+    -------
+    Manifest
+
     Raises
     ------
     InputError
@@ -177,11 +187,27 @@ def manifest_from_document(doc: dict, path: str | Path) -> Manifest:
     """Validate a manifest already parsed (``dzc manifest`` builds them in memory).
 
     ``path`` names the document in errors; relative file names are relative to its folder.
+    Unknown keys are reported first (a typo before the missing value it causes), the
+    schema last (:mod:`dzc.io.schema`).
     """
     path = Path(path)
-    base = path.parent
     check_unknown_keys(path, doc)
+    site = _site(path, doc)
+    camera = _camera(path, doc)
+    catalog = doc.get("catalog", "hip2")
+    if not isinstance(catalog, str) or catalog not in CATALOG_NAMES:
+        raise InputError(path, f"unknown catalog {_short(catalog)} (choose {', '.join(CATALOG_NAMES)})", "catalog")
+    mag_limit = _number(path, doc, "mag_limit", "manifest", required=False)
+    detection, detection_doc = detection_section(path, doc.get("detection"))
+    frames = _frames(path, doc)
+    anchors = _anchors(path, doc, {f.position for f in frames})
+    check_consistency(path, doc, camera.width_px, camera.height_px)
+    check_schema(path, doc)
+    return Manifest(path, site, camera, catalog, tuple(sorted(frames, key=lambda f: f.position)), anchors, mag_limit,
+                    detection, detection_doc, **_tilt_settings(path, doc), **_quality_settings(path, doc))
 
+
+def _site(path: Path, doc: dict) -> Site:
     s = _section(path, doc, "site")
     lat = _number(path, s, "lat_deg", "site")
     lon = _number(path, s, "lon_deg", "site")
@@ -192,8 +218,10 @@ def manifest_from_document(doc: dict, path: str | Path) -> Manifest:
         raise InputError(path, f"{lon} is outside [-360, 360]", "site.lon_deg")
     if not -1000 <= height <= 10000:
         raise InputError(path, f"{height} m is impossible", "site.height_m")
-    site = Site.from_deg(lat, lon, height)
+    return Site.from_deg(lat, lon, height)
 
+
+def _camera(path: Path, doc: dict) -> CameraModel:
     c = _section(path, doc, "camera")
     pp = c.get("principal_point_px")
     if pp is not None:
@@ -206,7 +234,7 @@ def manifest_from_document(doc: dict, path: str | Path) -> Manifest:
         if val != int(val):
             raise InputError(path, f"{val} is not a whole number of pixels", f"camera.{key}")
     try:
-        camera = CameraModel(
+        return CameraModel(
             focal_length_mm=_number(path, c, "focal_length_mm", "camera"),
             pixel_size_um=_number(path, c, "pixel_size_um", "camera"),
             width_px=int(width),
@@ -217,84 +245,91 @@ def manifest_from_document(doc: dict, path: str | Path) -> Manifest:
     except CameraError as exc:
         raise InputError(path, str(exc).replace("camera ", "", 1), "camera") from None
 
-    catalog = doc.get("catalog", "hip2")
-    if not isinstance(catalog, str) or catalog not in CATALOG_NAMES:
-        raise InputError(path, f"unknown catalog {_short(catalog)} (choose {', '.join(CATALOG_NAMES)})", "catalog")
-    mag_limit = _number(path, doc, "mag_limit", "manifest", required=False)
-    detection, detection_doc = detection_section(path, doc.get("detection"))
 
+def _frames(path: Path, doc: dict) -> list[FrameEntry]:
     frames_doc = doc.get("frames")
     if not isinstance(frames_doc, list) or not frames_doc:
         raise InputError(path, "expected a non-empty list of frames", "frames")
     frames = []
     seen = set()
     for i, fd in enumerate(frames_doc):
-        where = f"frames[{i}]"
-        if not isinstance(fd, dict):
-            raise InputError(path, f"expected an object, got {type(fd).__name__}", where)
-        pos = fd.get("position")
-        if isinstance(pos, bool) or not isinstance(pos, int):
-            raise InputError(path, f"{_short(pos)} is not an integer", f"{where}.position")
-        if pos in seen:
-            raise InputError(path, f"position {pos} appears twice", f"{where}.position")
-        seen.add(pos)
-        time_utc = _time_string(fd.get("time_utc"))
-        if time_utc is not None:
-            if not isinstance(time_utc, str):
-                raise InputError(path, f"{_short(time_utc)} is not an ISO 8601 string", f"{where}.time_utc")
-            try:
-                instant_from_iso(time_utc)
-            except TimeError as exc:
-                raise InputError(path, str(exc), f"{where}.time_utc") from None
-        rot = _number(path, fd, "rotation_deg", where)
-        exposure_s = _number(path, fd, "exposure_s", where, required=False)
-        if exposure_s is not None and not 0 <= exposure_s <= 86400:
-            raise InputError(path, f"{exposure_s} s is not an exposure length", f"{where}.exposure_s")
-        tilt = fd.get("tilt_arcsec")
-        if tilt is not None:
-            if not (isinstance(tilt, list) and len(tilt) == 2):
-                raise InputError(path, f"{_short(tilt)} must be [m, n] in arcsec", f"{where}.tilt_arcsec")
-            tilt = tuple(_finite(path, v, f"{where}.tilt_arcsec") for v in tilt)
-            for v in tilt:
-                if abs(v) > 3600:
-                    raise InputError(path, f"{v} arcsec is beyond an inclinometer's range", f"{where}.tilt_arcsec")
-        stars = _file_name(path, fd.get("stars"), f"{where}.stars")
-        image = _file_name(path, fd.get("image"), f"{where}.image")
-        if stars is None and image is None:
-            raise InputError(path, "needs \"stars\" (CSV) or \"image\" (FITS)", where)
-        if time_utc is None and image is None:
-            raise InputError(path, "missing (needed for a star list)", f"{where}.time_utc")
-        plane = fd.get("plane")
-        if plane is not None and (isinstance(plane, bool) or not isinstance(plane, int)):
-            raise InputError(path, f"{_short(plane)} is not an integer", f"{where}.plane")
-        hdu = fd.get("hdu")
-        if hdu is not None and (isinstance(hdu, bool) or not isinstance(hdu, (int, str))):
-            raise InputError(path, f"{_short(hdu)} is not an HDU index or name", f"{where}.hdu")
-        frames.append(
-            FrameEntry(
-                position=pos,
-                time_utc=time_utc,
-                rotation_deg=rot,
-                tilt_arcsec=tilt,
-                stars_path=(base / stars) if stars is not None else None,
-                image_path=(base / image) if image is not None else None,
-                image_hdu=hdu,
-                image_plane=plane,
-                exposure_s=exposure_s,
-            )
-        )
+        frame = _frame(path, fd, f"frames[{i}]")
+        if frame.position in seen:
+            raise InputError(path, f"position {frame.position} appears twice", f"frames[{i}].position")
+        seen.add(frame.position)
+        frames.append(frame)
+    return frames
+
+
+def _frame(path: Path, fd, where: str) -> FrameEntry:
+    """One entry of ``frames``; ``where`` (``frames[i]``) names it in errors."""
+    if not isinstance(fd, dict):
+        raise InputError(path, f"expected an object, got {type(fd).__name__}", where)
+    pos = fd.get("position")
+    if isinstance(pos, bool) or not isinstance(pos, int):
+        raise InputError(path, f"{_short(pos)} is not an integer", f"{where}.position")
+    time_utc = _time_string(fd.get("time_utc"))
+    if time_utc is not None:
+        if not isinstance(time_utc, str):
+            raise InputError(path, f"{_short(time_utc)} is not an ISO 8601 string", f"{where}.time_utc")
+        try:
+            instant_from_iso(time_utc)
+        except TimeError as exc:
+            raise InputError(path, str(exc), f"{where}.time_utc") from None
+    rot = _number(path, fd, "rotation_deg", where)
+    exposure_s = _number(path, fd, "exposure_s", where, required=False)
+    if exposure_s is not None and not 0 <= exposure_s <= 86400:
+        raise InputError(path, f"{exposure_s} s is not an exposure length", f"{where}.exposure_s")
+    tilt = _tilt_reading(path, fd.get("tilt_arcsec"), f"{where}.tilt_arcsec")
+    stars = _file_name(path, fd.get("stars"), f"{where}.stars")
+    image = _file_name(path, fd.get("image"), f"{where}.image")
+    if stars is None and image is None:
+        raise InputError(path, "needs \"stars\" (CSV) or \"image\" (FITS)", where)
+    if time_utc is None and image is None:
+        raise InputError(path, "missing (needed for a star list)", f"{where}.time_utc")
+    plane = fd.get("plane")
+    if plane is not None and (isinstance(plane, bool) or not isinstance(plane, int)):
+        raise InputError(path, f"{_short(plane)} is not an integer", f"{where}.plane")
+    hdu = fd.get("hdu")
+    if hdu is not None and (isinstance(hdu, bool) or not isinstance(hdu, (int, str))):
+        raise InputError(path, f"{_short(hdu)} is not an HDU index or name", f"{where}.hdu")
+    base = path.parent
+    return FrameEntry(
+        position=pos,
+        time_utc=time_utc,
+        rotation_deg=rot,
+        tilt_arcsec=tilt,
+        stars_path=(base / stars) if stars is not None else None,
+        image_path=(base / image) if image is not None else None,
+        image_hdu=hdu,
+        image_plane=plane,
+        exposure_s=exposure_s,
+    )
+
+
+def _tilt_reading(path: Path, tilt, field: str) -> tuple[float, float] | None:
+    if tilt is None:
+        return None
+    if not (isinstance(tilt, list) and len(tilt) == 2):
+        raise InputError(path, f"{_short(tilt)} must be [m, n] in arcsec", field)
+    tilt = tuple(_finite(path, v, field) for v in tilt)
+    for v in tilt:
+        if abs(v) > 3600:
+            raise InputError(path, f"{v} arcsec is beyond an inclinometer's range", field)
+    return tilt
+
+
+def _anchors(path: Path, doc: dict, positions: set[int]) -> tuple[int, ...] | None:
     anchors = doc.get("anchors")
-    if anchors is not None:
-        if not (isinstance(anchors, list) and 1 <= len(anchors) <= 2 and all(isinstance(a, int) and not isinstance(a, bool) for a in anchors)):
-            raise InputError(path, f"{_short(anchors)} must be a list of one or two frame positions", "anchors")
-        unknown = [a for a in anchors if a not in seen]
-        if unknown:
-            raise InputError(path, f"position(s) {unknown} are not frames of this manifest", "anchors")
-        anchors = tuple(anchors)
-    check_consistency(path, doc, camera.width_px, camera.height_px)
-    check_schema(path, doc)
-    return Manifest(path, site, camera, catalog, tuple(sorted(frames, key=lambda f: f.position)), anchors, mag_limit,
-                    detection, detection_doc, **_tilt_settings(path, doc), **_quality_settings(path, doc))
+    if anchors is None:
+        return None
+    if not (isinstance(anchors, list) and 1 <= len(anchors) <= 2
+            and all(isinstance(a, int) and not isinstance(a, bool) for a in anchors)):
+        raise InputError(path, f"{_short(anchors)} must be a list of one or two frame positions", "anchors")
+    unknown = [a for a in anchors if a not in positions]
+    if unknown:
+        raise InputError(path, f"position(s) {unknown} are not frames of this manifest", "anchors")
+    return tuple(anchors)
 
 
 def _tilt_settings(path, doc: dict) -> dict:

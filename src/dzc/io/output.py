@@ -314,21 +314,27 @@ def _link_or_copy(src, dst) -> None:
 
 # ---------------------------------------------------------------------- content of a cycle's folder
 def frame_csv(position: int, frame_input, frame_result, catalog) -> str:
-    """CSV of one frame's detections with their identification (every detection, id empty if none)."""
-    lines = ["position,x,y,flux,id,mag,method,residual_px"]
-    mags = np.full(len(frame_result.ids), np.nan)
-    got = frame_result.ids != 0
-    if got.any():
-        rows = catalog.index_of_id(frame_result.ids[got])
-        mags[got] = np.where(rows >= 0, catalog.stars["mag"][np.clip(rows, 0, None)], np.nan)
-    for i, (x, y) in enumerate(frame_input.xy_px):
-        sid = int(frame_result.ids[i])
+    """CSV of one frame's detections with their identification (every detection; id and what follows empty if none).
+
+    Columns (format 1.0, ``docs/outputs.md``): ``position, x_px, y_px, flux, <id>, mag, method, residual_px,
+    ra_deg, dec_deg``; ``<id>`` names the catalog's ids (``hip`` for Hipparcos-2, ``gaia_dr3_source_id``),
+    RA/Dec are the catalog star's (ICRS, catalog epoch).
+    """
+    from .results import csv_id_column, star_columns
+
+    c = star_columns(frame_input, frame_result, catalog)
+    lines = [f"position,x_px,y_px,flux,{csv_id_column(catalog.name)},mag,method,residual_px,ra_deg,dec_deg"]
+    for i in range(len(c["x"])):
+        sid = int(c["id"][i])
+        known = sid and np.isfinite(c["ra_deg"][i])
         lines.append(",".join([
-            str(position), f"{x:.4f}", f"{y:.4f}", f"{frame_input.flux[i]:.4f}",
+            str(position), f"{c['x'][i]:.4f}", f"{c['y'][i]:.4f}", f"{c['flux'][i]:.4f}",
             str(sid) if sid else "",
-            f"{mags[i]:.3f}" if sid and np.isfinite(mags[i]) else "",
-            frame_result.methods[i] if sid else "",
-            f"{frame_result.residual_px[i]:.4f}" if sid else "",
+            f"{c['mag'][i]:.3f}" if known else "",
+            c["method"][i] if sid else "",
+            f"{c['residual_px'][i]:.4f}" if sid else "",
+            f"{c['ra_deg'][i]:.8f}" if known else "",
+            f"{c['dec_deg'][i]:.8f}" if known else "",
         ]))
     return "\n".join(lines) + "\n"
 
@@ -336,7 +342,7 @@ def frame_csv(position: int, frame_input, frame_result, catalog) -> str:
 def _write_files(out_dir: Path, cycle, result, doc: dict, station_doc: dict | None = None,
                  write_wcs: bool = True) -> Path:
     """The files of a solved cycle into the folder ``out_dir`` (``result.json`` last); returns its path."""
-    from ..cycle import _tilt  # the same tilt the cycle used
+    from ..cycle import frame_tilt  # the same tilt the cycle used
     from .wcs import frame_wcs, time_cards, wcs_header
 
     out = Path(out_dir)
@@ -347,7 +353,7 @@ def _write_files(out_dir: Path, cycle, result, doc: dict, station_doc: dict | No
         if write_wcs and fres.solution:
             from astropy.io import fits
 
-            wcs = frame_wcs(fres.solution, cycle.camera, _tilt(fin, cycle.camera), instant_from_iso(fin.time_utc),
+            wcs = frame_wcs(fres.solution, cycle.camera, frame_tilt(fin, cycle.camera), instant_from_iso(fin.time_utc),
                             cycle.site)
             header = wcs_header(wcs, {"DZC-POS": fin.position, "IMAGEW": cycle.camera.width_px,
                                       "IMAGEH": cycle.camera.height_px})
@@ -358,7 +364,9 @@ def _write_files(out_dir: Path, cycle, result, doc: dict, station_doc: dict | No
             fits.PrimaryHDU(header=header).writeto(buf)
             atomic_write_bytes(out / "wcs" / f"frame_{fin.position:02d}.wcs", buf.getvalue())
     if station_doc is not None:
-        atomic_write_text(out / "station.json", json.dumps(station_doc, indent=1))
+        from .results import FORMAT_VERSION
+
+        atomic_write_text(out / "station.json", json.dumps({"format_version": FORMAT_VERSION, **station_doc}, indent=1))
     return atomic_write_text(out / "result.json", json.dumps(doc, indent=1))
 
 
@@ -366,6 +374,9 @@ def write_outputs(out_dir: str | os.PathLike, cycle, result, doc: dict, station_
                   write_wcs: bool = True, *, report: bool = False, inputs: Iterable[str | os.PathLike] = (),
                   folder: OutputFolder | None = None) -> Path:
     """Write a solved cycle into ``out_dir``, whole or not at all; returns the path of ``result.json``.
+
+    Size exemption: nine parameters, the solved cycle's three pieces and its document, then options
+    that are keyword-only with defaults (a caller sets one or two); bundling them would only rename them.
 
     Parameters
     ----------

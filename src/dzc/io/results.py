@@ -7,6 +7,42 @@ import numpy as np
 from ..cycle import CycleInput, CycleResult
 from ..numbers import json_number as _num
 
+#: Version of the result format (``result.json``, ``station.json``, ``frames/*.csv``; ``docs/outputs.md``,
+#: schema ``dzc/data/result.schema.json``): a minor step only adds keys, a major step changes or removes some.
+FORMAT_VERSION = "1.0"
+
+#: the per-frame CSV's name of the id column, by catalog: what the ids are
+CSV_ID_COLUMNS = {"hip2": "hip", "gaia-dr3": "gaia_dr3_source_id"}
+
+
+def csv_id_column(catalog_name: str) -> str:
+    """The per-frame CSV's id column for a catalog (``hip``: Hipparcos numbers)."""
+    return CSV_ID_COLUMNS.get(catalog_name, "catalog_id")
+
+
+def result_schema() -> dict:
+    """The JSON Schema of the result format (``dzc/data/result.schema.json``, draft 2020-12)."""
+    import json
+    from importlib import resources
+
+    return json.loads(resources.files("dzc").joinpath("data/result.schema.json").read_text("utf-8"))
+
+
+def validate_result(doc: dict) -> None:
+    """Check a result document (``result.json``, ``station.json``, ``dzc solve --json``) against the schema.
+
+    Raises
+    ------
+    jsonschema.ValidationError
+        The first (deepest) error, with its path in the document.
+    """
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(result_schema())
+    error = jsonschema.exceptions.best_match(validator.iter_errors(doc))
+    if error is not None:
+        raise error
+
 
 def cycle_document(cycle: CycleInput, result: CycleResult, extra_stats: dict | None = None) -> dict:
     """Everything known about a solved cycle, JSON-ready: every detection appears in its frame's ``stars``."""
@@ -66,6 +102,7 @@ def cycle_document(cycle: CycleInput, result: CycleResult, extra_stats: dict | N
     if extra_stats:
         stats.update({k: (_num(v, 3) if isinstance(v, float) else v) for k, v in extra_stats.items()})
     doc = {
+        "format_version": FORMAT_VERSION,
         "mode": result.mode,
         "camera": {"width_px": cycle.camera.width_px, "height_px": cycle.camera.height_px,
                    "focal_length_mm": cycle.camera.focal_length_mm, "pixel_size_um": cycle.camera.pixel_size_um},
@@ -84,3 +121,34 @@ def cycle_document(cycle: CycleInput, result: CycleResult, extra_stats: dict | N
             "parity": result.model.parity,
         }
     return doc
+
+
+def star_columns(frame_input, frame_result, catalog) -> dict[str, np.ndarray]:
+    """One frame's detections with their identification and catalog places, as numpy arrays.
+
+    ``x``, ``y`` (pixels), ``flux`` (as measured), ``id`` (the catalog's id, 0 where unidentified),
+    ``method`` (``""`` where unidentified), ``residual_px``, ``ra_deg``, ``dec_deg`` (ICRS at the catalog
+    epoch) and ``mag`` of the catalog star (NaN where unidentified): the columns of
+    :attr:`dzc.api.Frame.stars` and of the per-frame CSV files.
+    """
+    xy = np.asarray(frame_input.xy_px, float).reshape(-1, 2)
+    n = len(xy)
+    ids = np.zeros(n, np.int64)
+    ids[: len(frame_result.ids)] = np.asarray(frame_result.ids, np.int64)[:n]
+    methods = np.full(n, "", dtype="<U11")
+    got = ids != 0
+    methods[got] = [str(m) for m in np.asarray(frame_result.methods, object)[:n][got]]
+    ra = np.full(n, np.nan)
+    dec = np.full(n, np.nan)
+    mag = np.full(n, np.nan)
+    if got.any():
+        rows = catalog.index_of_id(ids[got])
+        ok = rows >= 0
+        stars = catalog.stars
+        idx = np.nonzero(got)[0][ok]
+        ra[idx] = np.rad2deg(np.asarray(stars["ra_rad"])[rows[ok]])
+        dec[idx] = np.rad2deg(np.asarray(stars["dec_rad"])[rows[ok]])
+        mag[idx] = np.asarray(stars["mag"], float)[rows[ok]]
+    residual = np.where(got, np.asarray(frame_result.residual_px, float)[:n], np.nan)
+    return {"x": xy[:, 0], "y": xy[:, 1], "flux": np.asarray(frame_input.flux, float)[:n], "id": ids,
+            "method": methods, "residual_px": residual, "ra_deg": ra, "dec_deg": dec, "mag": mag}

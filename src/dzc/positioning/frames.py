@@ -14,6 +14,7 @@ import numpy as np
 from ..astrometry import Corrections, Instant, Site, TimeError, astrom_for, instant_from_iso, propagate
 from ..camera import inclinometer_to_tilt, level_pixels
 from ..catalog import Catalog
+from ..identification.transform import AFFINE_PARAMS, affine_batch, residual_rms
 from ..units import ARCSEC
 from .results import FramePosition, PositioningConfig
 
@@ -171,20 +172,6 @@ class FrameFits:
     cov_rad2: np.ndarray
 
 
-def _affine_batch(XY, xy, w):
-    """Weighted (0/1) affine least squares of every frame. Returns coef (F,3,2), inverse normal, centre, good."""
-    n = w.sum(axis=1)
-    center = np.einsum("fs,fsi->fi", w, XY) / np.maximum(n, 1)[:, None]
-    design = np.concatenate([XY - center[:, None, :], np.ones(w.shape + (1,))], axis=-1)
-    normal = np.einsum("fsi,fs,fsj->fij", design, w, design)
-    spread = normal[:, 0, 0] * normal[:, 1, 1] - normal[:, 0, 1] ** 2
-    good = (n >= 3) & (spread > 1e-9 * (normal[:, 0, 0] + normal[:, 1, 1]) ** 2)
-    normal[~good] = np.eye(3)
-    inv_normal = np.linalg.inv(normal)
-    coef = inv_normal @ np.einsum("fsi,fs,fsk->fik", design, w, xy)
-    return coef, inv_normal, center, good, design
-
-
 def fit_frames(XY: np.ndarray, xy: np.ndarray, prep: PreparedFrames, principal_px: np.ndarray,
                focal_length_px: float, config: PositioningConfig) -> FrameFits:
     """Affine fit of each frame (tangent-plane ``XY`` -> level pixels ``xy``, both (F, S, 2)) with
@@ -192,7 +179,7 @@ def fit_frames(XY: np.ndarray, xy: np.ndarray, prep: PreparedFrames, principal_p
     valid = prep.valid
     keep = valid.copy()
     for _round in range(config.max_clip_rounds):
-        coef, inv_normal, center, good, design = _affine_batch(XY, xy, keep.astype(float))
+        coef, inv_normal, center, good, design = affine_batch(XY, xy, keep.astype(float))
         resid = xy - design @ coef
         r2 = np.sum(resid**2, axis=-1)
         n = keep.sum(axis=1)
@@ -207,7 +194,7 @@ def fit_frames(XY: np.ndarray, xy: np.ndarray, prep: PreparedFrames, principal_p
             break
         keep = new
     else:
-        coef, inv_normal, center, good, design = _affine_batch(XY, xy, keep.astype(float))
+        coef, inv_normal, center, good, design = affine_batch(XY, xy, keep.astype(float))
         resid = xy - design @ coef
         r2 = np.sum(resid**2, axis=-1)
     n = keep.sum(axis=1)
@@ -223,7 +210,7 @@ def fit_frames(XY: np.ndarray, xy: np.ndarray, prep: PreparedFrames, principal_p
     sum_r2 = np.sum(np.where(keep, r2, 0.0), axis=1)
     dof = np.maximum(2 * n - 6, 1)
     sigma2 = sum_r2 / dof  # per-axis variance of a star's pixel
-    rms = np.sqrt(sum_r2 / np.maximum(n - 3, 1))
+    rms = residual_rms(sum_r2, n, AFFINE_PARAMS)
     a = np.concatenate([zen_XY - center, np.ones((len(n), 1))], axis=1)
     q = np.einsum("fi,fij,fj->f", a, inv_normal, a)  # variance factor of the fitted pixel at the zenith
     cov_XY = (sigma2 * q)[:, None, None] * (minv @ np.transpose(minv, (0, 2, 1)))

@@ -84,14 +84,6 @@ class PositioningConfig:
                 raise ValueError(f"PositioningConfig: {message}")
 
 
-def _cov_doc(sigma_north: float, sigma_east: float, corr: float):
-    """``[[nn, ne], [en, ee]]`` in arcsec^2, or None."""
-    if not all(math.isfinite(v) for v in (sigma_north, sigma_east, corr)):
-        return None
-    ne = corr * sigma_north * sigma_east
-    return [[_num(sigma_north**2, 8), _num(ne, 8)], [_num(ne, 8), _num(sigma_east**2, 8)]]
-
-
 @dataclass(frozen=True)
 class FramePosition:
     """One frame's part in the station solution.
@@ -105,12 +97,16 @@ class FramePosition:
     rms_px : 2-D residual rms per star of the affine fit
     zenith_lat_deg, zenith_lon_deg : the frame's own plumb line (nominal principal point)
     corrected_lat_deg, corrected_lon_deg : the same with the fitted offset ``b`` taken out
-    sigma_east_arcsec, sigma_north_arcsec : formal uncertainty of the frame's zenith (from its fit)
-    corr : correlation of the frame zenith's east and north errors
+    east_sigma_arcsec, north_sigma_arcsec : formal uncertainty of the frame's zenith (from its fit), arcsec on
+        the sky (the station's names)
+    east_north_correlation : correlation of the frame zenith's east and north errors
     residual_east_arcsec, residual_north_arcsec : corrected zenith minus station (the frame's cycle-fit residual)
     normalised_residual : 2-D residual in (robustly scaled) sigmas, compared with ``outlier_sigma``
-    tilt_arcsec : (theta1, theta2) used for the tilt correction, None when not corrected
-    rotation_deg : rotation angle of the frame's affine map (counterclockwise in pixels)
+    tilt_arcsec : the inclinometer reading ``[m, n]`` the tilt correction used: the manifest's
+        ``tilt_arcsec``, same order and signs; None when the frame was not corrected
+    ccd_tilt_arcsec : the same as the tilt of the CCD axes ``(theta1, theta2)`` (seed eq. 8), None likewise
+    affine_rotation_deg : rotation angle of the frame's affine map from the tangent plane to pixels
+        (counterclockwise in pixels); not the manifest's turn angle ``rotation_deg``
     clipped_ids : catalog ids of the identified stars clipped from the frame's affine fit (far off it)
     """
 
@@ -124,14 +120,15 @@ class FramePosition:
     zenith_lon_deg: float = math.nan
     corrected_lat_deg: float = math.nan
     corrected_lon_deg: float = math.nan
-    sigma_east_arcsec: float = math.nan
-    sigma_north_arcsec: float = math.nan
-    corr: float = math.nan
+    east_sigma_arcsec: float = math.nan
+    north_sigma_arcsec: float = math.nan
+    east_north_correlation: float = math.nan
     residual_east_arcsec: float = math.nan
     residual_north_arcsec: float = math.nan
     normalised_residual: float = math.nan
     tilt_arcsec: tuple[float, float] | None = None
-    rotation_deg: float = math.nan
+    ccd_tilt_arcsec: tuple[float, float] | None = None
+    affine_rotation_deg: float = math.nan
     clipped_ids: tuple[int, ...] = ()
 
     @property
@@ -162,15 +159,15 @@ class FramePosition:
             "zenith_lon_deg": _num(self.zenith_lon_deg, 10),
             "corrected_lat_deg": _num(self.corrected_lat_deg, 10),
             "corrected_lon_deg": _num(self.corrected_lon_deg, 10),
-            "sigma_east_arcsec": _num(self.sigma_east_arcsec, 5),
-            "sigma_north_arcsec": _num(self.sigma_north_arcsec, 5),
-            "corr": _num(self.corr, 4),
-            "cov_arcsec2": _cov_doc(self.sigma_north_arcsec, self.sigma_east_arcsec, self.corr),
+            "east_sigma_arcsec": _num(self.east_sigma_arcsec, 5),
+            "north_sigma_arcsec": _num(self.north_sigma_arcsec, 5),
+            "east_north_correlation": _num(self.east_north_correlation, 4),
             "residual_east_arcsec": _num(self.residual_east_arcsec, 5),
             "residual_north_arcsec": _num(self.residual_north_arcsec, 5),
             "normalised_residual": _num(self.normalised_residual, 3),
-            "tilt_arcsec": [_num(t, 4) for t in self.tilt_arcsec] if self.tilt_arcsec is not None else None,
-            "rotation_deg": _num(self.rotation_deg, 6),
+            "tilt_arcsec": [_num(t, 6) for t in self.tilt_arcsec] if self.tilt_arcsec is not None else None,
+            "ccd_tilt_arcsec": [_num(t, 4) for t in self.ccd_tilt_arcsec] if self.ccd_tilt_arcsec is not None else None,
+            "affine_rotation_deg": _num(self.affine_rotation_deg, 6),
             "clipped_ids": [int(i) for i in self.clipped_ids],
         }
 
@@ -312,10 +309,7 @@ class StationResult:
             "lat_sigma_arcsec": _num(self.lat_sigma_arcsec, 5),
             "lon_sigma_arcsec": _num(self.lon_sigma_arcsec, 5),
             "east_sigma_arcsec": _num(self.east_sigma_arcsec, 5),
-            "sigma_north_arcsec": _num(self.lat_sigma_arcsec, 5),
-            "sigma_east_arcsec": _num(self.east_sigma_arcsec, 5),
             "east_north_correlation": _num(self.east_north_correlation, 4),
-            "cov_arcsec2": _cov_doc(self.lat_sigma_arcsec, self.east_sigma_arcsec, self.east_north_correlation),
             "n_frames": int(self.n_frames),
             "n_stars": int(self.n_stars),
             "xi_arcsec": _num(self.xi_arcsec, 5),

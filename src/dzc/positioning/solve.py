@@ -360,6 +360,7 @@ def _station(cycle, config, prep, skipped, fits, cfit, run: _Iteration, cov_extr
     cor_lat, cor_lon = tangent_to_latlon(corr, basis)
     rejected = dict(cfit.rejected)
     det = np.linalg.det(fits.matrix)
+    readings = {fr.position: tuple(fr.tilt_arcsec) if fr.tilt_arcsec is not None else None for fr in cycle.frames}
     frames = {}
     for k, pos in enumerate(prep.positions):
         pos = int(pos)
@@ -377,11 +378,13 @@ def _station(cycle, config, prep, skipped, fits, cfit, run: _Iteration, cov_extr
             zenith_lon_deg=geo.lon_deg + float(wrap_deg(np.rad2deg(raw_lon[k]) - geo.lon_deg)),
             corrected_lat_deg=float(np.rad2deg(cor_lat[k])),
             corrected_lon_deg=geo.lon_deg + float(wrap_deg(np.rad2deg(cor_lon[k]) - geo.lon_deg)),
-            sigma_east_arcsec=float(sig[0]), sigma_north_arcsec=float(sig[1]),
-            corr=float(fits.cov_rad2[k, 0, 1] / ARCSEC**2 / (sig[0] * sig[1])),
+            east_sigma_arcsec=float(sig[0]), north_sigma_arcsec=float(sig[1]),
+            east_north_correlation=float(fits.cov_rad2[k, 0, 1] / ARCSEC**2 / (sig[0] * sig[1])),
             residual_east_arcsec=float(cfit.residual[k, 0]), residual_north_arcsec=float(cfit.residual[k, 1]),
-            normalised_residual=float(cfit.normalised[k]), tilt_arcsec=prep.tilt_arcsec[k],
-            rotation_deg=float(np.rad2deg(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))),
+            normalised_residual=float(cfit.normalised[k]),
+            tilt_arcsec=readings[pos] if prep.tilt_arcsec[k] is not None else None,
+            ccd_tilt_arcsec=prep.tilt_arcsec[k],
+            affine_rotation_deg=float(np.rad2deg(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))),
             clipped_ids=tuple(int(i) for i in prep.ids[k][prep.valid[k] & ~fits.keep[k]]))
     frames.update(skipped)
     ordered = tuple(frames[fr.position] for fr in cycle.frames if fr.position in frames)

@@ -321,11 +321,14 @@ def station_sigmas_arcsec(station: dict) -> tuple[float | None, float | None]:
     """(sigma north, sigma east) of the station in arcsec on the sky.
 
     ``lat_sigma_arcsec`` is the north sigma; ``lon_sigma_arcsec`` is taken as arcsec of
-    longitude and multiplied by cos(latitude), unless the block gives ``sigma_east_arcsec``."""
+    longitude and multiplied by cos(latitude), unless the block gives ``east_sigma_arcsec``
+    (``sigma_north_arcsec`` / ``sigma_east_arcsec``: result files before format 1.0)."""
     sn = _num(station.get("sigma_north_arcsec"))
     if sn is None:
         sn = _num(station.get("lat_sigma_arcsec"))
-    se = _num(station.get("sigma_east_arcsec"))
+    se = _num(station.get("east_sigma_arcsec"))
+    if se is None:
+        se = _num(station.get("sigma_east_arcsec"))
     if se is None:
         sl, lat = _num(station.get("lon_sigma_arcsec")), _num(station.get("lat_deg"))
         if sl is not None:
@@ -343,10 +346,12 @@ def frame_covariance(fr: dict) -> np.ndarray | None:
                 return 0.5 * (c + c.T)
         except (TypeError, ValueError):
             pass
-    sn, se = _num(fr.get("sigma_north_arcsec")), _num(fr.get("sigma_east_arcsec"))
+    # format 1.0 names, else those of older result files
+    sn = _num(fr.get("north_sigma_arcsec", fr.get("sigma_north_arcsec")))
+    se = _num(fr.get("east_sigma_arcsec", fr.get("sigma_east_arcsec")))
     if sn is None or se is None:
         return None
-    r = _num(fr.get("corr")) or 0.0
+    r = _num(fr.get("east_north_correlation", fr.get("corr"))) or 0.0
     r = max(-0.999, min(0.999, r))
     return np.array([[sn * sn, r * sn * se], [r * sn * se, se * se]])
 

@@ -189,8 +189,26 @@ def _iso_plus(time_utc: str, seconds: float) -> str:
     return t.isot
 
 
+@dataclass(frozen=True)
+class _Truth:
+    """What every frame of a simulated cycle shares: the catalog, the true station and camera."""
+
+    catalog: object
+    true_site: Site
+    camera: CameraModel
+    f_true: float
+    pp_true: np.ndarray
+    colli: np.ndarray
+    rotations: list
+
+
 def simulate_cycle(spec: CycleSpec) -> SimCycle:
-    """Simulate one positioning cycle of star lists with known truth."""
+    """Simulate one positioning cycle of star lists with known truth.
+
+    The random draws come in a fixed order (per frame: levelling error, missed stars, fluxes,
+    centroid noise, false detections, inclinometer noise, written rotation and time errors), so a
+    seed gives the same cycle on every machine.
+    """
     rng = np.random.default_rng(spec.seed)
     if spec.parity not in (1, -1):
         raise ValueError(f"parity must be +1 or -1, got {spec.parity!r}")
@@ -214,98 +232,85 @@ def simulate_cycle(spec: CycleSpec) -> SimCycle:
         inclinometer_angle_deg=spec.inclinometer_angle_deg,
     )
     pp_true = camera.center_px + np.asarray(spec.principal_offset_px, float)
-    colli = _small_turn(spec.collimation_arcsec)
     rotations = spec.rotations()
     if len(rotations) != spec.n_frames:
         raise ValueError(f"{len(rotations)} rotation angles for {spec.n_frames} frames")
+    truth = _Truth(catalog, true_site, camera, f_true, pp_true, _small_turn(spec.collimation_arcsec), rotations)
+    frames = tuple(_simulate_frame(spec, truth, k, rng) for k in range(spec.n_frames))
+    return SimCycle(spec=spec, frames=frames, camera=camera, true_focal_length_px=f_true, true_principal_px=pp_true,
+                    true_site=true_site, manifest_site=manifest_site)
 
-    frames = []
-    radius = camera.half_diagonal_rad * 1.05 + 0.02
-    for k in range(spec.n_frames):
-        position = k + 1
-        time_utc = _iso_plus(spec.start_utc, k * spec.interval_s)
-        instant = instant_from_iso(time_utc)
-        rot_true = rotations[k]
-        beta = -spec.parity * rot_true * DEG
-        R = _random_horizontal_turn(rng, spec.tilt_max_arcsec * ARCSEC) @ _rz(spec.azimuth0_deg * DEG + beta) @ colli
-        up = np.array([0.0, 0.0, 1.0])
-        theta1 = float(np.arcsin(R[:, 0] @ up))
-        theta2 = float(np.arcsin(spec.parity * R[:, 1] @ up))
 
-        center = zenith_icrs(instant, true_site)
-        idx = catalog.cone(center, radius, mag_limit=spec.mag_limit)
-        stars = catalog.stars[idx]
-        enu = observed_enu(stars, catalog.epoch_jyear, instant, true_site)
-        cam = enu @ R  # camera-frame directions
-        xy = np.empty((len(cam), 2))
-        xy[:, 0] = pp_true[0] - f_true * cam[:, 0] / cam[:, 2]
-        xy[:, 1] = pp_true[1] - spec.parity * f_true * cam[:, 1] / cam[:, 2]
-        inside = (xy[:, 0] >= 0) & (xy[:, 0] <= spec.width_px - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= spec.height_px - 1)
-        xy, stars = xy[inside], stars[inside]
-        ids = stars["id"].astype(np.int64)
-        mags = stars["mag"].astype(float)
+def _simulate_frame(spec: CycleSpec, truth: _Truth, k: int, rng: np.random.Generator) -> SimFrame:
+    """Frame ``k``: the catalog stars on the turned, tilted sensor, measured (:func:`_measure`)."""
+    time_utc = _iso_plus(spec.start_utc, k * spec.interval_s)
+    instant = instant_from_iso(time_utc)
+    rot_true = truth.rotations[k]
+    beta = -spec.parity * rot_true * DEG
+    R = _random_horizontal_turn(rng, spec.tilt_max_arcsec * ARCSEC) @ _rz(spec.azimuth0_deg * DEG + beta) @ truth.colli
+    up = np.array([0.0, 0.0, 1.0])
+    theta1 = float(np.arcsin(R[:, 0] @ up))
+    theta2 = float(np.arcsin(spec.parity * R[:, 1] @ up))
 
-        # blends: two stars closer than 3 px appear as one detection at the brighter one
-        keep = np.ones(len(xy), bool)
-        for i in range(len(xy)):
-            if keep[i]:
-                close = np.hypot(*(xy[i + 1 :] - xy[i]).T) < 3.0
-                keep[i + 1 :][close] = False
-        xy, ids, mags = xy[keep], ids[keep], mags[keep]
+    radius = truth.camera.half_diagonal_rad * 1.05 + 0.02
+    idx = truth.catalog.cone(zenith_icrs(instant, truth.true_site), radius, mag_limit=spec.mag_limit)
+    stars = truth.catalog.stars[idx]
+    cam = observed_enu(stars, truth.catalog.epoch_jyear, instant, truth.true_site) @ R  # camera-frame directions
+    xy = np.empty((len(cam), 2))
+    xy[:, 0] = truth.pp_true[0] - truth.f_true * cam[:, 0] / cam[:, 2]
+    xy[:, 1] = truth.pp_true[1] - spec.parity * truth.f_true * cam[:, 1] / cam[:, 2]
+    inside = (xy[:, 0] >= 0) & (xy[:, 0] <= spec.width_px - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= spec.height_px - 1)
+    meas, flux, ids, xy, mags = _measure(spec, xy[inside], stars[inside], rng)
+    order = np.argsort(-flux)
 
-        detected = rng.uniform(size=len(xy)) >= spec.missing_fraction
-        xy, ids, mags = xy[detected], ids[detected], mags[detected]
-        flux = 10 ** (-0.4 * (mags - 10.0)) * 1000.0 * rng.lognormal(0.0, 0.1, len(mags))
-        meas = xy + rng.normal(0.0, spec.centroid_noise_px, xy.shape)
+    # inclinometer readings of the pixel-axis elevations
+    m, n = tilt_to_inclinometer(theta1, theta2, spec.inclinometer_angle_deg)
+    noise_mn = rng.normal(0.0, spec.inclinometer_noise_arcsec, 2) if spec.inclinometer_noise_arcsec else np.zeros(2)
+    m += spec.inclinometer_zero_arcsec[0] + noise_mn[0]
+    n += spec.inclinometer_zero_arcsec[1] + noise_mn[1]
+    tilt = (round(float(m), 4), round(float(n), 4)) if spec.write_tilts else None
 
-        n_false = int(round(len(xy) * spec.false_fraction / max(1e-9, 1.0 - spec.false_fraction)))
-        if n_false:
-            fxy = np.column_stack([rng.uniform(0, spec.width_px - 1, n_false), rng.uniform(0, spec.height_px - 1, n_false)])
-            fflux = 10 ** (-0.4 * (rng.uniform(4.0, spec.mag_limit + 1.0, n_false) - 10.0)) * 1000.0
-            meas = np.vstack([meas, fxy])
-            flux = np.concatenate([flux, fflux])
-            ids = np.concatenate([ids, np.zeros(n_false, np.int64)])
-            xy = np.vstack([xy, np.full((n_false, 2), np.nan)])
-            mags = np.concatenate([mags, np.full(n_false, np.nan)])
-        order = np.argsort(-flux)
+    # image of the rotation axis for the level camera: instrument z in camera coordinates
+    axis_cam = truth.colli.T @ up
+    rot_px = truth.pp_true - truth.f_true * np.array([axis_cam[0], spec.parity * axis_cam[1]]) / axis_cam[2]
 
-        # inclinometer readings of the pixel-axis elevations
-        m, n = tilt_to_inclinometer(theta1, theta2, spec.inclinometer_angle_deg)
-        noise_mn = rng.normal(0.0, spec.inclinometer_noise_arcsec, 2) if spec.inclinometer_noise_arcsec else np.zeros(2)
-        m += spec.inclinometer_zero_arcsec[0] + noise_mn[0]
-        n += spec.inclinometer_zero_arcsec[1] + noise_mn[1]
-        tilt = (round(float(m), 4), round(float(n), 4)) if spec.write_tilts else None
+    rot_written = rot_true + (rng.uniform(-spec.rotation_error_deg, spec.rotation_error_deg) if spec.rotation_error_deg else 0.0)
+    time_written = _iso_plus(time_utc, rng.uniform(-spec.time_error_s, spec.time_error_s)) if spec.time_error_s else time_utc
+    return SimFrame(position=k + 1, time_utc=time_written, rotation_deg=float(np.round(rot_written, 6)),
+                    tilt_arcsec=tilt, xy_px=meas[order], flux=flux[order], true_id=ids[order],
+                    true_xy_px=xy[order], true_mag=mags[order], theta_rad=(theta1, theta2), rotation_pixel_px=rot_px)
 
-        # image of the rotation axis for the level camera: instrument z in camera coordinates
-        axis_cam = colli.T @ up
-        rot_px = pp_true - f_true * np.array([axis_cam[0], spec.parity * axis_cam[1]]) / axis_cam[2]
 
-        rot_written = rot_true + (rng.uniform(-spec.rotation_error_deg, spec.rotation_error_deg) if spec.rotation_error_deg else 0.0)
-        time_written = _iso_plus(time_utc, rng.uniform(-spec.time_error_s, spec.time_error_s)) if spec.time_error_s else time_utc
-        frames.append(
-            SimFrame(
-                position=position,
-                time_utc=time_written,
-                rotation_deg=float(np.round(rot_written, 6)),
-                tilt_arcsec=tilt,
-                xy_px=meas[order],
-                flux=flux[order],
-                true_id=ids[order],
-                true_xy_px=xy[order],
-                true_mag=mags[order],
-                theta_rad=(theta1, theta2),
-                rotation_pixel_px=rot_px,
-            )
-        )
-    return SimCycle(
-        spec=spec,
-        frames=tuple(frames),
-        camera=camera,
-        true_focal_length_px=f_true,
-        true_principal_px=pp_true,
-        true_site=true_site,
-        manifest_site=manifest_site,
-    )
+def _measure(spec: CycleSpec, xy: np.ndarray, stars: np.ndarray, rng: np.random.Generator):
+    """The star list a detector would give: blends merged, stars missed, fluxes, centroid noise, false detections.
+
+    Returns ``(measured xy, flux, true ids (0: false), true xy (NaN: false), true mags)``, unsorted.
+    """
+    ids = stars["id"].astype(np.int64)
+    mags = stars["mag"].astype(float)
+    # blends: two stars closer than 3 px appear as one detection at the brighter one
+    keep = np.ones(len(xy), bool)
+    for i in range(len(xy)):
+        if keep[i]:
+            close = np.hypot(*(xy[i + 1 :] - xy[i]).T) < 3.0
+            keep[i + 1 :][close] = False
+    xy, ids, mags = xy[keep], ids[keep], mags[keep]
+
+    detected = rng.uniform(size=len(xy)) >= spec.missing_fraction
+    xy, ids, mags = xy[detected], ids[detected], mags[detected]
+    flux = 10 ** (-0.4 * (mags - 10.0)) * 1000.0 * rng.lognormal(0.0, 0.1, len(mags))
+    meas = xy + rng.normal(0.0, spec.centroid_noise_px, xy.shape)
+
+    n_false = int(round(len(xy) * spec.false_fraction / max(1e-9, 1.0 - spec.false_fraction)))
+    if n_false:
+        fxy = np.column_stack([rng.uniform(0, spec.width_px - 1, n_false), rng.uniform(0, spec.height_px - 1, n_false)])
+        fflux = 10 ** (-0.4 * (rng.uniform(4.0, spec.mag_limit + 1.0, n_false) - 10.0)) * 1000.0
+        meas = np.vstack([meas, fxy])
+        flux = np.concatenate([flux, fflux])
+        ids = np.concatenate([ids, np.zeros(n_false, np.int64)])
+        xy = np.vstack([xy, np.full((n_false, 2), np.nan)])
+        mags = np.concatenate([mags, np.full(n_false, np.nan)])
+    return meas, flux, ids, xy, mags
 
 
 def write_cycle(sim: SimCycle, out_dir: str | os.PathLike) -> Path:

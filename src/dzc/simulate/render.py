@@ -150,6 +150,10 @@ def render_frame(
 ) -> RenderedFrame:
     """Render one frame with stars, sky gradient, noise and artefacts.
 
+    Size exemption: fifteen parameters, thirteen of them keyword-only physical settings of the
+    frame, each with a default and documented below (numpy's style); a settings object would only
+    move them; the body is the four stages of the image in the order of their random draws.
+
     Pixel convention: 0-based, (0, 0) is the centre of the first pixel,
     x = column, y = row; the star ``(x, y)`` is centred at ``data_adu[y, x]``.
 
