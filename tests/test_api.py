@@ -116,6 +116,9 @@ def test_reprs_fit_on_a_screen(sol):
     assert "16/16 frames identified" in text and "quality ok" in text
     assert len(repr(sol.station)) < 400 and len(repr(sol.frames[0])) < 200
     assert len(repr(sol.station.frames[0])) < 200
+    # the lower layers' objects too (a cycle's repr was 230 kB)
+    for obj in (sol.cycle, sol.result, sol.cycle.frames[0], sol.result.frames[0]):
+        assert len(repr(obj)) < 200, type(obj)
     assert str(sol) == text
 
 

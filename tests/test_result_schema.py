@@ -108,3 +108,15 @@ def test_docs_outputs_md_describes_every_key_of_the_schema():
     assert missing == []
     for name in ("result.json", "station.json", "frames/frame_NN.csv", "wcs/frame_NN.wcs", "report.html", "plots/"):
         assert name in text
+
+
+def test_dzc_report_refuses_a_newer_major_format_and_reads_this_one(out, tmp_path, capsys):
+    folder = tmp_path / "copy"
+    shutil.copytree(out, folder)
+    assert main(["report", str(folder)]) == 0
+    assert (folder / "report.html").is_file()
+    doc = json.loads((folder / "result.json").read_text())
+    doc["format_version"] = "2.0"
+    (folder / "result.json").write_text(json.dumps(doc))
+    assert main(["report", str(folder)]) == 2
+    assert "format_version" in capsys.readouterr().err

@@ -59,6 +59,31 @@ def _warm_import() -> int:
     return os.getpid()
 
 
+def _spin(n: int) -> float:
+    t = time.perf_counter()
+    s = 0
+    for i in range(n):
+        s += i * i
+    return time.perf_counter() - t
+
+
+def _machine_speedup() -> float:
+    """What two processes give on this machine now: a pure-Python loop in 2 processes against 1 (a shared or
+    busy machine gives less than 2x to any program)."""
+    import multiprocessing as mp
+
+    n = 2_000_000
+    t0 = time.perf_counter()
+    for _ in range(4):
+        _spin(n)
+    one = time.perf_counter() - t0
+    with mp.get_context("fork" if "fork" in mp.get_all_start_methods() else None).Pool(2) as pool:
+        t0 = time.perf_counter()
+        pool.map(_spin, [n] * 4)
+        two = time.perf_counter() - t0
+    return one / two
+
+
 def bench_campaign(repeats: int) -> None:
     """Print the figures (never asserted)."""
     import hashlib
@@ -66,6 +91,7 @@ def bench_campaign(repeats: int) -> None:
     print(f"campaign: {N_CYCLES} star-list cycles (targets: --jobs 2 >= 1.7x --jobs 1 on 2 cores; "
           "Dask per-cycle overhead <= 10 % over --jobs 2)")
     n = max(2, min(repeats, 3))
+    print(f"  machine check: a pure-Python loop runs {_machine_speedup():.2f}x faster in 2 processes than in 1")
     with tempfile.TemporaryDirectory() as tmp:
         paths = _write_cycles(Path(tmp))
         listing = Path(tmp) / "paths.json"
@@ -111,3 +137,4 @@ def bench_campaign(repeats: int) -> None:
         print(f"  dask overhead over --jobs 2 (both after the one-time costs): {over:+.1f} ms per cycle, "
               f"{100 * (statistics.median(dask_s) - t2) / t2:+.1f} %")
         print(f"  results identical across --jobs 1, --jobs 2 and dask: {'yes' if len(hashes) == 1 else 'NO'}")
+        print(f"  machine check again: {_machine_speedup():.2f}x")

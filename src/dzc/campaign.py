@@ -134,7 +134,7 @@ def solve_task(path: str, mode: str = "common", compare: bool = False, keep_obje
     except (InputError, ValueError) as exc:
         doc, error = None, _first_line(exc)
     except Exception as exc:  # a bug of ours (or a CatalogError, SolveError): this cycle's, the others go on
-        doc, error = None, f"{name or path}: {exc.__class__.__name__}: {_first_line(exc)}"
+        doc, error = None, f"{name or path}: internal error {exc.__class__.__name__}: {_first_line(exc)}"
     if doc is not None and output is not None:
         extra = _write_folder(output, cycle, result, manifest, doc)
     return Outcome(str(path if name is None else name), doc, error, os.getpid(), load_catalog.cache_info().misses,

@@ -28,7 +28,6 @@ from .identification import (
 from .identification.field import sky_patch
 from .identification.solve import detection_box
 from .reduction import ReductionModel, match_common_stars, psi_from_matrix, rotation_pixel_from_anchors
-from .units import EARTH_ROTATION_RAD_S
 
 MODES = ("common", "independent")
 
@@ -44,6 +43,11 @@ class FrameInput:
     flux: np.ndarray
     tilt_arcsec: tuple[float, float] | None = None
     failure: str | None = None  # set when the frame's data could not be read or detected
+
+    def __repr__(self) -> str:  # one line, not the arrays
+        tail = f", failed: {self.failure}" if self.failure else ""
+        return (f"FrameInput({self.position}, {self.time_utc}, rotation {self.rotation_deg:g} deg, "
+                f"{len(self.xy_px)} detections, tilt {self.tilt_arcsec}{tail})")
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,10 @@ class CycleInput:
     inclinometer_sigma_arcsec: float | None = None
     parity: int | None = None
     quality: object | None = None
+
+    def __repr__(self) -> str:  # one line, not every frame's arrays
+        return (f"CycleInput({len(self.frames)} frames, site {self.site.lat_deg:.6f} {self.site.lon_deg:.6f}, "
+                f"camera {self.camera.width_px}x{self.camera.height_px} px, catalog {self.catalog})")
 
 
 @dataclass(frozen=True)
@@ -108,15 +116,44 @@ class FrameResult:
     def azimuth_deg(self) -> float | None:
         return self.solution.azimuth_deg if self.solution else None
 
+    def __repr__(self) -> str:  # one line, not the arrays
+        how = f", {self.reason}" if self.reason else ""
+        return (f"FrameResult({self.position}, {self.status}, {int((self.ids != 0).sum())}/{len(self.ids)} "
+                f"identified{how})")
+
 
 @dataclass
 class CycleResult:
+    """What :func:`solve_cycle` found.
+
+    Attributes
+    ----------
+    mode : str
+        ``"common"`` or ``"independent"``.
+    frames : list of FrameResult
+        In the input's frame order.
+    anchors : tuple of int
+        Positions of the anchor frames identified on their own (common mode).
+    anchors_chosen : bool
+        True when dzc chose the anchors (none requested, or none of those requested could be identified).
+    stats : dict
+        Counters of the cycle (``n_frames_identified``, ``n_identified_stars``, ``n_common``, ``n_new``,
+        ``n_fallbacks``, triangle counts) and ``identify_ms``.
+    model : dzc.reduction.ReductionModel or None
+        The reduction model the common stars were predicted with.
+    """
+
     mode: str
     frames: list[FrameResult]
     anchors: tuple[int, ...]
     anchors_chosen: bool
     stats: dict
     model: ReductionModel | None = None
+
+    def __repr__(self) -> str:  # one line, not every frame's arrays
+        st = self.stats
+        return (f"CycleResult({self.mode}, {st.get('n_frames_identified')}/{st.get('n_frames')} frames identified, "
+                f"{st.get('n_identified_stars')} stars, anchors {list(self.anchors)})")
 
 
 def frame_tilt(frame: FrameInput, camera: CameraModel) -> tuple[float, float]:
@@ -153,6 +190,10 @@ def _result_from_solution(frame, level_xy, sol: FrameSolution, method: str, stat
                        outlier_ids=out_ids, outlier_residual_px=out_res)
 
 
+#: weight lost by a second-anchor candidate at the first anchor's turn (none at the opposite turn)
+SAME_TURN_WEIGHT = 0.5
+
+
 def _choose_anchors(frames: list[FrameInput], requested: tuple[int, ...] | None) -> tuple[list[int], bool]:
     """Anchor positions in order of preference: requested, else 9 and 10, else the two best frames."""
     positions = [f.position for f in frames if f.failure is None]
@@ -164,10 +205,11 @@ def _choose_anchors(frames: list[FrameInput], requested: tuple[int, ...] | None)
     if not by_count:
         return [], True
     first = by_count[0]
-    # the second anchor: as many stars as possible, far in rotation (the rotation pixel needs it)
+    # the second anchor: as many stars as possible, far in rotation (the rotation pixel needs it):
+    # stars weighted from 1/2 (same turn) to 1 (opposite)
     def score(f):
         d = abs((f.rotation_deg - first.rotation_deg + 180) % 360 - 180)
-        return len(f.xy_px) * (0.5 + 0.5 * np.sin(np.deg2rad(d / 2)))
+        return len(f.xy_px) * (1 - SAME_TURN_WEIGHT * (1 - np.sin(np.deg2rad(d / 2))))
     rest = sorted((f for f in by_count[1:]), key=lambda f: -score(f))
     return [first.position] + [f.position for f in rest[:1]], True
 

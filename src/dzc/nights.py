@@ -390,8 +390,16 @@ def _median_spacing_s(cycles: list[CycleRecord]) -> float:
 
 
 def nights_from_documents(docs: list[dict], reject_suspect: bool = True) -> list[NightResult]:
-    """Every station-night of the solved cycles ``docs`` (cycle JSON documents), sorted by station and night."""
-    records = [cycle_record(d) for d in docs]
+    """Every station-night of the solved cycles ``docs`` (cycle JSON documents), sorted by station and night.
+
+    A document whose frames carry no time (none that dzc writes) cannot be placed in a night and is left out.
+    """
+    records = []
+    for d in docs:
+        try:
+            records.append(cycle_record(d))
+        except ValueError:
+            continue
     return [night_result(st, night, group, reject_suspect) for (st, night), group in group_nights(records).items()]
 
 

@@ -140,6 +140,11 @@ class PredictionFailure:
         return False
 
 
+#: predicted stars this far outside the detection box still count as candidates: the rotation-axis
+#: pixel may be off by ~100 px before the common stars measure it
+PREDICTION_MARGIN_PX = 150.0
+
+
 def match_common_stars(pred: np.ndarray, det: np.ndarray, shape_px: tuple[int, int], *, common_radius_px: float = 3.0,
                        coarse_radius_px: float = 25.0, min_common: int = 5, box=None):
     """The common stars of a frame: eq. 25 on the prediction, else coarse match, refit, eq. 25.
@@ -155,7 +160,7 @@ def match_common_stars(pred: np.ndarray, det: np.ndarray, shape_px: tuple[int, i
     :class:`PredictionFailure` with the reason.
     """
     lo, hi = detection_box(det, shape_px) if box is None else box
-    margin = 150.0
+    margin = PREDICTION_MARGIN_PX
     inside = np.all((pred > lo - margin) & (pred < hi + margin), axis=1)
     cand = np.nonzero(inside)[0]
     if len(cand) < min_common or len(det) < min_common:

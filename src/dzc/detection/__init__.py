@@ -9,7 +9,7 @@ flag bits :data:`SATURATED`, :data:`EDGE`, :data:`BLENDED`).
 """
 
 from .background import BackgroundMesh, bin2x2, estimate_background
-from .centroid import PsfFit, fit_gaussians
+from .centroid import GaussFitOptions, PsfFit, fit_gaussians
 from .detect import detect_stars
 from .psf import PsfModel
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
@@ -23,6 +23,7 @@ __all__ = [
     "DetectionError",
     "DetectionSettings",
     "Detections",
+    "GaussFitOptions",
     "PsfFit",
     "PsfModel",
     "bin2x2",

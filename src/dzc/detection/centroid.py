@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import erf
 
-__all__ = ["PsfFit", "fit_gaussians"]
+__all__ = ["GaussFitOptions", "PsfFit", "fit_gaussians"]
 
 _SQRT2 = np.sqrt(2.0)
 _INV_SQRT2PI = 1.0 / np.sqrt(2.0 * np.pi)
@@ -99,6 +99,54 @@ def _jacobian(params, bkg, xs, ys):
     return jac, model, pxy
 
 
+@dataclass(frozen=True)
+class GaussFitOptions:
+    """Settings of :func:`fit_gaussians`.
+
+    Attributes
+    ----------
+    fit_sigma : bool
+        Fit the sigmas (else keep the initial ones).
+    sigma_bounds_px : (float, float)
+        Sigmas are clamped to this range.
+    max_iter : int
+        Levenberg-Marquardt iterations at most.
+    tol_px : float
+        Converged when every centre moves less than this in an accepted step.
+    """
+
+    fit_sigma: bool = True
+    sigma_bounds_px: tuple[float, float] = (0.3, 12.0)
+    max_iter: int = 30
+    tol_px: float = 1e-4
+
+
+#: Initial Levenberg-Marquardt damping; accepted steps multiply it by _LM_DOWN, rejected ones by
+#: _LM_UP; a stamp whose damping exceeds _LM_GIVE_UP has stopped moving.
+_LM_LAMBDA0 = 1e-3
+_LM_DOWN = 0.3
+_LM_UP = 5.0
+_LM_GIVE_UP = 1e8
+#: A fitted centre may leave its stamp by at most this (px).
+_CENTRE_MARGIN_PX = 1.0
+#: Ridge added to the correlation matrix before inversion: keeps one degenerate star from
+#: spoiling its neighbours' errors.
+_COV_RIDGE = 1e-10
+
+
+@dataclass
+class _LmState:
+    """Mutable state of the batched Levenberg-Marquardt iteration (one row per stamp)."""
+
+    params: np.ndarray  # (B, K, NPAR_STAR)
+    bkg: np.ndarray  # (B,)
+    lam: np.ndarray  # (B,)
+    jac: np.ndarray  # (B, P, H, W)
+    resid: np.ndarray  # (B, H, W)
+    chi2: np.ndarray  # (B,)
+    done: np.ndarray  # (B,) bool
+
+
 def fit_gaussians(
     data: np.ndarray,
     weight: np.ndarray,
@@ -106,11 +154,7 @@ def fit_gaussians(
     init_flux: np.ndarray,
     init_xy_px: np.ndarray,
     init_sigma_px: np.ndarray,
-    *,
-    fit_sigma: bool = True,
-    sigma_bounds_px: tuple[float, float] = (0.3, 12.0),
-    max_iter: int = 30,
-    tol_px: float = 1e-4,
+    options: GaussFitOptions = GaussFitOptions(),
 ) -> PsfFit:
     """Jointly fit K pixel-integrated Gaussians plus a constant to each stamp.
 
@@ -126,14 +170,8 @@ def fit_gaussians(
     init_xy_px : (B, K, 2) array
         Initial centres, absolute pixel coordinates.
     init_sigma_px : (B,) or (B, K) array
-    fit_sigma : bool
-        Fit the sigmas (else keep ``init_sigma_px``).
-    sigma_bounds_px : (float, float)
-        Sigmas are clamped to this range.
-    max_iter : int
-        Levenberg-Marquardt iterations at most.
-    tol_px : float
-        Converged when every centre moves less than this in an accepted step.
+    options : GaussFitOptions
+        Sigma fitting and bounds, iterations, tolerance.
 
     Returns
     -------
@@ -150,65 +188,88 @@ def fit_gaussians(
     params[:, :, 0] = init_flux
     params[:, :, 1:3] = init_xy_px
     sig0 = np.asarray(init_sigma_px, dtype=float)
-    params[:, :, 3] = np.clip(sig0[:, None] if sig0.ndim == 1 else sig0, *sigma_bounds_px)
+    params[:, :, 3] = np.clip(sig0[:, None] if sig0.ndim == 1 else sig0, *options.sigma_bounds_px)
     bkg = np.zeros(nb)
-    lam = np.full(nb, 1e-3)
     frozen = np.zeros(npar, dtype=bool)
-    if not fit_sigma:
+    if not options.fit_sigma:
         frozen[3 : NPAR_STAR * k : NPAR_STAR] = True
-    lo_xy = np.stack([xs[:, 0] - 1.0, ys[:, 0] - 1.0], axis=1)[:, None, :]
-    hi_xy = np.stack([xs[:, -1] + 1.0, ys[:, -1] + 1.0], axis=1)[:, None, :]
-    done = np.zeros(nb, dtype=bool)
-    eye = np.eye(npar)
-    wflat = weight.reshape(nb, 1, h * w)
-    ix = slice(1, NPAR_STAR * k, NPAR_STAR)
-    iy = slice(2, NPAR_STAR * k, NPAR_STAR)
-
     jac, model, _ = _jacobian(params, bkg, xs, ys)
     resid = data - model
     chi2 = np.einsum("bhw,bhw->b", weight * resid, resid)
-    for _ in range(max_iter):
-        act = np.flatnonzero(~done)
-        if act.size == 0:
+    st = _LmState(params, bkg, np.full(nb, _LM_LAMBDA0), jac, resid, chi2, np.zeros(nb, dtype=bool))
+    for _ in range(options.max_iter):
+        if st.done.all():
             break
-        na = act.size
-        jf = jac[act].reshape(na, npar, h * w)
-        jw = jf * wflat[act]
-        hess = jw @ jf.transpose(0, 2, 1)
-        grad = jw @ resid[act].reshape(na, h * w, 1)
-        hess[:, frozen, :] = 0.0
-        hess[:, :, frozen] = 0.0
-        grad[:, frozen] = 0.0
-        dg = np.diagonal(hess, axis1=1, axis2=2).copy()
-        dg = np.where(dg > 0, dg, 1.0)
-        a = hess + (lam[act, None] * dg)[:, :, None] * eye + frozen * eye
-        try:
-            step = np.linalg.solve(a, grad)[:, :, 0]
-        except np.linalg.LinAlgError:
-            step = np.zeros((na, npar))
-            for i in range(na):
-                try:
-                    step[i] = np.linalg.lstsq(a[i], grad[i, :, 0], rcond=None)[0]
-                except np.linalg.LinAlgError:
-                    pass
-        p_new = params[act] + step[:, : NPAR_STAR * k].reshape(na, k, NPAR_STAR)
-        p_new[:, :, 1:3] = np.clip(p_new[:, :, 1:3], lo_xy[act], hi_xy[act])
-        p_new[:, :, 3] = np.clip(p_new[:, :, 3], *sigma_bounds_px)
-        b_new = bkg[act] + step[:, NPAR_STAR * k]
-        jac_n, m_new, _ = _jacobian(p_new, b_new, xs[act], ys[act])
-        r_new = data[act] - m_new
-        chi2_new = np.einsum("bhw,bhw->b", weight[act] * r_new, r_new)
-        better = (chi2_new <= chi2[act]) & np.isfinite(chi2_new)
-        move = np.maximum(np.abs(step[:, ix]).max(axis=1), np.abs(step[:, iy]).max(axis=1))
-        acc = act[better]
-        params[acc] = p_new[better]
-        bkg[acc] = b_new[better]
-        jac[acc] = jac_n[better]
-        resid[acc] = r_new[better]
-        chi2[acc] = chi2_new[better]
-        lam[act] = np.where(better, lam[act] * 0.3, lam[act] * 5.0)
-        done[act] = (better & (move < tol_px)) | (lam[act] > 1e8)
+        _lm_step(st, data, weight, xs, ys, frozen, options)
+    return _finish(st.params, st.bkg, data, weight, xs, ys, frozen)
 
+
+def _lm_step(st: _LmState, data, weight, xs, ys, frozen, options: GaussFitOptions) -> None:
+    """One damped Gauss-Newton step of every stamp not yet converged; updates ``st`` in place."""
+    nb, h, w = data.shape
+    k = st.params.shape[1]
+    npar = NPAR_STAR * k + 1
+    eye = np.eye(npar)
+    ix = slice(1, NPAR_STAR * k, NPAR_STAR)
+    iy = slice(2, NPAR_STAR * k, NPAR_STAR)
+    lo_xy = np.stack([xs[:, 0] - _CENTRE_MARGIN_PX, ys[:, 0] - _CENTRE_MARGIN_PX], axis=1)[:, None, :]
+    hi_xy = np.stack([xs[:, -1] + _CENTRE_MARGIN_PX, ys[:, -1] + _CENTRE_MARGIN_PX], axis=1)[:, None, :]
+    wflat = weight.reshape(nb, 1, h * w)
+    act = np.flatnonzero(~st.done)
+    na = act.size
+    jf = st.jac[act].reshape(na, npar, h * w)
+    jw = jf * wflat[act]
+    hess = jw @ jf.transpose(0, 2, 1)
+    grad = jw @ st.resid[act].reshape(na, h * w, 1)
+    hess[:, frozen, :] = 0.0
+    hess[:, :, frozen] = 0.0
+    grad[:, frozen] = 0.0
+    dg = np.diagonal(hess, axis1=1, axis2=2).copy()
+    dg = np.where(dg > 0, dg, 1.0)
+    a = hess + (st.lam[act, None] * dg)[:, :, None] * eye + frozen * eye
+    step = _solve_steps(a, grad)
+    p_new = st.params[act] + step[:, : NPAR_STAR * k].reshape(na, k, NPAR_STAR)
+    p_new[:, :, 1:3] = np.clip(p_new[:, :, 1:3], lo_xy[act], hi_xy[act])
+    p_new[:, :, 3] = np.clip(p_new[:, :, 3], *options.sigma_bounds_px)
+    b_new = st.bkg[act] + step[:, NPAR_STAR * k]
+    jac_n, m_new, _ = _jacobian(p_new, b_new, xs[act], ys[act])
+    r_new = data[act] - m_new
+    chi2_new = np.einsum("bhw,bhw->b", weight[act] * r_new, r_new)
+    better = (chi2_new <= st.chi2[act]) & np.isfinite(chi2_new)
+    move = np.maximum(np.abs(step[:, ix]).max(axis=1), np.abs(step[:, iy]).max(axis=1))
+    acc = act[better]
+    st.params[acc] = p_new[better]
+    st.bkg[acc] = b_new[better]
+    st.jac[acc] = jac_n[better]
+    st.resid[acc] = r_new[better]
+    st.chi2[acc] = chi2_new[better]
+    st.lam[act] = np.where(better, st.lam[act] * _LM_DOWN, st.lam[act] * _LM_UP)
+    st.done[act] = (better & (move < options.tol_px)) | (st.lam[act] > _LM_GIVE_UP)
+
+
+def _solve_steps(a: np.ndarray, grad: np.ndarray) -> np.ndarray:
+    """Steps ``a^-1 grad`` (batched); stamp by stamp by least squares when one system is singular."""
+    na, npar = grad.shape[0], grad.shape[1]
+    try:
+        return np.linalg.solve(a, grad)[:, :, 0]
+    except np.linalg.LinAlgError:
+        step = np.zeros((na, npar))
+        for i in range(na):
+            try:
+                step[i] = np.linalg.lstsq(a[i], grad[i, :, 0], rcond=None)[0]
+            except np.linalg.LinAlgError:
+                pass
+        return step
+
+
+def _finish(params, bkg, data, weight, xs, ys, frozen) -> PsfFit:
+    """Covariance, models and residuals at the final parameters."""
+    nb, h, w = data.shape
+    k = params.shape[1]
+    npar = NPAR_STAR * k + 1
+    eye = np.eye(npar)
+    ix = slice(1, NPAR_STAR * k, NPAR_STAR)
+    iy = slice(2, NPAR_STAR * k, NPAR_STAR)
     jac, model, pxy = _jacobian(params, bkg, xs, ys)
     jf = jac.reshape(nb, npar, h * w)
     jw = jf * weight.reshape(nb, 1, h * w)
@@ -224,8 +285,7 @@ def fit_gaussians(
     corr = hess / (dgn[:, :, None] * dgn[:, None, :])
     good = ok & np.all(np.isfinite(corr), axis=(1, 2))
     if good.any():
-        # a tiny ridge keeps one degenerate star from spoiling its neighbours' errors
-        inv = np.linalg.inv(corr[good] + 1e-10 * eye) / (dgn[good][:, :, None] * dgn[good][:, None, :])
+        inv = np.linalg.inv(corr[good] + _COV_RIDGE * eye) / (dgn[good][:, :, None] * dgn[good][:, None, :])
         var_unit[good] = np.diagonal(inv, axis1=1, axis2=2)
     with np.errstate(invalid="ignore"):
         ok = good[:, None] & (var_unit[:, ix] > 0) & (var_unit[:, iy] > 0) & np.isfinite(params).all(axis=2)

@@ -19,8 +19,8 @@ from .background import BackgroundMesh, bin2x2, estimate_background
 from .measure import FitContext, measure_candidates, psf_sigma_from_fits, split_blends
 from .psf import MIN_PSF_STARS, PsfModel, measure_psf
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
-from .segment import Candidates, find_candidates, label_regions, smooth121, trail_regions
-from .shapes import artefact_mask, classify_shapes, light_beside_artefacts, sharp_peaks
+from .segment import Candidates, PeakSearch, find_candidates, label_regions, smooth121, trail_regions
+from .shapes import SaturatedCores, ShapeLimits, artefact_mask, classify_shapes, light_beside_artefacts, sharp_peaks
 from .windowed import in_saturated_wings, measure_windowed, shape_tests_windowed
 
 __all__ = ["detect_stars"]
@@ -175,15 +175,16 @@ def detect_stars(
     regions = label_regions(smoothed, mesh, threshold_sigma, max_regions=_MAX_REGIONS)
     grid = mesh.full_resolution(*img.shape)
     # the brightest pixel of each region is enough to measure the PSF; peaks are searched once it is known
-    psf = measure_psf(img, grid, find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=1),
+    psf = measure_psf(img, grid, find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=1)),
                       float(saturation_adu), psf_sigma_px)
     if not psf.elongated:
-        cands = find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1)
+        cands = find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=8 if deblend else 1))
     else:
         regions = trail_regions(smoothed, mesh, psf, threshold_sigma, max_regions=_MAX_REGIONS)
         # peaks of one trail are not separate stars: deblend only well beyond the trail's own extent
-        cands = find_candidates(img, regions, grid, threshold_sigma, max_peaks_per_region=8 if deblend else 1,
-                                min_separation_px=TRAIL_SEPARATION_MAJOR * psf.major_px, dip_fraction=TRAIL_DIP_FRACTION)
+        search = PeakSearch(max_peaks_per_region=8 if deblend else 1,
+                            min_separation_px=TRAIL_SEPARATION_MAJOR * psf.major_px, dip_fraction=TRAIL_DIP_FRACTION)
+        cands = find_candidates(img, regions, grid, threshold_sigma, search)
     del smoothed
     n_streak = cands.n_streak_regions
     if cands.x_px.size == 0:
@@ -429,19 +430,9 @@ def _effective_gain(mesh: BackgroundMesh) -> float:
 def _shape_filter(res, sharp_sigma_px, thin_sigma_px, max_elongation, sat_ring_limit):
     """Apply the shape tests; returns (n_sharp, n_streak, keep mask)."""
     significant = res["snr"] >= 10.0
-    sharp, streak = classify_shapes(
-        res["sigma"],
-        res["major"],
-        res["minor"],
-        significant,
-        res["saturated"],
-        res["sat_npix"],
-        res["sat_ring"],
-        res["sat_elong"],
-        sharp_sigma_px=sharp_sigma_px,
-        thin_sigma_px=thin_sigma_px,
-        max_elongation=max_elongation,
-        sat_ring_limit=sat_ring_limit,
-    )
+    cores = SaturatedCores(res["sat_npix"], res["sat_ring"], res["sat_elong"])
+    limits = ShapeLimits(sharp_sigma_px=sharp_sigma_px, thin_sigma_px=thin_sigma_px, max_elongation=max_elongation,
+                         sat_ring_limit=sat_ring_limit)
+    sharp, streak = classify_shapes(res["sigma"], res["major"], res["minor"], significant, res["saturated"], cores, limits)
     ok = res["ok"] & (res["flux"] > 0)
     return int((sharp & ok).sum()), int((streak & ok).sum()), ~(sharp | streak)

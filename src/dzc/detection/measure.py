@@ -44,6 +44,20 @@ _MAX_ERR_PX = 2.0
 #: (the peak pixel of a faint wide star wanders by a few px).
 _MAX_SHIFT_PX = 3.0
 _MAX_SHIFT_SIGMAS = 1.5
+#: Bad pixels within this many fitted sigmas of a centre mark its core as masked (EDGE flag).
+_CORE_RADIUS_SIGMAS = 2.0
+#: The shape moments use a window of the fitted sigma, at least this (px).
+_MIN_WINDOW_SIGMA_PX = 1.0
+#: Cap of the exponent of a saturated core's Gaussian height correction (exp(30) ~ 1e13).
+_MAX_CORE_EXPONENT = 30.0
+#: Stamp half-size: this many sigmas, at least _MIN_HALF_PX; the pair fits add _SPLIT_HALF_EXTRA_PX.
+_HALF_SIGMAS = 4.0
+_MIN_HALF_PX = 6
+_SPLIT_HALF_EXTRA_PX = 2
+#: A residual peak this significant starts the pair fit's companion there; its starting flux is
+#: the peak's relative height, clipped to this range.
+_COMPANION_START_Z = 5.0
+_COMPANION_FRAC_RANGE = (0.05, 1.0)
 
 
 @dataclass(frozen=True)
@@ -123,7 +137,7 @@ def measure_candidates(
     img = ctx.image
     h_img, w_img = img.shape
     n = cands.x_px.size
-    half = int(half_px if half_px is not None else max(6, int(np.ceil(4.0 * sigma0_px))))
+    half = int(half_px if half_px is not None else max(_MIN_HALF_PX, int(np.ceil(_HALF_SIGMAS * sigma0_px))))
     core_r = np.zeros(n)
     core_xy = np.zeros((n, 2))
     for i in np.flatnonzero(sat_peak):
@@ -159,9 +173,9 @@ def measure_candidates(
         key = (len(members), -(-(y1 - y0) // 8) * 8, -(-(x1 - x0) // 8) * 8)
         batches.setdefault(key, []).append((members, x0, x1, y0, y1))
 
-    p0 = _peak_fraction(sigma0_px)
-    for (k, hh, ww), stamps in batches.items():
-        _measure_batch(ctx, cands, sat_peak, core_r, core_xy, sigma0_px, p0, k, hh, ww, stamps, res, clip, shapes)
+    seeds = _Seeds(cands, np.asarray(sat_peak), core_r, core_xy, sigma0_px, _peak_fraction(sigma0_px))
+    for shape, stamps in batches.items():
+        _measure_batch(ctx, seeds, shape, stamps, res, clip, shapes)
     if grouping:
         # a joint fit that failed (e.g. two peaks of one star): fit its members one by one
         multi = np.bincount(group)[group] > 1
@@ -176,20 +190,75 @@ def measure_candidates(
     return res
 
 
-def _measure_batch(ctx, cands, sat_peak, core_r, core_xy, sigma0, p0, k, hh, ww, stamps, res, clip, shapes):
-    """Fit one batch of same-shape stamps with ``k`` stars each; write into ``res``."""
+@dataclass(frozen=True)
+class _Seeds:
+    """What every batch of one :func:`measure_candidates` call starts from.
+
+    Attributes
+    ----------
+    cands : the candidates.
+    sat_peak : bool (N,), the candidate's peak pixel is saturated.
+    core_r : (N,) radius (px) of a saturated core (0 if none).
+    core_xy : (N, 2) centre of the saturated core.
+    sigma0_px : starting PSF sigma.
+    peak_fraction : fraction of a star's flux in its central pixel at ``sigma0_px``.
+    """
+
+    cands: Candidates
+    sat_peak: np.ndarray
+    core_r: np.ndarray
+    core_xy: np.ndarray
+    sigma0_px: float
+    peak_fraction: float
+
+
+@dataclass
+class _Batch:
+    """Stamps of one batch (B stamps of H x W with K stars each); ``data``/``weight`` are
+    changed in place by the outlier clipping."""
+
+    data: np.ndarray  # (B, H, W) background-subtracted, 0 at weight-0 pixels
+    weight: np.ndarray  # (B, H, W) 0/1
+    raw: np.ndarray  # (B, H, W) frame values (NaN outside the frame)
+    badpix: np.ndarray  # (B, H, W) masked and not saturated
+    origin: np.ndarray  # (B, 2) absolute (x, y) of stamp pixel [0, 0]
+    init_f: np.ndarray  # (B, K)
+    init_xy: np.ndarray  # (B, K, 2)
+    noise: np.ndarray  # (B,) pixel noise
+    bkg_med: np.ndarray  # (B,) median background
+    mem: np.ndarray  # (B, K) candidate index of each star
+
+
+def _measure_batch(ctx, seeds: _Seeds, shape: tuple[int, int, int], stamps, res, clip, shapes):
+    """Fit one batch of same-shape stamps (``shape`` = (K stars, H, W)); write into ``res``."""
+    k, hh, ww = shape
+    batch = _cut_stamps(ctx, seeds, shape, stamps)
+    fit = fit_gaussians(batch.data, batch.weight, batch.origin, batch.init_f, batch.init_xy,
+                        np.full(len(stamps), seeds.sigma0_px))
+    if clip:
+        fit = _clip_and_refit(ctx, batch, fit)
+    xs = batch.origin[:, 0:1].astype(float) + np.arange(ww)[None, :]
+    ys = batch.origin[:, 1:2].astype(float) + np.arange(hh)[None, :]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for j in range(k):
+            _store_star(ctx, batch, fit, j, xs, ys, res, shapes)
+        if shapes and k == 1:
+            _residual_peaks(fit, batch.weight, batch.noise, xs, ys, ctx.gain_eff, batch.mem[:, 0], res)
+    if shapes:
+        _store_saturated_cores(ctx, seeds, batch, res)
+
+
+def _cut_stamps(ctx: FitContext, seeds: _Seeds, shape: tuple[int, int, int], stamps) -> _Batch:
+    """Stamps, weights and starting values of one batch (zero-padded to the batch shape)."""
+    k, hh, ww = shape
     img, sat_level = ctx.image, ctx.saturation_adu
     nb = len(stamps)
-    data = np.zeros((nb, hh, ww))
-    weight = np.zeros((nb, hh, ww))
-    raw_b = np.full((nb, hh, ww), np.nan)
-    badpix = np.zeros((nb, hh, ww), dtype=bool)
-    origin = np.zeros((nb, 2), dtype=np.int64)
-    init_f = np.zeros((nb, k))
-    init_xy = np.zeros((nb, k, 2))
-    noise = np.zeros(nb)
-    bkg_med = np.zeros(nb)
-    mem = np.zeros((nb, k), dtype=np.int64)
+    bt = _Batch(
+        data=np.zeros((nb, hh, ww)), weight=np.zeros((nb, hh, ww)), raw=np.full((nb, hh, ww), np.nan),
+        badpix=np.zeros((nb, hh, ww), dtype=bool), origin=np.zeros((nb, 2), dtype=np.int64),
+        init_f=np.zeros((nb, k)), init_xy=np.zeros((nb, k, 2)), noise=np.zeros(nb), bkg_med=np.zeros(nb),
+        mem=np.zeros((nb, k), dtype=np.int64),
+    )
     for b, (members, x0, x1, y0, y1) in enumerate(stamps):
         raw = img[y0:y1, x0:x1].astype(float)
         bk = ctx.grid.level(y0, y1, x0, x1)
@@ -199,95 +268,105 @@ def _measure_batch(ctx, cands, sat_peak, core_r, core_xy, sigma0, p0, k, hh, ww,
             good = np.isfinite(raw) & (raw < sat_level) & (d > -_DEAD_SIGMA * sig_pix)
         good &= ~ctx.artefact_mask[y0:y1, x0:x1]
         sh = (y1 - y0, x1 - x0)
-        data[b, : sh[0], : sh[1]] = np.where(good, d, 0.0)
-        weight[b, : sh[0], : sh[1]] = good
-        raw_b[b, : sh[0], : sh[1]] = raw
-        badpix[b, : sh[0], : sh[1]] = ~good & ~(raw >= sat_level)
-        origin[b] = (x0, y0)
-        noise[b] = sig_pix
-        bkg_med[b] = float(np.median(bk))
-        mem[b] = members
+        bt.data[b, : sh[0], : sh[1]] = np.where(good, d, 0.0)
+        bt.weight[b, : sh[0], : sh[1]] = good
+        bt.raw[b, : sh[0], : sh[1]] = raw
+        bt.badpix[b, : sh[0], : sh[1]] = ~good & ~(raw >= sat_level)
+        bt.origin[b] = (x0, y0)
+        bt.noise[b] = sig_pix
+        bt.bkg_med[b] = float(np.median(bk))
+        bt.mem[b] = members
         for j, i in enumerate(members):
-            cx, cy = int(cands.x_px[i] - x0), int(cands.y_px[i] - y0)
-            if sat_peak[i]:
-                init_xy[b, j] = core_xy[i]
-                peak = (sat_level - bk[cy, cx]) * np.exp(min(core_r[i] ** 2 / (2.0 * sigma0**2), 30.0))
-                init_f[b, j] = peak / p0
-            else:
-                ys0, xs0 = max(cy - 1, 0), max(cx - 1, 0)
-                box = np.where(good[ys0 : cy + 2, xs0 : cx + 2], np.clip(d[ys0 : cy + 2, xs0 : cx + 2], 0.0, None), 0.0)
-                tot = box.sum()
-                if tot > 0:
-                    yy, xx = np.mgrid[ys0 : ys0 + box.shape[0], xs0 : xs0 + box.shape[1]]
-                    init_xy[b, j] = ((box * xx).sum() / tot + x0, (box * yy).sum() / tot + y0)
-                else:
-                    init_xy[b, j] = (cands.x_px[i], cands.y_px[i])
-                init_f[b, j] = max(float(cands.height_adu[i]), sig_pix) / p0
+            bt.init_xy[b, j], bt.init_f[b, j] = _initial_guess(ctx, seeds, i, (x0, y0), bk, d, good, sig_pix)
+    return bt
 
-    fit = fit_gaussians(data, weight, origin, init_f, init_xy, np.full(nb, sigma0))
-    if clip:
-        # mask pixels far above the model (cosmic ray / hot pixel on a star) and refit once
-        comps = fit.model.sum(axis=1)
-        var = noise[:, None, None] ** 2 + np.maximum(comps, 0.0) / ctx.gain_eff
-        r = fit.residual
-        rp = np.pad(r, ((0, 0), (1, 1), (1, 1)))
-        orth = np.minimum(0.5 * (rp[:, :-2, 1:-1] + rp[:, 2:, 1:-1]), 0.5 * (rp[:, 1:-1, :-2] + rp[:, 1:-1, 2:]))
-        diag = np.minimum(0.5 * (rp[:, :-2, :-2] + rp[:, 2:, 2:]), 0.5 * (rp[:, :-2, 2:] + rp[:, 2:, :-2]))
-        outlier = (r > _CLIP_SIGMA * np.sqrt(var)) & (r > _CLIP_MODEL_FRACTION * comps) & (weight > 0)
-        # sharp (hit, hot pixel, track), not a companion star
-        outlier &= (orth < (1.0 - _CLIP_SHARPNESS) * r) | (diag < (1.0 - _CLIP_SHARPNESS) ** 2 * r)
-        redo = np.flatnonzero(outlier.any(axis=(1, 2)))
-        if redo.size:
-            weight[outlier] = 0.0
-            data[outlier] = 0.0
-            refit = fit_gaussians(
-                data[redo],
-                weight[redo],
-                origin[redo],
-                fit.flux[redo],
-                np.stack([fit.x_px[redo], fit.y_px[redo]], axis=-1),
-                fit.sigma_px[redo],
-            )
-            fit = _merge_fit(fit, refit, redo)
 
-    xs = origin[:, 0:1].astype(float) + np.arange(ww)[None, :]
-    ys = origin[:, 1:2].astype(float) + np.arange(hh)[None, :]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        for j in range(k):
-            ids = mem[:, j]
-            f = fit.flux[:, j]
-            var_f = noise**2 / fit.sum_p2[:, j]
-            if ctx.gain_e_per_adu is not None:
-                var_f = var_f + np.maximum(f, 0.0) / ctx.gain_e_per_adu
-            res["flux"][ids] = f
-            res["snr"][ids] = f / np.sqrt(var_f)
-            res["x"][ids] = fit.x_px[:, j]
-            res["y"][ids] = fit.y_px[:, j]
-            res["sigma"][ids] = fit.sigma_px[:, j]
-            res["ex"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 1])
-            res["ey"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 2])
-            with np.errstate(invalid="ignore"):
-                res["ok"][ids] = fit.ok[:, j] & (res["ex"][ids] < _MAX_ERR_PX) & (res["ey"][ids] < _MAX_ERR_PX)
-            res["shift"][ids] = np.hypot(fit.x_px[:, j] - init_xy[:, j, 0], fit.y_px[:, j] - init_xy[:, j, 1])
-            r2 = (xs[:, None, :] - fit.x_px[:, j, None, None]) ** 2 + (ys[:, :, None] - fit.y_px[:, j, None, None]) ** 2
-            core = r2 <= (2.0 * fit.sigma_px[:, j, None, None]) ** 2
-            res["masked_core"][ids] = (core & badpix).any(axis=(1, 2))
-            if shapes:
-                own = fit.model[:, j] + fit.residual
-                major, minor, _, theta = windowed_moments(
-                    own, weight, xs, ys, fit.x_px[:, j], fit.y_px[:, j], np.maximum(fit.sigma_px[:, j], 1.0)
-                )
-                res["major"][ids] = major
-                res["minor"][ids] = minor
-                res["theta"][ids] = theta
-        if shapes and k == 1:
-            _residual_peaks(fit, weight, noise, xs, ys, ctx.gain_eff, mem[:, 0], res)
+def _initial_guess(ctx, seeds: _Seeds, i, origin, bk, d, good, sig_pix):
+    """Starting (x, y) and flux of candidate ``i`` on a stamp at ``origin``: a saturated core's
+    centre and the flux that saturates it, else the 3x3 light barycentre and the peak's flux."""
+    cands, x0, y0 = seeds.cands, origin[0], origin[1]
+    cx, cy = int(cands.x_px[i] - x0), int(cands.y_px[i] - y0)
+    if seeds.sat_peak[i]:
+        peak = (ctx.saturation_adu - bk[cy, cx]) * np.exp(
+            min(seeds.core_r[i] ** 2 / (2.0 * seeds.sigma0_px**2), _MAX_CORE_EXPONENT))
+        return seeds.core_xy[i], peak / seeds.peak_fraction
+    ys0, xs0 = max(cy - 1, 0), max(cx - 1, 0)
+    box = np.where(good[ys0 : cy + 2, xs0 : cx + 2], np.clip(d[ys0 : cy + 2, xs0 : cx + 2], 0.0, None), 0.0)
+    tot = box.sum()
+    if tot > 0:
+        yy, xx = np.mgrid[ys0 : ys0 + box.shape[0], xs0 : xs0 + box.shape[1]]
+        xy = ((box * xx).sum() / tot + x0, (box * yy).sum() / tot + y0)
+    else:
+        xy = (cands.x_px[i], cands.y_px[i])
+    return xy, max(float(cands.height_adu[i]), sig_pix) / seeds.peak_fraction
+
+
+def _clip_and_refit(ctx: FitContext, bt: _Batch, fit):
+    """Mask pixels far above the model (cosmic ray / hot pixel on a star) and refit those stamps once."""
+    comps = fit.model.sum(axis=1)
+    var = bt.noise[:, None, None] ** 2 + np.maximum(comps, 0.0) / ctx.gain_eff
+    r = fit.residual
+    rp = np.pad(r, ((0, 0), (1, 1), (1, 1)))
+    orth = np.minimum(0.5 * (rp[:, :-2, 1:-1] + rp[:, 2:, 1:-1]), 0.5 * (rp[:, 1:-1, :-2] + rp[:, 1:-1, 2:]))
+    diag = np.minimum(0.5 * (rp[:, :-2, :-2] + rp[:, 2:, 2:]), 0.5 * (rp[:, :-2, 2:] + rp[:, 2:, :-2]))
+    outlier = (r > _CLIP_SIGMA * np.sqrt(var)) & (r > _CLIP_MODEL_FRACTION * comps) & (bt.weight > 0)
+    # sharp (hit, hot pixel, track), not a companion star
+    outlier &= (orth < (1.0 - _CLIP_SHARPNESS) * r) | (diag < (1.0 - _CLIP_SHARPNESS) ** 2 * r)
+    redo = np.flatnonzero(outlier.any(axis=(1, 2)))
+    if redo.size == 0:
+        return fit
+    bt.weight[outlier] = 0.0
+    bt.data[outlier] = 0.0
+    refit = fit_gaussians(
+        bt.data[redo],
+        bt.weight[redo],
+        bt.origin[redo],
+        fit.flux[redo],
+        np.stack([fit.x_px[redo], fit.y_px[redo]], axis=-1),
+        fit.sigma_px[redo],
+    )
+    return _merge_fit(fit, refit, redo)
+
+
+def _store_star(ctx: FitContext, bt: _Batch, fit, j: int, xs, ys, res, shapes: bool) -> None:
+    """Write star ``j`` of every stamp of the batch into ``res``."""
+    ids = bt.mem[:, j]
+    noise = bt.noise
+    f = fit.flux[:, j]
+    var_f = noise**2 / fit.sum_p2[:, j]
+    if ctx.gain_e_per_adu is not None:
+        var_f = var_f + np.maximum(f, 0.0) / ctx.gain_e_per_adu
+    res["flux"][ids] = f
+    res["snr"][ids] = f / np.sqrt(var_f)
+    res["x"][ids] = fit.x_px[:, j]
+    res["y"][ids] = fit.y_px[:, j]
+    res["sigma"][ids] = fit.sigma_px[:, j]
+    res["ex"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 1])
+    res["ey"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 2])
+    with np.errstate(invalid="ignore"):
+        res["ok"][ids] = fit.ok[:, j] & (res["ex"][ids] < _MAX_ERR_PX) & (res["ey"][ids] < _MAX_ERR_PX)
+    res["shift"][ids] = np.hypot(fit.x_px[:, j] - bt.init_xy[:, j, 0], fit.y_px[:, j] - bt.init_xy[:, j, 1])
+    r2 = (xs[:, None, :] - fit.x_px[:, j, None, None]) ** 2 + (ys[:, :, None] - fit.y_px[:, j, None, None]) ** 2
+    core = r2 <= (_CORE_RADIUS_SIGMAS * fit.sigma_px[:, j, None, None]) ** 2
+    res["masked_core"][ids] = (core & bt.badpix).any(axis=(1, 2))
     if shapes:
-        for b, j in zip(*np.nonzero(sat_peak[mem])):
-            i = mem[b, j]
-            cy, cx = int(cands.y_px[i] - origin[b, 1]), int(cands.x_px[i] - origin[b, 0])
-            n_sat, ring, elong = saturated_core_shape(raw_b[b], (cy, cx), sat_level, bkg_med[b])
-            res["sat_npix"][i], res["sat_ring"][i], res["sat_elong"][i] = n_sat, ring, elong
+        own = fit.model[:, j] + fit.residual
+        major, minor, _, theta = windowed_moments(
+            own, bt.weight, xs, ys, fit.x_px[:, j], fit.y_px[:, j], np.maximum(fit.sigma_px[:, j], _MIN_WINDOW_SIGMA_PX)
+        )
+        res["major"][ids] = major
+        res["minor"][ids] = minor
+        res["theta"][ids] = theta
+
+
+def _store_saturated_cores(ctx: FitContext, seeds: _Seeds, bt: _Batch, res) -> None:
+    """Shape of each saturated candidate's saturated core (sat_npix, sat_ring, sat_elong)."""
+    cands = seeds.cands
+    for b, j in zip(*np.nonzero(seeds.sat_peak[bt.mem])):
+        i = bt.mem[b, j]
+        cy, cx = int(cands.y_px[i] - bt.origin[b, 1]), int(cands.x_px[i] - bt.origin[b, 0])
+        n_sat, ring, elong = saturated_core_shape(bt.raw[b], (cy, cx), ctx.saturation_adu, bt.bkg_med[b])
+        res["sat_npix"][i], res["sat_ring"][i], res["sat_elong"][i] = n_sat, ring, elong
 
 
 def _smooth_batch(a: np.ndarray) -> np.ndarray:
@@ -370,11 +449,45 @@ def split_blends(
         ``index`` (M,) of the split candidates and, per new star (2M rows),
         x, y, flux, snr, ex, ey, sigma.
     """
-    h_img, w_img = ctx.image.shape
-    half = max(6, int(np.ceil(4.0 * np.nanmedian(res["sigma"][candidates]) if candidates.size else 6))) + 2
-    out: dict[str, list] = {key: [] for key in ("index", "x", "y", "flux", "snr", "ex", "ey", "sigma")}
+    keys = ("index", "x", "y", "flux", "snr", "ex", "ey", "sigma")
     if candidates.size == 0:
-        return {key: np.asarray(v) for key, v in out.items()}
+        return {key: np.asarray([]) for key in keys}
+    half = max(_MIN_HALF_PX, int(np.ceil(_HALF_SIGMAS * np.nanmedian(res["sigma"][candidates])))) + _SPLIT_HALF_EXTRA_PX
+    data, weight, origin, noise = _split_stamps(ctx, res, candidates, half)
+    xy1 = np.stack([res["x"][candidates], res["y"][candidates]], axis=-1)[:, None, :]
+    f1 = res["flux"][candidates][:, None]
+    fit1 = fit_gaussians(data, weight, origin, f1, xy1, res["sigma"][candidates])
+    s_psf = fit1.sigma_px[:, 0] if sigma_psf_px is None else np.full(candidates.size, sigma_psf_px)
+    init_xy, init_f = _pair_start(res, candidates, xy1, fit1, s_psf)
+    fit2 = fit_gaussians(data, weight, origin, init_f, init_xy, np.repeat(s_psf[:, None], 2, axis=1))
+    m1 = fit1.model.sum(axis=1)
+    var = noise[:, None, None] ** 2 + np.maximum(m1, 0.0) / ctx.gain_eff
+    chi1 = (fit1.residual**2 / var).sum(axis=(1, 2))
+    chi2 = (fit2.residual**2 / var).sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        snr2 = fit2.flux / (noise[:, None] / np.sqrt(fit2.sum_p2))
+        if ctx.gain_e_per_adu is not None:
+            snr2 = fit2.flux / np.sqrt(noise[:, None] ** 2 / fit2.sum_p2 + np.maximum(fit2.flux, 0) / ctx.gain_e_per_adu)
+    sep = np.hypot(fit2.x_px[:, 0] - fit2.x_px[:, 1], fit2.y_px[:, 0] - fit2.y_px[:, 1])
+    accept = fit1.ok[:, 0] & fit2.ok.all(axis=1) & (chi1 - chi2 > min_delta_chi2) & (sep >= min_separation_px)
+    accept &= np.all(snr2 >= min_snr, axis=1) & np.all(fit2.flux > 0, axis=1)
+    out: dict[str, list] = {key: [] for key in keys}
+    for b in np.flatnonzero(accept):
+        out["index"].append(candidates[b])
+        for j in range(2):
+            out["x"].append(fit2.x_px[b, j])
+            out["y"].append(fit2.y_px[b, j])
+            out["flux"].append(fit2.flux[b, j])
+            out["snr"].append(snr2[b, j])
+            out["ex"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 1]))
+            out["ey"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 2]))
+            out["sigma"].append(fit2.sigma_px[b, j])
+    return {key: np.asarray(v) for key, v in out.items()}
+
+
+def _split_stamps(ctx: FitContext, res, candidates: np.ndarray, half: int):
+    """(data, weight, origin, noise) of square stamps of half-size ``half`` around the fitted centres."""
+    h_img, w_img = ctx.image.shape
     size = 2 * half + 1
     nb = candidates.size
     data = np.zeros((nb, size, size))
@@ -389,44 +502,23 @@ def split_blends(
         data[b, : y1 - y0, : x1 - x0] = d
         weight[b, : y1 - y0, : x1 - x0] = wgt
         origin[b] = (x0, y0)
-    xy1 = np.stack([res["x"][candidates], res["y"][candidates]], axis=-1)[:, None, :]
-    f1 = res["flux"][candidates][:, None]
-    fit1 = fit_gaussians(data, weight, origin, f1, xy1, res["sigma"][candidates])
+    return data, weight, origin, noise
+
+
+def _pair_start(res, candidates: np.ndarray, xy1: np.ndarray, fit1, s_psf: np.ndarray):
+    """Starting (init_xy (M, 2, 2), init_f (M, 2)) of the two-star fits: a companion at the residual
+    peak, or a symmetric pair along the major axis."""
     sig1 = fit1.sigma_px[:, 0]
-    s_psf = sig1 if sigma_psf_px is None else np.full(nb, sigma_psf_px)
-    # start: a companion at the residual peak, or a symmetric pair along the major axis
     a = np.sqrt(np.maximum(2.0 * (sig1**2 - s_psf**2), 1.0))
     th = res["theta"][candidates]
     off = np.stack([a * np.cos(th), a * np.sin(th)], axis=-1)[:, None, :] * np.array([1.0, -1.0])[None, :, None]
     init_xy = xy1 + off
     init_f = np.repeat(0.5 * fit1.flux, 2, axis=1)
-    use_rp = np.isfinite(res["rp_z"][candidates]) & (res["rp_z"][candidates] > 5.0)
+    use_rp = np.isfinite(res["rp_z"][candidates]) & (res["rp_z"][candidates] > _COMPANION_START_Z)
     rp = np.stack([res["rp_x"][candidates], res["rp_y"][candidates]], axis=-1)
     init_xy[use_rp, 0] = xy1[use_rp, 0]
     init_xy[use_rp, 1] = rp[use_rp]
-    frac = np.clip(res["rp_frac"][candidates], 0.05, 1.0)
+    frac = np.clip(res["rp_frac"][candidates], _COMPANION_FRAC_RANGE[0], _COMPANION_FRAC_RANGE[1])
     init_f[use_rp, 1] = fit1.flux[use_rp, 0] * frac[use_rp]
     init_f[use_rp, 0] = fit1.flux[use_rp, 0] * (1.0 - 0.5 * frac[use_rp])
-    fit2 = fit_gaussians(data, weight, origin, init_f, init_xy, np.repeat(s_psf[:, None], 2, axis=1))
-    m1 = fit1.model.sum(axis=1)
-    var = noise[:, None, None] ** 2 + np.maximum(m1, 0.0) / ctx.gain_eff
-    chi1 = (fit1.residual**2 / var).sum(axis=(1, 2))
-    chi2 = (fit2.residual**2 / var).sum(axis=(1, 2))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        snr2 = fit2.flux / (noise[:, None] / np.sqrt(fit2.sum_p2))
-        if ctx.gain_e_per_adu is not None:
-            snr2 = fit2.flux / np.sqrt(noise[:, None] ** 2 / fit2.sum_p2 + np.maximum(fit2.flux, 0) / ctx.gain_e_per_adu)
-    sep = np.hypot(fit2.x_px[:, 0] - fit2.x_px[:, 1], fit2.y_px[:, 0] - fit2.y_px[:, 1])
-    accept = fit1.ok[:, 0] & fit2.ok.all(axis=1) & (chi1 - chi2 > min_delta_chi2) & (sep >= min_separation_px)
-    accept &= np.all(snr2 >= min_snr, axis=1) & np.all(fit2.flux > 0, axis=1)
-    for b in np.flatnonzero(accept):
-        out["index"].append(candidates[b])
-        for j in range(2):
-            out["x"].append(fit2.x_px[b, j])
-            out["y"].append(fit2.y_px[b, j])
-            out["flux"].append(fit2.flux[b, j])
-            out["snr"].append(snr2[b, j])
-            out["ex"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 1]))
-            out["ey"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 2]))
-            out["sigma"].append(fit2.sigma_px[b, j])
-    return {key: np.asarray(v) for key, v in out.items()}
+    return init_xy, init_f

@@ -29,7 +29,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .background import BackgroundMesh, FullResolutionGrid, interpolation_matrix
 
-__all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "Region", "find_candidates", "label_regions", "smooth121", "trail_filter",
+__all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "PeakSearch", "Region", "find_candidates", "label_regions", "smooth121", "trail_filter",
            "trail_noise_factor", "trail_regions"]
 
 #: rms of the normalised 3x3 binomial kernel: noise(smoothed) / noise(input) for white noise.
@@ -328,19 +328,49 @@ def _region_is_streak(sub_mask: np.ndarray, min_length_binned: float, min_elonga
     return bool(np.sqrt(l1) > min_length_binned and l1 > min_elongation**2 * l2)
 
 
+@dataclass(frozen=True)
+class PeakSearch:
+    """How :func:`find_candidates` looks for peaks in a region.
+
+    Attributes
+    ----------
+    min_area_binned : int
+        Regions smaller than this (binned pixels) are ignored.
+    max_peaks_per_region : int
+        At most this many peaks per region (1: its brightest pixel only).
+    dip_sigma, dip_fraction : float
+        A further peak needs a dip towards every kept one of more than ``dip_sigma`` noise of the
+        smoothed stamp and ``dip_fraction`` of its height.
+    min_separation_px : float
+        ... and must lie this far from every kept one.
+    streak_length_binned, streak_elongation : float
+        Regions with a major-axis rms above ``streak_length_binned`` and an axis ratio above
+        ``streak_elongation`` are streaks (counted, not searched).
+    """
+
+    min_area_binned: int = 2
+    max_peaks_per_region: int = 8
+    dip_sigma: float = 3.0
+    dip_fraction: float = 0.03
+    min_separation_px: float = 2.5
+    streak_length_binned: float = 10.0
+    streak_elongation: float = 4.0
+
+
+#: Regions of at least this many binned pixels are tested for being streaks.
+_MIN_STREAK_AREA = 12
+#: Full-resolution margin (px) around a region's stamp.
+_STAMP_PAD_PX = 2
+#: Local maxima examined per region (the highest).
+_MAX_LOCAL_MAXIMA = 16
+
+
 def find_candidates(
     image: np.ndarray,
     regions: list[Region],
     grid: FullResolutionGrid,
     threshold_sigma: float,
-    *,
-    min_area_binned: int = 2,
-    max_peaks_per_region: int = 8,
-    dip_sigma: float = 3.0,
-    dip_fraction: float = 0.03,
-    min_separation_px: float = 2.5,
-    streak_length_binned: float = 10.0,
-    streak_elongation: float = 4.0,
+    search: PeakSearch = PeakSearch(),
 ) -> Candidates:
     """Peaks of each labelled region, found on full-resolution stamps.
 
@@ -355,76 +385,30 @@ def find_candidates(
     threshold_sigma : float
         Further peaks of a region (beyond its highest) must exceed
         ``threshold_sigma`` noise of the smoothed full-resolution stamp.
+    search : PeakSearch
+        Area, peak count, dip, separation and streak limits.
 
     Returns
     -------
     Candidates
     """
-    height, width = image.shape
     xs_, ys_, rs_ = [], [], []
     n_streak = 0
-    pad = 2
     for idx, reg in enumerate(regions):
-        sl, sub_mask = reg.slices, reg.mask
-        area = int(np.count_nonzero(sub_mask))
-        if area < min_area_binned:
+        area = int(np.count_nonzero(reg.mask))
+        if area < search.min_area_binned:
             continue
-        if area >= 12 and _region_is_streak(sub_mask, streak_length_binned, streak_elongation):
+        if area >= _MIN_STREAK_AREA and _region_is_streak(reg.mask, search.streak_length_binned, search.streak_elongation):
             n_streak += 1
             continue
-        v0, u0 = sl[0].start, sl[1].start
-        if area <= _SMALL_AREA or max_peaks_per_region == 1:
+        if area <= _SMALL_AREA or search.max_peaks_per_region == 1:
             # one star (or artefact) at most: brightest raw pixel of the region
-            y0, x0 = 2 * v0, 2 * u0
-            raw = image[y0 : min(2 * sl[0].stop, height), x0 : min(2 * sl[1].stop, width)]
-            up = np.repeat(np.repeat(sub_mask, 2, axis=0), 2, axis=1)[: raw.shape[0], : raw.shape[1]]
-            with np.errstate(invalid="ignore"):
-                vals = np.where(up & np.isfinite(raw), raw, -np.inf)
-            y, x = np.unravel_index(int(np.argmax(vals)), vals.shape)
-            if np.isfinite(vals[y, x]):
-                xs_.append(x + x0)
-                ys_.append(y + y0)
-                rs_.append(idx)
-            continue
-        y0, y1 = max(2 * v0 - pad, 0), min(2 * sl[0].stop + pad, height)
-        x0, x1 = max(2 * u0 - pad, 0), min(2 * sl[1].stop + pad, width)
-        d = image[y0:y1, x0:x1] - grid.level(y0, y1, x0, x1)
-        d = np.where(np.isfinite(d), d, 0.0)
-        ds = smooth121(d)
-        noise_s = SMOOTH_NOISE_FACTOR * grid.sigma_point(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
-        # pixels of the stamp that belong to the region (binned mask upsampled)
-        own = np.zeros(ds.shape, dtype=bool)
-        up = np.repeat(np.repeat(sub_mask, 2, axis=0), 2, axis=1)
-        oy, ox = 2 * v0 - y0, 2 * u0 - x0
-        hh, ww = min(up.shape[0], own.shape[0] - oy), min(up.shape[1], own.shape[1] - ox)
-        own[oy : oy + hh, ox : ox + ww] = up[:hh, :ww]
-        masked = np.where(own, ds, -np.inf)
-        p0 = np.unravel_index(int(np.argmax(masked)), ds.shape)
-        kept: list[tuple[int, int]] = [(int(p0[0]), int(p0[1]))]
-        if max_peaks_per_region > 1:
-            thr = threshold_sigma * noise_s
-            inner = masked[1:-1, 1:-1]
-            c = inner > thr
-            if c.sum() > 1:
-                for dy in (0, 1, 2):
-                    for dx in (0, 1, 2):
-                        if dy != 1 or dx != 1:
-                            c &= inner >= masked[dy : dy + inner.shape[0], dx : dx + inner.shape[1]]
-                py, px = np.nonzero(c)
-                order = np.argsort(-inner[py, px], kind="stable")[:16]
-                for y, x in zip(py[order] + 1, px[order] + 1):
-                    p = (int(y), int(x))
-                    if len(kept) >= max_peaks_per_region:
-                        break
-                    need = max(dip_sigma * noise_s, dip_fraction * ds[p])
-                    if all(
-                        (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 >= min_separation_px**2 and _dip_ok(ds, p, q, need)
-                        for q in kept
-                    ):
-                        kept.append(p)
-        for y, x in kept:
-            xs_.append(x + x0)
-            ys_.append(y + y0)
+            peaks = _brightest_pixel(image, reg)
+        else:
+            peaks = _region_peaks(image, reg, grid, threshold_sigma, search)
+        for x, y in peaks:
+            xs_.append(x)
+            ys_.append(y)
             rs_.append(idx)
     x_px = np.asarray(xs_, dtype=np.int64)
     y_px = np.asarray(ys_, dtype=np.int64)
@@ -436,3 +420,66 @@ def find_candidates(
         n_regions=len(regions),
         n_streak_regions=n_streak,
     )
+
+
+def _brightest_pixel(image: np.ndarray, reg: Region) -> list[tuple[int, int]]:
+    """[(x, y)] of the region's brightest finite raw pixel (empty if none)."""
+    height, width = image.shape
+    sl, sub_mask = reg.slices, reg.mask
+    y0, x0 = 2 * sl[0].start, 2 * sl[1].start
+    raw = image[y0 : min(2 * sl[0].stop, height), x0 : min(2 * sl[1].stop, width)]
+    up = np.repeat(np.repeat(sub_mask, 2, axis=0), 2, axis=1)[: raw.shape[0], : raw.shape[1]]
+    with np.errstate(invalid="ignore"):
+        vals = np.where(up & np.isfinite(raw), raw, -np.inf)
+    y, x = np.unravel_index(int(np.argmax(vals)), vals.shape)
+    return [(x + x0, y + y0)] if np.isfinite(vals[y, x]) else []
+
+
+def _region_peaks(image, reg: Region, grid, threshold_sigma: float, search: PeakSearch) -> list[tuple[int, int]]:
+    """[(x, y)] of the region's separate peaks on its smoothed full-resolution stamp, highest first."""
+    height, width = image.shape
+    sl, sub_mask = reg.slices, reg.mask
+    v0, u0 = sl[0].start, sl[1].start
+    y0, y1 = max(2 * v0 - _STAMP_PAD_PX, 0), min(2 * sl[0].stop + _STAMP_PAD_PX, height)
+    x0, x1 = max(2 * u0 - _STAMP_PAD_PX, 0), min(2 * sl[1].stop + _STAMP_PAD_PX, width)
+    d = image[y0:y1, x0:x1] - grid.level(y0, y1, x0, x1)
+    d = np.where(np.isfinite(d), d, 0.0)
+    ds = smooth121(d)
+    noise_s = SMOOTH_NOISE_FACTOR * grid.sigma_point(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
+    # pixels of the stamp that belong to the region (binned mask upsampled)
+    own = np.zeros(ds.shape, dtype=bool)
+    up = np.repeat(np.repeat(sub_mask, 2, axis=0), 2, axis=1)
+    oy, ox = 2 * v0 - y0, 2 * u0 - x0
+    hh, ww = min(up.shape[0], own.shape[0] - oy), min(up.shape[1], own.shape[1] - ox)
+    own[oy : oy + hh, ox : ox + ww] = up[:hh, :ww]
+    masked = np.where(own, ds, -np.inf)
+    p0 = np.unravel_index(int(np.argmax(masked)), ds.shape)
+    kept: list[tuple[int, int]] = [(int(p0[0]), int(p0[1]))]
+    if search.max_peaks_per_region > 1:
+        _add_separate_peaks(ds, masked, threshold_sigma * noise_s, noise_s, kept, search)
+    return [(x + x0, y + y0) for y, x in kept]
+
+
+def _add_separate_peaks(ds, masked, thr, noise_s, kept: list[tuple[int, int]], search: PeakSearch) -> None:
+    """Append to ``kept`` ((y, x) on the stamp) the local maxima of ``masked`` above ``thr`` that are
+    far enough from, and separated by a dip from, every kept peak."""
+    inner = masked[1:-1, 1:-1]
+    c = inner > thr
+    if c.sum() <= 1:
+        return
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dy != 1 or dx != 1:
+                c &= inner >= masked[dy : dy + inner.shape[0], dx : dx + inner.shape[1]]
+    py, px = np.nonzero(c)
+    order = np.argsort(-inner[py, px], kind="stable")[:_MAX_LOCAL_MAXIMA]
+    for y, x in zip(py[order] + 1, px[order] + 1):
+        p = (int(y), int(x))
+        if len(kept) >= search.max_peaks_per_region:
+            break
+        need = max(search.dip_sigma * noise_s, search.dip_fraction * ds[p])
+        if all(
+            (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 >= search.min_separation_px**2 and _dip_ok(ds, p, q, need)
+            for q in kept
+        ):
+            kept.append(p)

@@ -32,10 +32,15 @@ are only trusted for fits with SNR >= 10.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage
 
 __all__ = [
+    "ArtefactLimits",
+    "SaturatedCores",
+    "ShapeLimits",
     "artefact_mask",
     "classify_shapes",
     "light_beside_artefacts",
@@ -141,26 +146,54 @@ def saturated_core_shape(raw: np.ndarray, peak_yx: tuple[int, int], saturation_a
     return n, ring_ratio, elong
 
 
+@dataclass(frozen=True)
+class ShapeLimits:
+    """Limits of :func:`classify_shapes` (see the module docstring).
+
+    Attributes
+    ----------
+    sharp_sigma_px : fitted sigma below this: sharp.
+    thin_sigma_px : windowed minor axis below this: sharp.
+    max_elongation : windowed axis ratio above this: streak.
+    sat_ring_limit : a saturated core of <= 3 pixels whose ring is below this fraction of the
+        saturated height is a saturated hot pixel (the detector sets it from the measured PSF: an
+        undersampled star has a faint ring).
+    """
+
+    sharp_sigma_px: float = 0.7
+    thin_sigma_px: float = 0.5
+    max_elongation: float = 2.5
+    sat_ring_limit: float = 0.3
+
+
+@dataclass(frozen=True)
+class SaturatedCores:
+    """Shape of each candidate's saturated core (:func:`saturated_core_shape`), (N,) arrays."""
+
+    npix: np.ndarray
+    ring_ratio: np.ndarray
+    elongation: np.ndarray
+
+
+#: A saturated core of at most this many pixels may be a saturated hot pixel / hit ...
+_SMALL_CORE_NPIX = 3
+#: ... and a larger one more elongated than this is a saturated streak.
+_LINE_CORE_ELONGATION = 3.0
+
+
 def classify_shapes(
     sigma_fit_px: np.ndarray,
     major_px: np.ndarray,
     minor_px: np.ndarray,
     significant: np.ndarray,
     saturated: np.ndarray,
-    sat_npix: np.ndarray,
-    sat_ring_ratio: np.ndarray,
-    sat_elongation: np.ndarray,
-    *,
-    sharp_sigma_px: float = 0.7,
-    thin_sigma_px: float = 0.5,
-    max_elongation: float = 2.5,
-    sat_ring_limit: float = 0.3,
+    cores: SaturatedCores,
+    limits: ShapeLimits = ShapeLimits(),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Boolean (sharp, streak) arrays for fitted candidates (see module docstring).
 
-    ``sat_ring_limit``: a saturated core of <= 3 pixels whose ring is below this
-    fraction of the saturated height is a saturated hot pixel (the detector
-    sets it from the measured PSF: an undersampled star has a faint ring).
+    ``significant`` marks the fits whose windowed moments are trusted; ``cores`` is used for the
+    ``saturated`` ones.
     """
     sharp = np.zeros(sigma_fit_px.shape, dtype=bool)
     streak = np.zeros_like(sharp)
@@ -168,12 +201,12 @@ def classify_shapes(
     with np.errstate(invalid="ignore", divide="ignore"):
         elong = major_px / np.maximum(minor_px, 1e-3)
     mom = uns & significant & np.isfinite(elong)
-    streak |= mom & (elong > max_elongation)
-    sharp |= uns & (sigma_fit_px < sharp_sigma_px)
-    sharp |= mom & (minor_px < thin_sigma_px) & ~streak
+    streak |= mom & (elong > limits.max_elongation)
+    sharp |= uns & (sigma_fit_px < limits.sharp_sigma_px)
+    sharp |= mom & (minor_px < limits.thin_sigma_px) & ~streak
     # saturated candidates: judge the saturated core itself
-    small = saturated & (sat_npix <= 3) & (sat_ring_ratio < sat_ring_limit)
-    line = saturated & (sat_npix >= 4) & (sat_elongation > 3.0)
+    small = saturated & (cores.npix <= _SMALL_CORE_NPIX) & (cores.ring_ratio < limits.sat_ring_limit)
+    line = saturated & (cores.npix > _SMALL_CORE_NPIX) & (cores.elongation > _LINE_CORE_ELONGATION)
     sharp |= small
     streak |= line & ~small
     sharp &= ~streak
@@ -277,6 +310,22 @@ def pair_neighbour_level(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, 
     return out[0], out[1]
 
 
+@dataclass(frozen=True)
+class ArtefactLimits:
+    """Limits of :func:`artefact_mask`.
+
+    Attributes
+    ----------
+    radius_px : half-size of the box searched around each artefact peak.
+    k_sigma : a marked pixel is more than this many noise sigmas above the background ...
+    sharpness : ... and its neighbour level below ``1 - sharpness`` of it (diagonal: squared).
+    """
+
+    radius_px: int = 3
+    k_sigma: float = 4.0
+    sharpness: float = 0.5
+
+
 def artefact_mask(
     shape: tuple[int, int],
     image: np.ndarray,
@@ -284,21 +333,20 @@ def artefact_mask(
     sigma_adu: np.ndarray,
     x_px: np.ndarray,
     y_px: np.ndarray,
-    radius_px: int = 3,
-    k_sigma: float = 4.0,
-    sharpness: float = 0.5,
+    limits: ArtefactLimits = ArtefactLimits(),
     psf_ratios: tuple[float, float] | None = None,
 ) -> np.ndarray:
     """Boolean image of the artefact pixels around each artefact peak (x_px, y_px).
 
-    A pixel within ``radius_px`` (box) is marked when it is more than
-    ``k_sigma`` noise above the background and sharp: the orthogonal
+    A pixel within ``limits.radius_px`` (box) is marked when it is more than
+    ``limits.k_sigma`` noise above the background and sharp: the orthogonal
     neighbour level (:func:`pair_neighbour_level`) below ``1 - sharpness`` of
     its height, or the diagonal one below ``(1 - sharpness)**2`` (a hot pixel
     or a pixel of a 1-px wide track ~0; a star of sigma 1.7 px 0.84 / 0.71),
     so the light of a star under a cosmic ray stays usable.  With the measured
     PSF's neighbour ratios ``psf_ratios`` the limits are ``PSF_SHORTFALL`` of them.
     """
+    radius_px, sharpness = limits.radius_px, limits.sharpness
     mask = np.zeros(shape, dtype=bool)
     if len(x_px) == 0:
         return mask
@@ -316,7 +364,7 @@ def artefact_mask(
         PSF_SHORTFALL * psf_ratios[0], PSF_SHORTFALL * psf_ratios[1])
     with np.errstate(invalid="ignore"):
         sharp = (orth < lim_o * v) | (diag < lim_d * v)
-        hot = inside & (v > k_sigma * sigma_adu[:, None]) & sharp
+        hot = inside & (v > limits.k_sigma * sigma_adu[:, None]) & sharp
     centre = radius_px * (2 * radius_px + 1) + radius_px
     hot[:, centre] = True  # the peak itself
     mask[yy[hot], xx[hot]] = True

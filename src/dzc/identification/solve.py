@@ -165,6 +165,10 @@ class RefineOptions:
     det_tree: cKDTree | None = None
 
 
+#: the first match after the triangles: this many eq. 7 radii, at least MIN_COARSE_RADIUS_PX (a similarity
+#: from three stars leaves the rest of the field a few pixels off)
+COARSE_RADIUS_FACTOR = 4.0
+MIN_COARSE_RADIUS_PX = 6.0
 #: the residual rms of a verified frame may be this many times the 2-D centroid noise
 MAX_RMS_OVER_NOISE = 2.5
 
@@ -425,7 +429,7 @@ def _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats, de
     start = fit_similarity(cat_xy[pairs[:, 1]], det_xy[pairs[:, 0]], parity)
     if not start:
         return IdentificationFailure(start.reason, stats)
-    coarse = max(4.0 * config.match_radius_px, 6.0)
+    coarse = max(COARSE_RADIUS_FACTOR * config.match_radius_px, MIN_COARSE_RADIUS_PX)
     return refine_solution(start, det_xy, field, shape_px, config,
                            RefineOptions(coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons)),
                            stats=stats, det_flux=det_flux)

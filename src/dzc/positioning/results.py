@@ -205,8 +205,6 @@ class OffsetEstimate:
             "y_px": _num(self.y_px, 5),
             "sigma_x_px": _num(self.sigma_x_px, 5),
             "sigma_y_px": _num(self.sigma_y_px, 5),
-            "x_arcsec": _num(self.x_arcsec, 5),
-            "y_arcsec": _num(self.y_arcsec, 5),
             "rotation_spread": _num(self.rotation_spread, 4),
             "condition_number": _num(self.condition_number, 2),
         }

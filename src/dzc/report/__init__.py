@@ -20,9 +20,23 @@ __all__ = ["write_report", "report_from_dir", "load_result", "render_html", "REP
 
 
 def load_result(out_dir) -> dict:
-    """The result document ``out_dir/result.json``."""
-    with open(Path(out_dir) / "result.json", encoding="utf-8") as fh:
-        return json.load(fh)
+    """The result document ``out_dir/result.json`` (format 1.x, or a file written before formats had versions).
+
+    Raises
+    ------
+    dzc.InputError
+        For a result of a newer major format (``docs/outputs.md``): its keys may mean something else.
+    """
+    from ..errors import InputError
+
+    path = Path(out_dir) / "result.json"
+    with open(path, encoding="utf-8") as fh:
+        doc = json.load(fh)
+    version = doc.get("format_version", "1.0") if isinstance(doc, dict) else "1.0"
+    if not (isinstance(version, str) and version.split(".")[0] == "1"):
+        raise InputError(path, f"result format {version!r} is newer than this dzc reads (1.x): update dzc",
+                         "format_version")
+    return doc
 
 
 def report_from_dir(out_dir) -> Path:
