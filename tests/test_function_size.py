@@ -2,9 +2,7 @@
 parameters, unless its docstring says why (a paragraph starting ``Size exemption:``).
 
 Lines are counted from ``def`` to the function's last line (docstring included); parameters
-exclude ``self``/``cls``. ``src/dzc/detection/`` is allowed for now: another helper is
-rewriting the detector (its ``fit_gaussians``, ``_measure_batch``, ``find_candidates``, ...);
-the allowance is this one listed folder, not a pattern.
+exclude ``self``/``cls``.  No folder is exempt.
 """
 
 import ast
@@ -15,7 +13,6 @@ import dzc
 SRC = Path(dzc.__file__).parent
 MAX_LINES = 80
 MAX_PARAMS = 8
-ALLOWED_FOLDERS = ("detection",)  # under rewrite (issue 11 report): to be removed when it lands
 EXEMPTION = "Size exemption:"
 
 
@@ -39,8 +36,6 @@ def _size(node) -> tuple[int, int]:
 def test_no_function_is_too_long_or_takes_too_many_parameters():
     offenders = []
     for rel, node in _functions():
-        if rel.parts[0] in ALLOWED_FOLDERS:
-            continue
         lines, params = _size(node)
         if (lines > MAX_LINES or params > MAX_PARAMS) and EXEMPTION not in (ast.get_docstring(node) or ""):
             offenders.append(f"{rel}:{node.lineno} {node.name}: {lines} lines, {params} parameters")

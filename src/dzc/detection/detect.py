@@ -12,10 +12,13 @@ stamps around the candidates.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .background import BackgroundMesh, bin2x2, estimate_background
+from .fitted import CandidateFits
 from .measure import FitContext, measure_candidates, psf_sigma_from_fits, split_blends
 from .psf import MIN_PSF_STARS, PsfModel, measure_psf
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
@@ -57,6 +60,30 @@ CONSTANT_PROBE_STEP = 7
 _MAX_REGIONS = 20000
 #: Detections closer than this many PSF sigmas are flagged BLENDED.
 _BLEND_RADIUS_SIGMA = 4.0
+#: With deblending, at most this many peaks of one region are separate candidates.
+_MAX_PEAKS_PER_REGION = 8
+#: Refit every candidate when the fitted PSF sigma differs from the moments' one by more than this fraction.
+_REFIT_SIGMA_CHANGE = 0.3
+#: Windowed moments (shape tests) are trusted from this SNR up.
+_MIN_SNR_MOMENTS = 10.0
+#: Split tests: single fits from this SNR up, with a residual peak above _COMPANION_Z holding more than
+#: _COMPANION_FRAC of the star's peak, or elongated beyond _SPLIT_ELONGATION and broader than
+#: _SPLIT_BROADENING times the PSF sigma.
+_SPLIT_MIN_SNR = 20.0
+_COMPANION_Z = 5.0
+_COMPANION_FRAC = 0.1
+_SPLIT_ELONGATION = 1.15
+_SPLIT_BROADENING = 1.15
+#: The PSF sigma of the split tests is measured from at least this many fits.
+_SPLIT_MIN_PSF_STARS = 5
+#: Detections closer than this (px) are one star (the fainter is dropped) ...
+_SAME_STAR_PX = 1.0
+#: ... and candidate peaks closer than this one peak.
+_SAME_PEAK_PX = 2.0
+#: A star rescued from under an artefact this close (px) to another candidate is that candidate's light.
+_RESCUE_NEIGHBOUR_PX = 3.0
+#: EDGE: the core within this many fitted sigmas of the border.
+_EDGE_SIGMAS = 2.0
 
 
 def _check_params(threshold_sigma, saturation_adu, max_stars, box_px, psf_sigma_px, gain_e_per_adu, min_snr, border_px):
@@ -161,6 +188,12 @@ def detect_stars(
     5. Shape tests relative to the PSF, flags SATURATED, EDGE (core within 2
        sigma of the border or on masked pixels), BLENDED (another detection
        within 4 sigma).
+
+    Size exemption: the keywords are the documented call: every :class:`DetectionSettings` field is
+    a keyword (``test_every_detection_setting_is_a_keyword`` pins it) plus the tuning keywords, one
+    per setting, with no bundle a caller would have to build; and
+    this numpydoc reference of the whole pipeline is about 70 of its lines; the steps themselves
+    are helpers (``_segment``, ``_screen_artefacts``, ``_measure_round``, ``_select``).
     """
     _check_params(threshold_sigma, saturation_adu, max_stars, box_px, psf_sigma_px, gain_e_per_adu, min_snr, border_px)
     img, binned, spread = _as_frame(image)
@@ -172,19 +205,7 @@ def detect_stars(
     diag = dict(background_adu=mesh.level_adu, noise_adu=mesh.noise_adu, image_shape=img.shape)
     smoothed = smooth121(binned, normalise=False)
     del binned
-    regions = label_regions(smoothed, mesh, threshold_sigma, max_regions=_MAX_REGIONS)
-    grid = mesh.full_resolution(*img.shape)
-    # the brightest pixel of each region is enough to measure the PSF; peaks are searched once it is known
-    psf = measure_psf(img, grid, find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=1)),
-                      float(saturation_adu), psf_sigma_px)
-    if not psf.elongated:
-        cands = find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=8 if deblend else 1))
-    else:
-        regions = trail_regions(smoothed, mesh, psf, threshold_sigma, max_regions=_MAX_REGIONS)
-        # peaks of one trail are not separate stars: deblend only well beyond the trail's own extent
-        search = PeakSearch(max_peaks_per_region=8 if deblend else 1,
-                            min_separation_px=TRAIL_SEPARATION_MAJOR * psf.major_px, dip_fraction=TRAIL_DIP_FRACTION)
-        cands = find_candidates(img, regions, grid, threshold_sigma, search)
+    grid, psf, cands = _segment(img, smoothed, mesh, threshold_sigma, float(saturation_adu), psf_sigma_px, deblend)
     del smoothed
     n_streak = cands.n_streak_regions
     if cands.x_px.size == 0:
@@ -199,14 +220,32 @@ def detect_stars(
     if psf.elongated:
         out, keep, n_sharp, n_str, n_broad = _measure_elongated(ctx, cands, sat_peak, psf)
     else:
-        out, keep, n_sharp, n_str, n_broad = _measure_round(ctx, cands, sat_peak, psf, psf_sigma_px, sharp_sigma_px,
-                                                            max_elongation, deblend, min_snr)
+        opts = _RoundOptions(psf_sigma_px, sharp_sigma_px, max_elongation, deblend, min_snr)
+        out, keep, n_sharp, n_str, n_broad = _measure_round(ctx, cands, sat_peak, psf, opts)
     counts = dict(n_rejected_sharp=n_sharp + n_sharp_pre, n_rejected_streak=n_streak + n_str, n_rejected_broad=n_broad,
                   **diag)
     det = _select(out, keep, img.shape, min_snr, int(border_px), counts)
     if max_stars is not None and len(det) > max_stars:
         det = det.select(np.arange(int(max_stars)))
     return det
+
+
+def _segment(img, smoothed, mesh, threshold_sigma, saturation_adu, psf_sigma_px, deblend):
+    """Thresholding and labelling of the smoothed binned frame, the frame's PSF and the candidate
+    peaks; returns (full-resolution grid, PsfModel, Candidates)."""
+    regions = label_regions(smoothed, mesh, threshold_sigma, max_regions=_MAX_REGIONS)
+    grid = mesh.full_resolution(*img.shape)
+    # the brightest pixel of each region is enough to measure the PSF; peaks are searched once it is known
+    psf = measure_psf(img, grid, find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=1)),
+                      saturation_adu, psf_sigma_px)
+    max_peaks = _MAX_PEAKS_PER_REGION if deblend else 1
+    if not psf.elongated:
+        return grid, psf, find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=max_peaks))
+    regions = trail_regions(smoothed, mesh, psf, threshold_sigma, max_regions=_MAX_REGIONS)
+    # peaks of one trail are not separate stars: deblend only well beyond the trail's own extent
+    search = PeakSearch(max_peaks_per_region=max_peaks, min_separation_px=TRAIL_SEPARATION_MAJOR * psf.major_px,
+                        dip_fraction=TRAIL_DIP_FRACTION)
+    return grid, psf, find_candidates(img, regions, grid, threshold_sigma, search)
 
 
 def _as_frame(image) -> tuple[np.ndarray, np.ndarray, float]:
@@ -238,21 +277,32 @@ def _as_frame(image) -> tuple[np.ndarray, np.ndarray, float]:
     return img, binned, bmax - bmin
 
 
-def _measure_round(ctx, cands, sat_peak, psf, psf_sigma_px, sharp_sigma_px, max_elongation, deblend, min_snr):
+@dataclass(frozen=True)
+class _RoundOptions:
+    """The detect_stars settings :func:`_measure_round` needs."""
+
+    psf_sigma_px: float | None
+    sharp_sigma_px: float | None
+    max_elongation: float
+    deblend: bool
+    min_snr: float
+
+
+def _measure_round(ctx, cands, sat_peak, psf, opts: _RoundOptions):
     """Gaussian fits of a round PSF; returns (out, keep, n_sharp, n_streak, n_broad)."""
     sigma0 = psf.sigma_px
     out = measure_candidates(ctx, cands, sat_peak, sigma0)
     # fitted PSF much wider or narrower than the moments suggest: refit with the fitted sigma
     sigma_meas = psf_sigma_from_fits(out, min_count=MIN_PSF_STARS)
-    if sigma_meas is not None and abs(sigma_meas / sigma0 - 1.0) > 0.3:
+    if sigma_meas is not None and abs(sigma_meas / sigma0 - 1.0) > _REFIT_SIGMA_CHANGE:
         sigma0 = sigma_meas
         out = measure_candidates(ctx, cands, sat_peak, sigma0)
-    sharp_px = SHARP_FRACTION * sigma0 if sharp_sigma_px is None else float(sharp_sigma_px)
+    sharp_px = SHARP_FRACTION * sigma0 if opts.sharp_sigma_px is None else float(opts.sharp_sigma_px)
     ring = min(SAT_RING_MAX, PSF_RING_FRACTION * psf.orth_ratio)
-    n_sharp, n_str, keep = _shape_filter(out, sharp_px, _thin_limit(psf, sigma0), max_elongation, ring)
-    if deblend:
-        out, keep = _split_blends(ctx, out, keep, psf_sigma_px, min_snr)
-    broad = ~out["saturated"] & (out["sigma"] > _MAX_BROAD * sigma0) & keep & out["ok"]
+    n_sharp, n_str, keep = _shape_filter(out, sharp_px, _thin_limit(psf, sigma0), opts.max_elongation, ring)
+    if opts.deblend:
+        out, keep = _split_blends(ctx, out, keep, opts.psf_sigma_px, opts.min_snr)
+    broad = ~out.saturated & (out.sigma > _MAX_BROAD * sigma0) & keep & out.ok
     return out, keep & ~broad, n_sharp, n_str, int(broad.sum())
 
 
@@ -268,7 +318,7 @@ def _measure_elongated(ctx, cands, sat_peak, psf):
     the light in a saturated star's wings counts as broad."""
     out = measure_windowed(ctx, cands, sat_peak, psf)
     sharp, streak = shape_tests_windowed(out, psf)
-    ok = out["ok"] & (out["flux"] > 0)
+    ok = out.ok & (out.flux > 0)
     wings = in_saturated_wings(out, psf)
     return out, ~(sharp | streak | wings), int((sharp & ok).sum()), int((streak & ok).sum()), int((wings & ok).sum())
 
@@ -276,13 +326,13 @@ def _measure_elongated(ctx, cands, sat_peak, psf):
 def _select(out, keep, shape, min_snr, border_px, counts) -> Detections:
     """Valid, deduplicated detections inside the border, brightest first."""
     h, w = shape
-    valid = keep & out["ok"] & (out["flux"] > 0) & (out["snr"] >= min_snr)
+    valid = keep & out.ok & (out.flux > 0) & (out.snr >= min_snr)
     lo = -0.5 + border_px
-    valid &= (out["x"] > lo) & (out["x"] < w - 0.5 - border_px) & (out["y"] > lo) & (out["y"] < h - 0.5 - border_px)
-    valid &= out["shift"] <= out["max_shift"]
+    valid &= (out.x > lo) & (out.x < w - 0.5 - border_px) & (out.y > lo) & (out.y < h - 0.5 - border_px)
+    valid &= out.shift <= out.max_shift
     idx = np.flatnonzero(valid)
-    idx = idx[np.argsort(-out["flux"][idx], kind="stable")]
-    idx = _dedupe(out["x"][idx], out["y"][idx], idx, min_dist_px=1.0)
+    idx = idx[np.argsort(-out.flux[idx], kind="stable")]
+    idx = _dedupe(out.x[idx], out.y[idx], idx, min_dist_px=_SAME_STAR_PX)
     if idx.size == 0:
         return Detections.empty(**counts)
     return _assemble(out, idx, shape, counts)
@@ -310,7 +360,7 @@ def _screen_artefacts(img: np.ndarray, grid, cands: Candidates, psf: PsfModel) -
     if under.any() and (~pre_sharp).any():
         # a rescued peak next to another candidate is that candidate's light
         near, _ = cKDTree(np.column_stack([cands.x_px, cands.y_px])[~pre_sharp]).query(
-            np.column_stack([xu[under], yu[under]]), distance_upper_bound=3.0
+            np.column_stack([xu[under], yu[under]]), distance_upper_bound=_RESCUE_NEIGHBOUR_PX
         )
         keep[sel[under][np.isfinite(near)]] = False
     # peaks lying on another candidate's artefact pixels are part of that artefact
@@ -319,18 +369,18 @@ def _screen_artefacts(img: np.ndarray, grid, cands: Candidates, psf: PsfModel) -
     keep &= ~on_art
     moved = Candidates(x_new, y_new, cands.height_adu, cands.region, cands.n_regions, cands.n_streak_regions)
     out = _subset(moved, keep)
-    return _subset(out, _dedupe_candidates(out, min_dist_px=2.0)), art, n_rejected
+    return _subset(out, _dedupe_candidates(out, min_dist_px=_SAME_PEAK_PX)), art, n_rejected
 
 
-def _assemble(out: dict, idx: np.ndarray, shape: tuple[int, int], counts: dict) -> Detections:
+def _assemble(out: CandidateFits, idx: np.ndarray, shape: tuple[int, int], counts: dict) -> Detections:
     """Detections from the fit results ``out`` at indices ``idx`` (sorted), with flags."""
     h, w = shape
-    xy = np.column_stack([out["x"][idx], out["y"][idx]])
-    sig = out["sigma"][idx]
-    flags = np.where(out["saturated"][idx], SATURATED, 0)
-    margin = 2.0 * sig
+    xy = np.column_stack([out.x[idx], out.y[idx]])
+    sig = out.sigma[idx]
+    flags = np.where(out.saturated[idx], SATURATED, 0)
+    margin = _EDGE_SIGMAS * sig
     at_edge = (xy[:, 0] - margin < -0.5) | (xy[:, 0] + margin > w - 0.5) | (xy[:, 1] - margin < -0.5) | (xy[:, 1] + margin > h - 0.5)
-    flags |= np.where(at_edge | out["masked_core"][idx], EDGE, 0)
+    flags |= np.where(at_edge | out.masked_core[idx], EDGE, 0)
     if len(idx) > 1:
         pairs = cKDTree(xy).query_pairs(_BLEND_RADIUS_SIGMA * float(np.median(sig)), output_type="ndarray")
         blended = np.zeros(len(idx), dtype=bool)
@@ -338,10 +388,10 @@ def _assemble(out: dict, idx: np.ndarray, shape: tuple[int, int], counts: dict) 
         flags |= np.where(blended, BLENDED, 0)
     return Detections(
         xy_px=xy,
-        flux=out["flux"][idx],
-        snr=out["snr"][idx],
+        flux=out.flux[idx],
+        snr=out.snr[idx],
         flags=flags.astype(np.int64),
-        xy_err_px=np.column_stack([out["ex"][idx], out["ey"][idx]]),
+        xy_err_px=np.column_stack([out.ex[idx], out.ey[idx]]),
         sigma_px=sig,
         **counts,
     )
@@ -350,32 +400,21 @@ def _assemble(out: dict, idx: np.ndarray, shape: tuple[int, int], counts: dict) 
 def _split_blends(ctx, out, keep, psf_sigma_px, min_snr):
     """Try two-star fits on single fits with a companion in the residual, or
     broad and elongated ones; replace the accepted ones by the pairs."""
-    sigma_psf = psf_sigma_from_fits(out, min_count=5)
+    sigma_psf = psf_sigma_from_fits(out, min_count=_SPLIT_MIN_PSF_STARS)
     if sigma_psf is None and psf_sigma_px is not None:
         sigma_psf = float(psf_sigma_px)
     with np.errstate(invalid="ignore", divide="ignore"):
-        elong = out["major"] / out["minor"]
-        companion = (out["rp_z"] > 5.0) & (out["rp_frac"] > 0.1)
-        broad = (elong > 1.15) & (out["sigma"] > 1.15 * sigma_psf) if sigma_psf is not None else False
-    cand = keep & out["ok"] & ~out["saturated"] & (out["snr"] > 20) & (companion | broad)
-    cand &= out["shift"] <= out["max_shift"]
+        elong = out.major / out.minor
+        companion = (out.rp_z > _COMPANION_Z) & (out.rp_frac > _COMPANION_FRAC)
+        broad = (elong > _SPLIT_ELONGATION) & (out.sigma > _SPLIT_BROADENING * sigma_psf) if sigma_psf is not None else False
+    cand = keep & out.ok & ~out.saturated & (out.snr > _SPLIT_MIN_SNR) & (companion | broad)
+    cand &= out.shift <= out.max_shift
     split = split_blends(ctx, out, np.flatnonzero(cand), sigma_psf, min_snr)
-    if split["index"].size == 0:
+    if split.index.size == 0:
         return out, keep
-    m = split["x"].size
-    new = {}
-    for key, arr in out.items():
-        if key in split and key != "index":
-            extra = split[key]
-        elif arr.dtype == bool:
-            extra = np.zeros(m, dtype=bool) | (key == "ok")
-        else:
-            extra = np.zeros(m, dtype=arr.dtype) if key in ("shift", "sat_npix") else np.full(m, np.nan if arr.dtype.kind == "f" else 0, dtype=arr.dtype)
-        new[key] = np.concatenate([arr, extra])
-    new["max_shift"][-m:] = np.inf
-    new["shift"][-m:] = 0.0
-    keep = np.concatenate([keep, np.ones(m, dtype=bool)])
-    keep[split["index"]] = False
+    new = out.with_pairs(split)
+    keep = np.concatenate([keep, np.ones(split.x.size, dtype=bool)])
+    keep[split.index] = False
     return new, keep
 
 
@@ -429,10 +468,10 @@ def _effective_gain(mesh: BackgroundMesh) -> float:
 
 def _shape_filter(res, sharp_sigma_px, thin_sigma_px, max_elongation, sat_ring_limit):
     """Apply the shape tests; returns (n_sharp, n_streak, keep mask)."""
-    significant = res["snr"] >= 10.0
-    cores = SaturatedCores(res["sat_npix"], res["sat_ring"], res["sat_elong"])
+    significant = res.snr >= _MIN_SNR_MOMENTS
+    cores = SaturatedCores(res.sat_npix, res.sat_ring, res.sat_elong)
     limits = ShapeLimits(sharp_sigma_px=sharp_sigma_px, thin_sigma_px=thin_sigma_px, max_elongation=max_elongation,
                          sat_ring_limit=sat_ring_limit)
-    sharp, streak = classify_shapes(res["sigma"], res["major"], res["minor"], significant, res["saturated"], cores, limits)
-    ok = res["ok"] & (res["flux"] > 0)
+    sharp, streak = classify_shapes(res.sigma, res.major, res.minor, significant, res.saturated, cores, limits)
+    ok = res.ok & (res.flux > 0)
     return int((sharp & ok).sum()), int((streak & ok).sum()), ~(sharp | streak)

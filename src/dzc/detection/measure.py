@@ -28,6 +28,7 @@ from scipy.special import erf
 
 from .background import FullResolutionGrid
 from .centroid import NPAR_STAR, fit_gaussians
+from .fitted import CandidateFits, SplitPairs
 from .segment import Candidates
 from .shapes import saturated_core, saturated_core_shape, windowed_moments
 
@@ -58,6 +59,15 @@ _SPLIT_HALF_EXTRA_PX = 2
 #: the peak's relative height, clipped to this range.
 _COMPANION_START_Z = 5.0
 _COMPANION_FRAC_RANGE = (0.05, 1.0)
+#: The frame's PSF sigma from the fits: good unsaturated stars above this SNR with a sigma in this range.
+_PSF_FIT_MIN_SNR = 20.0
+_PSF_FIT_SIGMA_RANGE_PX = (0.8, 11.0)
+#: Noise of a [1,2,1] x [1,2,1] / 16 smoothed pixel, in units of the pixel noise (sqrt(36) / 16).
+_SMOOTH_NOISE_GAIN = 0.375
+#: Residual peaks are searched this far from the star at least (px), where the smoothing kernel
+#: covers this fraction of usable pixels at least.
+_RESIDUAL_PEAK_MIN_R_PX = 2.0
+_RESIDUAL_PEAK_MIN_COVER = 0.99
 
 
 @dataclass(frozen=True)
@@ -105,15 +115,16 @@ def _groups(cands: Candidates, radius_px: float) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
-def psf_sigma_from_fits(res: dict[str, np.ndarray], min_count: int = 1) -> float | None:
-    """Median fitted sigma of good unsaturated stars (SNR > 20, sigma in 0.8..11 px).
+def psf_sigma_from_fits(res: CandidateFits, min_count: int = 1) -> float | None:
+    """Median fitted sigma of good unsaturated stars (SNR > 20, sigma in 0.8..11 px: ``_PSF_FIT_*``).
 
     None when fewer than ``min_count`` such stars.
     """
-    good = res["ok"] & ~res["saturated"] & (res["snr"] > 20) & (res["sigma"] > 0.8) & (res["sigma"] < 11.0)
+    lo, hi = _PSF_FIT_SIGMA_RANGE_PX
+    good = res.ok & ~res.saturated & (res.snr > _PSF_FIT_MIN_SNR) & (res.sigma > lo) & (res.sigma < hi)
     if good.sum() < max(min_count, 1):
         return None
-    return float(np.median(res["sigma"][good]))
+    return float(np.median(res.sigma[good]))
 
 
 def measure_candidates(
@@ -126,14 +137,8 @@ def measure_candidates(
     clip: bool = True,
     shapes: bool = True,
     grouping: bool = True,
-) -> dict[str, np.ndarray]:
-    """Fit every candidate; returns per-candidate arrays.
-
-    Keys: x, y, flux, sigma, snr, ex, ey (centroid errors), shift (from the
-    initial position), max_shift, ok, saturated, masked_core (bad pixels within
-    2 sigma), major / minor (windowed moment axes), sat_npix, sat_ring,
-    sat_elong (saturated-core shape).
-    """
+) -> CandidateFits:
+    """Fit every candidate; returns its :class:`CandidateFits` (``cand_major``/``cand_minor`` unset)."""
     img = ctx.image
     h_img, w_img = img.shape
     n = cands.x_px.size
@@ -147,19 +152,9 @@ def measure_candidates(
     half_i = half + np.ceil(core_r).astype(int)
     group = _groups(cands, radius_px=2.0 * half) if grouping else np.arange(n)
 
-    res = {
-        key: np.full(n, np.nan)
-        for key in (
-            "x", "y", "flux", "sigma", "snr", "ex", "ey", "major", "minor", "theta", "shift", "rp_x", "rp_y", "rp_z", "rp_frac"
-        )
-    }
-    res["ok"] = np.zeros(n, dtype=bool)
-    res["saturated"] = np.asarray(sat_peak, dtype=bool).copy()
-    res["masked_core"] = np.zeros(n, dtype=bool)
-    res["max_shift"] = max(_MAX_SHIFT_PX, _MAX_SHIFT_SIGMAS * sigma0_px) + core_r
-    res["sat_npix"] = np.zeros(n, dtype=np.int64)
-    res["sat_ring"] = np.ones(n)
-    res["sat_elong"] = np.ones(n)
+    res = CandidateFits.blank(n)
+    res.saturated[:] = np.asarray(sat_peak, dtype=bool)
+    res.max_shift = max(_MAX_SHIFT_PX, _MAX_SHIFT_SIGMAS * sigma0_px) + core_r
 
     order = np.argsort(group, kind="stable")
     members_list = np.split(order, np.flatnonzero(np.diff(group[order])) + 1)
@@ -179,14 +174,13 @@ def measure_candidates(
     if grouping:
         # a joint fit that failed (e.g. two peaks of one star): fit its members one by one
         multi = np.bincount(group)[group] > 1
-        failed = np.flatnonzero(multi & ~res["ok"])
+        failed = np.flatnonzero(multi & ~res.ok)
         if failed.size:
             sub = Candidates(cands.x_px[failed], cands.y_px[failed], cands.height_adu[failed], np.arange(failed.size), failed.size, 0)
             again = measure_candidates(
                 ctx, sub, np.asarray(sat_peak)[failed], sigma0_px, half_px=half_px, clip=clip, shapes=shapes, grouping=False
             )
-            for key, arr in again.items():
-                res[key][failed] = arr
+            res.set_rows(failed, again)
     return res
 
 
@@ -336,27 +330,27 @@ def _store_star(ctx: FitContext, bt: _Batch, fit, j: int, xs, ys, res, shapes: b
     var_f = noise**2 / fit.sum_p2[:, j]
     if ctx.gain_e_per_adu is not None:
         var_f = var_f + np.maximum(f, 0.0) / ctx.gain_e_per_adu
-    res["flux"][ids] = f
-    res["snr"][ids] = f / np.sqrt(var_f)
-    res["x"][ids] = fit.x_px[:, j]
-    res["y"][ids] = fit.y_px[:, j]
-    res["sigma"][ids] = fit.sigma_px[:, j]
-    res["ex"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 1])
-    res["ey"][ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 2])
+    res.flux[ids] = f
+    res.snr[ids] = f / np.sqrt(var_f)
+    res.x[ids] = fit.x_px[:, j]
+    res.y[ids] = fit.y_px[:, j]
+    res.sigma[ids] = fit.sigma_px[:, j]
+    res.ex[ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 1])
+    res.ey[ids] = noise * np.sqrt(fit.var_unit[:, NPAR_STAR * j + 2])
     with np.errstate(invalid="ignore"):
-        res["ok"][ids] = fit.ok[:, j] & (res["ex"][ids] < _MAX_ERR_PX) & (res["ey"][ids] < _MAX_ERR_PX)
-    res["shift"][ids] = np.hypot(fit.x_px[:, j] - bt.init_xy[:, j, 0], fit.y_px[:, j] - bt.init_xy[:, j, 1])
+        res.ok[ids] = fit.ok[:, j] & (res.ex[ids] < _MAX_ERR_PX) & (res.ey[ids] < _MAX_ERR_PX)
+    res.shift[ids] = np.hypot(fit.x_px[:, j] - bt.init_xy[:, j, 0], fit.y_px[:, j] - bt.init_xy[:, j, 1])
     r2 = (xs[:, None, :] - fit.x_px[:, j, None, None]) ** 2 + (ys[:, :, None] - fit.y_px[:, j, None, None]) ** 2
     core = r2 <= (_CORE_RADIUS_SIGMAS * fit.sigma_px[:, j, None, None]) ** 2
-    res["masked_core"][ids] = (core & bt.badpix).any(axis=(1, 2))
+    res.masked_core[ids] = (core & bt.badpix).any(axis=(1, 2))
     if shapes:
         own = fit.model[:, j] + fit.residual
         major, minor, _, theta = windowed_moments(
             own, bt.weight, xs, ys, fit.x_px[:, j], fit.y_px[:, j], np.maximum(fit.sigma_px[:, j], _MIN_WINDOW_SIGMA_PX)
         )
-        res["major"][ids] = major
-        res["minor"][ids] = minor
-        res["theta"][ids] = theta
+        res.major[ids] = major
+        res.minor[ids] = minor
+        res.theta[ids] = theta
 
 
 def _store_saturated_cores(ctx: FitContext, seeds: _Seeds, bt: _Batch, res) -> None:
@@ -366,7 +360,7 @@ def _store_saturated_cores(ctx: FitContext, seeds: _Seeds, bt: _Batch, res) -> N
         i = bt.mem[b, j]
         cy, cx = int(cands.y_px[i] - bt.origin[b, 1]), int(cands.x_px[i] - bt.origin[b, 0])
         n_sat, ring, elong = saturated_core_shape(bt.raw[b], (cy, cx), ctx.saturation_adu, bt.bkg_med[b])
-        res["sat_npix"][i], res["sat_ring"][i], res["sat_elong"][i] = n_sat, ring, elong
+        res.sat_npix[i], res.sat_ring[i], res.sat_elong[i] = n_sat, ring, elong
 
 
 def _smooth_batch(a: np.ndarray) -> np.ndarray:
@@ -387,19 +381,19 @@ def _residual_peaks(fit, weight, noise, xs, ys, gain_eff, ids, res) -> None:
     rs = _smooth_batch(fit.residual)
     ws = _smooth_batch(weight)
     var = noise[:, None, None] ** 2 + np.maximum(model, 0.0) / gain_eff
-    sig_s = 0.375 * np.sqrt(var)
+    sig_s = _SMOOTH_NOISE_GAIN * np.sqrt(var)
     r2 = (xs[:, None, :] - fit.x_px[:, 0, None, None]) ** 2 + (ys[:, :, None] - fit.y_px[:, 0, None, None]) ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.where((r2 >= 4.0) & (ws > 0.99) & (weight > 0), rs / sig_s, -np.inf)
+        z = np.where((r2 >= _RESIDUAL_PEAK_MIN_R_PX**2) & (ws > _RESIDUAL_PEAK_MIN_COVER) & (weight > 0), rs / sig_s, -np.inf)
     flat = z.reshape(z.shape[0], -1)
     best = np.argmax(flat, axis=1)
     b = np.arange(z.shape[0])
     iy, ix = np.unravel_index(best, z.shape[1:])
     peak_model = _smooth_batch(model).reshape(z.shape[0], -1).max(axis=1)
-    res["rp_z"][ids] = flat[b, best]
-    res["rp_frac"][ids] = rs[b, iy, ix] / np.maximum(peak_model, 1e-12)
-    res["rp_x"][ids] = xs[b, ix]
-    res["rp_y"][ids] = ys[b, iy]
+    res.rp_z[ids] = flat[b, best]
+    res.rp_frac[ids] = rs[b, iy, ix] / np.maximum(peak_model, 1e-12)
+    res.rp_x[ids] = xs[b, ix]
+    res.rp_y[ids] = ys[b, iy]
 
 
 def _merge_fit(fit, refit, redo):
@@ -427,14 +421,14 @@ def _stamp(ctx: FitContext, x0: int, x1: int, y0: int, y1: int):
 
 def split_blends(
     ctx: FitContext,
-    res: dict[str, np.ndarray],
+    res: CandidateFits,
     candidates: np.ndarray,
     sigma_psf_px: float | None,
     min_snr: float,
     *,
     min_delta_chi2: float = 25.0,
     min_separation_px: float = 1.5,
-) -> dict[str, np.ndarray]:
+) -> SplitPairs:
     """Model-based deblending of unresolved pairs.
 
     A single fit with a significant residual peak (a companion), or broader
@@ -445,18 +439,16 @@ def split_blends(
 
     Returns
     -------
-    dict
-        ``index`` (M,) of the split candidates and, per new star (2M rows),
-        x, y, flux, snr, ex, ey, sigma.
+    SplitPairs
     """
     keys = ("index", "x", "y", "flux", "snr", "ex", "ey", "sigma")
     if candidates.size == 0:
-        return {key: np.asarray([]) for key in keys}
-    half = max(_MIN_HALF_PX, int(np.ceil(_HALF_SIGMAS * np.nanmedian(res["sigma"][candidates])))) + _SPLIT_HALF_EXTRA_PX
+        return SplitPairs(**{key: np.asarray([]) for key in keys})
+    half = max(_MIN_HALF_PX, int(np.ceil(_HALF_SIGMAS * np.nanmedian(res.sigma[candidates])))) + _SPLIT_HALF_EXTRA_PX
     data, weight, origin, noise = _split_stamps(ctx, res, candidates, half)
-    xy1 = np.stack([res["x"][candidates], res["y"][candidates]], axis=-1)[:, None, :]
-    f1 = res["flux"][candidates][:, None]
-    fit1 = fit_gaussians(data, weight, origin, f1, xy1, res["sigma"][candidates])
+    xy1 = np.stack([res.x[candidates], res.y[candidates]], axis=-1)[:, None, :]
+    f1 = res.flux[candidates][:, None]
+    fit1 = fit_gaussians(data, weight, origin, f1, xy1, res.sigma[candidates])
     s_psf = fit1.sigma_px[:, 0] if sigma_psf_px is None else np.full(candidates.size, sigma_psf_px)
     init_xy, init_f = _pair_start(res, candidates, xy1, fit1, s_psf)
     fit2 = fit_gaussians(data, weight, origin, init_f, init_xy, np.repeat(s_psf[:, None], 2, axis=1))
@@ -471,18 +463,18 @@ def split_blends(
     sep = np.hypot(fit2.x_px[:, 0] - fit2.x_px[:, 1], fit2.y_px[:, 0] - fit2.y_px[:, 1])
     accept = fit1.ok[:, 0] & fit2.ok.all(axis=1) & (chi1 - chi2 > min_delta_chi2) & (sep >= min_separation_px)
     accept &= np.all(snr2 >= min_snr, axis=1) & np.all(fit2.flux > 0, axis=1)
-    out: dict[str, list] = {key: [] for key in keys}
+    pairs: dict[str, list] = {key: [] for key in keys}
     for b in np.flatnonzero(accept):
-        out["index"].append(candidates[b])
+        pairs["index"].append(candidates[b])
         for j in range(2):
-            out["x"].append(fit2.x_px[b, j])
-            out["y"].append(fit2.y_px[b, j])
-            out["flux"].append(fit2.flux[b, j])
-            out["snr"].append(snr2[b, j])
-            out["ex"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 1]))
-            out["ey"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 2]))
-            out["sigma"].append(fit2.sigma_px[b, j])
-    return {key: np.asarray(v) for key, v in out.items()}
+            pairs["x"].append(fit2.x_px[b, j])
+            pairs["y"].append(fit2.y_px[b, j])
+            pairs["flux"].append(fit2.flux[b, j])
+            pairs["snr"].append(snr2[b, j])
+            pairs["ex"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 1]))
+            pairs["ey"].append(noise[b] * np.sqrt(fit2.var_unit[b, NPAR_STAR * j + 2]))
+            pairs["sigma"].append(fit2.sigma_px[b, j])
+    return SplitPairs(**{key: np.asarray(v) for key, v in pairs.items()})
 
 
 def _split_stamps(ctx: FitContext, res, candidates: np.ndarray, half: int):
@@ -495,7 +487,7 @@ def _split_stamps(ctx: FitContext, res, candidates: np.ndarray, half: int):
     origin = np.zeros((nb, 2), dtype=np.int64)
     noise = np.zeros(nb)
     for b, i in enumerate(candidates):
-        cx, cy = int(round(res["x"][i])), int(round(res["y"][i]))
+        cx, cy = int(round(res.x[i])), int(round(res.y[i]))
         x0, x1 = max(cx - half, 0), min(cx + half + 1, w_img)
         y0, y1 = max(cy - half, 0), min(cy + half + 1, h_img)
         d, wgt, noise[b] = _stamp(ctx, x0, x1, y0, y1)
@@ -510,15 +502,15 @@ def _pair_start(res, candidates: np.ndarray, xy1: np.ndarray, fit1, s_psf: np.nd
     peak, or a symmetric pair along the major axis."""
     sig1 = fit1.sigma_px[:, 0]
     a = np.sqrt(np.maximum(2.0 * (sig1**2 - s_psf**2), 1.0))
-    th = res["theta"][candidates]
+    th = res.theta[candidates]
     off = np.stack([a * np.cos(th), a * np.sin(th)], axis=-1)[:, None, :] * np.array([1.0, -1.0])[None, :, None]
     init_xy = xy1 + off
     init_f = np.repeat(0.5 * fit1.flux, 2, axis=1)
-    use_rp = np.isfinite(res["rp_z"][candidates]) & (res["rp_z"][candidates] > _COMPANION_START_Z)
-    rp = np.stack([res["rp_x"][candidates], res["rp_y"][candidates]], axis=-1)
+    use_rp = np.isfinite(res.rp_z[candidates]) & (res.rp_z[candidates] > _COMPANION_START_Z)
+    rp = np.stack([res.rp_x[candidates], res.rp_y[candidates]], axis=-1)
     init_xy[use_rp, 0] = xy1[use_rp, 0]
     init_xy[use_rp, 1] = rp[use_rp]
-    frac = np.clip(res["rp_frac"][candidates], _COMPANION_FRAC_RANGE[0], _COMPANION_FRAC_RANGE[1])
+    frac = np.clip(res.rp_frac[candidates], _COMPANION_FRAC_RANGE[0], _COMPANION_FRAC_RANGE[1])
     init_f[use_rp, 1] = fit1.flux[use_rp, 0] * frac[use_rp]
     init_f[use_rp, 0] = fit1.flux[use_rp, 0] * (1.0 - 0.5 * frac[use_rp])
     return init_xy, init_f

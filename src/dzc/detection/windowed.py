@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .fitted import CandidateFits
 from .psf import MIN_WINDOW_PX2, PsfModel, adaptive_moments
 from .segment import Candidates
 from .shapes import saturated_core
@@ -118,9 +119,9 @@ def _window(xs, ys, xy, inv_w, good):
     return np.exp(-0.5 * np.minimum(q, 60.0)) * good, dx, dy
 
 
-def measure_windowed(ctx, cands: Candidates, sat_peak: np.ndarray, psf: PsfModel) -> dict[str, np.ndarray]:
-    """Windowed centroids, aperture fluxes and shapes of all candidates (keys as
-    :func:`dzc.detection.measure.measure_candidates` plus ``cand_major``/``cand_minor``)."""
+def measure_windowed(ctx, cands: Candidates, sat_peak: np.ndarray, psf: PsfModel) -> CandidateFits:
+    """Windowed centroids, aperture fluxes and shapes of all candidates (the round-PSF fields
+    ``major``/``minor``/``theta``, ``rp_*`` and ``sat_*`` stay unmeasured)."""
     half = int(min(np.ceil(STAMP_MAJOR_SIGMAS * psf.major_px) + 2, MAX_STAMP_HALF_PX))
     d, good, sat, origin, noise = _stamps(ctx, cands, half)
     sky = _subtract_local_sky(d, good, origin, cands, psf)
@@ -151,38 +152,37 @@ def measure_windowed(ctx, cands: Candidates, sat_peak: np.ndarray, psf: PsfModel
     ev = np.sqrt(np.clip(np.linalg.eigvalsh(mom_cov), 0.0, None))
     core = (dx[:, None, :] * px + dy[:, :, None] * py) <= 1.0
     n = cands.x_px.size
-    out = {
-        "x": xy[:, 0], "y": xy[:, 1], "flux": flux, "snr": snr, "ex": ex, "ey": ey,
-        "sigma": np.sqrt(np.maximum(ev[:, 0] * ev[:, 1] - 1.0 / 12.0, 0.09)),
-        "shift": np.hypot(*(xy - xy0).T), "max_shift": np.full(n, max_shift),
-        "ok": np.isfinite(xy).all(axis=1) & (s0 > 0) & np.isfinite(ex) & np.isfinite(ey) & ~dup,
-        "saturated": np.asarray(sat_peak, bool) | (sat & core).any(axis=(1, 2)),
-        "masked_core": (core & ~good & ~sat).any(axis=(1, 2)),
-        "cand_major": ev[:, 1], "cand_minor": ev[:, 0],
-    }
+    out = CandidateFits.blank(n)
+    out.x, out.y, out.flux, out.snr, out.ex, out.ey = xy[:, 0], xy[:, 1], flux, snr, ex, ey
+    out.sigma = np.sqrt(np.maximum(ev[:, 0] * ev[:, 1] - 1.0 / 12.0, 0.09))
+    out.shift, out.max_shift = np.hypot(*(xy - xy0).T), np.full(n, max_shift)
+    out.ok = np.isfinite(xy).all(axis=1) & (s0 > 0) & np.isfinite(ex) & np.isfinite(ey) & ~dup
+    out.saturated = np.asarray(sat_peak, bool) | (sat & core).any(axis=(1, 2))
+    out.masked_core = (core & ~good & ~sat).any(axis=(1, 2))
+    out.cand_major, out.cand_minor = ev[:, 1], ev[:, 0]
     _refine_by_trail_fit(out, d, good, origin, noise, psf, xy0)
     return out
 
 
-def _refine_by_trail_fit(out: dict, d, good, origin, noise, psf: PsfModel, xy0) -> None:
+def _refine_by_trail_fit(out: CandidateFits, d, good, origin, noise, psf: PsfModel, xy0) -> None:
     """Replace the windowed centroids of unsaturated stars by fits of the frame's trail model
     (:mod:`.trail`, near the Cramer-Rao bound where the window is not) on the pixels within
     ``FIT_RADIUS`` of the PSF moments; a fit that fails or runs off keeps the windowed centroid."""
-    xy = np.column_stack([out["x"], out["y"]])
-    use = np.flatnonzero(out["ok"] & ~out["saturated"] & (out["flux"] > 0))
+    xy = np.column_stack([out.x, out.y])
+    use = np.flatnonzero(out.ok & ~out.saturated & (out.flux > 0))
     if use.size == 0:
         return
     pix = _ellipse_pixels(d[use], good[use], origin[use], xy[use], psf.inv_cov, FIT_RADIUS)
-    ref = np.argsort(-out["snr"][use], kind="stable")[:LENGTH_STARS]
+    ref = np.argsort(-out.snr[use], kind="stable")[:LENGTH_STARS]
     model = trail_model_for(psf, *(a[ref] for a in pix), xy[use][ref])
     fxy, _, var_xy, _ = fit_trails(*pix, xy[use], model)
     with np.errstate(invalid="ignore"):
         fine = np.isfinite(fxy).all(axis=1) & np.all(var_xy > 0, axis=1) & (np.hypot(*(fxy - xy[use]).T) < MAX_REFINE_PX)
     sel = use[fine]
-    out["x"][sel], out["y"][sel] = fxy[fine, 0], fxy[fine, 1]
-    out["ex"][sel] = noise[sel] * np.sqrt(var_xy[fine, 0])
-    out["ey"][sel] = noise[sel] * np.sqrt(var_xy[fine, 1])
-    out["shift"][sel] = np.hypot(out["x"][sel] - xy0[sel, 0], out["y"][sel] - xy0[sel, 1])
+    out.x[sel], out.y[sel] = fxy[fine, 0], fxy[fine, 1]
+    out.ex[sel] = noise[sel] * np.sqrt(var_xy[fine, 0])
+    out.ey[sel] = noise[sel] * np.sqrt(var_xy[fine, 1])
+    out.shift[sel] = np.hypot(out.x[sel] - xy0[sel, 0], out.y[sel] - xy0[sel, 1])
 
 
 def _ellipse_pixels(d, good, origin, xy, inv, radius):
@@ -255,31 +255,31 @@ def _aperture(ctx, psf: PsfModel, d, good, dx, dy, noise, light):
         return flux, flux / np.sqrt(var)
 
 
-def in_saturated_wings(out: dict, psf: PsfModel) -> np.ndarray:
+def in_saturated_wings(out: CandidateFits, psf: PsfModel) -> np.ndarray:
     """Candidates that are part of a saturated star: within ``SAME_STAR_RADIUS`` (Mahalanobis, PSF
     moments) of a saturated one, or within ``WING_RADIUS`` PSF major-axis sigmas and fainter than
     ``WING_FLUX_FRACTION`` of it (noise and structure of its wings and halo)."""
-    bright = np.flatnonzero(out["saturated"] & out["ok"])
-    drop = np.zeros(out["x"].size, dtype=bool)
+    bright = np.flatnonzero(out.saturated & out.ok)
+    drop = np.zeros(out.x.size, dtype=bool)
     inv = psf.inv_cov
-    for i in bright[np.argsort(-out["flux"][bright])]:
+    for i in bright[np.argsort(-out.flux[bright])]:
         if drop[i]:
             continue
-        dx, dy = out["x"] - out["x"][i], out["y"] - out["y"][i]
+        dx, dy = out.x - out.x[i], out.y - out.y[i]
         q = inv[0, 0] * dx * dx + 2.0 * inv[0, 1] * dx * dy + inv[1, 1] * dy * dy
         with np.errstate(invalid="ignore"):
             wing = np.hypot(dx, dy) < WING_RADIUS * psf.major_px
-            hit = (q < SAME_STAR_RADIUS**2) | (wing & (out["flux"] < WING_FLUX_FRACTION * out["flux"][i]))
+            hit = (q < SAME_STAR_RADIUS**2) | (wing & (out.flux < WING_FLUX_FRACTION * out.flux[i]))
         hit[i] = False
         drop |= hit
     return drop
 
 
-def shape_tests_windowed(out: dict, psf: PsfModel) -> tuple[np.ndarray, np.ndarray]:
+def shape_tests_windowed(out: CandidateFits, psf: PsfModel) -> tuple[np.ndarray, np.ndarray]:
     """(sharp, streak) masks: thinner than the PSF (a hot pixel, a track: at any SNR, its minor axis
     is ~0); longer or broader than it (from SNR >= SHAPE_MIN_SNR, where moments are reliable)."""
-    sig = (out["snr"] >= SHAPE_MIN_SNR) & ~out["saturated"]
+    sig = (out.snr >= SHAPE_MIN_SNR) & ~out.saturated
     with np.errstate(invalid="ignore"):
-        sharp = ~out["saturated"] & (out["cand_minor"] < THIN_FRACTION * psf.minor_px)
-        streak = sig & ~sharp & ((out["cand_major"] > LONG_FACTOR * psf.major_px) | (out["cand_minor"] > BROAD_FACTOR * psf.minor_px))
+        sharp = ~out.saturated & (out.cand_minor < THIN_FRACTION * psf.minor_px)
+        streak = sig & ~sharp & ((out.cand_major > LONG_FACTOR * psf.major_px) | (out.cand_minor > BROAD_FACTOR * psf.minor_px))
     return sharp, streak
