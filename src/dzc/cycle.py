@@ -339,6 +339,8 @@ class _CycleSolver:
         self.levels = dict(zip([f.position for f in self.frames], level_pixels_many(
             [f.xy_px for f in self.frames], [frame_tilt(f, camera) for f in self.frames], camera.focal_length_px,
             camera.principal_px)))
+        # the area each frame's detections cover, computed once (every prediction and refit uses it)
+        self.boxes = {pos: detection_box(xy, self.shape) for pos, xy in self.levels.items()}
         self.times_s = _elapsed_s(self.instants)
         self.narrow_rad = camera.half_diagonal_rad + np.deg2rad(NARROW_FIELD_MARGIN_DEG)
         self._fields: dict = {}
@@ -433,7 +435,7 @@ class _CycleSolver:
         dt = self.times_s[frame.position] - self.times_s[anchor]
         turn = frame.rotation_deg - self.by_pos[anchor].rotation_deg if turn_deg is None else turn_deg
         xy = self.model.predict(src_xy, psi, dt, turn)
-        lo, hi = detection_box(self.levels[frame.position], self.shape)
+        lo, hi = self.boxes[frame.position]
         n_on = int(np.all((xy >= lo) & (xy <= hi), axis=1).sum())
         return _Prediction(anchor, src_xy, ares.ids[src], xy, turn, psi, dt, n_on)
 
@@ -450,7 +452,7 @@ class _CycleSolver:
         """The common stars: ``(prediction, (pred_index, det_index))`` from the best anchor that fits,
         or ``(None, failure)`` with the first anchor's reason."""
         det = self.levels[frame.position]
-        box = detection_box(det, self.shape)
+        box = self.boxes[frame.position]
         first_failure = None
         for pred in self._anchor_order(frame):
             found = match_common_stars(pred.xy, det, self.shape, box=box, **_match_options(self.config))
@@ -488,7 +490,7 @@ class _CycleSolver:
         if not start:
             return self.independent(frame, "independent", f"common stars: {start.reason}")
         sol = refine_solution(start, det, fld, self.shape, self.config.identify,
-                              RefineOptions(n_trials=1, recenter=False, box=detection_box(det, self.shape)),
+                              RefineOptions(n_trials=1, recenter=False, box=self.boxes[frame.position]),
                               stats=IdentifyStats(), det_flux=frame.flux)
         if not sol:
             return self.independent(frame, "independent", f"common stars did not verify: {sol.reason}")

@@ -275,9 +275,11 @@ def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.
         return empty
     # every prediction on the sensor takes part, so a detection near a matched star is ambiguous
     a, b, _d = match_unique(pred_xy[cand], det_xy, radius_px)
-    free_field = ~np.isin(cand[a], pi)
-    free_det = ~np.isin(b, di)
-    ok = free_field & free_det
+    matched_field = np.zeros(len(pred_xy), bool)
+    matched_field[pi] = True
+    matched_det = np.zeros(len(det_xy), bool)
+    matched_det[di] = True
+    ok = ~matched_field[cand[a]] & ~matched_det[b]
     fi, dj = cand[a][ok], b[ok]
     return fi, dj, det_xy[dj] - pred_xy[fi]
 

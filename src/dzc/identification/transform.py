@@ -125,15 +125,28 @@ def affine_batch(XY: np.ndarray, xy: np.ndarray, w: np.ndarray):
     design : (F, S, 3)
     """
     n = (w > 0).sum(axis=1)
-    sw = w.sum(axis=1)
-    center = np.einsum("fs,fsi->fi", w, XY) / np.maximum(sw, 1e-300)[:, None]
-    design = np.concatenate([XY - center[:, None, :], np.ones(w.shape + (1,))], axis=-1)
-    normal = np.einsum("fsi,fs,fsj->fij", design, w, design)
-    spread = normal[:, 0, 0] * normal[:, 1, 1] - normal[:, 0, 1] ** 2
-    good = (n >= 3) & (spread > COLLINEAR_TOLERANCE * (normal[:, 0, 0] + normal[:, 1, 1]) ** 2)
-    normal[~good] = np.eye(3)
-    inv_normal = np.linalg.inv(normal)
-    coef = inv_normal @ np.einsum("fsi,fs,fsk->fik", design, w, xy)
+    sw = np.maximum(w.sum(axis=1), 1e-300)
+    wXY = w[..., None] * XY
+    center = wXY.sum(axis=1) / sw[:, None]
+    P = XY - center[:, None, :]
+    wP = w[..., None] * P
+    # centred design [P, 1]: the normal matrix is block-diagonal, [[Sxx, Sxy, 0], [Sxy, Syy, 0], [0, 0, sw]],
+    # so it is inverted in closed form (several times faster than a batched LAPACK call for these sizes)
+    sxx = np.sum(wP[..., 0] * P[..., 0], axis=1)
+    sxy = np.sum(wP[..., 0] * P[..., 1], axis=1)
+    syy = np.sum(wP[..., 1] * P[..., 1], axis=1)
+    spread = sxx * syy - sxy * sxy
+    good = (n >= 3) & (spread > COLLINEAR_TOLERANCE * (sxx + syy) ** 2)
+    det = np.where(good, spread, 1.0)
+    inv_normal = np.zeros((len(w), 3, 3))
+    inv_normal[:, 0, 0] = np.where(good, syy / det, 1.0)
+    inv_normal[:, 1, 1] = np.where(good, sxx / det, 1.0)
+    inv_normal[:, 0, 1] = inv_normal[:, 1, 0] = np.where(good, -sxy / det, 0.0)
+    inv_normal[:, 2, 2] = np.where(good, 1.0 / sw, 1.0)
+    coef = np.empty((len(w), 3, 2))
+    coef[:, :2] = inv_normal[:, :2, :2] @ (wP.transpose(0, 2, 1) @ xy)
+    coef[:, 2] = inv_normal[:, 2, 2][:, None] * np.sum(w[..., None] * xy, axis=1)
+    design = np.concatenate([P, np.ones(w.shape + (1,))], axis=-1)
     return coef, inv_normal, center, good, design
 
 

@@ -28,6 +28,7 @@ unreadable pixel data make a failed frame.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 from collections.abc import Mapping
@@ -150,27 +151,15 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
         without ``plane`` or plane out of range; all pixels zero or NaN.
     """
     name = os.fspath(path)
-    if not os.path.isfile(name):
-        raise FitsError(f"{name}: no such file")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            with fits.open(name, memmap=True, do_not_scale_image_data=True, mode="readonly") as hdul:
-                chosen = _select_hdu(hdul, hdu, name)
-                header = chosen.header.copy()
-                _parse_all_cards(header, name)
-                raw = chosen.data
-                if raw is None:
-                    raise FitsError(f"{name}: selected HDU has no data")
-                data = _plane(np.asarray(raw), plane, name)
-                data = _scale(data, header)
-    except FitsError:
-        raise
-    except VerifyError as exc:  # a mandatory card (NAXISn, BITPIX) that astropy cannot parse
-        raise FitsHeaderError(name, f"corrupt FITS header ({_verify_message(exc)})") from None
-    except Exception as exc:  # astropy raises OSError, TypeError, ValueError for broken files
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise FitsError(f"{name}: not a readable FITS image (truncated or corrupt?): {msg}") from exc
+    with _opened(name, "image") as hdul:
+        chosen = _select_hdu(hdul, hdu, name)
+        header = chosen.header.copy()
+        _parse_all_cards(header, name)
+        raw = chosen.data
+        if raw is None:
+            raise FitsError(f"{name}: selected HDU has no data")
+        data = _plane(np.asarray(raw), plane, name)
+        data = _scale(data, header)
     finite = np.isfinite(data)
     if not finite.any():
         raise FitsError(f"{name}: all pixels are NaN (or infinite)")
@@ -191,22 +180,29 @@ def read_fits_header(path: str | os.PathLike, hdu: int | str | None = None) -> f
         Missing, non-FITS or truncated file, no image HDU.
     """
     name = os.fspath(path)
+    with _opened(name, "file") as hdul:
+        header = _select_hdu(hdul, hdu, name).header.copy()
+        _parse_all_cards(header, name)
+    return header
+
+
+@contextlib.contextmanager
+def _opened(name: str, what: str):
+    """``fits.open`` read-only and memory-mapped, every astropy failure inside as one FitsError naming the file."""
     if not os.path.isfile(name):
         raise FitsError(f"{name}: no such file")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             with fits.open(name, memmap=True, do_not_scale_image_data=True, mode="readonly") as hdul:
-                header = _select_hdu(hdul, hdu, name).header.copy()
-                _parse_all_cards(header, name)
-                return header
+                yield hdul
     except FitsError:
         raise
-    except VerifyError as exc:
+    except VerifyError as exc:  # a mandatory card (NAXISn, BITPIX) that astropy cannot parse
         raise FitsHeaderError(name, f"corrupt FITS header ({_verify_message(exc)})") from None
-    except Exception as exc:
+    except Exception as exc:  # astropy raises OSError, TypeError, ValueError for broken files
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise FitsError(f"{name}: not a readable FITS file (truncated or corrupt?): {msg}") from exc
+        raise FitsError(f"{name}: not a readable FITS {what} (truncated or corrupt?): {msg}") from exc
 
 
 @dataclass(frozen=True)
