@@ -87,7 +87,7 @@ def _identify(sim, det):
                       mag_limit=sim.spec.mag_limit)
     real = frame.true_id > 0
     truth = {int(i): xy for i, xy in zip(frame.true_id[real], frame.true_xy_px[real])}
-    sol = identify_frame(det.xy_px, fld, SHAPE, det_flux=det.flux)
+    sol = identify_frame(det.xy_px, fld, SHAPE, det_flux=det.flux, det_err_px=det.xy_err_px)
     if not sol:
         return 0, 0, len(truth)
     ok = [int(i) in truth and np.hypot(*(xy - truth[int(i)])) < 2.0 for i, xy in zip(sol.ids, det.xy_px[sol.det_index])]

@@ -224,3 +224,24 @@ def test_star_lists_with_another_origin_and_y_up_are_identified():
         assert sol and sol.transform.parity == -1
         assert np.all(sol.ids == fr.true_id[sol.det_index])
         assert sol.n_matched >= 0.95 * np.sum(fr.true_id > 0)
+
+
+def test_screen_matches_takes_each_detections_own_error():
+    """A faint star of a broad PSF scatters more than the bright ones that set the robust sigma:
+    with its measured error it stays; without, or beyond the eq. 7 radius, it goes."""
+    from dzc.identification.solve import screen_matches
+
+    rng = np.random.default_rng(4)
+    r = rng.normal(0.0, 0.03, (20, 2))
+    r[7] = (0.45, -0.3)  # 0.54 px off: within 3.3 sigma of a 0.18 px error, far beyond the bright stars' scatter
+    r[11] = (1.7, 0.2)  # beyond the eq. 7 radius whatever its error
+    err = np.full((20, 2), 0.03)
+    err[7] = (0.18, 0.15)
+    err[11] = (2.0, 2.0)
+    mag = np.linspace(5, 9, 20)
+    plain = screen_matches(r, 1.5, None, mag)
+    own = screen_matches(r, 1.5, None, mag, err)
+    assert not plain[7] and own[7]
+    assert not plain[11] and not own[11]
+    assert plain[np.r_[0:7, 8:11, 12:20]].all() and own[np.r_[0:7, 8:11, 12:20]].all()
+    assert np.array_equal(screen_matches(r, 1.5, None, mag, np.full((20, 2), np.nan)), plain)  # unknown errors

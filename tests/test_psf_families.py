@@ -41,11 +41,9 @@ CRLB_FACTOR = 1.5
 #: "At least as good as sep": on one frame (~25 stars at SNR >= 50) the rms of two near-optimal
 #: centroiders differs by up to ~20 % from the noise alone (the benchmark averages more frames).
 SEP_PARITY = 1.25
-#: Identified fraction of the true stars: 90 %; on sigma 4 px frames the identifier's residual screen
-#: (dzc.identification.screen_matches: 3.3 robust sigma of all matches, at least 0.3 px, the same for
-#: every star) drops faint stars whose centroid noise is 0.3-0.5 px, so 82-94 % are identified
-#: there although >= 90 % are detected (test above).
-ID_FRACTION = {"gauss-4": 0.8}
+#: Identified fraction of the true stars (the issue's 90 %); the identifier gets the detections'
+#: own centroid errors, so the faint stars of a broad PSF (0.3-0.5 px noise) are not screened out.
+ID_FRACTION = 0.9
 #: PSFs this sharp (Gaussian sigma, px) make faint hot pixels look like faint stars.
 UNDERSAMPLED_SIGMA_PX = 0.5
 UNDERSAMPLED_MAX_ARTEFACTS = 4
@@ -144,7 +142,7 @@ def test_family_frame_identified_without_a_wrong_star(name):
     frame = sim.frames[0]
     cat = load_catalog(sim.spec.catalog)
     fld = field_stars(cat, sim.camera, instant_from_iso(frame.time_utc), sim.manifest_site, mag_limit=sim.spec.mag_limit)
-    sol = identify_frame(det.xy_px, fld, SHAPE, det_flux=det.flux)
+    sol = identify_frame(det.xy_px, fld, SHAPE, det_flux=det.flux, det_err_px=det.xy_err_px)
     assert sol, sol.reason
     real = frame.true_id > 0
     truth = {int(i): xy for i, xy in zip(frame.true_id[real], frame.true_xy_px[real])}
@@ -152,7 +150,7 @@ def test_family_frame_identified_without_a_wrong_star(name):
     right = np.array([int(i) in truth and np.hypot(*(xy - truth[int(i)])) < 2.0 * _match_radius_px(fam)
                       for i, xy in zip(sol.ids, found_xy)])
     assert right.all(), sol.ids[~right]  # none wrong
-    assert right.sum() >= ID_FRACTION.get(name, 0.9) * len(truth)
+    assert right.sum() >= ID_FRACTION * len(truth), (right.sum(), len(truth))
 
 
 @pytest.mark.parametrize("name", ["trail-6", "trail-20"])

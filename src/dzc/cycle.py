@@ -43,6 +43,7 @@ class FrameInput:
     flux: np.ndarray
     tilt_arcsec: tuple[float, float] | None = None
     failure: str | None = None  # set when the frame's data could not be read or detected
+    xy_err_px: np.ndarray | None = None  # (N, 2) 1-sigma centroid errors per axis, when the detector measured them
 
     def __repr__(self) -> str:  # one line, not the arrays
         tail = f", failed: {self.failure}" if self.failure else ""
@@ -362,7 +363,8 @@ class _CycleSolver:
         """Identify a frame on its own (triangles); ``why`` says why a common-star frame fell back."""
         t0 = time.perf_counter()
         level = self.levels[frame.position]
-        sol = identify_frame(level, self.field_of(frame.position), self.shape, self.config.identify, frame.flux)
+        sol = identify_frame(level, self.field_of(frame.position), self.shape, self.config.identify, frame.flux,
+                             frame.xy_err_px)
         st = _stats_dict(sol.stats)
         if why:
             st["fallback_reason"] = why
@@ -490,7 +492,8 @@ class _CycleSolver:
         if not start:
             return self.independent(frame, "independent", f"common stars: {start.reason}")
         sol = refine_solution(start, det, fld, self.shape, self.config.identify,
-                              RefineOptions(n_trials=1, recenter=False, box=self.boxes[frame.position]),
+                              RefineOptions(n_trials=1, recenter=False, box=self.boxes[frame.position],
+                                            det_err_px=frame.xy_err_px),
                               stats=IdentifyStats(), det_flux=frame.flux)
         if not sol:
             return self.independent(frame, "independent", f"common stars did not verify: {sol.reason}")

@@ -156,6 +156,9 @@ class RefineOptions:
         The frame's :func:`detection_box` when the caller has it.
     det_tree : scipy.spatial.cKDTree or None
         A tree of the detections, when the caller has one.
+    det_err_px : (N, 2) array or None
+        The detections' 1-sigma centroid errors per axis (:attr:`dzc.detection.Detections.xy_err_px`),
+        when measured: each match is then screened against its own error as well as the frame's scatter.
     """
 
     coarse_radius_px: float | None = None
@@ -163,6 +166,7 @@ class RefineOptions:
     recenter: bool = True
     box: tuple[np.ndarray, np.ndarray] | None = None
     det_tree: cKDTree | None = None
+    det_err_px: np.ndarray | None = None
 
 
 #: the first match after the triangles: this many eq. 7 radii, at least MIN_COARSE_RADIUS_PX (a similarity
@@ -191,7 +195,8 @@ def refine_solution(transform: AffineTransform, det_xy: np.ndarray, field: Field
         return fitted
     transform, current_field, pi, di = fitted
     keep = screen_matches(det_xy[di] - transform.apply(current_field.XY[pi]), radius,
-                          None if det_flux is None else np.asarray(det_flux, float)[di], current_field.mag[pi])
+                          None if det_flux is None else np.asarray(det_flux, float)[di], current_field.mag[pi],
+                          None if options.det_err_px is None else np.asarray(options.det_err_px, float)[di])
     if not keep.all() and keep.sum() >= 4:
         pi, di = pi[keep], di[keep]
         transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
@@ -301,7 +306,7 @@ def _median(x: np.ndarray) -> np.ndarray:
 
 
 def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray | None,
-                   catalog_mag: np.ndarray) -> np.ndarray:
+                   catalog_mag: np.ndarray, err_px: np.ndarray | None = None) -> np.ndarray:
     """Which matches to keep: the last guard against a false detection near a missing star.
 
     A catalog star that is not detected can still "match" a false detection
@@ -313,13 +318,21 @@ def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray |
     true stars. With fluxes, a match whose instrumental magnitude disagrees with
     the catalog by more than ``max(SCREEN_MAG_FLOOR, 6 sigma)`` is dropped too
     (generous: fluxes may be any brightness measure and bright stars saturate).
+    With ``err_px`` (each detection's 1-sigma centroid error per axis, from its fit) a match may
+    also lie ``SCREEN_SIGMAS`` of its own error away: on a broad PSF the faint stars scatter
+    several times more than the bright ones that set the robust sigma.  The eq. 7 radius stays
+    the bound.
     """
     r = np.asarray(residual_px, float)
     keep = np.ones(len(r), bool)
     if len(r) < 6:
         return keep
     sigma = 1.4826 * _median(np.abs(r - _median(r)).ravel())
-    limit = min(radius_px, max(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma))
+    limit = np.full(len(r), max(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma))
+    if err_px is not None:
+        own = SCREEN_SIGMAS * np.max(np.asarray(err_px, float).reshape(-1, 2), axis=1)
+        limit = np.maximum(limit, np.where(np.isfinite(own), own, 0.0))
+    limit = np.minimum(limit, radius_px)
     keep = r[:, 0] ** 2 + r[:, 1] ** 2 <= limit * limit
     if flux is not None:
         good = flux > 0
@@ -337,6 +350,7 @@ def identify_frame(
     shape_px: tuple[int, int],
     config: IdentifyConfig = IdentifyConfig(),
     det_flux: np.ndarray | None = None,
+    det_err_px: np.ndarray | None = None,
 ) -> FrameSolution | IdentificationFailure:
     """Identify the stars of one frame on its own (seed section 2).
 
@@ -349,6 +363,8 @@ def identify_frame(
     config : tuning, the same for every frame
     det_flux : (N,) brightness of the detections (larger = brighter), optional:
         used to screen matches photometrically
+    det_err_px : (N, 2) 1-sigma centroid errors per axis, optional (the detector's
+        ``xy_err_px``): each match is screened against its own error too
 
     Returns
     -------
@@ -369,7 +385,7 @@ def identify_frame(
         else:
             near = np.flatnonzero(cos_off >= np.cos(half_diag_rad + np.deg2rad(margin_deg)))
             candidates = near[:n_cat]
-        result = _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats, det_flux)
+        result = _identify_with(det_xy, field, shape_px, config, (n_det, candidates), stats, det_flux, det_err_px)
         if result:
             return result
         failure = result
@@ -378,9 +394,11 @@ def identify_frame(
     return failure
 
 
-def _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats, det_flux=None):
+def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, det_err_px=None):
     """One attempt: triangles of the ``n_det`` brightest detections against those of the
-    ``candidates`` field stars, clustering of the similarity hypotheses, refinement."""
+    ``candidates`` field stars (``tier = (n_det, candidates)``), clustering of the similarity
+    hypotheses, refinement."""
+    n_det, candidates = tier
     eps = 2.0 * config.match_radius_px
     diag_px = float(np.hypot(*shape_px))
     obs = build_triangles(det_xy[:n_det], config.min_side_px, diag_px)
@@ -433,7 +451,8 @@ def _identify_with(det_xy, field, shape_px, config, n_det, candidates, stats, de
         return IdentificationFailure(start.reason, stats)
     coarse = max(COARSE_RADIUS_FACTOR * config.match_radius_px, MIN_COARSE_RADIUS_PX)
     return refine_solution(start, det_xy, field, shape_px, config,
-                           RefineOptions(coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons)),
+                           RefineOptions(coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons),
+                                         det_err_px=det_err_px),
                            stats=stats, det_flux=det_flux)
 
 

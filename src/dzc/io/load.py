@@ -44,7 +44,8 @@ def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, flo
     if len(xy) == 0:
         return FrameInput(entry.position, time_utc, entry.rotation_deg, xy.reshape(0, 2), flux, entry.tilt_arcsec,
                           failure=f"{entry.image_path}: no stars detected"), ms
-    return FrameInput(entry.position, time_utc, entry.rotation_deg, xy, flux, entry.tilt_arcsec), ms
+    return FrameInput(entry.position, time_utc, entry.rotation_deg, xy, flux, entry.tilt_arcsec,
+                      xy_err_px=np.asarray(rel.xy_err_px, float)), ms
 
 
 def _exposure_s(entry: FrameEntry) -> float | None:
