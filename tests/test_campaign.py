@@ -1,10 +1,12 @@
 """Campaign engines: --jobs 1, worker processes, a Dask cluster (a real scheduler and two workers on
-127.0.0.1) give identical results, report a bad cycle while the others go on, load a catalog once per
-worker and count progress over the real work."""
+127.0.0.1, and ``--scheduler local``) give identical results, report a bad cycle while the others go on,
+load a catalog once per worker and count progress over the real work; ``dzc solve`` of several manifests
+prints and writes the station-nights."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -68,14 +70,62 @@ def test_engines_give_identical_results(campaign):
     assert all(o.worker not in {s.worker for s in serial.outcomes} for o in remote.outcomes)
 
 
-def test_local_scheduler_matches_serial(campaign):
-    paths, bad = campaign
-    serial = run_cycles(paths[:3], jobs=1)
-    local = run_cycles(paths[:3], scheduler="local", jobs=2)
-    assert local.engine.startswith("dask LocalCluster")
-    _check_run(local, serial, bad, 3)
-
-
 def test_unreachable_scheduler_is_one_line():
     with pytest.raises(ValueError, match="cannot reach the Dask scheduler"):
-        run_cycles(["x.json"], scheduler="tcp://127.0.0.1:9")
+        run_cycles(["x.json"], scheduler="tcp://127.0.0.1:9", connect_timeout_s=1.0)
+
+
+# ------------------------------------------------------------------------------------------ the command line
+def _cli(capsys, *argv):
+    from dzc.cli import main
+
+    rc = main(["solve", *map(str, argv)])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_cli_jobs_and_scheduler_give_identical_json(campaign, capsys):
+    """``dzc solve DIR --json``: --jobs 1, --jobs 2 and --scheduler local print the same cycles, failures and nights."""
+    paths, bad = campaign
+    runs = {}
+    for opts in (["--jobs", "1"], ["--jobs", "2"], ["--scheduler", "local", "--jobs", "2"]):
+        rc, out, err = _cli(capsys, *paths, "--json", "--quiet", *opts)
+        assert rc == 1, err  # one manifest failed, the others solved
+        runs[opts[1]] = json.loads(out)
+    ref = runs["1"]
+    from dzc.io.results import validate_result
+
+    validate_result(ref)  # the result format's schema: site.name, nights
+    for doc in runs.values():
+        assert comparable(doc) == comparable(ref)
+    assert [f["manifest"] for f in ref["failed"]] == [str(bad)]
+    assert [(n["station"], n["n_cycles"]) for n in ref["nights"]] == [("33.9000S 18.4000E", 3), ("PILLAR-A", 3)]
+    for n in ref["nights"]:
+        assert {"station", "night", "n_cycles", "lat_deg", "lon_deg", "lat_sigma_arcsec", "lon_sigma_arcsec",
+                "xi_arcsec", "eta_arcsec", "xi_sigma_arcsec", "eta_sigma_arcsec", "rejected_cycles", "first_utc",
+                "last_utc"} <= set(n)
+
+
+def test_cli_console_out_and_quiet(campaign, tmp_path, capsys):
+    """The console ends with one line per station-night; --out writes the cycles, the campaign folder and says
+    so; --quiet drops the per-cycle summaries and the 'wrote' line."""
+    paths, _bad = campaign
+    good = [paths[0], paths[1], paths[4], paths[5]]  # two cycles at each station
+    out_dir = tmp_path / "results"
+    rc, out, err = _cli(capsys, *good, "--out", out_dir, "--jobs", "2")
+    assert rc == 0, err
+    lines = out.splitlines()
+    assert lines[-1] == f"wrote {out_dir}"
+    assert lines[-3].startswith("night 2025-11-15 33.9000S 18.4000E: 2 cycles")
+    assert lines[-2].startswith("night 2025-11-15 PILLAR-A: 2 cycles")
+    assert out.count("identified 16/16 frames") == 4  # each cycle's summary
+    assert (out_dir / "campaign" / "report.html").is_file()
+    assert {p.name for p in (out_dir / "campaign" / "tables").iterdir()} >= {"nights.csv", "nights.parquet"}
+    assert len(list((out_dir / "campaign" / "nights").glob("*.html"))) == 2
+    assert sum((p / "report.html").is_file() for p in out_dir.iterdir()) == 5  # 4 cycles and the campaign
+    # a re-run on the folder (its campaign folder is dzc's own) replaces it whole
+    rc, quiet, err = _cli(capsys, *good, "--out", out_dir, "--quiet", "--jobs", "1", "--no-report")
+    assert rc == 0, err
+    assert "identified 16/16" not in quiet and "wrote" not in quiet and err == ""
+    assert quiet.splitlines()[-1].startswith("night 2025-11-15 PILLAR-A")
+    assert sorted(p.name for p in out_dir.iterdir()) == sorted(Path(p).parent.name for p in good)

@@ -354,7 +354,7 @@ def test_quality_heads_the_report_summary_and_help(capsys, cycle_dir):
     html = render_html(doc, {})
     assert rc == 3 and html.index('id="quality"') < html.index('id="station"') and "SUSPECT" in html
     assert "s late" in html[html.index('id="quality"'):html.index('id="station"')]
-    assert main(["solve", str(path), str(cycle_dir / "manifest.json"), "--quiet"]) == 3
+    assert main(["solve", str(path), str(cycle_dir / "manifest.json")]) == 3  # not --quiet: the summaries
     out = capsys.readouterr().out
     assert out.splitlines()[0].startswith("quality: SUSPECT: deflection") and "station SUSPECT" in out
     with pytest.raises(SystemExit):

@@ -71,7 +71,7 @@ def solve_document(path: str | os.PathLike, mode: str = "common", compare: bool 
         solve = None
     if solve is not None:
         sol = solve(Path(path), mode=mode, compare=compare)
-        cycle, result, manifest, doc = sol.cycle, sol.result, sol.manifest, sol.document
+        cycle, result, manifest, doc = sol.cycle, sol.result, sol.manifest, sol.to_dict()
     else:  # pragma: no cover
         from .cli import solve_manifest
         from .io.manifest import load_manifest
@@ -124,17 +124,20 @@ def solve_task(path: str, mode: str = "common", compare: bool = False, keep_obje
     reports are drawn in the workers too; ``label`` names the folder in a write error.
     """
     from .catalog import load_catalog
-    from .io.errors import InputError
+    from .errors import DzcError, SolveError
 
     objects, extra = None, {}
     try:
         cycle, result, manifest, doc = solve_document(path, mode, compare, True, name)
         objects = (cycle, result, manifest) if keep_objects else None
         error = None
-    except (InputError, ValueError) as exc:
-        doc, error = None, _first_line(exc)
-    except Exception as exc:  # a bug of ours (or a CatalogError, SolveError): this cycle's, the others go on
-        doc, error = None, f"{name or path}: internal error {exc.__class__.__name__}: {_first_line(exc)}"
+    except Exception as exc:  # one cycle's failure (bad input, or a bug of ours): the others go on
+        doc = None
+        if isinstance(exc, DzcError) and not isinstance(exc, SolveError):  # the words of `dzc solve` of one
+            error = _first_line(exc)
+        else:
+            what = _first_line(exc) if isinstance(exc, SolveError) else f"{exc.__class__.__name__}: {_first_line(exc)}"
+            error = f"{name or path}: internal error: {what}"
     if doc is not None and output is not None:
         extra = _write_folder(output, cycle, result, manifest, doc)
     return Outcome(str(path if name is None else name), doc, error, os.getpid(), load_catalog.cache_info().misses,
@@ -183,8 +186,8 @@ Progress = Callable[[int, int, str], None]  # (done, total, manifest just finish
 
 
 def run_cycles(paths, jobs: int | None = None, scheduler: str | None = None, mode: str = "common",
-               compare: bool = False, keep_objects: bool = False, progress: Progress | None = None,
-               outputs: list | None = None) -> CampaignRun:
+               compare: bool = False, progress: Progress | None = None, outputs: list | None = None,
+               connect_timeout_s: float = 10.0) -> CampaignRun:
     """Solve every manifest of ``paths``; see the module's docstring for the engines.
 
     Parameters
@@ -193,23 +196,23 @@ def run_cycles(paths, jobs: int | None = None, scheduler: str | None = None, mod
         Worker processes (default: the cores of this machine); with ``scheduler="local"`` the cluster's workers.
     scheduler : str, optional
         ``"local"`` or the address of a Dask scheduler (``tcp://127.0.0.1:8786``).
-    keep_objects : bool
-        Also return each cycle's ``(cycle, result, manifest)`` (to write its output folder).
     progress : callable, optional
         ``progress(done, total, manifest)`` after each cycle, in completion order.
     outputs : list, optional
         Per path ``(folder, label, report)`` or None: the worker writes the cycle's folder (see :func:`solve_task`).
+    connect_timeout_s : float
+        How long to try reaching a ``scheduler`` address.
     """
     names = [str(p) for p in paths]
     paths = [str(Path(p).absolute()) for p in paths]  # workers may run in another folder
     jobs = default_jobs() if jobs is None else int(jobs)
     if jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")
-    args = (mode, compare, keep_objects)
+    args = (mode, compare, False)  # the cycle objects stay in the workers (``outputs`` writes their folders)
     outputs = list(outputs) if outputs is not None else [None] * len(paths)
     t0 = time.perf_counter()
     if scheduler:
-        outcomes, engine = _run_dask(paths, names, outputs, args, scheduler, jobs, progress)
+        outcomes, engine = _run_dask(paths, names, outputs, args, scheduler, jobs, progress, connect_timeout_s)
     elif jobs == 1 or len(paths) <= 1:
         outcomes, engine = [], "serial"
         for i, (p, n, o) in enumerate(zip(paths, names, outputs)):
@@ -288,7 +291,7 @@ def _result_or_failure(fut, path: str) -> Outcome:
 
 
 def _run_dask(paths: list[str], names: list[str], outputs: list, args: tuple, scheduler: str, jobs: int,
-              progress: Progress | None) -> tuple[list[Outcome], str]:
+              progress: Progress | None, connect_timeout_s: float = 10.0) -> tuple[list[Outcome], str]:
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:  # pragma: no cover - a dependency of dzc
@@ -303,7 +306,7 @@ def _run_dask(paths: list[str], names: list[str], outputs: list, args: tuple, sc
             engine = f"dask LocalCluster ({jobs} workers)"
         else:
             try:
-                client = Client(scheduler, timeout=10)
+                client = Client(scheduler, timeout=connect_timeout_s)
             except (OSError, TimeoutError) as exc:
                 raise ValueError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({_first_line(exc)})") from None
             engine = f"dask {scheduler}"

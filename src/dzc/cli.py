@@ -48,6 +48,8 @@ SOLVE_EPILOG = """examples:
   dzc solve cycle/manifest.json --mode independent
   dzc solve cycle/manifest.json --out results/
   dzc solve frames/ --instrument dzc-sim        a folder of FITS frames, cycles found from their headers
+  dzc solve night/ --jobs 4 --out results/      several cycles in 4 processes; one result per station-night
+  dzc solve archive/*/ --scheduler tcp://head:8786   the cycles on a Dask cluster (see README 'Nights and campaigns')
   dzc solve cycle/manifest.json --accept-suspect  a suspect station does not change the exit status
 
 """ + EXIT_STATUS_HELP
@@ -98,6 +100,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--no-report", action="store_true", help="with --out: skip report.html and its plots")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.add_argument("--verbose", action="store_true", help="log each frame to stderr")
+    _campaign_options(s)
     s.add_argument("--accept-suspect", action="store_true",
                    help="exit 0 (or 1) even when a station is suspect (its warnings are still printed and written)")
     s.add_argument("--instrument", metavar="PROFILE", help="instrument profile (TOML, or a shipped name: "
@@ -157,6 +160,14 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("which", nargs="*", default=[], help="catalog, identify, cycle, position, render, memory, detect, campaign (default: all but detect and campaign)")
     b.add_argument("--repeats", type=int, default=7)
     return p
+
+
+def _campaign_options(s: argparse.ArgumentParser) -> None:
+    """``solve --jobs`` and ``--scheduler`` (issue 12: several manifests, :mod:`dzc.campaign`)."""
+    s.add_argument("--jobs", type=int, metavar="N", help="several manifests: solve them in N processes (default: "
+                   "this machine's cores); the results are identical to --jobs 1")
+    s.add_argument("--scheduler", metavar="ADDRESS", help="several manifests: solve them on the Dask cluster of the "
+                   "scheduler at ADDRESS (tcp://host:8786), or 'local': a LocalCluster of --jobs workers on 127.0.0.1")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -363,6 +374,8 @@ def _solve(args) -> int:
             shutil.rmtree(state.staging, ignore_errors=True)
         if state.lock is not None:
             state.lock.release()
+    if args.out and not state.failed and not args.json and not args.quiet:
+        print(f"wrote {args.out}")
     return EXIT_BAD_INPUT if state.failed else rc
 
 
@@ -408,6 +421,8 @@ def _write_cycle_output(args, out: Path, cycle, result, doc: dict, manifest, sta
 def _solve_cycles(args, paths: list[Path], state: _OutputState) -> int:
     from .progress import Progress
 
+    if len(paths) > 1 and not getattr(args, "instrument", None):
+        return _solve_campaign(args, paths, state)
     docs, failures = [], []
     show = None if not args.quiet else False
     for path, folder_name in zip(paths, _cycle_folder_names(paths)):
@@ -449,6 +464,69 @@ def _solve_cycles(args, paths: list[Path], state: _OutputState) -> int:
             {"manifest": str(p), "error": m} for p, m in failures]}, indent=1))
     elif len(paths) > 1:
         print(format_cycles_table(docs, failures))
+    return _exit_status(args, docs, failures)
+
+
+def _solve_campaign(args, paths: list[Path], state: _OutputState) -> int:
+    """Several manifests (issue 12): solved by :mod:`dzc.campaign` (``--jobs`` processes or a Dask
+    ``--scheduler``), handled in input order as one by one; then one result per station-night (console,
+    ``--json``'s ``nights``, and with ``--out`` the campaign folder: night pages, tables, deflection map)."""
+    from .campaign import cli_run, write_night_outputs
+    from .nights import format_night, nights_from_documents
+
+    if args.jobs is not None and args.jobs < 1:
+        raise CliError(f"--jobs must be at least 1, got {args.jobs}")
+    folders = _cycle_folder_names(paths)
+    outputs = None
+    if args.out and state.lock is not None and not state.failed:  # the workers write the cycles' folders
+        try:
+            state.staging = state.lock.stage()
+        except OutputError as exc:
+            state.fail(exc)
+        else:
+            outputs = [(str(state.staging / f), str(Path(args.out) / f), not args.no_report) for f in folders]
+    run = cli_run(args, paths, outputs)
+    docs, failures = [], []
+    for path, outcome in zip(paths, run.outcomes):
+        if not outcome:
+            print(f"dzc: error: {outcome.error}", file=sys.stderr)
+            failures.append((path, outcome.error))
+            continue
+        doc = outcome.doc
+        docs.append(doc)
+        if args.verbose:
+            _log_frames(doc)
+        if outputs is not None and not state.failed:
+            state.lock.add_inputs(outcome.inputs)  # checked again when the folder is swapped in
+            if outcome.write_error:
+                state.fail(OutputError(outcome.write_error))
+            state.held += outcome.warnings()
+        if not args.json and not args.quiet:  # quiet: the table and the nights only
+            print(format_summary(doc))
+            print()
+    if outputs is not None and not docs and state.staging is not None:  # nothing solved: the folder stays as it was
+        import shutil
+
+        shutil.rmtree(state.staging, ignore_errors=True)
+        state.staging = None
+    nights = nights_from_documents(docs)
+    if args.out and not args.no_report and state.staging is not None and not state.failed:
+        try:
+            write_night_outputs(state.staging, docs, nights, dict(zip(map(str, paths), folders)))
+        except OutputError as exc:
+            state.fail(exc)
+        except OSError as exc:
+            state.fail(OutputError(f"{args.out}: cannot write the campaign folder ({exc.strerror or exc})"))
+    if args.json:
+        from .io.results import FORMAT_VERSION
+
+        print(json.dumps({"format_version": FORMAT_VERSION, "cycles": docs, "failed": [
+            {"manifest": str(p), "error": m} for p, m in failures], "nights": [n.to_document() for n in nights]},
+            indent=1))
+    else:
+        print(format_cycles_table(docs, failures))
+        for n in nights:
+            print(format_night(n.to_document()))
     return _exit_status(args, docs, failures)
 
 

@@ -45,7 +45,8 @@ __all__ = ["OUTPUT_ENTRIES", "OutputBusy", "OutputError", "OutputFolder", "emit_
            "rebuild_report", "write_cycle_folder", "write_outputs"]
 
 #: What a dzc output folder may hold; a folder holding anything else is never replaced.
-OUTPUT_ENTRIES = frozenset({"result.json", "station.json", "frames", "wcs", "report.html", "plots"})
+OUTPUT_ENTRIES = frozenset({"result.json", "station.json", "frames", "wcs", "report.html", "plots",
+                            "nights", "tables"})  # the last two: a campaign folder (dzc.report.night)
 _STAGE_TAG = ".dzc-new-"
 _OLD_TAG = ".dzc-old-"
 
