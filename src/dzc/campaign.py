@@ -41,8 +41,8 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _site_name(path: Path) -> str | None:
-    """``site.name`` of a manifest file (JSON or TOML), None when it has none or cannot be read."""
+def _manifest_document(path) -> dict:
+    """A manifest file (JSON or TOML) as parsed, unchecked; ``{}`` when it cannot be read (the solve says why)."""
     try:
         text = Path(path).read_bytes()
         if Path(path).suffix.lower() == ".toml":
@@ -51,10 +51,16 @@ def _site_name(path: Path) -> str | None:
             doc = tomllib.loads(text.decode("utf-8"))
         else:
             doc = json.loads(text)
-        name = (doc.get("site") or {}).get("name")
-        return name if isinstance(name, str) and name else None
-    except (OSError, ValueError, AttributeError):
-        return None
+    except (OSError, ValueError):
+        return {}
+    return doc if isinstance(doc, dict) else {}
+
+
+def _site_name(path: Path) -> str | None:
+    """``site.name`` of a manifest file, None when it has none or cannot be read."""
+    site = _manifest_document(path).get("site")
+    name = site.get("name") if isinstance(site, dict) else None
+    return name if isinstance(name, str) and name else None
 
 
 def solve_document(path: str | os.PathLike, mode: str = "common", compare: bool = False,
@@ -226,18 +232,8 @@ def run_cycles(paths, jobs: int | None = None, scheduler: str | None = None, mod
 
 
 def _catalog_name(path: str) -> str:
-    try:
-        text = Path(path).read_bytes()
-        if Path(path).suffix.lower() == ".toml":
-            import tomllib
-
-            doc = tomllib.loads(text.decode("utf-8"))
-        else:
-            doc = json.loads(text)
-        name = doc.get("catalog", "hip2")
-        return name if isinstance(name, str) else "hip2"
-    except (OSError, ValueError, AttributeError):
-        return "hip2"
+    name = _manifest_document(path).get("catalog", "hip2")
+    return name if isinstance(name, str) else "hip2"
 
 
 def warm(paths, catalogs=()) -> float:
