@@ -49,20 +49,9 @@ sys.path.insert(0, os.path.join(_HERE, "..", "tests"))
 from scipy.spatial import cKDTree  # noqa: E402
 
 from dzc.detection import detect_stars  # noqa: E402
+from psf_families import sep_winpos  # noqa: E402
 
 SHAPE = (4096, 4096)
-
-
-def sep_winpos(data: np.ndarray) -> np.ndarray:
-    """sep.Background + sep.extract + sep.flux_radius + sep.winpos: (N, 2) centroids."""
-    import sep
-
-    bkg = sep.Background(data)
-    sub = data - bkg
-    obj = sep.extract(sub, 1.5, err=bkg.globalrms)
-    r, _ = sep.flux_radius(sub, obj["x"], obj["y"], 6.0 * obj["a"], 0.5, normflux=obj["flux"], subpix=5)
-    x, y, _ = sep.winpos(sub, obj["x"], obj["y"], 2.0 / 2.35 * r)
-    return np.column_stack([x, y])
 
 
 def _errors(xy_found, fr, radius_px, remove_mean):

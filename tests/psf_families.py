@@ -299,6 +299,20 @@ def _add_halo(rng, img, x, y, flux_e, sigma_px=25.0):
 # --- true star positions from the cycle simulator ---------------------------------
 
 
+def sep_winpos(data: np.ndarray) -> np.ndarray:
+    """The reference the detector is compared with, as sep users measure: sep.Background + sep.extract
+    + sep.flux_radius + sep.winpos (window from the half-light radius); (N, 2) centroids."""
+    import sep
+
+    d = np.asarray(data, np.float32)
+    bkg = sep.Background(d)
+    sub = d - bkg
+    obj = sep.extract(sub, 1.5, err=bkg.globalrms)
+    r, _ = sep.flux_radius(sub, obj["x"], obj["y"], 6.0 * obj["a"], 0.5, normflux=obj["flux"], subpix=5)
+    x, y, _ = sep.winpos(sub, obj["x"], obj["y"], 2.0 / 2.35 * r)
+    return np.column_stack([x, y])
+
+
 def sim_spec(fam: Family, seed: int, **kw):
     """CycleSpec of a one-frame cycle for ``fam`` (binned frames: 2x larger pixels)."""
     from dzc.simulate import CycleSpec

@@ -29,7 +29,7 @@ from dzc.detection import SATURATED, detect_stars
 from dzc.identification import field_stars, identify_frame
 from dzc.units import PX
 
-from psf_families import FAMILIES, family, family_truth, render_family_frame
+from psf_families import FAMILIES, family, family_truth, render_family_frame, sep_winpos
 
 SHAPE = (4096, 4096)
 SEED = 7
@@ -50,15 +50,9 @@ UNDERSAMPLED_MAX_ARTEFACTS = 4
 
 
 def _sep_winpos(data: np.ndarray) -> np.ndarray:
-    """sep.Background + sep.extract + sep.winpos (window from the half-light radius), as sep users do."""
-    sep = pytest.importorskip("sep")
-    d = data.astype(np.float32)
-    bkg = sep.Background(d)
-    sub = d - bkg
-    obj = sep.extract(sub, 1.5, err=bkg.globalrms)
-    r, _ = sep.flux_radius(sub, obj["x"], obj["y"], 6.0 * obj["a"], 0.5, normflux=obj["flux"], subpix=5)
-    x, y, _ = sep.winpos(sub, obj["x"], obj["y"], 2.0 / 2.35 * r)
-    return np.column_stack([x, y])
+    """:func:`psf_families.sep_winpos`, skipped where sep is not installed."""
+    pytest.importorskip("sep")
+    return sep_winpos(data)
 
 
 @functools.lru_cache(maxsize=None)
