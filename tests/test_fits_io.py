@@ -142,3 +142,47 @@ def test_time_read_from_file(tmp_path):
     frame = read_fits_image(path)
     assert frame.time_utc == "2024-03-01T12:00:00.500000"
     assert "EXPTIME/2" in frame.time_note
+
+
+@pytest.mark.parametrize("bitpix_dtype", [">i2", ">i4", ">f4", ">f8", "u1"])
+def test_scaled_read_matches_astropy_and_reuses_a_buffer(tmp_path, bitpix_dtype):
+    """The fused float32 conversion (BZERO + BSCALE * raw, BLANK -> NaN) against astropy's own scaled
+    read, for every BITPIX, 2-D and a cube plane; a caller's buffer is filled and returned as is."""
+    rng = np.random.default_rng(3)
+    span = 100 if bitpix_dtype == "u1" else 20000
+    raw = rng.integers(0, span, size=(3, 37, 70)).astype(bitpix_dtype)
+    path = tmp_path / "raw.fits"
+    hdu = fits.PrimaryHDU(raw)
+    hdu.header["BSCALE"], hdu.header["BZERO"] = 0.37, -12.5
+    if bitpix_dtype[-2] == "i":
+        hdu.header["BLANK"] = int(raw[1, 2, 3])
+    hdu.writeto(path, output_verify="silentfix")
+    with fits.open(path) as hdul:  # astropy scales on read (float64 or float32 physical values)
+        physical = np.asarray(hdul[0].data, dtype=float)
+    buffers = []
+
+    def buffer(shape):
+        buffers.append(np.full(shape, -1.0, dtype=np.float32))
+        return buffers[-1]
+
+    for plane in range(3):
+        data = read_fits_image(path, plane=plane, out=buffer).data
+        assert data is buffers[-1] and data.dtype == np.float32
+        expected = physical[plane]
+        np.testing.assert_array_equal(np.isnan(data), np.isnan(expected))
+        ok = ~np.isnan(expected)
+        np.testing.assert_allclose(data[ok], expected[ok], rtol=2e-7, atol=2e-3)  # float32 rounding
+        np.testing.assert_array_equal(read_fits_image(path, plane=plane).data, data, strict=True)
+
+
+def test_one_nonzero_pixel_off_the_probe_grid_is_not_empty(tmp_path):
+    """The empty-frame test looks at every pixel when its sparse subsample is all zero or NaN."""
+    data = np.zeros((30, 30), dtype=np.uint16)
+    data[8, 13] = 5  # not on the stride-7 subsample
+    write_fits_image(tmp_path / "one.fits", data, {})
+    assert read_fits_image(tmp_path / "one.fits").data[8, 13] == 5.0
+    nan_but_one = np.full((30, 30), np.nan, dtype=np.float32)
+    nan_but_one[9, 20] = 0.0
+    fits.PrimaryHDU(nan_but_one).writeto(tmp_path / "zero1.fits")
+    with pytest.raises(FitsError, match="all pixels are zero"):
+        read_fits_image(tmp_path / "zero1.fits")

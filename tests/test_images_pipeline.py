@@ -55,3 +55,27 @@ def test_identification_from_images_matches_true_star_lists(rendered):
                 assert np.hypot(*err[i]) < 0.5
     cloudy = from_images.frames[3]
     assert cloudy.status == "failed" and cloudy.reason
+
+
+def test_frames_detected_on_threads_equal_the_serial_loop(rendered, monkeypatch):
+    """Frames read and detected on several threads (each into its reused frame buffer) give what one
+    thread and a direct ``detect_stars`` on a fresh read give, bit for bit and in order."""
+    from dzc.detection import detect_stars
+    from dzc.io.fits import read_fits_image
+    from dzc.io.load import WORKERS_ENV
+
+    _sim, manifest = rendered
+    runs = {}
+    for workers in ("1", "3"):
+        monkeypatch.setenv(WORKERS_ENV, workers)
+        cycle, _m, stats = load_cycle(manifest)
+        assert stats["detect_workers"] == int(workers)
+        runs[workers] = cycle.frames
+    for one, many in zip(runs["1"], runs["3"], strict=True):
+        assert (one.position, one.failure) == (many.position, many.failure)
+        np.testing.assert_array_equal(one.xy_px, many.xy_px, strict=True)
+        np.testing.assert_array_equal(one.flux, many.flux, strict=True)
+    entries = {e.position: e for e in _m.frames}
+    first = runs["3"][0]
+    det = detect_stars(read_fits_image(entries[first.position].image_path).data).reliable()
+    np.testing.assert_array_equal(first.xy_px, det.xy_px)

@@ -151,3 +151,47 @@ def test_dzc_report_rebuilds_the_report_from_result_json(solved, capsys):
     assert html.rstrip().endswith("</html>") and "plots/" in html
     assert main(["report", str(out / "nowhere")]) == 2
     assert "no result.json" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("ra0_deg, dec0_deg", [(120.0, 34.25), (359.9, -33.9), (0.05, -71.0), (200.0, 0.0)])
+def test_linear_tan_fit_matches_astropy_fit_wcs_from_points(ra0_deg, dec0_deg):
+    """The linear TAN fit of io/wcs (standard coordinates about the sensor centre) against astropy's
+    iterative ``fit_wcs_from_points`` on the same pixel/sky pairs: south, across RA 0 and the equator."""
+    import astropy.units as u
+    import erfa
+    from astropy.coordinates import SkyCoord
+    from astropy.wcs.utils import fit_wcs_from_points
+
+    from dzc.io.wcs import _tan_wcs
+
+    rng = np.random.default_rng(3)
+    w, h, scale_rad = 4096, 3000, np.deg2rad(3.1 / 3600)
+    gx, gy = np.meshgrid(np.linspace(0, w - 1, 12), np.linspace(0, h - 1, 12))
+    xy = np.column_stack([gx.ravel(), gy.ravel()])
+    angle = rng.uniform(0, 2 * np.pi)
+    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    std = (xy - [w / 2 - 0.5, h / 2 - 0.5]) @ rot.T * scale_rad * [1, -1]  # a mirrored camera
+    tangent = (np.deg2rad(ra0_deg), np.deg2rad(dec0_deg))
+    ra, dec = erfa.tpsts(std[:, 0], std[:, 1], *tangent)
+    ours = _tan_wcs(xy, ra, dec, tangent)
+    world = SkyCoord(ra * u.rad, dec * u.rad, frame="icrs")
+    theirs = fit_wcs_from_points((xy[:, 0], xy[:, 1]), world, projection="TAN",
+                                 proj_point=SkyCoord(tangent[0] * u.rad, tangent[1] * u.rad, frame="icrs"))
+    probe = rng.uniform([0, 0], [w - 1, h - 1], size=(50, 2))
+    a = SkyCoord(*ours.wcs_pix2world(probe[:, 0] + 1, probe[:, 1] + 1, 1), unit="deg")
+    b = SkyCoord(*theirs.wcs_pix2world(probe[:, 0] + 1, probe[:, 1] + 1, 1), unit="deg")
+    assert np.max(a.separation(b).to_value(u.arcsec)) < 0.001 * 3.1  # 1 mpx
+    back = np.column_stack(ours.wcs_world2pix(np.rad2deg(ra), np.rad2deg(dec), 0))
+    assert np.max(np.abs(back - xy)) < 1e-6
+
+
+def test_quiet_prints_the_quality_and_the_station_only(solved, capsys):
+    """Quiet means quiet (issue 12): one cycle gives its quality, its frame count and its station, no table."""
+    sim_dir = solved[0]
+    capsys.readouterr()
+    assert main(["solve", str(Path(sim_dir) / "manifest.json"), "--quiet"]) in (0, 3)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("quality: ")
+    assert lines[1].endswith("identified 16/16 frames")
+    assert lines[2].startswith("station: Phi = ")
+    assert len(lines) <= 5 and not any(line.lstrip().startswith("pos ") for line in lines)

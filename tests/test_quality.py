@@ -341,7 +341,7 @@ def test_a_star_far_off_the_fit_is_reported_with_its_id_and_left_out(capsys, cyc
     assert rc == 0 and doc["station"]["quality"] == "ok", err
     north, east = _error_arcsec(doc["station"], folder)
     assert abs(north) < 0.1 and abs(east) < 0.1
-    main(["solve", str(folder / "manifest.json"), "--quiet"])
+    main(["solve", str(folder / "manifest.json")])  # the frame table names it (not --quiet's brief)
     assert f"outlier stars {truth[j]}" in capsys.readouterr().out
 
 

@@ -312,3 +312,112 @@ def test_small_helpers():
     assert P.camera_size({"camera": {"width_px": 2048, "height_px": 1536}}) == (2048, 1536)
     assert P.camera_size({"camera": {"width_px": None}}) == (4096, 4096)
     assert [P.nice_number(v) for v in (0.13, 0.31, 0.8, 4000)] == [0.1, 0.2, 1.0, 5000.0]
+
+
+# --------------------------------------------------------------------------- report levels (issue 14)
+def _plot_names(folder: Path) -> set[str]:
+    return {p.name for p in (folder / "plots").iterdir()} if (folder / "plots").is_dir() else set()
+
+
+def test_levels_write_their_files(solved, tmp_path):
+    """full: every frame's figures and the cycle's; summary: the station and residual figures only, every
+    table still there and the gallery replaced by a note saying how to draw it."""
+    doc = full_doc(solved)
+    frames = doc["frames"]
+    full = write_report(tmp_path / "full", doc, level="full")
+    expected = ({f"frame_{f['position']:02d}.png" for f in frames}
+                | {f"common_{f['position']:02d}.png" for f in frames if f["common_stars"]}
+                | {"residuals.png", "station.png"})
+    assert _plot_names(tmp_path / "full") == expected
+    summary = write_report(tmp_path / "summary", doc, level="summary")
+    assert _plot_names(tmp_path / "summary") == {"residuals.png", "station.png"}
+    assert {p.name for p in check_images(summary)} == {"residuals.png", "station.png"}
+    page, page_full = summary.read_text(encoding="utf-8"), full.read_text(encoding="utf-8")
+    assert "Report level <b>summary</b>" in page and "dzc report DIR" in page and "frame_" not in page
+    for anchor in ("station", "frames", "common", "cost"):  # the same tables as the full report
+        assert rows(section(page, anchor)) == rows(section(page_full, anchor))
+    with pytest.raises(ValueError, match="report level"):
+        write_report(tmp_path / "x", doc, level="some")
+
+
+def test_two_processes_draw_what_one_draws(solved, tmp_path, monkeypatch):
+    """jobs=2 (forked processes, each with its own painters) writes the same PNGs, byte for byte, as jobs=1."""
+    from dzc.report import draw
+
+    doc = full_doc(solved)
+    doc["frames"] = doc["frames"][:6] + [f for f in doc["frames"] if f["position"] in doc["anchors"]]  # 8 + 6 figures
+    doc["station"]["frames"] = [f for f in doc["station"]["frames"] if f["position"] in
+                                {fr["position"] for fr in doc["frames"]}]
+    forked = []
+    real = draw._draw_parallel
+    monkeypatch.setattr(draw, "_draw_parallel", lambda *a: forked.append(1) or real(*a))
+    monkeypatch.setattr(draw, "_idle_cores", lambda cores: True)  # fork even on a busy machine
+    write_report(tmp_path / "one", doc, jobs=1)
+    write_report(tmp_path / "two", doc, jobs=2)
+    if draw._can_fork() and len(os.sched_getaffinity(0)) > 1:
+        assert forked, "the two-process path did not run"
+    names = _plot_names(tmp_path / "one")
+    assert names == _plot_names(tmp_path / "two") and len(names) == 16
+    for name in names:
+        assert (tmp_path / "one" / "plots" / name).read_bytes() == (tmp_path / "two" / "plots" / name).read_bytes(), name
+
+
+def test_a_painter_reused_draws_what_a_new_one_draws(solved, tmp_path):
+    """Artist reuse leaves nothing of the previous frame: a frame drawn after others with one painter has the
+    pixels of the same frame drawn by a fresh painter (a failed frame among them)."""
+    from dzc.report.figures import CommonPainter, FramePainter
+
+    doc = full_doc(solved)
+    frames = [f for f in doc["frames"] if f["common_stars"]][:4]
+    failed = copy.deepcopy(frames[1])
+    failed.update(status="failed", reason="too few detections", common_stars=[])
+    for painter_type in (FramePainter, CommonPainter):
+        reused = painter_type()
+        for i, fr in enumerate([frames[0], failed, frames[2], frames[3]]):
+            reused.draw(fr, tmp_path / f"reused_{i}.png")
+        painter_type().draw(frames[3], tmp_path / "fresh.png")
+        a = matplotlib.image.imread(tmp_path / "reused_3.png")
+        b = matplotlib.image.imread(tmp_path / "fresh.png")
+        assert a.shape == b.shape and np.array_equal(a, b), painter_type.__name__
+
+
+def test_png_writer_round_trips_through_pillow():
+    """The report's own PNG encoder: what Pillow decodes is the array written."""
+    import io
+
+    from PIL import Image
+
+    from dzc.report.figures import png_bytes
+
+    rgba = np.random.default_rng(5).integers(0, 256, (37, 53, 4), dtype=np.uint8)
+    img = Image.open(io.BytesIO(png_bytes(rgba)))
+    assert img.mode == "RGBA" and img.size == (53, 37)
+    np.testing.assert_array_equal(np.asarray(img), rgba)
+
+
+def test_cli_report_levels_and_matplotlib_only_for_reports(solved, tmp_path):
+    """``--report none`` and ``--no-report`` write no report and import no matplotlib; ``--report summary``
+    writes the report without per-frame figures; the defaults are full for one manifest, summary for several."""
+    import subprocess
+    from types import SimpleNamespace
+
+    from dzc.cli import _report_level
+
+    manifest = solved[0]["manifest"]
+    script = ("import sys; from dzc.cli import main\n"
+              f"for i, opt in enumerate(('--no-report', '--report=none')):\n"
+              f"    assert main(['solve', {manifest!r}, '--out', {str(tmp_path)!r} + f'/none{{i}}', '--quiet', opt]) == 0\n"
+              "print('matplotlib' in sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[-1] == "False", "matplotlib imported without a report"
+    for i in range(2):
+        assert sorted(p.name for p in (tmp_path / f"none{i}").iterdir()) == ["frames", "result.json", "station.json",
+                                                                             "wcs"]
+    assert main(["solve", manifest, "--out", str(tmp_path / "summary"), "--quiet", "--report", "summary"]) == 0
+    assert (tmp_path / "summary" / "report.html").is_file()
+    assert _plot_names(tmp_path / "summary") == {"residuals.png", "station.png"}
+    args = SimpleNamespace(no_report=False, report=None)
+    assert (_report_level(args, 1), _report_level(args, 3)) == ("full", "summary")
+    assert _report_level(SimpleNamespace(no_report=False, report="full"), 3) == "full"
+    assert _report_level(SimpleNamespace(no_report=True, report=None), 1) == "none"

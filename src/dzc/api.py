@@ -17,7 +17,8 @@ import json
 import os
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from functools import cached_property, partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -78,9 +79,19 @@ class Frame:
     rotation_deg: float
     anchor: int | None
     azimuth_deg: float | None
-    stars: "Table"
     positioning: "FramePosition | None"
     stats: dict
+    _stars_of: "Callable[[], Table]" = field(repr=False, compare=False)
+
+    @cached_property
+    def stars(self) -> "Table":
+        """The detections as an astropy Table (built on first use: astropy.table is not imported before)."""
+        return self._stars_of()
+
+    @property
+    def focal_length_px(self) -> float | None:
+        """The focal length this frame's fit measures (pixels; None where it was not identified)."""
+        return self.stats.get("focal_length_px")
 
     @property
     def n_identified(self) -> int:
@@ -127,6 +138,15 @@ class Solution:
     catalog: "Catalog"
     document: dict
 
+    @property
+    def focal_length_mm(self) -> float | None:
+        """The cycle's fitted focal length (mm): the median of its identified frames' fits (the written
+        one may be up to 10 % off); None when no frame was identified."""
+        f_px = self.result.stats.get("focal_length_px")
+        if f_px is None or not np.isfinite(f_px):
+            return None
+        return float(f_px) * self.cycle.camera.pixel_size_um / 1000.0
+
     def to_dict(self) -> dict:
         """The JSON document of the cycle: what ``dzc solve MANIFEST --json`` prints (a fresh copy).
 
@@ -169,7 +189,8 @@ def solve(manifest: "str | os.PathLike | Mapping | Manifest", *, mode: str = "co
         For a dict: the folder its star lists and images are relative to (default: the current
         folder). A file's own folder is its base; giving both is an error.
     catalog : str or dzc.catalog.Catalog, optional
-        The catalog to identify with: the manifest's (``"hip2"`` or ``"gaia-dr3"``) when not given.
+        The catalog to identify with: the manifest's (``"hip2"``, ``"gaia-dr3"``, an imported
+        catalog's name or a catalog file's path) when not given.
     progress : callable, optional
         Called with a note after each frame is read.
     compare : bool
@@ -201,7 +222,7 @@ def solve(manifest: "str | os.PathLike | Mapping | Manifest", *, mode: str = "co
     extra = {"load_ms": (time.perf_counter() - t0) * 1000}
     if io_stats.get("n_images"):
         extra["detect_ms"] = io_stats["detect_ms"]
-    result, station, extra["position_ms"], other = _run_core(cycle, mode, cat, compare)
+    cycle, result, station, extra["position_ms"], other = _run_core(cycle, mode, cat, compare)
     doc = _document(cycle, result, station, extra, io_stats, str(manifest if _is_path(manifest) else loaded.path))
     if other is not None:
         doc["comparison"] = {other.mode: other.stats}
@@ -231,11 +252,11 @@ def _manifest(manifest, base_dir) -> "Manifest":
 
 
 def _catalog(catalog, name: str) -> "Catalog":
-    from .catalog import CATALOG_NAMES, Catalog, load_catalog
+    from .catalog import CATALOG_NAMES, Catalog, known_catalog, load_catalog
 
     if isinstance(catalog, Catalog):
         return catalog
-    if catalog is not None and catalog not in CATALOG_NAMES:
+    if catalog is not None and not known_catalog(catalog):
         raise CatalogError(f"dzc.solve: unknown catalog {catalog!r}; choose one of {', '.join(CATALOG_NAMES)} "
                            f"or pass a dzc.catalog.Catalog")
     return load_catalog(catalog or name)
@@ -252,6 +273,9 @@ def _run_core(cycle, mode: str, catalog, compare: bool):
         step = "positioning"
         t1 = time.perf_counter()
         station = position_cycle(cycle, result, catalog=catalog)
+        lens = getattr(station, "distortion", None)
+        if lens and lens.source == "fitted":  # the lens fitted: identify and position again with it
+            cycle, result, station = _with_distortion(cycle, mode, catalog, lens)
         position_ms = (time.perf_counter() - t1) * 1000
         step = "the comparison run"
         other = solve_cycle(cycle, "independent" if mode == "common" else "common", catalog=catalog) if compare else None
@@ -260,7 +284,22 @@ def _run_core(cycle, mode: str, catalog, compare: bool):
     except Exception as exc:  # a singular matrix inside a fit is dzc's failure, not bad input
         text = str(exc).splitlines()[0] if str(exc).strip() else ""
         raise SolveError(f"internal failure in {step}: {exc.__class__.__name__}: {text}") from exc
-    return result, station, position_ms, other
+    return cycle, result, station, position_ms, other
+
+
+def _with_distortion(cycle, mode: str, catalog, lens):
+    """The cycle identified and positioned again with the fitted lens distortion ``lens`` in its camera.
+
+    The residuals of every frame and the station then come from undistorted pixels; the station
+    reports the fit (coefficients, sigmas, test) that put the distortion there.
+    """
+    from .cycle import solve_cycle
+    from .positioning import position_cycle
+
+    cycle = replace(cycle, camera=replace(cycle.camera, distortion=lens.distortion))
+    result = solve_cycle(cycle, mode, catalog=catalog)
+    station = position_cycle(cycle, result, catalog=catalog)
+    return cycle, result, replace(station, distortion=lens) if station else station
 
 
 def _document(cycle, result, station, extra: dict, io_stats: dict, name: str) -> dict:
@@ -269,6 +308,8 @@ def _document(cycle, result, station, extra: dict, io_stats: dict, name: str) ->
 
     doc = cycle_document(cycle, result, extra)
     doc["station"] = station.to_document()  # {"status": "failed", "reason": ...} when it failed
+    if getattr(result, "prior", None) is not None:  # the prior failed: the zenith seen (dzc.positioning.diagnosis)
+        doc["prior"] = result.prior.to_document()
     doc["manifest"] = name
     for fr in doc["frames"]:  # exposure start / mid-exposure per frame: result.json and the WCS files' time cards
         fr.update(io_stats.get("frame_times", {}).get(fr["position"], {}))
@@ -281,8 +322,8 @@ def _frames(cycle, result, station, catalog, doc: dict) -> tuple[Frame, ...]:
     for fin, fres, fdoc in zip(cycle.frames, result.frames, doc["frames"]):
         out.append(Frame(position=fin.position, status=fres.status, reason=fres.reason, time_utc=fin.time_utc,
                          rotation_deg=fin.rotation_deg, anchor=fres.anchor, azimuth_deg=fres.azimuth_deg,
-                         stars=stars_table(fin, fres, catalog), positioning=positions.get(fin.position),
-                         stats=fdoc["stats"]))
+                         positioning=positions.get(fin.position), stats=fdoc["stats"],
+                         _stars_of=partial(stars_table, fin, fres, catalog)))
     return tuple(out)
 
 

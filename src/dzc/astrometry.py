@@ -11,7 +11,7 @@ The chain for catalog stars at one site and one UTC instant:
 3. ``erfa.atciq`` (ICRS -> CIRS) and ``erfa.atioq`` (CIRS -> observed).
 
 Earth orientation (UT1-UTC, polar motion) comes from astropy's bundled IERS
-tables (``astropy-iers-data``); nothing is downloaded.
+tables (``astropy-iers-data``), cached in binary by :mod:`dzc.eop`; nothing is downloaded.
 
 Local frame: ENU unit vectors, x east, y north, z up (the plumb line of the
 given astronomical latitude and longitude).
@@ -19,6 +19,7 @@ given astronomical latitude and longitude).
 
 from __future__ import annotations
 
+import re
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -105,18 +106,78 @@ def _offline_iers():
 def instant_from_iso(time_utc: str, use_polar_motion: bool = True, use_dut1: bool = True) -> Instant:
     """Parse an ISO 8601 UTC string and look up its Earth orientation offline.
 
+    Earth orientation comes from :mod:`dzc.eop` (astropy's bundled IERS tables, cached in binary), or
+    from astropy itself where the caller has set ``astropy.utils.iers.earth_orientation_table``.
+
     Raises
     ------
     TimeError
         For an unparsable string or an instant outside the bundled IERS tables.
     """
-    from astropy.time import Time
-
     try:
-        t = Time(str(time_utc).replace("Z", ""), format="isot", scale="utc")
+        utc1, utc2 = utc_jd(time_utc)
     except ValueError as exc:
         first = str(exc).splitlines()[0] if str(exc) else "unparsable"
         raise TimeError(f"time_utc {str(time_utc)[:60]!r} is not ISO 8601 UTC ({first})") from None
+    dut1, xp_rad, yp_rad = _earth_orientation(time_utc, float(utc1), float(utc2))
+    tai1, tai2 = erfa.utctai(utc1, utc2)
+    tt1, tt2 = erfa.taitt(tai1, tai2)
+    jyear = float(erfa.epj(tt1, tt2))
+    return Instant(
+        utc1=float(utc1),
+        utc2=float(utc2),
+        dut1_s=dut1 if use_dut1 else 0.0,
+        xp_rad=xp_rad if use_polar_motion else 0.0,
+        yp_rad=yp_rad if use_polar_motion else 0.0,
+        jyear=jyear,
+    )
+
+
+_ISO_UTC = re.compile(r"(\d{4})-(\d\d)-(\d\d)T(\d\d):(\d\d):(\d\d(?:\.\d*)?)")
+
+
+def utc_jd(time_utc) -> tuple[float, float]:
+    """Two-part UTC quasi-JD (``erfa.dtf2d``) of an ISO 8601 UTC string; ValueError if not one.
+
+    ``YYYY-MM-DDTHH:MM:SS[.fff]`` (seconds below 60) is read here; anything else (leap seconds, other
+    forms, invalid dates, garbage) is left to astropy's ``isot`` parser, which accepts or words the error.
+    """
+    text = str(time_utc).replace("Z", "")
+    m = _ISO_UTC.fullmatch(text)
+    if m and float(m.group(6)) < 60.0:
+        try:
+            return erfa.dtf2d("UTC", *(int(g) for g in m.groups()[:5]), float(m.group(6)))
+        except ValueError:
+            pass  # an invalid date: astropy words the error
+    from astropy.time import Time
+
+    return erfa.dtf2d("UTC", *_calendar(Time(text, format="isot", scale="utc")))
+
+
+def _earth_orientation(time_utc: str, utc1: float, utc2: float) -> tuple[float, float, float]:
+    """UT1-UTC (s) and polar motion (rad) at a two-part UTC JD; TimeError outside the tables."""
+    import sys
+
+    iers_mod = sys.modules.get("astropy.utils.iers")
+    if iers_mod is not None and getattr(iers_mod.earth_orientation_table, "_value", None) is not None:
+        return _earth_orientation_astropy(time_utc, utc1, utc2)  # the caller chose a table
+    from .eop import earth_orientation
+
+    eop = earth_orientation()
+    dut1, status, xp, yp, pm_status = eop.at(utc1, utc2)
+    if int(np.min(status)) < 0 or int(np.min(pm_status)) < 0:
+        raise TimeError(f"time_utc {time_utc!r} lies outside the bundled IERS tables "
+                        f"(astropy-iers-data {eop.range_text()})")
+    if not np.isfinite(dut1[0]):
+        raise TimeError(f"time_utc {time_utc!r}: no UT1-UTC in the bundled IERS tables")
+    return float(dut1[0]), float(xp[0]) * ARCSEC, float(yp[0]) * ARCSEC
+
+
+def _earth_orientation_astropy(time_utc: str, utc1: float, utc2: float) -> tuple[float, float, float]:
+    """:func:`_earth_orientation` through astropy's current ``earth_orientation_table``."""
+    from astropy.time import Time
+
+    t = Time(utc1, utc2, format="jd", scale="utc")
     with _offline_iers() as iers:
         table = iers.earth_orientation_table.get()
         try:
@@ -132,18 +193,7 @@ def instant_from_iso(time_utc: str, use_polar_motion: bool = True, use_dut1: boo
                         f"(astropy-iers-data {_iers_range(table)})")
     if not np.isfinite(dut1):
         raise TimeError(f"time_utc {time_utc!r}: no UT1-UTC in the bundled IERS tables")
-    utc1, utc2 = erfa.dtf2d("UTC", *_calendar(t))
-    tai1, tai2 = erfa.utctai(utc1, utc2)
-    tt1, tt2 = erfa.taitt(tai1, tai2)
-    jyear = float(erfa.epj(tt1, tt2))
-    return Instant(
-        utc1=float(utc1),
-        utc2=float(utc2),
-        dut1_s=dut1 if use_dut1 else 0.0,
-        xp_rad=xp_rad if use_polar_motion else 0.0,
-        yp_rad=yp_rad if use_polar_motion else 0.0,
-        jyear=jyear,
-    )
+    return dut1, xp_rad, yp_rad
 
 
 def _iers_range(table) -> str:
@@ -269,10 +319,15 @@ def observed_enu_propagated(
     instant: Instant,
     site: Site,
     corrections: Corrections = Corrections(),
+    astrom=None,
 ) -> np.ndarray:
-    """Observed places (ENU unit vectors) of ICRS positions already moved to the date."""
+    """Observed places (ENU unit vectors) of ICRS positions already moved to the date.
+
+    ``astrom`` (from :func:`astrom_for` for the same instant, site and corrections) saves recomputing it.
+    """
     ra, dec, px = ra_rad, dec_rad, parallax_arcsec
-    astrom = astrom_for(instant, site, corrections)
+    if astrom is None:
+        astrom = astrom_for(instant, site, corrections)
     zeros = np.zeros_like(ra)
     ri, di = erfa.atciq(ra, dec, zeros, zeros, px, zeros, astrom)
     az, zd, _ha, _dec, _ra = erfa.atioq(ri, di, astrom)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-BENCHES = ("catalog", "identify", "cycle", "position", "render", "memory", "detect", "campaign")
+BENCHES = ("catalog", "identify", "cycle", "position", "render", "memory", "detect", "campaign", "import", "e2e", "lost")
 
 
 def _fmt(samples_ms: list[float]) -> str:
@@ -77,7 +77,7 @@ def bench_identify(repeats: int) -> None:
     cat = load_catalog("hip2")
     frames = _frames(20)
     n_det = [len(fr.xy_px) for _, fr, _ in frames]
-    print(f"identify: one frame on its own, warm catalog (target <= 5 ms median); "
+    print(f"identify: one frame on its own, warm catalog (target <= 1 ms median, issue 14); "
           f"{len(frames)} frames of {min(n_det)}-{max(n_det)} detections (median {int(np.median(n_det))})")
     per_frame, id_only = [], []
     for _ in range(repeats):
@@ -91,6 +91,9 @@ def bench_identify(repeats: int) -> None:
             id_only.append((t2 - t1) * 1000)
     print(f"  field (cone + ERFA) + identification: {_fmt(per_frame)}")
     print(f"  identification alone:                 {_fmt(id_only)}")
+    from .bench_deep import bench_identify_deep  # 30, 100, 300 detections per frame on a deep small field
+
+    bench_identify_deep(repeats)
 
 
 def _cycles(n: int):
@@ -115,7 +118,7 @@ def bench_cycle(repeats: int) -> None:
 
     cycles = _cycles(4)
     print("cycle: identification stage of 16-frame cycles, --mode independent vs --mode common "
-          "(targets: common <= 20 ms median, >= 3x faster)")
+          "(targets: common <= 8 ms median (issue 14), >= 3x faster)")
     results = {}
     for mode in ("independent", "common"):
         solve_cycle(cycles[0], mode)
@@ -217,12 +220,30 @@ def bench_campaign(repeats: int) -> None:
     run(repeats)
 
 
+def bench_import(repeats: int) -> None:
+    from .bench_catalog import bench_import as run  # user catalogs of 1e6 and 1e7 stars: import, load, cones
+
+    run(repeats)
+
+
+def bench_e2e(repeats: int) -> None:
+    from .bench_e2e import bench_e2e as run  # one cycle end to end: start-up, stages, floor (star lists, FITS)
+
+    run(repeats)
+
+
+def bench_lost(repeats: int) -> None:
+    from .bench_lost import bench_lost as run  # lost-in-space: whole-sky index build and size, time per frame
+
+    run(repeats)
+
+
 def run_benchmarks(which: list[str], repeats: int = 7) -> int:
     """Run the named benchmarks (default: all but the slow image one) and print their figures."""
     unknown = [w for w in which if w not in BENCHES]
     if unknown:
         raise ValueError(f"unknown benchmark(s) {', '.join(unknown)}; choose from {', '.join(BENCHES)}")
-    chosen = which or [b for b in BENCHES if b not in ("detect", "campaign")]
+    chosen = which or [b for b in BENCHES if b not in ("detect", "campaign", "import", "e2e", "lost")]
     print(f"dzc bench on {os.cpu_count()} cores, python {sys.version.split()[0]}, numpy {np.__version__}")
     for name in chosen:
         globals()[f"bench_{name}"](repeats)

@@ -1,7 +1,7 @@
 """``dzc bench campaign``: 32 cycles at --jobs 1 and 2, and the per-cycle overhead of the Dask path.
 
 Each --jobs figure is the wall time of :func:`dzc.campaign.run_cycles` in a new process: once as ``dzc solve DIR``
-pays it (the one-time costs included: modules, IERS tables, catalog, worker start), once after
+pays it (the one-time costs included: modules, Earth orientation from dzc.eop's cache, catalog, worker start), once after
 :func:`dzc.campaign.warm` has paid those (the cycles themselves, as in a long campaign). The Dask figure is
 the same 32 cycles on a 2-worker ``LocalCluster`` whose start and warm-up are reported apart and not counted
 (a campaign cluster is started once for many cycles), compared with the warm --jobs 2 figure. Results of
@@ -21,14 +21,19 @@ from pathlib import Path
 N_CYCLES = 32
 
 _CODE = """
-import hashlib, json, sys, time
+import hashlib, json, resource, sys, time
+def cpu_s():
+    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
 from dzc.campaign import comparable, run_cycles, warm
 paths = json.load(open(sys.argv[1]))
 t0 = time.perf_counter()
 warm_s = warm(paths) if sys.argv[3] == "warm" else 0.0
+c0 = cpu_s()
 run = run_cycles(paths, jobs=int(sys.argv[2]))
+cpu = cpu_s() - c0  # this process and its (joined) workers, during run_cycles
 assert not run.failed, run.failed
-print(time.perf_counter() - t0 - warm_s, warm_s,
+print(time.perf_counter() - t0 - warm_s, warm_s, cpu,
       hashlib.sha256(json.dumps([comparable(d) for d in run.docs], sort_keys=True).encode()).hexdigest())
 """
 
@@ -84,6 +89,18 @@ def _machine_speedup() -> float:
     return one / two
 
 
+def _print_efficiency(times: dict, cpu: dict, machine: list[float]) -> None:
+    """What the machine allowed: the 2-process speed-up of a pure-Python loop between the runs, and the CPU
+    time of the cycles (all processes) at --jobs 1 and 2: equal CPU means no cost of running in parallel."""
+    ratios = [a / b for a, b in zip(times[1, "warm"], times[2, "warm"])]
+    print(f"    per repeat (after the one-time costs): --jobs 2 speed-up {', '.join(f'{r:.2f}x' for r in ratios)}; "
+          f"machine check {', '.join(f'{m:.2f}x' for m in machine)}")
+    eff = statistics.median(r / m for r, m in zip(ratios, machine))
+    print(f"    --jobs 2 speed-up / machine check: median {eff:.2f} (1.0: all the machine gave)")
+    c1, c2 = (statistics.median(cpu[j, "warm"]) / N_CYCLES * 1000 for j in (1, 2))
+    print(f"    CPU time per cycle, all processes: --jobs 1 {c1:.0f} ms, --jobs 2 {c2:.0f} ms ({c2 / c1:.2f}x)")
+
+
 def bench_campaign(repeats: int) -> None:
     """Print the figures (never asserted)."""
     import hashlib
@@ -97,23 +114,27 @@ def bench_campaign(repeats: int) -> None:
         listing = Path(tmp) / "paths.json"
         listing.write_text(json.dumps(paths))
         times: dict[tuple, list[float]] = {(j, w): [] for j in (1, 2) for w in ("cold", "warm")}
-        warm_s, hashes = [], set()
+        cpu: dict[tuple, list[float]] = {k: [] for k in times}
+        warm_s, hashes, machine = [], set(), []
         for _ in range(n):
             for key in times:
                 out = subprocess.run([sys.executable, "-c", _CODE, str(listing), str(key[0]), key[1]],
                                      capture_output=True, text=True, check=True)
-                wall, warmed, digest = out.stdout.split()[-3:]
+                wall, warmed, cpu_s, digest = out.stdout.split()[-4:]
                 times[key].append(float(wall))
+                cpu[key].append(float(cpu_s))
                 hashes.add(digest)
                 if key[1] == "warm":
                     warm_s.append(float(warmed))
+            machine.append(_machine_speedup())  # between the runs: what the machine gave them
         med = {k: statistics.median(v) for k, v in times.items()}
-        print(f"  a new process, one-time costs included (IERS tables, catalog: median {statistics.median(warm_s):.2f} s):")
+        print(f"  a new process, one-time costs included (modules, Earth orientation, catalog: median {statistics.median(warm_s):.2f} s):")
         print(f"    --jobs 1: {_fmt_s(times[1, 'cold'])}  ({med[1, 'cold'] / N_CYCLES * 1000:.0f} ms per cycle)")
         print(f"    --jobs 2: {_fmt_s(times[2, 'cold'])}  speed-up {med[1, 'cold'] / med[2, 'cold']:.2f}x")
         print("  after the one-time costs (the cycles themselves, as in a long campaign):")
         print(f"    --jobs 1: {_fmt_s(times[1, 'warm'])}  ({med[1, 'warm'] / N_CYCLES * 1000:.0f} ms per cycle)")
         print(f"    --jobs 2: {_fmt_s(times[2, 'warm'])}  speed-up {med[1, 'warm'] / med[2, 'warm']:.2f}x")
+        _print_efficiency(times, cpu, machine)
 
         from dask.distributed import Client, LocalCluster
 

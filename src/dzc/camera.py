@@ -39,6 +39,9 @@ class CameraModel:
         Where the optical axis meets the sensor; the sensor centre when None.
     inclinometer_angle_deg : float
         phi of seed eq. 8, the angle of the inclinometer m axis from the CCD x axis.
+    distortion : Distortion or None
+        The lens distortion (:class:`Distortion`) about the principal point; measured pixels are
+        undistorted with it before anything else (None: an ideal lens, or one dzc is to fit).
     """
 
     focal_length_mm: float
@@ -47,6 +50,7 @@ class CameraModel:
     height_px: int
     principal_point_px: tuple[float, float] | None = None
     inclinometer_angle_deg: float = 0.0
+    distortion: "Distortion | None" = None  # lens distortion about the principal point (None: none known)
 
     def __post_init__(self) -> None:
         checks = {
@@ -68,6 +72,8 @@ class CameraModel:
         angle = self.inclinometer_angle_deg
         if isinstance(angle, bool) or not isinstance(angle, (int, float, np.integer, np.floating)) or not np.isfinite(angle):
             raise CameraError(f"camera inclinometer_angle_deg = {self.inclinometer_angle_deg!r} must be finite")
+        if self.distortion is not None and not isinstance(self.distortion, Distortion):
+            raise CameraError(f"camera distortion = {self.distortion!r} must be a dzc.camera.Distortion")
 
     @property
     def focal_length_px(self) -> float:
@@ -125,15 +131,26 @@ def enu_from_tangent(xi_eta: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def project_camera(direction_cam: np.ndarray, focal_length_px: float, principal_px) -> np.ndarray:
-    """Pixel positions (N, 2) of camera-frame directions (inverted image: ``p0 - f (s_x, s_y) / s_z``)."""
+def project_camera(direction_cam: np.ndarray, focal_length_px: float, principal_px,
+                   distortion: "Distortion | None" = None) -> np.ndarray:
+    """Pixel positions (N, 2) of camera-frame directions (inverted image: ``p0 - f (s_x, s_y) / s_z``).
+
+    With a ``distortion`` (:class:`Distortion`) the ideal pixels are then distorted as the lens does.
+    """
     d = np.asarray(direction_cam, float)
-    return np.asarray(principal_px, float) - focal_length_px * d[..., :2] / d[..., 2:3]
+    xy = np.asarray(principal_px, float) - focal_length_px * d[..., :2] / d[..., 2:3]
+    if distortion:
+        xy = distort_pixels(xy, distortion, focal_length_px, principal_px).reshape(xy.shape)
+    return xy
 
 
-def camera_ray(xy_px: np.ndarray, focal_length_px: float, principal_px) -> np.ndarray:
+def camera_ray(xy_px: np.ndarray, focal_length_px: float, principal_px,
+               distortion: "Distortion | None" = None) -> np.ndarray:
     """Unit sky directions (camera frame) of pixel positions: the inverse of :func:`project_camera`."""
-    d = np.asarray(xy_px, float) - np.asarray(principal_px, float)
+    xy = np.asarray(xy_px, float)
+    if distortion:
+        xy = undistort_pixels(xy, distortion, focal_length_px, principal_px).reshape(xy.shape)
+    d = xy - np.asarray(principal_px, float)
     v = np.concatenate([-d, np.full(d.shape[:-1] + (1,), focal_length_px)], axis=-1)
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
@@ -149,6 +166,19 @@ def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
         [y * x * t + z * s, c + y * y * t, y * z * t - x * s],
         [z * x * t - y * s, z * y * t + x * s, c + z * z * t],
     ])
+
+
+def rotations_about(axis: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:
+    """:func:`rotation_about` for one axis and many angles at once, ``(K, 3, 3)`` (the same formula)."""
+    x, y, z = np.asarray(axis, float) / np.sqrt(np.dot(axis, axis))
+    angle_rad = np.asarray(angle_rad, float)
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    t = 1.0 - c
+    out = np.empty((len(c), 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = c + x * x * t, x * y * t - z * s, x * z * t + y * s
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = y * x * t + z * s, c + y * y * t, y * z * t - x * s
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = z * x * t - y * s, z * y * t + x * s, c + z * z * t
+    return out
 
 
 def rot2(angle_rad: float) -> np.ndarray:
@@ -290,3 +320,142 @@ def level_pixels_many(xy_list: list[np.ndarray], tilts_rad: list[tuple[float, fl
     rz = r[:, 2, 0] * dx + r[:, 2, 1] * dy + r[:, 2, 2] * f
     out = np.column_stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz])
     return np.split(out, np.cumsum(counts)[:-1])
+
+
+# --------------------------------------------------------------------------- distortion
+@dataclass(frozen=True)
+class Distortion:
+    """Brown-Conrady lens distortion (radial k1, k2; decentering p1, p2), fixed to the camera.
+
+    Defined on the ideal (distortion-free) pixel ``(x, y)`` about the principal point
+    ``(x0, y0)``, normalised by the focal length in pixels ``f``: ``u = (x - x0) / f``,
+    ``v = (y - y0) / f``, ``r2 = u^2 + v^2``. The measured pixel is ``(x0, y0) + f (u', v')``::
+
+        u' = u (1 + k1 r2 + k2 r2^2) + 2 p1 u v + p2 (r2 + 2 u^2)
+        v' = v (1 + k1 r2 + k2 r2^2) + p1 (r2 + 2 v^2) + 2 p2 u v
+
+    (OpenCV's formula with its ``x' = (x - cx) / fx`` read as dzc's pixel offsets). ``k1 > 0`` pushes
+    stars outward (pincushion), ``k1 < 0`` inward (barrel). All coefficients are dimensionless.
+    """
+
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+
+    NAMES = ("k1", "k2", "p1", "p2")
+
+    def __post_init__(self) -> None:
+        for name in self.NAMES:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not np.isfinite(value) or abs(value) > 1e12:
+                raise CameraError(f"distortion {name} = {value!r} must be a finite number")
+
+    @property
+    def coefficients(self) -> np.ndarray:
+        """``(k1, k2, p1, p2)``."""
+        return np.array([self.k1, self.k2, self.p1, self.p2], float)
+
+    @classmethod
+    def from_coefficients(cls, values) -> "Distortion":
+        """From ``(k1, k2[, p1, p2])`` (missing ones zero)."""
+        v = [float(x) for x in values] + [0.0] * (4 - len(values))
+        if len(v) != 4:
+            raise CameraError(f"distortion needs 1 to 4 coefficients (k1 k2 p1 p2), got {len(values)}")
+        return cls(*v)
+
+    def __bool__(self) -> bool:
+        return bool(np.any(self.coefficients != 0.0))
+
+    def to_document(self) -> dict:
+        return {name: float(getattr(self, name)) for name in self.NAMES}
+
+
+def distortion_basis(xy_px: np.ndarray, focal_length_px: float, principal_px) -> np.ndarray:
+    """Pixel displacements (N, 2, 4) per unit of (k1, k2, p1, p2) at ideal pixels ``xy_px``.
+
+    The displacement of :class:`Distortion` is linear in its coefficients:
+    ``measured - ideal = distortion_basis(ideal) @ coefficients``.
+    """
+    f = float(focal_length_px)
+    d = (np.asarray(xy_px, float).reshape(-1, 2) - np.asarray(principal_px, float)) / f
+    u, v = d[:, 0], d[:, 1]
+    r2 = u * u + v * v
+    out = np.empty((len(d), 2, 4))
+    out[:, 0] = np.column_stack([u * r2, u * r2 * r2, 2 * u * v, r2 + 2 * u * u])
+    out[:, 1] = np.column_stack([v * r2, v * r2 * r2, r2 + 2 * v * v, 2 * u * v])
+    return out * f
+
+
+def distort_pixels(xy_px: np.ndarray, distortion: Distortion | None, focal_length_px: float, principal_px) -> np.ndarray:
+    """Measured pixels of ideal pixels (N, 2): the lens's distortion applied."""
+    xy = np.asarray(xy_px, float).reshape(-1, 2)
+    if not distortion:
+        return xy.copy()
+    return xy + distortion_basis(xy, focal_length_px, principal_px) @ distortion.coefficients
+
+
+#: undistortion stops when the ideal pixel moves by less than this (pixels)
+UNDISTORT_TOL_PX = 1e-9
+
+
+def undistort_pixels(xy_px: np.ndarray, distortion: Distortion | None, focal_length_px: float, principal_px,
+                     max_iterations: int = 50) -> np.ndarray:
+    """Ideal pixels of measured pixels (N, 2): the inverse of :func:`distort_pixels`.
+
+    Newton iterations on ``distort(ideal) = measured`` (numerical Jacobian-free: the
+    displacement's Jacobian is written out), converging to :data:`UNDISTORT_TOL_PX`
+    for any distortion a real lens has (a few percent at the corners).
+    """
+    xy = np.asarray(xy_px, float).reshape(-1, 2)
+    if not distortion or len(xy) == 0:
+        return xy.copy()
+    f = float(focal_length_px)
+    pp = np.asarray(principal_px, float)
+    k1, k2, p1, p2 = distortion.coefficients
+    ideal = xy.copy()
+    for _ in range(max_iterations):
+        resid = distort_pixels(ideal, distortion, f, pp) - xy
+        u, v = ((ideal - pp) / f).T
+        r2 = u * u + v * v
+        radial = 1 + k1 * r2 + k2 * r2 * r2
+        dradial = 2 * k1 + 4 * k2 * r2  # d(radial)/d(r2) * 2
+        j00 = radial + u * u * dradial + 2 * p1 * v + 6 * p2 * u
+        j01 = u * v * dradial + 2 * p1 * u + 2 * p2 * v
+        j10 = u * v * dradial + 2 * p1 * u + 2 * p2 * v
+        j11 = radial + v * v * dradial + 6 * p1 * v + 2 * p2 * u
+        det = j00 * j11 - j01 * j10
+        step = np.column_stack([(j11 * resid[:, 0] - j01 * resid[:, 1]) / det,
+                                (-j10 * resid[:, 0] + j00 * resid[:, 1]) / det])
+        ideal -= step
+        if np.max(np.abs(step)) < UNDISTORT_TOL_PX:
+            break
+    return ideal
+
+
+def corner_radius_px(camera: CameraModel, principal_px=None) -> float:
+    """Distance (pixels) from the principal point to the farthest sensor corner."""
+    pp = camera.principal_px if principal_px is None else np.asarray(principal_px, float)
+    corners = np.array([[0, 0], [camera.width_px - 1, 0], [0, camera.height_px - 1],
+                        [camera.width_px - 1, camera.height_px - 1]], float)
+    return float(np.max(np.hypot(*(corners - pp).T)))
+
+
+def radial_k1_for_corner(camera: CameraModel, corner_px: float, focal_length_px: float | None = None) -> float:
+    """``k1`` of a pure radial distortion that moves the farthest corner by ``corner_px`` pixels (outward > 0)."""
+    f = camera.focal_length_px if focal_length_px is None else float(focal_length_px)
+    r = corner_radius_px(camera)
+    return float(corner_px / (r * (r / f) ** 2))
+
+
+def corner_displacement_px(distortion: Distortion | None, camera: CameraModel,
+                           focal_length_px: float | None = None) -> float:
+    """Largest displacement (pixels) the distortion gives at the sensor's four corners."""
+    if not distortion:
+        return 0.0
+    f = camera.focal_length_px if focal_length_px is None else float(focal_length_px)
+    corners = np.array([[0, 0], [camera.width_px - 1, 0], [0, camera.height_px - 1],
+                        [camera.width_px - 1, camera.height_px - 1]], float)
+    shift = distortion_basis(corners, f, camera.principal_px) @ distortion.coefficients
+    return float(np.max(np.hypot(*shift.T)))

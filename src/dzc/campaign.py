@@ -77,7 +77,8 @@ def solve_document(path: str | os.PathLike, mode: str = "common", compare: bool 
         solve = None
     if solve is not None:
         sol = solve(Path(path), mode=mode, compare=compare)
-        cycle, result, manifest, doc = sol.cycle, sol.result, sol.manifest, sol.to_dict()
+        # its document itself, not a copy (``to_dict``: a JSON round trip, ~10 ms): the Solution ends here
+        cycle, result, manifest, doc = sol.cycle, sol.result, sol.manifest, sol.document
     else:  # pragma: no cover
         from .cli import solve_manifest
         from .io.manifest import load_manifest
@@ -231,26 +232,44 @@ def run_cycles(paths, jobs: int | None = None, scheduler: str | None = None, mod
     return CampaignRun(tuple(outcomes), engine, time.perf_counter() - t0)
 
 
-def _catalog_name(path: str) -> str:
-    name = _manifest_document(path).get("catalog", "hip2")
-    return name if isinstance(name, str) else "hip2"
+def _catalog_name(path: str, doc: dict | None = None) -> str:
+    """The catalog a manifest names (``doc``: the manifest already parsed)."""
+    from .catalog import resolve_catalog  # a catalog file's path, as the manifest makes it absolute
+
+    name = (_manifest_document(path) if doc is None else doc).get("catalog", "hip2")
+    return resolve_catalog(name, os.path.dirname(os.path.abspath(path))) if isinstance(name, str) else "hip2"
+
+
+def _names_images(doc: dict) -> bool:
+    """Whether a manifest's frames name images (else star lists, or it cannot be read)."""
+    frames = doc.get("frames")
+    return isinstance(frames, list) and any(isinstance(f, dict) and "image" in f for f in frames)
 
 
 def warm(paths, catalogs=()) -> float:
-    """Pay the one-time costs of a first cycle in this process: dzc's modules, the IERS tables (about 1 s:
-    astropy parses them as text) and the catalogs the manifests name; returns the seconds it took.
+    """Pay the one-time costs of a first cycle in this process: dzc's modules (the layers a solve imports
+    when it first runs, the detector too when a manifest names images), the manifest schema's validator,
+    the Earth orientation tables (:mod:`dzc.eop`: milliseconds from its binary cache, ~1 s the first time,
+    when astropy parses them) and the catalogs the manifests name; returns the seconds it took.
 
-    Forked workers inherit all of it, so a campaign loads each catalog once, not once per cycle or worker;
-    ``catalogs`` names more to load.
+    Forked workers inherit all of it, so a campaign loads each catalog once, not once per cycle or worker,
+    and no worker repeats the imports (~0.1-0.3 s each) of its first cycle; ``catalogs`` names more to load.
     A catalog or table that cannot be loaded is left for the cycles to report.
     """
     t0 = time.perf_counter()
-    from . import api, cli  # noqa: F401
+    from . import api, cli, cycle, positioning  # noqa: F401
     from .astrometry import instant_from_iso
     from .catalog import load_catalog
+    from .io import load, results  # noqa: F401
+    from .io.schema import check_unknown_keys
 
+    check_unknown_keys("<warm>", {})  # builds the validator (imports jsonschema)
+    docs = {p: _manifest_document(p) for p in paths}  # each manifest parsed once
+    if any(_names_images(d) for d in docs.values()):
+        from .detection import detect  # noqa: F401
+        from .io import fits  # noqa: F401
     instant_from_iso("2025-01-01T00:00:00")
-    for name in sorted({_catalog_name(p) for p in paths} | set(catalogs)):
+    for name in sorted({_catalog_name(p, d) for p, d in docs.items()} | set(catalogs)):
         try:
             load_catalog(name)
         except Exception:  # a missing or unknown catalog: each cycle says so itself

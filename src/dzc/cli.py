@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli_calibrate import add_distortion_commands
+from .cli_catalog import add_parser as _add_catalog_parser
 from .errors import DzcError, SolveError
 from .io.errors import OutputError
 
@@ -29,7 +31,8 @@ EXIT_STATUS_HELP = """exit status:
   3  some station is suspect: a quality gate fired (reduced chi-square, outlying or second group of
      frames, an offset the turns cannot separate, a deflection beyond the plausible bound, clock
      drift or stuck clock, tilt readings inconsistent, mirrored star lists, a catalog without proper
-     motions); the first line on stderr names the probable cause; --accept-suspect returns 0/1 instead
+     motions, a site or clock so far off that the frames were identified without the prior); the first
+     line on stderr names the probable cause; --accept-suspect returns 0/1 instead
   4  internal error: dzc itself failed (not the input); the line on stderr says where
 """
 
@@ -66,10 +69,12 @@ SIMULATE_EPILOG = """examples:
   dzc simulate sim/                              a level 16-frame cycle near Xi'an
   dzc simulate sim/ --lat -33.9 --lon 18.4 --tilt 10 --false 0.3 --missing 0.2
   dzc simulate sim/ --principal-offset 30 -20 --collimation 60 0 --seed 7
+  dzc simulate sim/ --distortion-corner 2       a lens distorting by 2 px at the corners
 """
 
 REPORT_EPILOG = """examples:
   dzc solve cycle/manifest.json --out results/ --no-report
+  dzc solve night/ --out results/ --report full  every cycle's report with its per-frame figures
   dzc report results/              writes results/report.html and results/plots/*.png
 """
 
@@ -97,8 +102,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="common: anchors + common-star prediction (default); independent: every frame on its own")
     s.add_argument("--out", metavar="DIR", help="write result.json, station.json, frames/*.csv, wcs/*.wcs and "
                                                 "report.html into DIR (one subfolder per cycle for several)")
-    s.add_argument("--no-report", action="store_true", help="with --out: skip report.html and its plots")
-    s.add_argument("--quiet", action="store_true", help="no progress output")
+    _report_options(s)
+    s.add_argument("--quiet", action="store_true", help="no progress output and no frame table: the quality and "
+                                                       "station lines of one cycle, the table and nights of several")
     s.add_argument("--verbose", action="store_true", help="log each frame to stderr")
     _campaign_options(s)
     s.add_argument("--accept-suspect", action="store_true",
@@ -143,7 +149,7 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--rotation-error", type=float, default=0.0, help="max error of written rotation angles, deg")
     m.add_argument("--parity", type=int, choices=(1, -1), default=1)
     m.add_argument("--mag-limit", type=float, default=10.5)
-    m.add_argument("--catalog", default="hip2", choices=("hip2", "gaia-dr3"))
+    m.add_argument("--catalog", default="hip2", help="hip2 (default), gaia-dr3 or an imported catalog (dzc catalog list)")
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--images", action="store_true", help="also render 16-bit FITS frames and point the manifest at them")
 
@@ -155,11 +161,20 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("demo", help="solve a bundled simulated cycle (star lists, then rendered FITS frames), "
                                 "print the results and write reports into demo-out/")
 
+    _add_catalog_parser(sub)  # dzc catalog import|list|info|remove (dzc.cli_catalog)
+    add_distortion_commands(sub, m)  # dzc calibrate, dzc simulate --distortion (dzc.cli_calibrate)
+
+    _add_bench_parser(sub)
+    return p
+
+
+def _add_bench_parser(sub) -> None:
+    """``dzc bench [NAME ...] [--repeats N] [--no-images]``."""
     b = sub.add_parser("bench", help="measure speed and memory", epilog=BENCH_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    b.add_argument("which", nargs="*", default=[], help="catalog, identify, cycle, position, render, memory, detect, campaign (default: all but detect and campaign)")
+    b.add_argument("which", nargs="*", default=[], help="catalog, identify, cycle, position, render, memory, detect, campaign, import, e2e, lost (default: all but detect, campaign, import, e2e and lost)")
     b.add_argument("--repeats", type=int, default=7)
-    return p
+    b.add_argument("--no-images", action="store_true", help="e2e: the star-list cycle only (no 16-frame FITS cycle)")
 
 
 def _campaign_options(s: argparse.ArgumentParser) -> None:
@@ -187,9 +202,19 @@ def main(argv: list[str] | None = None) -> int:
             return _demo()
         if args.command == "report":
             return _report(args)
+        if args.command == "calibrate":
+            from .cli_calibrate import run_calibrate
+
+            return run_calibrate(args)
+        if args.command == "catalog":
+            from .cli_catalog import run as _run_catalog
+
+            return _run_catalog(args)
         if args.command == "bench":
             from .bench import run_benchmarks
 
+            if args.no_images:
+                os.environ["DZC_BENCH_E2E_IMAGES"] = "0"  # read by dzc.bench_e2e
             return run_benchmarks(args.which, repeats=args.repeats)
     except CliError as exc:
         print(f"dzc: error: {exc}", file=sys.stderr)
@@ -394,6 +419,23 @@ class _OutputState:
         self.failed = True
 
 
+def _report_options(s) -> None:
+    """``dzc solve --report LEVEL`` and its alias ``--no-report`` (dzc.report.draw)."""
+    rep = s.add_mutually_exclusive_group()
+    rep.add_argument("--report", choices=("none", "summary", "full"), default=None,
+                     help="with --out: the report drawn: full (every frame's figures; the default for one manifest), "
+                          "summary (tables, station and residual figures; the default for several), none")
+    rep.add_argument("--no-report", action="store_true", help="with --out: skip report.html and its plots "
+                                                              "(--report none)")
+
+
+def _report_level(args, n_cycles: int) -> str:
+    """``--report`` (``--no-report``: none); by default full for one manifest, summary for several."""
+    if args.no_report:
+        return "none"
+    return args.report or ("full" if n_cycles <= 1 else "summary")
+
+
 def _write_cycle_output(args, out: Path, cycle, result, doc: dict, manifest, state: _OutputState):
     """Write one cycle's folder (report included, never over its inputs); after a failure nothing more."""
     from .io.output import write_cycle_folder, write_outputs
@@ -404,14 +446,14 @@ def _write_cycle_output(args, out: Path, cycle, result, doc: dict, manifest, sta
                                 if (e.stars_path or e.image_path) is not None]
     try:
         if not state.multi:
-            write_outputs(out, cycle, result, doc, station_doc=doc.get("station"), report=not args.no_report,
+            write_outputs(out, cycle, result, doc, station_doc=doc.get("station"), report=_report_level(args, 1),
                           inputs=inputs, folder=state.lock)
             return
         state.lock.add_inputs(inputs)  # checked again when the folder is swapped in
         if state.staging is None:
             state.staging = state.lock.stage()
         state.held += write_cycle_folder(state.staging / out.name, cycle, result, doc, doc.get("station"),
-                                         report=not args.no_report)
+                                         report=_report_level(args, 2))
     except OutputError as exc:
         state.fail(exc)
     except OSError as exc:
@@ -454,7 +496,7 @@ def _solve_cycles(args, paths: list[Path], state: _OutputState) -> int:
             out = Path(args.out) if len(paths) == 1 else Path(args.out) / folder_name
             _write_cycle_output(args, out, cycle, result, doc, manifest, state)
         if not args.json:
-            print(format_summary(doc, cycle))
+            print(format_brief(doc) if args.quiet else format_summary(doc, cycle))
             if len(paths) > 1:
                 print()
     if args.json:
@@ -484,7 +526,8 @@ def _solve_campaign(args, paths: list[Path], state: _OutputState) -> int:
         except OutputError as exc:
             state.fail(exc)
         else:
-            outputs = [(str(state.staging / f), str(Path(args.out) / f), not args.no_report) for f in folders]
+            outputs = [(str(state.staging / f), str(Path(args.out) / f), _report_level(args, len(paths)))
+                       for f in folders]
     run = cli_run(args, paths, outputs)
     docs, failures = [], []
     for path, outcome in zip(paths, run.outcomes):
@@ -510,7 +553,7 @@ def _solve_campaign(args, paths: list[Path], state: _OutputState) -> int:
         shutil.rmtree(state.staging, ignore_errors=True)
         state.staging = None
     nights = nights_from_documents(docs)
-    if args.out and not args.no_report and state.staging is not None and not state.failed:
+    if args.out and _report_level(args, len(paths)) != "none" and state.staging is not None and not state.failed:
         try:
             write_night_outputs(state.staging, docs, nights, dict(zip(map(str, paths), folders)))
         except OutputError as exc:
@@ -636,20 +679,50 @@ def format_summary(doc: dict, cycle=None) -> str:
         f"identified {st['n_frames_identified']}/{st['n_frames']} frames, {st['n_identified_stars']} stars "
         f"({st['n_common']} common, {st['n_new']} new); triangles built {st['triangles_built']}, "
         f"compared {st['triangle_comparisons']}; identification {st['identify_ms']:.1f} ms")
-    station = doc.get("station")
-    if station and station.get("status") == "ok":
-        lines.append(
-            f"station: Phi = {_dms(station['lat_deg'])} +- {station['lat_sigma_arcsec']:.3f}\", "
-            f"Lambda = {_dms(station['lon_deg'])} +- {station['lon_sigma_arcsec']:.3f}\" "
-            f"({station['n_frames']} frames, {station['n_stars']} stars); "
-            f"deflection xi = {station['xi_arcsec']:+.3f}\"{_pm(station.get('xi_sigma_arcsec'))}, "
-            f"eta = {station['eta_arcsec']:+.3f}\"{_pm(station.get('eta_sigma_arcsec'))}"
-            + (f" (corr {station['xi_eta_correlation']:+.2f})" if station.get("xi_eta_correlation") is not None else ""))
-        if station.get("outliers"):
-            lines.append(f"station: outlying frames {station['outliers']} left out of the fit")
-    elif station:
-        lines.append(f"station: not determined: {station.get('reason')}")
-    return "\n".join(lines)
+    return "\n".join(lines + station_lines(doc.get("station")))
+
+
+def format_brief(doc: dict) -> str:
+    """What ``--quiet`` prints for a solved cycle: the quality, the frame count, the frames that failed and the station."""
+    st = doc["stats"]
+    lines = _quality_lines(doc.get("station"))
+    lines.append(f"{doc.get('manifest', 'cycle')}: identified {st['n_frames_identified']}/{st['n_frames']} frames")
+    lines += [f"frame {fr['position']} {fr['status']}: {fr.get('reason', '')}" for fr in doc["frames"]
+              if fr["status"] != "identified"]
+    return "\n".join(lines + station_lines(doc.get("station")))
+
+
+def station_lines(station: dict | None) -> list[str]:
+    """The station of a cycle's document: Phi, Lambda, the deflection, outlying frames, the lens."""
+    if not station:
+        return []
+    if station.get("status") != "ok":
+        return [f"station: not determined: {station.get('reason')}"]
+    lines = [
+        f"station: Phi = {_dms(station['lat_deg'])} +- {station['lat_sigma_arcsec']:.3f}\", "
+        f"Lambda = {_dms(station['lon_deg'])} +- {station['lon_sigma_arcsec']:.3f}\" "
+        f"({station['n_frames']} frames, {station['n_stars']} stars); "
+        f"deflection xi = {station['xi_arcsec']:+.3f}\"{_pm(station.get('xi_sigma_arcsec'))}, "
+        f"eta = {station['eta_arcsec']:+.3f}\"{_pm(station.get('eta_sigma_arcsec'))}"
+        + (f" (corr {station['xi_eta_correlation']:+.2f})" if station.get("xi_eta_correlation") is not None else "")]
+    if station.get("outliers"):
+        lines.append(f"station: outlying frames {station['outliers']} left out of the fit")
+    return lines + _distortion_lines(station.get("distortion"))
+
+
+def _distortion_lines(doc) -> list[str]:
+    """The lens distortion of the station's result (dzc.positioning.distortion), one line."""
+    if not doc:
+        return []
+    if doc["source"] == "calibration":
+        c = doc["coefficients"]
+        return [f"distortion: from the camera's calibration (k1 {c['k1']:.4g}, k2 {c['k2']:.4g}, p1 {c['p1']:.3g}, "
+                f"p2 {c['p2']:.3g}; {doc['corner_px']:.2f} px at the corners)"]
+    if not doc["applied"]:
+        return [f"distortion: none fitted ({doc['reason']})"]
+    terms = ", ".join(f"{n} = {doc['fitted'][n]:.4g} +- {doc['sigmas'][n]:.2g}" for n in doc["kept"])
+    return [f"distortion: fitted {terms} ({doc['corner_px']:.2f} px at the corners; star rms "
+            f"{doc['rms_before_px']:.3f} -> {doc['rms_after_px']:.3f} px)"]
 
 
 def _quality_lines(station) -> list[str]:
@@ -685,7 +758,10 @@ def _simulate(args) -> int:
         centroid_noise_px=args.noise, false_fraction=args.false, missing_fraction=args.missing,
         focal_error_frac=args.focal_error, rotation_error_deg=args.rotation_error, parity=args.parity,
         mag_limit=args.mag_limit, catalog=args.catalog, seed=args.seed,
+        distortion=tuple(args.distortion), distortion_corner_px=args.distortion_corner,
     )
+    if len(args.distortion) not in (0, 2, 4):
+        raise CliError("--distortion takes K1 K2 or K1 K2 P1 P2")
     if not 0 <= args.false < 1 or not 0 <= args.missing < 1:
         raise CliError("--false and --missing must be fractions in [0, 1)")
     sim = simulate_cycle(spec)

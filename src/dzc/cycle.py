@@ -13,7 +13,7 @@ import erfa
 import numpy as np
 
 from .astrometry import Corrections, Site, instant_from_iso
-from .camera import CameraModel, inclinometer_to_tilt, level_pixels_many
+from .camera import CameraModel, inclinometer_to_tilt, level_pixels_many, undistort_pixels
 from .catalog import Catalog, load_catalog
 from .identification import (
     FrameSolution,
@@ -25,9 +25,11 @@ from .identification import (
     refine_solution,
     rms_px,
 )
+from .identification.batch import refine_many
 from .identification.field import sky_patch
 from .identification.solve import detection_box
-from .reduction import ReductionModel, match_common_stars, psi_from_matrix, rotation_pixel_from_anchors
+from .reduction import (ReductionModel, common_stars_direct_many, match_common_stars, psi_from_matrix,
+                        rotation_pixel_from_anchors)
 
 MODES = ("common", "independent")
 
@@ -90,6 +92,7 @@ class CycleConfig:
     prior_error_deg: float = 0.5
     corrections: Corrections = Corrections()
     max_frame_time_offset_s: float = 3600.0  # a frame further from the cycle's middle frame is not of this cycle
+    lost_in_space: bool = True  # no frame identified about the prior: identify without it (dzc.identification.lost)
 
 
 @dataclass
@@ -142,6 +145,10 @@ class CycleResult:
         ``n_fallbacks``, triangle counts) and ``identify_ms``.
     model : dzc.reduction.ReductionModel or None
         The reduction model the common stars were predicted with.
+    prior : dzc.positioning.diagnosis.PriorDiagnosis or None
+        When no frame could be identified about the manifest's zenith: the site whose zenith the frames
+        identified lost-in-space show (``prior.site``, the frames' catalog fields are about it) and what
+        that says was wrong.
     """
 
     mode: str
@@ -150,6 +157,7 @@ class CycleResult:
     anchors_chosen: bool
     stats: dict
     model: ReductionModel | None = None
+    prior: object | None = None  # a dzc.positioning.diagnosis.PriorDiagnosis when the prior failed
 
     def __repr__(self) -> str:  # one line, not every frame's arrays
         st = self.stats
@@ -186,7 +194,10 @@ def _result_from_solution(frame, level_xy, sol: FrameSolution, method: str, stat
     out_res = np.full(n, np.nan)
     out_ids[sol.outlier_det_index] = sol.outlier_ids
     out_res[sol.outlier_det_index] = np.hypot(*sol.outlier_residual_px.T) if len(sol.outlier_det_index) else []
-    stats = {**stats, "n_outlier_stars": int(len(sol.outlier_det_index))}
+    stats = {**stats, "n_outlier_stars": int(len(sol.outlier_det_index)),
+             # the focal length the frame's fit measures, and the scatter its eq. 7 radius came from
+             "focal_length_px": float(sol.focal_length_px), "sigma_px": float(sol.sigma_px),
+             "match_radius_px": float(sol.match_radius_px)}
     return FrameResult(frame.position, "identified", None, ids, methods, resid, level_xy, sol, stats,
                        outlier_ids=out_ids, outlier_residual_px=out_res)
 
@@ -270,16 +281,51 @@ def solve_cycle(cycle: CycleInput, mode: str = "common", config: CycleConfig = C
     if catalog is None:
         catalog = load_catalog(cycle.catalog)  # loaded before the clock starts: not part of identify_ms
     t_start = time.perf_counter()
+    solver = _solved(cycle, mode, config, catalog)
+    prior = None
+    if config.lost_in_space and _prior_failed(solver):
+        # no frame about the manifest's zenith: frames identified anywhere on the sky give the
+        # corrected prior (and say what was wrong); the cycle is solved again about it
+        prior = _lost_prior(solver, catalog)
+        if prior:
+            solver = _solved(replace(cycle, site=prior.site), mode, config, catalog)
+        else:  # the frames keep their reasons, and say that the whole sky was searched too
+            for pos in solver.by_pos:
+                r = solver.results[pos]
+                r.reason = f"{r.reason}; {prior.reason}" if r.reason else prior.reason
+            prior = None
+    ordered = [solver.results[f.position] for f in solver.frames]
+    for r in ordered:
+        r.stats.setdefault("identify_ms", solver.frame_ms.get(r.position, 0.0))
+    totals = _totals(ordered, (time.perf_counter() - t_start) * 1000)
+    if prior is not None:
+        totals["lost_ms"] = prior.lost_ms
+    return CycleResult(mode, ordered, tuple(solver.anchors), solver.anchors_chosen, totals, solver.model, prior)
+
+
+def _solved(cycle: CycleInput, mode: str, config: CycleConfig, catalog: Catalog) -> "_CycleSolver":
     solver = _CycleSolver(cycle, config, catalog)
     if mode == "independent":
         solver.solve_independent()
     else:
         solver.solve_common()
-    ordered = [solver.results[f.position] for f in solver.frames]
-    for r in ordered:
-        r.stats.setdefault("identify_ms", solver.frame_ms.get(r.position, 0.0))
-    totals = _totals(ordered, (time.perf_counter() - t_start) * 1000)
-    return CycleResult(mode, ordered, tuple(solver.anchors), solver.anchors_chosen, totals, solver.model)
+    return solver
+
+
+def _prior_failed(solver: "_CycleSolver") -> bool:
+    """No usable frame could be identified about the prior pointing (the anchors and every fallback failed)."""
+    return bool(solver.usable) and not any(r.status == "identified" for r in solver.results.values())
+
+
+def _lost_prior(solver: "_CycleSolver", catalog: Catalog):
+    """The corrected prior from frames identified lost-in-space (:mod:`dzc.positioning.diagnosis`), or a falsy
+    failure with the reason."""
+    from .positioning.diagnosis import lost_in_space_prior
+
+    order = sorted(solver.usable, key=lambda f: -len(f.xy_px))
+    frames = [(f.position, solver.levels[f.position], f.flux, f.xy_err_px, solver.instants[f.position]) for f in order]
+    return lost_in_space_prior(frames, solver.camera, solver.cycle.site, catalog, solver.cycle.mag_limit,
+                               solver.config.identify, solver.config.corrections)
 
 
 #: margin of the catalog field of a frame predicted from an anchor, beyond the sensor's half-diagonal:
@@ -301,6 +347,9 @@ def _totals(ordered: list[FrameResult], identify_ms: float) -> dict:
         "n_frames_identified": int(sum(r.status == "identified" for r in ordered)),
         "n_frames": len(ordered),
         "n_fallbacks": int(sum("fallback_reason" in r.stats for r in ordered)),
+        # the cycle's fitted focal length: the median of its identified frames' (NaN: none)
+        "focal_length_px": float(np.median(focal)) if (focal := [r.stats["focal_length_px"] for r in ordered
+                                                                 if "focal_length_px" in r.stats]) else float("nan"),
     }
 
 
@@ -337,8 +386,9 @@ class _CycleSolver:
         self.patch = sky_patch(catalog, camera, list(self.instants.values()), cycle.site,
                                prior_error_rad=np.deg2rad(config.prior_error_deg), mag_limit=cycle.mag_limit,
                                corrections=config.corrections) if self.usable else None
-        self.levels = dict(zip([f.position for f in self.frames], level_pixels_many(
-            [f.xy_px for f in self.frames], [frame_tilt(f, camera) for f in self.frames], camera.focal_length_px,
+        self.levels = dict(zip([f.position for f in self.frames], level_pixels_many(  # lens distortion first
+            [undistort_pixels(f.xy_px, camera.distortion, camera.focal_length_px, camera.principal_px)
+             for f in self.frames], [frame_tilt(f, camera) for f in self.frames], camera.focal_length_px,
             camera.principal_px)))
         # the area each frame's detections cover, computed once (every prediction and refit uses it)
         self.boxes = {pos: detection_box(xy, self.shape) for pos, xy in self.levels.items()}
@@ -351,13 +401,30 @@ class _CycleSolver:
         self.anchors: list[int] = []
         self.anchors_chosen = False
         self.model: ReductionModel | None = None
+        self._predictions: dict = {}  # (frame, anchor) -> _Prediction, from _predict_all
+        self._direct: dict = {}  # (frame, anchor) -> common stars where the prediction passes eq. 25 as it stands
 
     # ------------------------------------------------------------------ building blocks
     def field_of(self, pos: int, narrow: bool = False):
         key = (pos, narrow)
         if key not in self._fields:
-            self._fields[key] = self.patch.field(self.instants[pos], self.camera, self.narrow_rad if narrow else None)
+            self._fields[key] = self.patch.field(self.instants[pos], self.camera, self._field_radius(narrow))
         return self._fields[key]
+
+    def _field_radius(self, narrow: bool) -> float | None:
+        """The catalog field's radius: the patch's (None), or the sensor's half-diagonal plus a margin."""
+        if not narrow:
+            return None
+        if self.model is not None:  # the sensor's half-diagonal with the anchors' fitted focal length
+            half_px = 0.5 * np.hypot(*self.shape)
+            return float(np.arctan(half_px / self.model.focal_length_px)) + np.deg2rad(NARROW_FIELD_MARGIN_DEG)
+        return self.narrow_rad
+
+    def _prefetch_fields(self, positions: list[int], narrow: bool) -> None:
+        """:meth:`field_of` of many frames at once (:meth:`dzc.identification.field.SkyPatch.fields`)."""
+        todo = [p for p in positions if (p, narrow) not in self._fields]
+        fields = self.patch.fields([self.instants[p] for p in todo], self.camera, self._field_radius(narrow))
+        self._fields.update({(p, narrow): fld for p, fld in zip(todo, fields)})
 
     def independent(self, frame: FrameInput, method: str, why: str | None = None) -> FrameResult:
         """Identify a frame on its own (triangles); ``why`` says why a common-star frame fell back."""
@@ -387,15 +454,41 @@ class _CycleSolver:
             return
         self.model = _reduction_model(self.anchors, self.results, self.by_pos, self.camera, self.cycle.site,
                                       self.config, self.times_s)
-        for f in self.usable:
-            if f.position in self.anchors or (f.position in self.results and f.position not in tried):
-                continue
-            # frames never tried, and frames that failed as anchor candidates: the
-            # common stars need fewer detections than identification on its own
+        todo = [f for f in self.usable
+                if not (f.position in self.anchors or (f.position in self.results and f.position not in tried))]
+        self._predict_all(todo)
+        self._prefetch_fields([f.position for f in todo], narrow=True)
+        # frames never tried, and frames that failed as anchor candidates: the
+        # common stars need fewer detections than identification on its own
+        self._by_common_stars_many(todo)
+
+    def _by_common_stars_many(self, frames: list[FrameInput]) -> None:
+        """:meth:`by_common_stars` of every frame of ``frames``, their refinements in one batch
+        (:func:`dzc.identification.batch.refine_many`); each frame's ``frame_ms`` gets its own steps and
+        an equal share of the batch."""
+        starts, ms = {}, {}
+        for f in frames:
             self.frame_ms.pop(f.position, None)
             t0 = time.perf_counter()
-            self.results[f.position] = self.by_common_stars(f)
-            self.frame_ms.setdefault(f.position, (time.perf_counter() - t0) * 1000)
+            start = self._common_start(f)
+            if isinstance(start, FrameResult):
+                self.results[f.position] = start
+            else:
+                starts[f.position] = start
+            ms[f.position] = (time.perf_counter() - t0) * 1000
+        t0 = time.perf_counter()
+        todo = [self.by_pos[p] for p in starts]
+        sols = refine_many([starts[f.position][5] for f in todo], [self.levels[f.position] for f in todo],
+                           [starts[f.position][4] for f in todo], self.shape, self.config.identify,
+                           [self.boxes[f.position] for f in todo], [f.flux for f in todo],
+                           [f.xy_err_px for f in todo])
+        share = (time.perf_counter() - t0) * 1000 / max(len(todo), 1)
+        for f, sol in zip(todo, sols):
+            t0 = time.perf_counter()
+            self.results[f.position] = self._common_finish(f, starts[f.position], sol)
+            ms[f.position] += share + (time.perf_counter() - t0) * 1000
+        for f in frames:
+            self.frame_ms.setdefault(f.position, ms[f.position])
 
     def _identify_anchors(self) -> set[int]:
         """Identify the anchors on their own; a failed anchor is replaced by the next best frame.
@@ -428,8 +521,49 @@ class _CycleSolver:
         return tried
 
     # ------------------------------------------------------------------ common stars
+    def _predict_all(self, frames: list[FrameInput]) -> None:
+        """Every anchor's identified stars predicted into every frame of ``frames`` at once
+        (:meth:`dzc.reduction.ReductionModel.predict_many`), kept for :meth:`predict`."""
+        self._predictions = {}
+        if not frames:
+            return
+        pos = [f.position for f in frames]
+        lo = np.array([self.boxes[p][0] for p in pos])[:, None, :]
+        hi = np.array([self.boxes[p][1] for p in pos])[:, None, :]
+        xys = {}
+        for a in self.anchors:
+            ares = self.results[a]
+            src = np.nonzero(ares.ids)[0]
+            src_xy, src_ids = ares.level_xy_px[src], ares.ids[src]
+            psi = psi_from_matrix(ares.solution.transform.matrix, self.model.parity)
+            dt = [self.times_s[p] - self.times_s[a] for p in pos]
+            turn = [f.rotation_deg - self.by_pos[a].rotation_deg for f in frames]
+            xy = self.model.predict_many(src_xy, psi, np.array(dt), np.array(turn))
+            n_on = np.all((xy >= lo) & (xy <= hi), axis=2).sum(axis=1).tolist()
+            xys[a] = xy
+            for k, p in enumerate(pos):
+                self._predictions[(p, a)] = _Prediction(a, src_xy, src_ids, xy[k], turn[k], psi, dt[k], n_on[k])
+        # the batched common-star test, for each frame with the anchor it tries first (:meth:`_anchor_order`);
+        # a frame whose first anchor fails tries the next one by one (:func:`match_common_stars`)
+        first = [self._anchor_order_of(p)[0] for p in pos]
+        for a in self.anchors:
+            ks = [k for k, b in enumerate(first) if b == a]
+            if ks:
+                direct = common_stars_direct_many(xys[a][ks], [self.levels[pos[k]] for k in ks],
+                                                  [self.boxes[pos[k]] for k in ks],
+                                                  common_radius_px=self.config.common_radius_px,
+                                                  min_common=self.config.min_common, refit=True)
+                self._direct.update({(pos[k], a): d for k, d in zip(ks, direct)})
+
+    def _anchor_order_of(self, pos: int) -> list[int]:
+        """The anchors in the order :meth:`_anchor_order` tries them for the frame at ``pos`` (predicted)."""
+        return sorted(self.anchors, key=lambda a: (-self._predictions[(pos, a)].n_on_sensor,
+                                                   abs(self._predictions[(pos, a)].dt_s)))
+
     def predict(self, frame: FrameInput, anchor: int, turn_deg: float | None = None) -> _Prediction:
         """The anchor's identified stars predicted into ``frame`` (seed eqs. 20-24)."""
+        if turn_deg is None and (frame.position, anchor) in self._predictions:
+            return self._predictions[(frame.position, anchor)]
         ares = self.results[anchor]
         src = np.nonzero(ares.ids)[0]
         src_xy = ares.level_xy_px[src]
@@ -457,7 +591,8 @@ class _CycleSolver:
         box = self.boxes[frame.position]
         first_failure = None
         for pred in self._anchor_order(frame):
-            found = match_common_stars(pred.xy, det, self.shape, box=box, **_match_options(self.config))
+            found = self._direct.get((frame.position, pred.anchor)) or match_common_stars(
+                pred.xy, det, self.shape, box=box, **_match_options(self.config))
             if not found and abs(np.sin(np.deg2rad(pred.turn_deg))) > REVERSE_SENSE_MIN_SIN:
                 # a star list whose pixel axes turn the other way (another lab's convention, or a
                 # rotation sign flipped in the manifest): try the opposite sense and say so
@@ -475,6 +610,18 @@ class _CycleSolver:
 
     def by_common_stars(self, frame: FrameInput) -> FrameResult:
         """Common stars from an anchor, then the new stars by eq. 7; falls back to :meth:`independent`."""
+        start = self._common_start(frame)
+        if isinstance(start, FrameResult):
+            return start
+        sol = refine_solution(start[5], self.levels[frame.position], start[4], self.shape, self.config.identify,
+                              RefineOptions(n_trials=1, recenter=False, box=self.boxes[frame.position],
+                                            det_err_px=frame.xy_err_px),
+                              stats=IdentifyStats(), det_flux=frame.flux)
+        return self._common_finish(frame, start, sol)
+
+    def _common_start(self, frame: FrameInput):
+        """The common stars and the frame transform refitted from them: ``(prediction, pred_index, det_index,
+        stats, field, transform)``, or the :meth:`independent` result the frame falls back to."""
         stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
         pred, found = self._match(frame, stats)
         if pred is None:
@@ -491,13 +638,14 @@ class _CycleSolver:
         start = fit_affine(fld.XY[fidx[ok]], det[di[ok]])
         if not start:
             return self.independent(frame, "independent", f"common stars: {start.reason}")
-        sol = refine_solution(start, det, fld, self.shape, self.config.identify,
-                              RefineOptions(n_trials=1, recenter=False, box=self.boxes[frame.position],
-                                            det_err_px=frame.xy_err_px),
-                              stats=IdentifyStats(), det_flux=frame.flux)
+        return pred, pi, di, stats, fld, start
+
+    def _common_finish(self, frame: FrameInput, start, sol) -> FrameResult:
+        """The frame's result from its refined solution (:func:`_common_result`), or the fallback."""
         if not sol:
             return self.independent(frame, "independent", f"common stars did not verify: {sol.reason}")
-        return _common_result(frame, det, sol, pred, pi, di, stats)
+        pred, pi, di, stats = start[:4]
+        return _common_result(frame, self.levels[frame.position], sol, pred, pi, di, stats)
 
 
 def _common_result(frame, det, sol, pred: _Prediction, pi, di, stats: dict) -> FrameResult:
@@ -518,7 +666,7 @@ def _common_result(frame, det, sol, pred: _Prediction, pi, di, stats: dict) -> F
     res.stats.update({
         "anchor": pred.anchor,
         "n_common": int(len(di)),
-        "n_new": int((res.methods == "new").sum()),
+        "n_new": int(len(sol.det_index) - len(di)),  # the common stars are identified stars of the frame
         "common_residual_max_px": float(np.abs(common_resid).max()) if len(di) else 0.0,
         "common_residual_rms_px": rms_px(common_resid),
         "prediction_max_px": float(np.abs(raw_resid).max()) if len(di) else 0.0,

@@ -21,10 +21,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
-from .camera import rotation_about
+from .camera import rotation_about, rotations_about
 from .identification import fit_similarity, match_unique
+from .identification.matching import _BRUTE_FORCE_PAIRS as BRUTE_FORCE_PAIRS
 from .identification.solve import detection_box
 from .units import DEG, EARTH_ROTATION_RAD_S
 
@@ -58,10 +58,36 @@ class ReductionModel:
         out = -self.focal_length_px * rp[:, :2] / rp[:, 2:3]
         return out * flip + self.rotation_pixel_px
 
+    def predict_many(self, xy_px: np.ndarray, psi_source_rad: float, dt_s: np.ndarray,
+                     d_rotation_deg: np.ndarray) -> np.ndarray:
+        """:meth:`predict` of one source frame's stars into ``K`` target frames at once, ``(K, N, 2)``.
+
+        ``dt_s`` and ``d_rotation_deg`` are ``(K,)``: one matrix product for every frame of a cycle
+        instead of a dozen small numpy calls per frame.
+        """
+        flip = np.array([1.0, float(self.parity)])
+        d = (np.asarray(xy_px, float) - self.rotation_pixel_px) * flip
+        r = np.column_stack([d, np.full(len(d), -self.focal_length_px)])
+        psi_target = psi_source_rad - self.parity * np.asarray(d_rotation_deg, float) * DEG
+        axis = np.array([0.0, np.cos(self.lat_rad), np.sin(self.lat_rad)])
+        earth = rotations_about(axis, -EARTH_ROTATION_RAD_S * np.asarray(dt_s, float))
+        total = np.swapaxes(_rz_many(psi_target), 1, 2) @ earth @ _rz(psi_source_rad)
+        rp = r @ np.swapaxes(total, 1, 2)
+        out = -self.focal_length_px * rp[..., :2] / rp[..., 2:3]
+        return out * flip + self.rotation_pixel_px
+
 
 def _rz(angle_rad: float) -> np.ndarray:
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rz_many(angle_rad: np.ndarray) -> np.ndarray:
+    """:func:`_rz` of each angle, ``(K, 3, 3)``."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    out = np.zeros((len(c), 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
+    return out
 
 
 def psi_from_matrix(matrix: np.ndarray, parity: int) -> float:
@@ -89,6 +115,8 @@ def estimate_latitude(
     def cost(lat: float) -> float:
         m = ReductionModel(model.focal_length_px, model.rotation_pixel_px, lat, model.parity)
         return float(np.sum((m.predict(xy_a_px, psi_a_rad, dt_s, d_rotation_deg) - xy_b_px) ** 2))
+
+    from scipy.optimize import minimize_scalar  # here: scipy.optimize costs ~0.1 s of start-up
 
     res = minimize_scalar(cost, bounds=(lat_guess_rad - 10 * DEG, lat_guess_rad + 10 * DEG), method="bounded",
                           options={"xatol": 1e-7})
@@ -198,6 +226,88 @@ def match_common_stars(pred: np.ndarray, det: np.ndarray, shape_px: tuple[int, i
     if len(pi) < min_common:
         return PredictionFailure(f"only {len(pi)} common stars pass the {common_radius_px} px test")
     return cand[pi], di
+
+
+def common_stars_direct_many(preds: np.ndarray, dets: list[np.ndarray], boxes: list, *,
+                             common_radius_px: float = 3.0, min_common: int = 5, refit: bool = False) -> list:
+    """Step 1 of :func:`match_common_stars` (eq. 25 on the prediction as it stands) for many frames at once.
+
+    ``preds`` ``(K, N, 2)`` are one anchor's stars predicted into ``K`` frames
+    (:meth:`ReductionModel.predict_many`), ``dets`` and ``boxes`` those frames' level detections and
+    detection boxes. One padded distance table serves all frames. Returns per frame
+    ``(pred_index, det_index)`` where step 1 accepts the prediction (exactly what
+    :func:`match_common_stars` returns then), else None: :func:`match_common_stars` decides.
+    With ``refit``, frames whose eq. 25 match has enough stars but not all at the noise level take
+    steps 2-3 here too (the similarity refit from those matches and eq. 25 again,
+    :func:`_refit_many`): the common stars where they pass, else None.
+    """
+    out = [None] * len(dets)
+    n_det = np.array([len(d) for d in dets], int)
+    if len(dets) == 0 or preds.shape[1] == 0 or n_det.max() == 0:
+        return out
+    det = np.full((len(dets), int(n_det.max()), 2), np.nan)  # padding: NaN is near nothing
+    for k, d in enumerate(dets):
+        det[k, :len(d)] = d
+    lo = np.array([b[0] for b in boxes], float)[:, None, :] - PREDICTION_MARGIN_PX
+    hi = np.array([b[1] for b in boxes], float)[:, None, :] + PREDICTION_MARGIN_PX
+    inside = np.all((preds > lo) & (preds < hi), axis=2)
+    n_cand = np.count_nonzero(inside, axis=1)
+    tight = common_radius_px * np.sqrt(2.0)
+    # match_unique's distance table (its brute-force path), predictions outside the box left out
+    dx = preds[:, :, None, 0] - det[:, None, :, 0]
+    dy = preds[:, :, None, 1] - det[:, None, :, 1]
+    within = (dx * dx + dy * dy <= tight * tight) & inside[:, :, None]
+    det_index = within.argmax(axis=2)
+    single = (within.sum(axis=2) == 1) & (np.take_along_axis(within.sum(axis=1), det_index, axis=1) == 1)
+    close = np.all(np.abs(np.take_along_axis(det, det_index[..., None], axis=1) - preds) <= 0.5 * common_radius_px,
+                   axis=2)
+    accept = ((np.count_nonzero(single, axis=1) >= np.maximum(min_common, n_cand // 3))
+              & np.all(close | ~single, axis=1) & (n_cand >= min_common) & (n_det >= min_common)
+              & (n_cand * n_det <= BRUTE_FORCE_PAIRS))  # larger sets: match_unique's k-d tree path decides
+    for k in np.flatnonzero(accept):
+        pi = np.flatnonzero(single[k])
+        out[k] = (pi, det_index[k, pi])
+    enough = ((np.count_nonzero(single, axis=1) >= np.maximum(min_common, n_cand // 3)) & (n_cand >= min_common)
+              & (n_det >= min_common) & (n_cand * n_det <= BRUTE_FORCE_PAIRS) & ~accept)
+    if refit and enough.any():
+        k = np.flatnonzero(enough)
+        for j, found in zip(k, _refit_many(preds[k], det[k], inside[k], single[k], det_index[k], common_radius_px,
+                                           min_common)):
+            out[j] = found
+    return out
+
+
+def _refit_many(preds, det, inside, single, det_index, common_radius_px: float, min_common: int) -> list:
+    """Steps 2-3 of :func:`match_common_stars` from its eq. 25 match (``single``, ``det_index``; enough
+    stars), every frame at once: the similarity fit (parity +1) of the matched stars, their
+    prediction refitted, eq. 25 again; per frame ``(pred_index, det_index)`` or None."""
+    w = single[..., None]
+    n = single.sum(axis=1)[:, None]
+    xy = np.take_along_axis(det, det_index[..., None], axis=1)
+    XY = np.where(w, preds, 0.0)
+    mX, mx = XY.sum(axis=1) / n, np.where(w, xy, 0.0).sum(axis=1) / n
+    P = np.where(w, preds - mX[:, None, :], 0.0)
+    q = np.where(w, xy - mx[:, None, :], 0.0)
+    denom = np.sum(P * P, axis=(1, 2))
+    a = (np.sum(P[..., 0] * q[..., 0], axis=1) + np.sum(P[..., 1] * q[..., 1], axis=1)) / denom
+    b = (np.sum(P[..., 0] * q[..., 1], axis=1) - np.sum(P[..., 1] * q[..., 0], axis=1)) / denom
+    tx = mx[:, 0] - (a * mX[:, 0] - b * mX[:, 1])
+    ty = mx[:, 1] - (b * mX[:, 0] + a * mX[:, 1])
+    rx = preds[..., 0] * a[:, None] - preds[..., 1] * b[:, None] + tx[:, None]
+    ry = preds[..., 0] * b[:, None] + preds[..., 1] * a[:, None] + ty[:, None]
+    tight = common_radius_px * np.sqrt(2.0)
+    dx = rx[:, :, None] - det[:, None, :, 0]
+    dy = ry[:, :, None] - det[:, None, :, 1]
+    within = (dx * dx + dy * dy <= tight * tight) & inside[:, :, None]
+    di = within.argmax(axis=2)
+    one = (np.add.reduce(within, axis=2) == 1) & (np.take_along_axis(np.add.reduce(within, axis=1), di, axis=1) == 1)
+    hit = np.take_along_axis(det, di[..., None], axis=1)
+    ok = one & (np.abs(hit[..., 0] - rx) <= common_radius_px) & (np.abs(hit[..., 1] - ry) <= common_radius_px)
+    out = []
+    for k in range(len(ok)):
+        pi = np.flatnonzero(ok[k])
+        out.append((pi, di[k, pi]) if len(pi) >= min_common and denom[k] > 0 else None)
+    return out
 
 
 def vote_shift(diffs: np.ndarray, cell_px: float) -> np.ndarray | None:

@@ -8,12 +8,23 @@ Main entry: :func:`detect_stars` -> :class:`Detections` (brightest first,
 flag bits :data:`SATURATED`, :data:`EDGE`, :data:`BLENDED`).
 """
 
-from .background import BackgroundMesh, bin2x2, estimate_background
-from .centroid import GaussFitOptions, PsfFit, fit_gaussians
-from .detect import detect_stars
-from .psf import PsfModel
+from importlib import import_module
+
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
 from .settings import DetectionSettings
+
+#: loaded on first use (scipy.ndimage and the detector are not needed to read a manifest or star lists)
+_LAZY = {"BackgroundMesh": "background", "bin2x2": "background", "estimate_background": "background",
+         "GaussFitOptions": "centroid", "PsfFit": "centroid", "fit_gaussians": "centroid",
+         "detect_stars": "detect", "PsfModel": "psf"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "BLENDED",

@@ -28,22 +28,36 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["BackgroundMesh", "FullResolutionGrid", "bin2x2", "estimate_background", "interpolation_matrix"]
+__all__ = ["BackgroundMesh", "FullResolutionGrid", "bilinear_map", "bin2x2", "estimate_background", "interpolation_matrix"]
 
 _IQR_TO_SIGMA = 1.0 / 1.3489795
 _MIN_SAMPLES = 16
 
 
-def bin2x2(image: np.ndarray) -> np.ndarray:
+#: Binned rows summed per block in :func:`bin2x2` (the row sums of a block stay in the CPU cache).
+_BIN_BLOCK_ROWS = 32
+
+
+def bin2x2(image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Sum 2x2 pixel blocks (float32); an odd last row/column is dropped.
 
-    Binned pixel ``[v, u]`` = ``image[2v:2v+2, 2u:2u+2].sum()``.
+    Binned pixel ``[v, u]`` = ``image[2v:2v+2, 2u:2u+2].sum()``: pairs of rows first (contiguous),
+    then pairs of columns, by blocks of rows, so the intermediate row sums are one small buffer and
+    not a half-frame array (a fresh array of tens of MB costs more in page faults than its sums).
+    ``out``: a float32 array of the binned shape to fill (default: a new one).
     """
     h2, w2 = image.shape[0] // 2, image.shape[1] // 2
     if h2 == 0 or w2 == 0:
         raise ValueError(f"image of shape {image.shape} is too small to bin 2x2")
-    rows = np.add(image[0 : 2 * h2 : 2], image[1 : 2 * h2 : 2], dtype=np.float32)  # contiguous rows first
-    return np.add(rows[:, 0 : 2 * w2 : 2], rows[:, 1 : 2 * w2 : 2])
+    if out is None:
+        out = np.empty((h2, w2), dtype=np.float32)
+    rows = np.empty((min(_BIN_BLOCK_ROWS, h2), image.shape[1]), dtype=np.float32)
+    for v0 in range(0, h2, _BIN_BLOCK_ROWS):
+        v1 = min(v0 + _BIN_BLOCK_ROWS, h2)
+        r = rows[: v1 - v0]
+        np.add(image[2 * v0 : 2 * v1 : 2], image[2 * v0 + 1 : 2 * v1 : 2], out=r, dtype=np.float32)
+        np.add(r[:, 0 : 2 * w2 : 2], r[:, 1 : 2 * w2 : 2], out=out[v0:v1])
+    return out
 
 
 def interpolation_matrix(coord: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -54,21 +68,47 @@ def interpolation_matrix(coord: np.ndarray, centres: np.ndarray) -> np.ndarray:
     gradient is followed up to the frame border.
     """
     coord = np.asarray(coord, dtype=float)
-    centres = np.asarray(centres, dtype=float)
     n = len(centres)
     if n == 1:
         return np.ones((coord.size, 1))
-    t = np.interp(coord, centres, np.arange(n, dtype=float))
-    lo, hi = coord < centres[0], coord > centres[-1]
-    t[lo] = (coord[lo] - centres[0]) / (centres[1] - centres[0])
-    t[hi] = n - 1 + (coord[hi] - centres[-1]) / (centres[-1] - centres[-2])
-    i0 = np.clip(np.floor(t).astype(int), 0, n - 2)
-    f = t - i0
+    i0, f = _interpolation_weights(coord, centres)
     w = np.zeros((coord.size, n))
     rows = np.arange(coord.size)
     w[rows, i0] = 1.0 - f
     w[rows, i0 + 1] += f
     return w
+
+
+def _interpolation_weights(coord: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two non-zero weights of each row of :func:`interpolation_matrix`: ``1 - f`` at ``i0``
+    and ``f`` at ``i0 + 1`` (for a single centre: ``i0 = 0``, ``f = 0``, and ``i0 + 1`` is clipped)."""
+    coord = np.asarray(coord, dtype=float)
+    centres = np.asarray(centres, dtype=float)
+    n = len(centres)
+    if n == 1:
+        return np.zeros(coord.size, dtype=int), np.zeros(coord.size)
+    t = np.interp(coord, centres, np.arange(n, dtype=float))
+    lo, hi = coord < centres[0], coord > centres[-1]
+    t[lo] = (coord[lo] - centres[0]) / (centres[1] - centres[0])
+    t[hi] = n - 1 + (coord[hi] - centres[-1]) / (centres[-1] - centres[-2])
+    i0 = np.clip(np.floor(t).astype(int), 0, n - 2)
+    return i0, t - i0
+
+
+def bilinear_map(mesh: np.ndarray, coord_v: np.ndarray, centres_v: np.ndarray, coord_u: np.ndarray,
+                 centres_u: np.ndarray) -> np.ndarray:
+    """``interpolation_matrix(coord_v, centres_v) @ mesh @ interpolation_matrix(coord_u, centres_u).T``
+    without the matrix products: two weighted gathers per axis.
+
+    For maps of the whole frame the products would be large enough for BLAS to spread them over
+    threads, which costs more than it saves (and competes with the frames detected in parallel).
+    """
+    iy, fy = _interpolation_weights(coord_v, centres_v)
+    ix, fx = _interpolation_weights(coord_u, centres_u)
+    m = np.asarray(mesh, dtype=float)
+    iy1, ix1 = np.minimum(iy + 1, m.shape[0] - 1), np.minimum(ix + 1, m.shape[1] - 1)
+    rows = m[iy] * (1.0 - fy)[:, None] + m[iy1] * fy[:, None]
+    return rows[:, ix] * (1.0 - fx) + rows[:, ix1] * fx
 
 
 @dataclass(frozen=True)
@@ -96,9 +136,8 @@ class BackgroundMesh:
     # -- binned resolution ---------------------------------------------------
     def map_binned(self, mesh: np.ndarray) -> np.ndarray:
         """Interpolate a mesh-shaped array to the whole binned image (float32)."""
-        wy = interpolation_matrix(np.arange(self.shape_binned[0]), self.centres_v).astype(np.float32)
-        wx = interpolation_matrix(np.arange(self.shape_binned[1]), self.centres_u).astype(np.float32)
-        return (wy @ mesh.astype(np.float32)) @ wx.T
+        hb, wb = self.shape_binned
+        return bilinear_map(mesh, np.arange(hb), self.centres_v, np.arange(wb), self.centres_u).astype(np.float32)
 
     # -- full resolution -----------------------------------------------------
     def _weights_full(self, x_px: np.ndarray, y_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

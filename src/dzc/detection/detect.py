@@ -22,6 +22,7 @@ from .fitted import CandidateFits
 from .measure import FitContext, measure_candidates, psf_sigma_from_fits, split_blends
 from .psf import MIN_PSF_STARS, PsfModel, measure_psf
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
+from .scratch import scratch
 from .segment import Candidates, PeakSearch, find_candidates, label_regions, smooth121, trail_regions
 from .shapes import SaturatedCores, ShapeLimits, artefact_mask, classify_shapes, light_beside_artefacts, sharp_peaks
 from .windowed import in_saturated_wings, measure_windowed, shape_tests_windowed
@@ -203,7 +204,7 @@ def detect_stars(
         raise DetectionError(f"background estimate failed: {exc}") from exc
     mesh = _floor_noise(mesh, spread)
     diag = dict(background_adu=mesh.level_adu, noise_adu=mesh.noise_adu, image_shape=img.shape)
-    smoothed = smooth121(binned, normalise=False)
+    smoothed = smooth121(binned, normalise=False, work=scratch)
     del binned
     grid, psf, cands = _segment(img, smoothed, mesh, threshold_sigma, float(saturation_adu), psf_sigma_px, deblend)
     del smoothed
@@ -260,7 +261,7 @@ def _as_frame(image) -> tuple[np.ndarray, np.ndarray, float]:
         pass  # no NaN possible; stamps are converted where they are cut (saves a full-frame copy)
     elif img.dtype != np.float32:
         img = img.astype(np.float32)
-    binned = bin2x2(img)
+    binned = bin2x2(img, out=scratch("binned", (img.shape[0] // 2, img.shape[1] // 2)))
     if not np.isfinite(binned).all():
         finite = np.isfinite(img)
         if not finite.any():

@@ -27,7 +27,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .background import BackgroundMesh, FullResolutionGrid, interpolation_matrix
+from .background import BackgroundMesh, FullResolutionGrid, bilinear_map
 
 __all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "PeakSearch", "Region", "find_candidates", "label_regions", "smooth121", "trail_filter",
            "trail_noise_factor", "trail_regions"]
@@ -41,24 +41,26 @@ THRESHOLD_BLOCK = 4
 _SMALL_AREA = 9
 
 
-def smooth121(a: np.ndarray, normalise: bool = True) -> np.ndarray:
+def smooth121(a: np.ndarray, normalise: bool = True, work=None) -> np.ndarray:
     """3x3 binomial smoothing ([1,2,1] along each axis), edges replicated.
 
     Done as two pair sums per axis ([1,1] * [1,1] = [1,2,1]) into preallocated
     buffers.  With ``normalise=False`` the result is 16 times the normalised one
-    (saves a pass over large images).
+    (saves a pass over large images).  ``work``: a callable ``(name, shape) ->
+    float32 array`` giving the buffers (and the result) to fill, such as
+    :func:`.scratch.scratch`; default: new arrays.
     """
     a = np.asarray(a, dtype=np.float32)
     h, w = a.shape
     if h < 2 or w < 2:
         return a.copy()
-    t = np.empty((h + 1, w), dtype=np.float32)
+    t = np.empty((h + 1, w), dtype=np.float32) if work is None else work("smooth121_t", (h + 1, w))
     np.add(a[:-1], a[1:], out=t[1:-1])
     np.multiply(a[0], 2.0, out=t[0])
     np.multiply(a[-1], 2.0, out=t[-1])
-    v = np.add(t[:-1], t[1:])
+    v = np.add(t[:-1], t[1:], out=None if work is None else work("smooth121_v", (h, w)))
     del t
-    u = np.empty((h, w + 1), dtype=np.float32)
+    u = np.empty((h, w + 1), dtype=np.float32) if work is None else work("smooth121_u", (h, w + 1))
     np.add(v[:, :-1], v[:, 1:], out=u[:, 1:-1])
     np.multiply(v[:, 0], 2.0, out=u[:, 0])
     np.multiply(v[:, -1], 2.0, out=u[:, -1])
@@ -202,14 +204,13 @@ def _threshold_mask(sm: np.ndarray, mesh: BackgroundMesh, thr_mesh: np.ndarray, 
         thr = mesh.map_binned(thr_mesh)
         _raise_border_threshold(thr, mesh, k16)
         return np.greater(sm, thr)
-    wy = interpolation_matrix(np.arange(hb // b) * b + 0.5 * (b - 1), mesh.centres_v)
-    wx = interpolation_matrix(np.arange(wb // b) * b + 0.5 * (b - 1), mesh.centres_u)
-    thr_c = (wy @ thr_mesh @ wx.T).astype(np.float32)
-    mask = np.greater(sm.reshape(hb // b, b, wb // b, b), thr_c[:, None, :, None]).reshape(hb, wb)
-    wy_f = interpolation_matrix(np.arange(hb), mesh.centres_v)
-    wx_f = interpolation_matrix(np.arange(wb), mesh.centres_u)
-    rows = wy_f[[0, -1]] @ thr_mesh @ wx_f.T  # (2, wb)
-    cols = wy_f @ thr_mesh @ wx_f[[0, -1]].T  # (hb, 2)
+    thr_c = bilinear_map(thr_mesh, np.arange(hb // b) * b + 0.5 * (b - 1), mesh.centres_v,
+                         np.arange(wb // b) * b + 0.5 * (b - 1), mesh.centres_u).astype(np.float32)
+    # each block's threshold repeated along its row of blocks: the comparison runs over whole rows
+    mask = np.greater(sm.reshape(hb // b, b, wb), np.repeat(thr_c, b, axis=1)[:, None, :]).reshape(hb, wb)
+    ends_y, ends_x = np.array([0, hb - 1]), np.array([0, wb - 1])
+    rows = bilinear_map(thr_mesh, ends_y, mesh.centres_v, np.arange(wb), mesh.centres_u)  # (2, wb)
+    cols = bilinear_map(thr_mesh, np.arange(hb), mesh.centres_v, ends_x, mesh.centres_u)  # (hb, 2)
     extra_rows, extra_cols = _border_extras(mesh, hb, wb, k16)
     mask[[0, -1], :] = sm[[0, -1], :] > rows + extra_rows
     mask[1:-1, [0, -1]] = sm[1:-1][:, [0, -1]] > (cols + extra_cols)[1:-1]
@@ -223,10 +224,9 @@ def _border_extras(mesh: BackgroundMesh, h: int, w: int, k16: float) -> tuple[np
     fx = np.ones(w)
     fy[[0, -1]] = f
     fx[[0, -1]] = f
-    wy = interpolation_matrix(np.arange(h), mesh.centres_v)
-    wx = interpolation_matrix(np.arange(w), mesh.centres_u)
-    sig_rows = wy[[0, -1]] @ mesh.sigma_binned @ wx.T  # (2, w)
-    sig_cols = wy @ mesh.sigma_binned @ wx[[0, -1]].T  # (h, 2)
+    ends_y, ends_x = np.array([0, h - 1]), np.array([0, w - 1])
+    sig_rows = bilinear_map(mesh.sigma_binned, ends_y, mesh.centres_v, np.arange(w), mesh.centres_u)  # (2, w)
+    sig_cols = bilinear_map(mesh.sigma_binned, np.arange(h), mesh.centres_v, ends_x, mesh.centres_u)  # (h, 2)
     return k16 * sig_rows * (fy[[0, -1], None] * fx[None, :] - 1.0), k16 * sig_cols * (fy[:, None] * fx[None, [0, -1]] - 1.0)
 
 

@@ -65,7 +65,7 @@ def _profile(dx, dy, m: TrailModel):
     g = np.exp(-0.5 * (v / s) ** 2) * (_INV_SQRT2PI / s)
     dg_dv = -v / (s * s) * g
     s = s if m.along_sigma_px is None else m.along_sigma_px
-    if m.length_px < _MIN_LENGTH_PX:
+    if np.max(m.length_px) < _MIN_LENGTH_PX:  # (the scan passes (B, 1) lengths, all on one side)
         h = np.exp(-0.5 * (w / s) ** 2) * (_INV_SQRT2PI / s)
         dh_dw = -w / (s * s) * h
     else:
@@ -148,15 +148,38 @@ def trail_model_for(psf, d, xs, ys, wt, xy0) -> TrailModel:
     if len(xy0) == 0 or guess < _MIN_LENGTH_PX:
         return TrailModel(core, guess, psf.theta_rad)
     major = float(np.sqrt(max(psf.major_px**2 - box, 0.09)))
-    trails = [TrailModel(core, float(L), psf.theta_rad) for L in LENGTH_GRID * guess]
-    ellipses = [TrailModel(core, 0.0, psf.theta_rad, float(f * major)) for f in ALONG_GRID]
-    chi = [fit_trails(d, xs, ys, wt, xy0, m, SCAN_ITERATIONS)[3].sum() for m in trails + ellipses]
-    nt = len(trails)
+    lengths = LENGTH_GRID * guess
+    alongs = ALONG_GRID * major
+    chi = _scan_chi2(core, psf.theta_rad, lengths, alongs, (d, xs, ys, wt, xy0))
+    nt = len(lengths)
     if min(chi[nt:]) < min(chi[:nt]):
         k = int(np.argmin(chi[nt:]))
         return TrailModel(core, 0.0, psf.theta_rad, _parabola_min(ALONG_GRID * major, chi[nt:], k))
     k = int(np.argmin(chi[:nt]))
     return TrailModel(core, _parabola_min(LENGTH_GRID * guess, chi[:nt], k), psf.theta_rad)
+
+
+def _scan_chi2(core: float, theta: float, lengths: np.ndarray, alongs: np.ndarray, stars) -> list[float]:
+    """chi^2 over ``stars`` = (d, xs, ys, wt, xy0) of each trail length (round core ``core``) and
+    then of each elliptical core's major sigma (no trail), as :func:`fit_trails` with
+    ``SCAN_ITERATIONS`` gives it model by model; the models are fitted together, stacked along the
+    star axis, in two batches (trail segments; Gaussians: no trail and the ellipses)."""
+    k = len(stars[0])
+    segment = [i for i, L in enumerate(lengths) if L >= _MIN_LENGTH_PX]
+    gauss = [i for i, L in enumerate(lengths) if L < _MIN_LENGTH_PX]
+    # the Gaussians: a trail of length 0 has the round core along the trail too
+    sig = [core] * len(gauss) + [float(a) for a in alongs]
+    chi = np.zeros(len(lengths) + len(alongs))
+    for idx, lens, along in ((segment, [float(lengths[i]) for i in segment], None),
+                             (gauss + [len(lengths) + j for j in range(len(alongs))], [0.0] * len(sig), sig)):
+        if not idx:
+            continue
+        rows = lambda v: np.repeat(np.asarray(v, float), k)[:, None]  # noqa: E731  (one row per model and star)
+        m = TrailModel(core, rows(lens), theta, None if along is None else rows(along))
+        tiled = [np.tile(a, (len(idx), 1)) for a in stars]
+        chi2 = fit_trails(*tiled, m, SCAN_ITERATIONS)[3]
+        chi[idx] = chi2.reshape(len(idx), k).sum(axis=1)
+    return chi.tolist()
 
 
 def _parabola_min(grid: np.ndarray, chi: list, k: int) -> float:

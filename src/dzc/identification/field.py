@@ -9,7 +9,7 @@ import numpy as np
 
 from ..astrometry import (CONE_MARGIN_RAD, Corrections, Instant, Site, astrom_for, observed_enu_propagated, propagate,
                           zenith_icrs)
-from ..camera import CameraModel, rotation_about
+from ..camera import CameraModel, rotation_about, rotations_about
 from ..catalog import Catalog, rows_of_ids
 from ..units import DEG, EARTH_ROTATION_RAD_S
 
@@ -124,6 +124,30 @@ class SkyPatch:
             focal_length_px=f,
         )
 
+    def fields(self, instants: list[Instant], camera: CameraModel, radius_rad: float | None = None) -> list[FieldStars]:
+        """:meth:`field` of many instants (a cycle's frames) at once: one ``erfa.aper13`` call and one
+        matrix product for all of them, the same stars and places."""
+        if not instants:
+            return []
+        utc1 = np.array([i.utc1 for i in instants])
+        ut1 = np.array([i.utc2 + i.dut1_s / 86400.0 if self.corrections.dut1 else i.utc2 for i in instants])
+        turn = erfa.aper13(utc1, ut1, self.astrom)["eral"] - self.astrom["eral"]
+        axis = np.array([0.0, np.cos(self.site.lat_rad), np.sin(self.site.lat_rad)])
+        enu_all = self.enu_mid @ np.swapaxes(rotations_about(axis, -turn), 1, 2)
+        radius = self.radius_rad if radius_rad is None else min(radius_rad, self.radius_rad)
+        cos_radius, f = np.cos(radius), camera.focal_length_px
+        out = []
+        for enu in enu_all:
+            keep = np.flatnonzero(enu[:, 2] >= cos_radius)
+            enu = enu[keep]
+            out.append(FieldStars(self.catalog_index[keep], self.ids[keep], self.mag[keep], enu,
+                                  np.array([0.0, 0.0, 1.0]), enu[:, :2] / enu[:, 2:3] * f, f))
+        return out
+
+
+#: the written focal length may be this much too long (fraction): the patch is as wide as such a sensor sees
+FOCAL_MARGIN = 0.1
+
 
 def sky_patch(
     catalog: Catalog,
@@ -135,8 +159,11 @@ def sky_patch(
     mag_limit: float | None = None,
     corrections: Corrections = Corrections(),
 ) -> SkyPatch:
-    """Catalog stars that any frame of ``instants`` can see (pointing up to ``prior_error_rad`` off)."""
-    radius = camera.half_diagonal_rad + prior_error_rad + CONE_MARGIN_RAD
+    """Catalog stars that any frame of ``instants`` can see (pointing up to ``prior_error_rad`` off, the
+    written focal length up to ``FOCAL_MARGIN`` too long)."""
+    half_diag_px = 0.5 * np.hypot(camera.width_px, camera.height_px)
+    radius = float(np.arctan(half_diag_px / (camera.focal_length_px * (1.0 - FOCAL_MARGIN)))) + prior_error_rad \
+        + CONE_MARGIN_RAD
     # the zenith moves along a small circle at w cos(lat): the middle zenith and
     # half the duration bound the whole path
     ordered = sorted(instants, key=lambda i: i.utc1 + i.utc2)
@@ -149,7 +176,7 @@ def sky_patch(
     stars = catalog.stars[idx]
     jyear = float(np.mean([i.jyear for i in instants]))
     ra, dec, px = propagate(stars, catalog.epoch_jyear, jyear)
-    enu_mid = observed_enu_propagated(ra, dec, px, middle, site, corrections)
+    enu_mid = observed_enu_propagated(ra, dec, px, middle, site, corrections, astrom)
     return SkyPatch(idx, np.asarray(stars["id"], np.int64), np.asarray(stars["mag"], float), ra, dec, px, site,
                     radius, corrections, astrom, enu_mid)
 

@@ -52,9 +52,10 @@ def _match_brute(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float):
     dy = pred_xy[:, 1:2] - det_xy[:, 1]
     d2 = dx * dx + dy * dy
     within = d2 <= radius_px * radius_px
-    per_pred = np.count_nonzero(within, axis=1)
-    per_det = np.count_nonzero(within, axis=0)
-    pred_index = np.flatnonzero(per_pred == 1)
+    # counts by add.reduce: np.count_nonzero with an axis is a Python wrapper (astype + sum)
+    per_pred = np.add.reduce(within, axis=1)
+    per_det = np.add.reduce(within, axis=0)
+    pred_index = (per_pred == 1).nonzero()[0]
     det_index = within[pred_index].argmax(axis=1)
     single = per_det[det_index] == 1
     pred_index, det_index = pred_index[single], det_index[single]

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .field import FieldStars, tangent_basis
-from .matching import match_unique
-from .transform import AffineTransform, FitFailure, fit_affine, fit_similarity, rms_px, similarity_batch
+from .matching import _BRUTE_FORCE_PAIRS, match_unique
+from .transform import (AffineTransform, FitFailure, fit_affine, fit_affine_residuals, fit_similarity, rms_px,
+                        similarity_batch_parities)
 from .triangles import TriangleIndex, build_triangles
 from .verify import log10_false_alarm
 
@@ -23,30 +25,52 @@ class IdentifyConfig:
     triangle_tiers : (detections, catalog stars, pointing margin in deg or None)
         used for triangles, brightest first; a frame that fails with one tier
         is tried with the next. The first tier trusts the prior pointing to
-        0.1 deg and so needs few catalog stars; the later ones search the
-        whole field of ``field`` (prior off by up to 0.5 deg) and reach deeper
-        (false detections can be bright)
-    focal_tolerance : fractional focal-length uncertainty accepted (1 % + margin)
-    centroid_sigma_px : largest centroid noise expected (1-sigma per axis)
+        0.1 deg and so needs few catalog stars, the second takes twice the
+        detections there (a deep field: false detections among the brightest);
+        the later ones search the whole field of ``field`` (prior off by up to
+        0.5 deg) and reach deeper (false detections can be bright). The catalog
+        counts grow where the search area is larger than the reference
+        camera's relative to the sensor (:func:`_density_scaled`: small fields)
+    focal_tolerance : fractional error of the written focal length accepted (10 % + margin): the
+        triangles are compared by their shapes (side ratios) within this scale range, and the
+        fitted scale gives the focal length (:attr:`FrameSolution.focal_length_px`)
+    centroid_sigma_px : centroid noise assumed before a frame's own scatter is measured (1-sigma per
+        axis), and the smallest one used
+    max_centroid_sigma_px : largest centroid scatter a frame may show: each frame's eq. 7 radius is
+        5 times its measured scatter (:func:`measured_sigma_px`), between those two
     min_side_px : shortest triangle side used (short sides carry little shape)
-    min_matches : fewest matched stars accepted for a solution
+    min_matches : fewest matched stars accepted for a solution (the chance-match probability decides
+        above it)
     max_log10_false_alarm : largest accepted log10 chance-match probability
     max_hypotheses : most triangle-pair hypotheses clustered per parity (best-fitting first)
     """
 
     triangle_tiers: tuple[tuple[int, int, float | None], ...] = (
-        (12, 24, 0.1), (12, 36, None), (20, 48, None), (32, 64, None))
-    focal_tolerance: float = 0.015
+        (12, 24, 0.1), (24, 36, 0.1), (12, 36, None), (20, 48, None), (32, 64, None))
+    focal_tolerance: float = 0.105
     centroid_sigma_px: float = 0.3
+    max_centroid_sigma_px: float = 1.5
     min_side_px: float = 120.0
-    min_matches: int = 7
+    min_matches: int = 5
     max_log10_false_alarm: float = -6.0
     max_hypotheses: int = 600
 
     @property
     def match_radius_px(self) -> float:
-        """eq. 7 tolerance: 5 sigma per axis, at least 1 px."""
-        return max(1.0, 5.0 * self.centroid_sigma_px)
+        """eq. 7 tolerance before a frame's scatter is measured: 5 sigma per axis, at least 1 px."""
+        return self.radius_for_sigma(self.centroid_sigma_px)
+
+    def radius_for_sigma(self, sigma_px: float) -> float:
+        """eq. 7 tolerance for a measured scatter: 5 sigma per axis, sigma clipped to
+        [``centroid_sigma_px``, ``max_centroid_sigma_px``], at least 1 px."""
+        sigma = min(max(float(sigma_px), self.centroid_sigma_px), self.max_centroid_sigma_px)
+        return max(1.0, 5.0 * sigma)
+
+    @property
+    def log_scale_tolerance(self) -> float:
+        """Largest |log(scale)| of the fitted transform: a written focal length ``f (1 +- tol)``
+        scales the image by ``1 / (1 +- tol)``, at most ``-log(1 - tol)``."""
+        return float(-np.log1p(-self.focal_tolerance))
 
 
 @dataclass
@@ -74,6 +98,8 @@ class FrameSolution:
     outlier_det_index, outlier_field_index : detections that match a field star unambiguously but lie
         too far off the fit to be used (a double star, a poor catalog motion): reported, not used
     outlier_residual_px : (m, 2) their measured minus predicted pixels
+    sigma_px : the frame's centroid scatter (1-sigma per axis, robust) the eq. 7 radius was taken from
+    match_radius_px : that eq. 7 radius
     """
 
     transform: AffineTransform
@@ -87,9 +113,17 @@ class FrameSolution:
     outlier_det_index: np.ndarray = field(default_factory=lambda: np.empty(0, np.intp))
     outlier_field_index: np.ndarray = field(default_factory=lambda: np.empty(0, np.intp))
     outlier_residual_px: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))
+    sigma_px: float = float("nan")
+    match_radius_px: float = float("nan")
 
     def __bool__(self) -> bool:
         return True
+
+    @property
+    def focal_length_px(self) -> float:
+        """The focal length the fit measures (pixels): the transform's mean scale times the nominal
+        focal length of ``field.XY``."""
+        return self.transform.scale * self.field.focal_length_px
 
     @property
     def ids(self) -> np.ndarray:
@@ -159,6 +193,9 @@ class RefineOptions:
     det_err_px : (N, 2) array or None
         The detections' 1-sigma centroid errors per axis (:attr:`dzc.detection.Detections.xy_err_px`),
         when measured: each match is then screened against its own error as well as the frame's scatter.
+    n_given : int
+        Matches the hypothesis fixed by construction (a triangle's three stars): left out of the
+        chance-match probability (:func:`dzc.identification.verify.log10_false_alarm`).
     """
 
     coarse_radius_px: float | None = None
@@ -167,12 +204,16 @@ class RefineOptions:
     box: tuple[np.ndarray, np.ndarray] | None = None
     det_tree: cKDTree | None = None
     det_err_px: np.ndarray | None = None
+    n_given: int = 0
 
 
 #: the first match after the triangles: this many eq. 7 radii, at least MIN_COARSE_RADIUS_PX (a similarity
 #: from three stars leaves the rest of the field a few pixels off)
 COARSE_RADIUS_FACTOR = 4.0
 MIN_COARSE_RADIUS_PX = 6.0
+#: a start transform whose first eq. 7 match finds this many times its own stars is refitted and
+#: matched once more
+EXTRA_PASS_GROWTH = 2.0
 #: the residual rms of a verified frame may be this many times the 2-D centroid noise
 MAX_RMS_OVER_NOISE = 2.5
 
@@ -183,47 +224,80 @@ def refine_solution(transform: AffineTransform, det_xy: np.ndarray, field: Field
                     det_flux: np.ndarray | None = None) -> FrameSolution | IdentificationFailure:
     """From a rough transform: predict every field star (eq. 7), match, refit, screen, verify.
 
-    The matches are screened star by star (:func:`screen_matches`) with the residual scatter the
-    fit itself shows and, given ``det_flux``, with the catalog magnitudes; then the frame is
-    verified (enough stars, residuals at the noise, a small chance-match probability).
-    ``options`` (:class:`RefineOptions`) says how to start.
+    The eq. 7 radius is the frame's own: 5 times the centroid scatter its matches show
+    (:func:`measured_sigma_px`, clipped to the config's range). The matches are screened star by
+    star (:func:`screen_matches`) with that scatter and, given ``det_flux``, with the catalog
+    magnitudes; then the frame is verified (enough stars, residuals at the noise, a small
+    chance-match probability at that radius). ``options`` (:class:`RefineOptions`) says how to start.
     """
     stats = stats or IdentifyStats()
-    radius = config.match_radius_px
-    fitted = _match_and_refit(transform, det_xy, field, radius, options, stats)
+    det_xy = np.asarray(det_xy, float)
+    if options.det_tree is None and len(field) * len(det_xy) > _BRUTE_FORCE_PAIRS:
+        # every match of the passes queries a tree of the detections: one, built once
+        options = replace(options, det_tree=cKDTree(det_xy))
+    fitted = _match_and_refit(transform, det_xy, field, config, options, stats)
     if not isinstance(fitted, tuple):
         return fitted
-    transform, current_field, pi, di = fitted
-    keep = screen_matches(det_xy[di] - transform.apply(current_field.XY[pi]), radius,
+    transform, current_field, pi, di, sigma, resid = fitted
+    radius = config.radius_for_sigma(sigma)
+    keep = screen_matches(resid, radius,
                           None if det_flux is None else np.asarray(det_flux, float)[di], current_field.mag[pi],
                           None if options.det_err_px is None else np.asarray(options.det_err_px, float)[di])
     if not keep.all() and keep.sum() >= 4:
         pi, di = pi[keep], di[keep]
         transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
     box = detection_box(det_xy, shape_px) if options.box is None else options.box
-    return _verify(transform, current_field, det_xy, (pi, di), config, box, options.n_trials, stats)
+    return _verify(transform, current_field, det_xy, (pi, di, sigma), config, box, options, stats)
 
 
-def _match_and_refit(transform, det_xy, field, radius, options: RefineOptions, stats: IdentifyStats):
+def measured_sigma_px(residual_px: np.ndarray, n_params: int = 6) -> float:
+    """A frame's centroid scatter (1-sigma per axis) from the residuals of its fitted matches.
+
+    Robust (1.4826 times the median absolute deviation over both axes) from 6 matches on, so
+    that a few chance matches in a wide first match do not inflate it; below, the rms with the
+    fit's degrees of freedom taken out. NaN for fewer than 4 matches.
+    """
+    r = np.asarray(residual_px, float).reshape(-1, 2)
+    n = len(r)
+    if n < 4:
+        return float("nan")
+    if n >= 6:
+        # the median of |r| underestimates sigma when the fit takes out degrees of freedom
+        dof = math.sqrt(n / max(n - n_params / 2, 1.0))
+        return 1.4826 * float(_median(np.abs(r - _median(r)).ravel())) * dof
+    return rms_px(r, n_params) / np.sqrt(2.0)
+
+
+def _match_and_refit(transform, det_xy, field, config: IdentifyConfig, options: RefineOptions,
+                     stats: IdentifyStats):
     """Match at the coarse radius (if any), then at eq. 7's, refitting each time (and re-centring the
-    tangent plane before the last with ``recenter``). Returns ``(transform, field, pi, di)`` or a failure."""
-    radii = ([options.coarse_radius_px] if options.coarse_radius_px else []) + [radius] + (
-        [radius] if options.recenter else [])
+    tangent plane before the last with ``recenter``); each eq. 7 radius comes from the scatter the
+    previous fit shows (a start transform without a coarse radius: its own rms when it has one).
+    Returns ``(transform, field, pi, di, sigma_px, residual_px)`` or a failure."""
+    n_eq7 = 2 if options.recenter else 1
+    # a start fitted elsewhere (common stars) carries its scatter; triangles' similarity does not
+    sigma = float(transform.rms_px) / np.sqrt(2.0) if transform.n_points >= 6 else config.centroid_sigma_px
+    if not np.isfinite(sigma):
+        sigma = config.centroid_sigma_px
+    # every eq. 7 match is taken at the scatter the fit before it measured (after a coarse match: there)
+    steps = ([options.coarse_radius_px] if options.coarse_radius_px else []) + [None] * n_eq7
     current_field = field
     matches = None
-    for step, r in enumerate(radii):
+    n_start = transform.n_points
+    for step, r in enumerate(steps):
+        r = config.radius_for_sigma(sigma) if r is None else r
         pred = transform.apply(current_field.XY)
         pi, di, _d = match_unique(pred, det_xy, r, options.det_tree)  # match_unique builds a tree for large sets
         if len(pi) < 4:
             return IdentificationFailure(
                 f"only {len(pi)} stars match the predicted field within {r:.1f} px", stats,
                 {"n_matched": int(len(pi))})
-        fit = fit_affine(current_field.XY[pi], det_xy[di])
+        fit, resid = fit_affine_residuals(current_field.XY[pi], det_xy[di])
         if not fit:
             return IdentificationFailure(fit.reason, stats)
         transform = fit
         matches = (pi, di)
-        if options.recenter and step == len(radii) - 2:
+        if options.recenter and step == len(steps) - 2:
             # re-centre the tangent plane on the matched stars: a prior pointing off
             # by 0.5 deg would otherwise leave ~0.5 px of projective error (their mean,
             # not the sensor centre, so star lists with another origin work too)
@@ -231,33 +305,47 @@ def _match_and_refit(transform, det_xy, field, radius, options: RefineOptions, s
             c_tan = transform.inverse_apply(centre_xy[None])[0] / current_field.focal_length_px
             new_center = tangent_basis(current_field.center_enu).T @ np.array([c_tan[0], c_tan[1], 1.0])
             current_field = current_field.about(new_center)
-            transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
-    return (transform, current_field) + matches
+            refit, refit_resid = fit_affine_residuals(current_field.XY[pi], det_xy[di])
+            if refit:
+                transform, resid = refit, refit_resid
+            else:
+                resid = det_xy[di] - transform.apply(current_field.XY[pi])
+        measured = measured_sigma_px(resid)
+        if np.isfinite(measured):
+            sigma = measured
+        if len(steps) == 1 and len(pi) >= EXTRA_PASS_GROWTH * max(n_start, 3):
+            # a start from a few stars in one corner (common stars of a small field) extrapolates
+            # poorly: the fit of the many stars it found predicts the rest once more
+            steps.append(None)
+    return (transform, current_field) + matches + (sigma, resid)
 
 
-def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, n_trials: int,
+def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, options: RefineOptions,
             stats: IdentifyStats) -> FrameSolution | IdentificationFailure:
-    """The frame's verdict: enough stars, an rms at the centroid noise, a small chance-match probability."""
-    pi, di = matches
-    radius = config.match_radius_px
+    """The frame's verdict: enough stars, an rms at the frame's centroid scatter (at most the
+    config's largest), a small chance-match probability at the frame's eq. 7 radius."""
+    pi, di, sigma = matches
+    radius = config.radius_for_sigma(sigma)
+    sigma_used = min(max(sigma, config.centroid_sigma_px), config.max_centroid_sigma_px)
     pred = transform.apply(field.XY)
     inside = _inside(pred, box)
     n_pred = int(inside.sum())
     residual = det_xy[di] - pred[pi]
     n = len(pi)
     area = float(np.prod(np.maximum(box[1] - box[0], 1.0)))
-    lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, n_trials)
+    lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, options.n_trials, options.n_given)
     rms = rms_px(residual)
-    diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa}
+    diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa,
+            "sigma_px": sigma_used, "match_radius_px": radius}
     if n < config.min_matches:
         return IdentificationFailure(f"only {n} stars identified (need {config.min_matches})", stats, diag)
-    if rms > MAX_RMS_OVER_NOISE * config.centroid_sigma_px * np.sqrt(2.0):
+    if rms > MAX_RMS_OVER_NOISE * sigma_used * np.sqrt(2.0):
         return IdentificationFailure(f"residual rms {rms:.2f} px is inconsistent with centroid noise "
-                                     f"{config.centroid_sigma_px} px", stats, diag)
+                                     f"{sigma_used:.2f} px", stats, diag)
     if lfa > config.max_log10_false_alarm:
         return IdentificationFailure(f"chance-match probability 10^{lfa:.1f} is too high", stats, diag)
     oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius)
-    return FrameSolution(transform, field, di, pi, residual, n_pred, lfa, stats, od, oi, ores)
+    return FrameSolution(transform, field, di, pi, residual, n_pred, lfa, stats, od, oi, ores, sigma_used, radius)
 
 
 #: An outlier star may lie this many eq. 7 radii from its prediction (4.5 px at the default 0.3 px noise).
@@ -377,13 +465,18 @@ def identify_frame(
     if len(field) < 3:
         return IdentificationFailure(f"{len(field)} catalog stars in the field are too few", stats)
     failure: IdentificationFailure | None = None
-    half_diag_rad = float(np.arctan(0.5 * np.hypot(*shape_px) / field.focal_length_px))
+    # the sensor's half-diagonal on the sky, for a focal length up to focal_tolerance shorter than written
+    half_diag_rad = float(np.arctan(0.5 * np.hypot(*shape_px) / field.focal_length_px * np.exp(config.log_scale_tolerance)))
     cos_off = field.enu @ field.center_enu
+    sensor_sr = float(np.prod(shape_px)) / field.focal_length_px**2
+    field_rad = float(np.arccos(np.clip(cos_off.min(), -1.0, 1.0)))
     for n_det, n_cat, margin_deg in config.triangle_tiers:
+        radius = field_rad if margin_deg is None else half_diag_rad + np.deg2rad(margin_deg)
+        n_cat = _density_scaled(n_cat, radius, sensor_sr)
         if margin_deg is None:
             candidates = np.arange(min(n_cat, len(field)))
         else:
-            near = np.flatnonzero(cos_off >= np.cos(half_diag_rad + np.deg2rad(margin_deg)))
+            near = np.flatnonzero(cos_off >= np.cos(radius))
             candidates = near[:n_cat]
         result = _identify_with(det_xy, field, shape_px, config, (n_det, candidates), stats, det_flux, det_err_px)
         if result:
@@ -392,6 +485,24 @@ def identify_frame(
         if n_det >= len(det_xy) and n_cat >= len(field) and margin_deg is None:
             break
     return failure
+
+
+#: the tiers' catalog counts are for a search area this many times the sensor's (a 3.5 deg DZC, prior
+#: 0.5 deg): a smaller sensor in the same search area sees fewer of them, so it takes more
+REFERENCE_AREA_RATIO = 2.75
+#: the most a tier's catalog count is multiplied by, and the most catalog stars a scaled tier takes
+#: (C(n, 3) triangles: a frame that fails every tier must still fail in well under a second)
+MAX_DENSITY_FACTOR = 3.0
+MAX_SCALED_CATALOG = 64
+
+
+def _density_scaled(n_cat: int, radius_rad: float, sensor_sr: float) -> int:
+    """A tier's catalog count for a search cap of ``radius_rad`` around a sensor of ``sensor_sr`` sr:
+    as many catalog stars expected on the sensor as the tier has on the reference camera (within
+    ``MAX_DENSITY_FACTOR`` and ``MAX_SCALED_CATALOG``)."""
+    ratio = 2.0 * np.pi * (1.0 - np.cos(radius_rad)) / max(sensor_sr, 1e-12)
+    scaled = int(round(n_cat * min(max(ratio / REFERENCE_AREA_RATIO, 1.0), MAX_DENSITY_FACTOR)))
+    return min(scaled, max(n_cat, MAX_SCALED_CATALOG))
 
 
 def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, det_err_px=None):
@@ -403,11 +514,12 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
     diag_px = float(np.hypot(*shape_px))
     obs = build_triangles(det_xy[:n_det], config.min_side_px, diag_px)
     cat_xy = field.XY[candidates]
-    cat = build_triangles(cat_xy, config.min_side_px * (1 - config.focal_tolerance),
-                          diag_px * (1 + config.focal_tolerance))
+    # the catalog's triangles in the nominal scale: the image may be up to exp(+-log_tol) larger
+    log_tol = config.log_scale_tolerance
+    cat = build_triangles(cat_xy, config.min_side_px * np.exp(-log_tol), diag_px * np.exp(log_tol))
     index = TriangleIndex.build(cat)
     stats.triangles_built += len(obs) + len(cat)
-    oi, ci = index.candidates(obs, config.focal_tolerance, eps)
+    oi, ci = index.candidates(obs, float(np.expm1(log_tol)), eps)
     stats.triangle_comparisons += len(oi)
     if len(oi) == 0:
         return IdentificationFailure("no catalog triangle matches the observed ones", stats)
@@ -415,12 +527,11 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
     det_pts = det_xy[obs.vertices[oi]]
     cat_pts = cat_xy[cat.vertices[ci]]
     best = None
-    for parity in (1, -1):
-        params, rms = similarity_batch(cat_pts, det_pts, parity)
+    for parity, (params, rms) in zip((1, -1), similarity_batch_parities(cat_pts, det_pts)):
         scale = np.hypot(params[:, 0], params[:, 1])
         # sqrt(2) eps: the 3-point rms has 1 degree of freedom (residual_rms); the test is the one it
         # always was, sum of squared residuals <= 2 eps^2
-        ok = (rms <= np.sqrt(2.0) * eps) & (np.abs(scale - 1.0) <= config.focal_tolerance)
+        ok = (rms <= np.sqrt(2.0) * eps) & (np.abs(np.log(np.maximum(scale, 1e-300))) <= log_tol)
         if not ok.any():
             continue
         idx = np.nonzero(ok)[0]
@@ -435,12 +546,14 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
     stats.hypotheses += votes
     det_ids = obs.vertices[oi[members]].ravel()
     cat_ids = cat.vertices[ci[members]].ravel()
-    pairs, counts = np.unique(np.column_stack([det_ids, cat_ids]), axis=0, return_counts=True)
+    # the (detection, star) pairs in lexicographic order with their votes: one 1-D unique of a
+    # combined key (np.unique with axis=0 costs several times more)
+    keys, counts = np.unique(det_ids * len(cat_xy) + cat_ids, return_counts=True)
+    pairs = np.column_stack(np.divmod(keys, len(cat_xy)))
     # keep, for each detection, its most voted catalog star, and one detection per star
     order = np.argsort(-counts, kind="stable")
     used_d, used_c, keep = set(), set(), []
-    for k in order:
-        d, c = pairs[k]
+    for k, (d, c) in zip(order.tolist(), pairs[order].tolist()):  # Python ints: no numpy scalar per pair
         if d not in used_d and c not in used_c:
             used_d.add(d)
             used_c.add(c)
@@ -452,7 +565,7 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
     coarse = max(COARSE_RADIUS_FACTOR * config.match_radius_px, MIN_COARSE_RADIUS_PX)
     return refine_solution(start, det_xy, field, shape_px, config,
                            RefineOptions(coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons),
-                                         det_err_px=det_err_px),
+                                         det_err_px=det_err_px, n_given=3),
                            stats=stats, det_flux=det_flux)
 
 
@@ -469,11 +582,43 @@ def _cluster(params: np.ndarray, parity: int, shape_px: tuple[int, int]) -> tupl
     px = a[:, None] * ref[None, :, 0] - b[:, None] * yref[None, :] + tx[:, None]
     py = b[:, None] * ref[None, :, 0] + a[:, None] * yref[None, :] + ty[:, None]
     feats = np.concatenate([px, py], axis=1)
-    tree = cKDTree(feats)
-    neighbours = tree.query_ball_point(feats, 15.0, p=np.inf, return_sorted=False)
-    counts = np.fromiter((len(n) for n in neighbours), dtype=np.intp, count=len(neighbours))
+    n = len(feats)
+    if np.ptp(feats, axis=0).max() <= CLUSTER_RADIUS_PX:
+        return n, np.arange(n)  # all agree (the usual case: every surviving hypothesis is the true one)
+    if n <= CLUSTER_BRUTE_MAX:
+        within = np.ones((n, n), bool)
+        for col in feats.T:
+            within &= np.abs(col[:, None] - col[None, :]) <= CLUSTER_RADIUS_PX
+        counts = np.count_nonzero(within, axis=1)
+        best = int(np.argmax(counts))
+        return int(counts[best]), np.flatnonzero(within[best])
+    row, col = _pairs_within(feats, CLUSTER_RADIUS_PX)
+    counts = np.bincount(row, minlength=n)
     best = int(np.argmax(counts))
-    return int(counts[best]), np.asarray(neighbours[best], np.intp)
+    return int(counts[best]), col[row == best]
+
+
+#: two similarity hypotheses agree when they send each reference point within this of each other (px)
+CLUSTER_RADIUS_PX = 15.0
+#: up to this many hypotheses their agreement is one n x n table; beyond, sorted windows
+CLUSTER_BRUTE_MAX = 256
+
+
+def _pairs_within(feats: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """All ordered pairs (i, j), i = j included, of rows within ``radius`` in every column (Chebyshev).
+
+    Sorted on the first column, each row's candidates are one ``searchsorted`` window, tested
+    exactly on all columns: the pairs a k-d tree's ball query finds, without a Python list per row.
+    """
+    n = len(feats)
+    order = np.argsort(feats[:, 0], kind="stable")
+    f = feats[order]
+    lo = np.searchsorted(f[:, 0], f[:, 0] - radius, "left")
+    counts = np.searchsorted(f[:, 0], f[:, 0] + radius, "right") - lo
+    row = np.repeat(np.arange(n), counts)
+    col = np.arange(int(counts.sum())) + np.repeat(lo - (np.cumsum(counts) - counts), counts)
+    close = np.abs(f[row] - f[col]).max(axis=1) <= radius
+    return order[row[close]], order[col[close]]
 
 
 __all__ = [

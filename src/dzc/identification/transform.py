@@ -8,6 +8,7 @@ and (x, y) pixels. A fit returns an :class:`AffineTransform` or a falsy
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,14 +50,20 @@ class AffineTransform:
         return np.linalg.solve(self.matrix, (np.asarray(xy, float) - self.offset).T).T
 
     @property
+    def det(self) -> float:
+        """Determinant of ``matrix`` (closed form: several times cheaper than ``np.linalg.det`` on a 2 x 2)."""
+        (a1, b1), (a2, b2) = self.matrix.tolist()
+        return a1 * b2 - b1 * a2
+
+    @property
     def scale(self) -> float:
         """Mean scale, pixels per tangent-plane unit (sqrt |det|)."""
-        return float(np.sqrt(abs(np.linalg.det(self.matrix))))
+        return float(np.sqrt(abs(self.det)))
 
     @property
     def parity(self) -> int:
         """+1 for a proper (rotation) map, -1 for a mirrored readout."""
-        return 1 if np.linalg.det(self.matrix) > 0 else -1
+        return 1 if self.det > 0 else -1
 
     @property
     def azimuth_rad(self) -> float:
@@ -99,7 +106,8 @@ def rms_px(residual: np.ndarray, n_params: int = 0) -> float:
     r = np.asarray(residual, float).reshape(-1, 2)
     if len(r) == 0:
         return float("nan")
-    return float(residual_rms(np.einsum("ij,ij->", r, r), len(r), n_params))
+    # residual_rms of one scalar, in Python floats (the same IEEE operations, a fifth of the cost)
+    return math.sqrt(float(np.einsum("ij,ij->", r, r)) / max(len(r) - n_params / 2, 1.0))
 
 
 def affine_batch(XY: np.ndarray, xy: np.ndarray, w: np.ndarray):
@@ -160,7 +168,9 @@ def fit_affine(XY: np.ndarray, xy: np.ndarray, weights: np.ndarray | None = None
     n = len(XY)
     if n < 3:
         return FitFailure(f"an affine fit needs 3 stars, got {n}", n)
-    w = np.ones(n) if weights is None else np.asarray(weights, float)
+    if weights is None:
+        return _fit_affine_unweighted(XY, xy)
+    w = np.asarray(weights, float)
     coef, _inv, center, good, _design = affine_batch(XY[None], xy[None], w[None])
     if not good[0]:
         return FitFailure("the stars of the affine fit are collinear", n)
@@ -168,6 +178,34 @@ def fit_affine(XY: np.ndarray, xy: np.ndarray, weights: np.ndarray | None = None
     offset = coef[0, 2] - matrix @ center[0]
     resid = xy - (XY @ matrix.T + offset)
     return AffineTransform(matrix, offset, rms_px(resid, AFFINE_PARAMS), n)
+
+
+def _fit_affine_unweighted(XY: np.ndarray, xy: np.ndarray) -> AffineTransform | FitFailure:
+    """:func:`fit_affine` of one unweighted set (the common case, called several times per frame):
+    the same centred closed form as :func:`affine_batch`, in a dozen numpy calls instead of forty."""
+    fit, _resid = fit_affine_residuals(XY, xy)
+    return fit
+
+
+def fit_affine_residuals(XY: np.ndarray, xy: np.ndarray) -> tuple[AffineTransform | FitFailure, np.ndarray | None]:
+    """Unweighted :func:`fit_affine` of ``(n, 2)`` float arrays and its residuals ``xy - fit.apply(XY)``
+    (the refinement measures the scatter from them: no second prediction); ``(failure, None)`` when
+    the points are collinear or fewer than 3."""
+    n = len(XY)
+    if n < 3:
+        return FitFailure(f"an affine fit needs 3 stars, got {n}", n), None
+    center = XY.sum(axis=0) / n
+    P = XY - center
+    (sxx, sxy), (_syx, syy) = (P.T @ P).tolist()
+    spread = sxx * syy - sxy * sxy
+    if not spread > COLLINEAR_TOLERANCE * (sxx + syy) ** 2:
+        return FitFailure("the stars of the affine fit are collinear", n), None
+    matrix = (np.array([[syy, -sxy], [-sxy, sxx]]) @ (P.T @ xy)).T / spread
+    offset = xy.sum(axis=0) / n - matrix @ center
+    resid = xy - (XY @ matrix.T + offset)
+    # residual_rms in Python floats (the same IEEE operations)
+    rms = math.sqrt(float(np.einsum("ij,ij->", resid, resid)) / max(n - AFFINE_PARAMS / 2, 1.0))
+    return AffineTransform(matrix, offset, rms, n), resid
 
 
 def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int) -> AffineTransform | FitFailure:
@@ -182,9 +220,19 @@ def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int) -> AffineTransfo
         return FitFailure(f"a similarity fit needs 2 stars, got {n}", n)
     if not np.any(XY != XY[0]):
         return FitFailure("the stars of the similarity fit coincide", n)
-    params, rms = similarity_batch(XY[None], xy[None], parity)
-    fit = similarity_from_params(params[0], parity)
-    return AffineTransform(fit.matrix, fit.offset, float(rms[0]) if n > 2 else 0.0, n)
+    # :func:`similarity_batch` of one set, written out (a third of the numpy calls)
+    XY = XY * np.array([1.0, float(parity)])
+    mX, mx = XY.sum(axis=0) / n, xy.sum(axis=0) / n
+    P, p = XY - mX, xy - mx
+    denom = float(np.sum(P * P))
+    (pp_xx, pp_xy), (pp_yx, pp_yy) = (P.T @ p).tolist()  # sums of P_i p_j
+    a, b = (pp_xx + pp_yy) / denom, (pp_xy - pp_yx) / denom
+    rot = np.array([[a, -b], [b, a]])
+    resid = P @ rot.T - p
+    # residual_rms in Python floats (the same IEEE operations)
+    rms = math.sqrt(float(np.sum(resid * resid)) / max(n - SIMILARITY_PARAMS / 2, 1.0)) if n > 2 else 0.0
+    tx, ty = (mx - rot @ mX).tolist()
+    return AffineTransform(rot * np.array([1.0, float(parity)]), np.array([tx, ty]), rms, n)
 
 
 def similarity_batch(XY: np.ndarray, xy: np.ndarray, parity: int) -> tuple[np.ndarray, np.ndarray]:
@@ -216,6 +264,40 @@ def similarity_batch(XY: np.ndarray, xy: np.ndarray, parity: int) -> tuple[np.nd
     tx = mx[:, 0, 0] - (a * mX[:, 0, 0] - b * mX[:, 0, 1])
     ty = mx[:, 0, 1] - (b * mX[:, 0, 0] + a * mX[:, 0, 1])
     return np.column_stack([a, b, tx, ty]), rms
+
+
+def similarity_batch_parities(XY: np.ndarray, xy: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`similarity_batch` for parity +1 and -1 at once, ``[(params, rms_px) for parity in (1, -1)]``.
+
+    The means, the centred points and their products are shared: a mirrored ``Y`` only flips the
+    signs of the terms it enters, so the two fits are those of two calls, for little more than one.
+    """
+    XY = np.asarray(XY, float)
+    xy = np.asarray(xy, float)
+    n = XY.shape[1]
+    # ndarray methods and Python scalars where numpy's wrappers cost more than the arithmetic (the same
+    # operations: mean = sum / n, x**2 = x * x, residual_rms's denominator)
+    mX = XY.sum(axis=1, keepdims=True) / n
+    mx = xy.sum(axis=1, keepdims=True) / n
+    P, p = XY - mX, xy - mx
+    denom = (P * P).sum(axis=(1, 2))
+    xx, yy = P[..., 0] * p[..., 0], P[..., 1] * p[..., 1]
+    xy_, yx = P[..., 0] * p[..., 1], P[..., 1] * p[..., 0]
+    dof = max(n - SIMILARITY_PARAMS / 2, 1.0)
+    out = []
+    for parity in (1, -1):
+        P1, mY = (P[..., 1], mX[:, 0, 1]) if parity == 1 else (-P[..., 1], -mX[:, 0, 1])
+        a = (xx + yy if parity == 1 else xx - yy).sum(axis=1) / denom
+        b = (xy_ - yx if parity == 1 else xy_ + yx).sum(axis=1) / denom
+        ex = a[:, None] * P[..., 0] - b[:, None] * P1 - p[..., 0]
+        ey = b[:, None] * P[..., 0] + a[:, None] * P1 - p[..., 1]
+        rms = np.sqrt((ex * ex + ey * ey).sum(axis=1) / dof)
+        params = np.empty((len(a), 4))
+        params[:, 0], params[:, 1] = a, b
+        params[:, 2] = mx[:, 0, 0] - (a * mX[:, 0, 0] - b * mY)
+        params[:, 3] = mx[:, 0, 1] - (b * mX[:, 0, 0] + a * mY)
+        out.append((params, rms))
+    return out
 
 
 def similarity_from_params(params: np.ndarray, parity: int) -> AffineTransform:

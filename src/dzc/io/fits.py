@@ -30,8 +30,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ from .atomic import atomic_write_with
 __all__ = ["FitsError", "FitsHeaderError", "FitsFrame", "read_fits_image", "read_fits_header", "write_fits_image",
            "frame_time_utc", "ExposureTime", "exposure_time"]
 
+_OPEN_LOCK = threading.RLock()
 _IMAGE_HDUS = (fits.PrimaryHDU, fits.ImageHDU, fits.CompImageHDU)
 _TIME_SCALES = {"UTC": "utc", "TT": "tt", "TAI": "tai", "TDB": "tdb", "TCG": "tcg", "TCB": "tcb", "UT1": "ut1"}
 
@@ -126,7 +128,8 @@ def _naxis(h: fits.hdu.base._BaseHDU) -> int:
     return len(shape) if shape and all(n > 0 for n in shape) else 0
 
 
-def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane: int | None = None) -> FitsFrame:
+def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane: int | None = None,
+                    out: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> FitsFrame:
     """Read one 2-D image (or one plane of a cube) from a FITS file.
 
     Parameters
@@ -138,6 +141,10 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
     plane : int, optional
         Plane index for a 3-D cube (``data[plane]``, i.e. FITS NAXIS3 = plane + 1);
         required for cubes.  ``0`` is accepted for 2-D images.
+    out : callable, optional
+        Given the image's shape, returns a C-contiguous float32 array of that shape to convert the
+        pixels into (a buffer reused from frame to frame saves the page faults of a fresh one); the
+        returned ``data`` is then that array.  Default: a new array.
 
     Returns
     -------
@@ -159,12 +166,8 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
         if raw is None:
             raise FitsError(f"{name}: selected HDU has no data")
         data = _plane(np.asarray(raw), plane, name)
-        data = _scale(data, header)
-    finite = np.isfinite(data)
-    if not finite.any():
-        raise FitsError(f"{name}: all pixels are NaN (or infinite)")
-    if not np.any(data[finite] != 0):
-        raise FitsError(f"{name}: all pixels are zero")
+        data = _scale(data, header, None if out is None else out(data.shape))
+    _check_not_empty(data, name)
     time_utc, note = frame_time_utc(header)
     return FitsFrame(data=data, header=header, time_utc=time_utc, time_note=note)
 
@@ -192,7 +195,9 @@ def _opened(name: str, what: str):
     if not os.path.isfile(name):
         raise FitsError(f"{name}: no such file")
     try:
-        with warnings.catch_warnings():
+        # one file at a time: warnings.catch_warnings swaps the process's filters (not thread-safe),
+        # and frames read on several threads (dzc.io.load) would leave them swapped
+        with _OPEN_LOCK, warnings.catch_warnings():
             warnings.simplefilter("ignore")
             with fits.open(name, memmap=True, do_not_scale_image_data=True, mode="readonly") as hdul:
                 yield hdul
@@ -291,18 +296,57 @@ def _plane(raw: np.ndarray, plane: int | None, name: str) -> np.ndarray:
     raise FitsError(f"{name}: data has {raw.ndim} dimensions {raw.shape}; expected 2-D or a 3-D cube")
 
 
-def _scale(raw: np.ndarray, header: fits.Header) -> np.ndarray:
-    bscale = float(header.get("BSCALE", 1.0))
-    bzero = float(header.get("BZERO", 0.0))
+#: Rows converted per block in :func:`_scale` (a block of a 4096-px frame stays in the CPU cache
+#: between the multiply and the add).
+_SCALE_BLOCK_ROWS = 32
+#: Stride of the subsample that shows a frame is neither all NaN nor all zero (every pixel is looked at
+#: only when that subsample is).
+_PROBE_STEP = 7
+
+
+def _scale(raw: np.ndarray, header: fits.Header, data: np.ndarray | None = None) -> np.ndarray:
+    """``BZERO + BSCALE * raw`` as float32, in one pass from the memory map (integer ``BLANK`` -> NaN).
+
+    The byte swap of big-endian FITS data, the conversion and the scaling are one ufunc call per
+    block of rows (numpy casts the raw values in its own small buffers), so the frame is read once
+    and written once; the arithmetic is float32, as ``raw.astype(float32) * BSCALE + BZERO`` would be.
+    ``data``: a float32 array of ``raw``'s shape to write into (default: a new one).
+    """
+    bscale = np.float32(float(header.get("BSCALE", 1.0)))
+    bzero = np.float32(float(header.get("BZERO", 0.0)))
     blank = header.get("BLANK") if raw.dtype.kind in "iu" else None
-    data = raw.astype(np.float32)  # the one copy out of the memory map
-    if bscale != 1.0:
-        data *= np.float32(bscale)
-    if bzero != 0.0:
-        data += np.float32(bzero)
+    if data is None or data.shape != raw.shape or data.dtype != np.float32 or not data.flags.c_contiguous:
+        data = np.empty(raw.shape, dtype=np.float32)  # the one copy out of the memory map
+    if bscale == 1.0:
+        if bzero == 0.0:
+            np.copyto(data, raw, casting="unsafe")
+        else:
+            np.add(raw, bzero, out=data, dtype=np.float32, casting="unsafe")
+    else:
+        for r0 in range(0, raw.shape[0], _SCALE_BLOCK_ROWS):
+            block = data[r0 : r0 + _SCALE_BLOCK_ROWS]
+            np.multiply(raw[r0 : r0 + _SCALE_BLOCK_ROWS], bscale, out=block, dtype=np.float32, casting="unsafe")
+            if bzero != 0.0:
+                block += bzero
     if blank is not None:
         data[raw == int(blank)] = np.nan
     return data
+
+
+def _check_not_empty(data: np.ndarray, name: str) -> None:
+    """FitsError when every pixel is NaN (or infinite) or every finite pixel is zero.
+
+    A sparse subsample with a finite non-zero pixel settles it; the whole frame is examined only
+    when the subsample has none.
+    """
+    probe = data[::_PROBE_STEP, ::_PROBE_STEP]
+    if np.any(np.isfinite(probe) & (probe != 0)):
+        return
+    finite = np.isfinite(data)
+    if not finite.any():
+        raise FitsError(f"{name}: all pixels are NaN (or infinite)")
+    if not np.any(data[finite] != 0):
+        raise FitsError(f"{name}: all pixels are zero")
 
 
 def frame_time_utc(header: Mapping[str, Any]) -> tuple[str | None, str]:

@@ -50,7 +50,7 @@ _SECTIONS = ("instrument", "camera", "detection", "keywords", "site", "tilt_log"
 _KEYS = {
     "instrument": ("name", "description", "catalog", "shutter_delay_s"),
     "camera": ("focal_length_mm", "pixel_size_um", "width_px", "height_px", "inclinometer_angle_deg",
-               "principal_point_px"),
+               "principal_point_px", "distortion"),
     "keywords": ("date_obs", "time_obs", "exptime", "turn_deg", "turn_sign", "turn_offset_deg", "tilt_m", "tilt_n",
                  "tilt_unit", "site_lat_deg", "site_lon_deg", "site_height_m", "position"),
     "site": ("lat_deg", "lon_deg", "height_m"),
@@ -259,6 +259,13 @@ def _camera(path, sec: dict) -> dict:
         if not (isinstance(pp, list) and len(pp) == 2):
             raise InputError(path, f"{_short(pp)} must be [x, y]", "camera.principal_point_px")
         cam["principal_point_px"] = [_real(path, {"v": v}, "v", "camera.principal_point_px") for v in pp]
+    if sec.get("distortion") is not None:  # a calibration file (made absolute: manifests live elsewhere) or a table
+        from .distortion import distortion_entry
+
+        entry = sec["distortion"]
+        distortion_entry(path, entry, cam)
+        cam["distortion"] = str((Path(path).parent / Path(entry).expanduser()).resolve()) if isinstance(entry, str) \
+            else dict(entry)
     try:  # the geometry once, here, so that a bad profile is named (sensor size: a placeholder if not given)
         CameraModel(focal_length_mm=cam["focal_length_mm"], pixel_size_um=cam["pixel_size_um"],
                     width_px=int(cam.get("width_px", 4096)), height_px=int(cam.get("height_px", 4096)),

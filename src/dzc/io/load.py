@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -13,19 +17,49 @@ from .manifest import FrameEntry, Manifest, load_manifest
 from .starlist import read_star_csv
 
 
-def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, float]:
-    """Detect the stars of a FITS frame; a frame that cannot be read or has no stars is a failed frame."""
+#: Environment variable: the number of threads that read and detect the images of a cycle (default: the cores).
+WORKERS_ENV = "DZC_DETECT_WORKERS"
+
+_buffers = threading.local()
+
+
+def _frame_buffer(shape: tuple[int, ...]) -> np.ndarray:
+    """This thread's float32 frame buffer of ``shape``, reused from frame to frame: a fresh array of
+    64 MB costs more in page faults than reading and converting the frame into it."""
+    buf = getattr(_buffers, "frame", None)
+    if buf is None or buf.shape != tuple(shape):
+        buf = _buffers.frame = np.empty(shape, dtype=np.float32)
+    return buf
+
+
+def detect_workers(n_images: int) -> int:
+    """Threads for the images of a cycle: ``$DZC_DETECT_WORKERS``, else the usable cores, at most one per image."""
+    env = os.environ.get(WORKERS_ENV, "").strip()
+    if env.isdigit() and int(env) >= 1:
+        n = int(env)
+    else:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(n, n_images))
+
+
+def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, float, Any]:
+    """Detect the stars of a FITS frame; a frame that cannot be read or has no stars is a failed frame.
+
+    Returns the frame, the milliseconds of reading and detection, and the image's header (None when
+    the file could not be read).  The pixels go into this thread's reused frame buffer; nothing
+    returned refers to them.
+    """
     from ..detection import DetectionError, detect_stars
     from .fits import FitsError, FitsHeaderError, read_fits_image
 
     t0 = time.perf_counter()
     try:
-        img = read_fits_image(entry.image_path, hdu=entry.image_hdu, plane=entry.image_plane)
+        img = read_fits_image(entry.image_path, hdu=entry.image_hdu, plane=entry.image_plane, out=_frame_buffer)
     except FitsHeaderError as exc:  # a corrupt header is bad input (exit 2), not a cloudy frame
         raise InputError(exc.path, exc.problem) from None
     except FitsError as exc:
         return FrameInput(entry.position, entry.time_utc or "", entry.rotation_deg, np.empty((0, 2)), np.empty(0),
-                          entry.tilt_arcsec, failure=str(exc)), (time.perf_counter() - t0) * 1000
+                          entry.tilt_arcsec, failure=str(exc)), (time.perf_counter() - t0) * 1000, None
     time_utc = entry.time_utc or img.time_utc
     if time_utc is None:
         raise InputError(manifest.path, f"no time_utc and no DATE-OBS in {entry.image_path}",
@@ -37,25 +71,27 @@ def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, flo
         det = detect_stars(img.data, **manifest.detection.detect_kwargs())
     except DetectionError as exc:
         return FrameInput(entry.position, time_utc, entry.rotation_deg, np.empty((0, 2)), np.empty(0),
-                          entry.tilt_arcsec, failure=f"{entry.image_path}: {exc}"), (time.perf_counter() - t0) * 1000
+                          entry.tilt_arcsec, failure=f"{entry.image_path}: {exc}"), (time.perf_counter() - t0) * 1000, \
+            img.header
     ms = (time.perf_counter() - t0) * 1000
     rel = det.reliable() if hasattr(det, "reliable") else det
     xy, flux = np.asarray(rel.xy_px, float), np.asarray(rel.flux, float)
     if len(xy) == 0:
         return FrameInput(entry.position, time_utc, entry.rotation_deg, xy.reshape(0, 2), flux, entry.tilt_arcsec,
-                          failure=f"{entry.image_path}: no stars detected"), ms
+                          failure=f"{entry.image_path}: no stars detected"), ms, img.header
     return FrameInput(entry.position, time_utc, entry.rotation_deg, xy, flux, entry.tilt_arcsec,
-                      xy_err_px=np.asarray(rel.xy_err_px, float)), ms
+                      xy_err_px=np.asarray(rel.xy_err_px, float)), ms, img.header
 
 
-def _exposure_s(entry: FrameEntry) -> float | None:
-    """The exposure length: the manifest's, else the image header's EXPTIME (or EXPOSURE)."""
+def _exposure_s(entry: FrameEntry, header=None) -> float | None:
+    """The exposure length: the manifest's, else the image header's EXPTIME (or EXPOSURE); ``header``:
+    the image's header when already read."""
     if entry.exposure_s is not None or entry.image_path is None:
         return entry.exposure_s
     from .fits import FitsError, read_fits_header
 
     try:
-        header = read_fits_header(entry.image_path, hdu=entry.image_hdu)
+        header = read_fits_header(entry.image_path, hdu=entry.image_hdu) if header is None else header
     except FitsError:  # the frame itself has already failed (or will) with its own reason
         return None
     for key in ("EXPTIME", "EXPOSURE"):
@@ -65,26 +101,28 @@ def _exposure_s(entry: FrameEntry) -> float | None:
     return None
 
 
-def frame_times(cycle: CycleInput, manifest: Manifest) -> dict:
+def frame_times(cycle: CycleInput, manifest: Manifest, headers: dict | None = None) -> dict:
     """Per frame: mid-exposure (``time_utc``) and, where the exposure is known, its start and length.
 
+    ``headers``: ``{position: FITS header}`` of the images already read (the others are read here).
     Returns ``{position: {"mid_utc", "start_utc"?, "exposure_s"?}}`` (ISO 8601 UTC, microseconds).
     """
-    from astropy.time import Time, TimeDelta
+    from ..astrometry import utc_jd
+    from ..eop import utc_add_seconds, utc_isot  # astropy.time's results without its ~0.3 s import
+
+    headers = headers or {}
 
     entries = {e.position: e for e in manifest.frames}
     out = {}
     for frame in cycle.frames:
         if not frame.time_utc:
             continue
-        mid = Time(frame.time_utc.replace("Z", ""), format="isot", scale="utc")
-        mid.precision = 6
-        doc = {"mid_utc": mid.isot}
-        exposure_s = _exposure_s(entries[frame.position]) if frame.position in entries else None
+        mid = utc_jd(frame.time_utc)
+        doc = {"mid_utc": utc_isot(*mid)}
+        entry = entries.get(frame.position)
+        exposure_s = _exposure_s(entry, headers.get(frame.position)) if entry is not None else None
         if exposure_s is not None:
-            start = mid - TimeDelta(exposure_s / 2, format="sec")
-            start.precision = 6
-            doc.update(start_utc=start.isot, exposure_s=exposure_s)
+            doc.update(start_utc=utc_isot(*utc_add_seconds(*mid, -exposure_s / 2)), exposure_s=exposure_s)
         out[frame.position] = doc
     return out
 
@@ -105,8 +143,9 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[
         The measurements (a frame that could not be read or has no stars carries its ``failure``).
     manifest : dzc.io.manifest.Manifest
     io_stats : dict
-        ``detect_ms`` (detection time), ``n_images``, ``frame_times`` (per position: ``mid_utc``,
-        ``start_utc``, ``exposure_s`` where known).
+        ``detect_ms`` (reading and detection, summed over the images), ``frames_ms`` (the wall time of
+        reading all frames, the images on ``detect_workers`` threads), ``n_images``, ``frame_times``
+        (per position: ``mid_utc``, ``start_utc``, ``exposure_s`` where known).
 
     Raises
     ------
@@ -114,21 +153,33 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[
         For a malformed manifest or star list (one line, naming file and field).
     """
     manifest = path_or_manifest if isinstance(path_or_manifest, Manifest) else load_manifest(path_or_manifest)
-    frames = []
+    t0 = time.perf_counter()
+    images = [e for e in manifest.frames if e.image_path is not None]
+    n_workers = detect_workers(len(images))
+    frames, headers = [], {}
     detect_ms = 0.0
-    for entry in manifest.frames:
-        if entry.stars_path is not None:
-            xy, flux = read_star_csv(entry.stars_path)
-            frames.append(FrameInput(entry.position, entry.time_utc, entry.rotation_deg, xy, flux, entry.tilt_arcsec))
-        else:
-            frame, ms = _image_frame(entry, manifest)
-            detect_ms += ms
-            frames.append(frame)
-        if progress is not None:
-            progress(f"frame {entry.position}")
+    pool = ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="dzc-detect") if n_workers > 1 else None
+    # numpy and scipy release the GIL in their full-frame passes: the frames are read and detected
+    # concurrently, each on its own; the results are those of the serial loop, in order
+    detected = (pool.map if pool is not None else map)(lambda e: _image_frame(e, manifest), images)
+    try:
+        for entry in manifest.frames:
+            if entry.stars_path is not None:
+                xy, flux = read_star_csv(entry.stars_path)
+                frames.append(FrameInput(entry.position, entry.time_utc, entry.rotation_deg, xy, flux, entry.tilt_arcsec))
+            else:
+                frame, ms, headers[entry.position] = next(detected)
+                detect_ms += ms
+                frames.append(frame)
+            if progress is not None:
+                progress(f"frame {entry.position}")
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    images_ms = (time.perf_counter() - t0) * 1000
     cycle = CycleInput(manifest.site, manifest.camera, tuple(frames), manifest.catalog, manifest.anchors,
                        manifest.mag_limit, tilt_mode=manifest.tilt_mode,
                        inclinometer_sigma_arcsec=manifest.inclinometer_sigma_arcsec, parity=manifest.parity,
                        quality=manifest.quality)
-    return cycle, manifest, {"detect_ms": detect_ms, "n_images": sum(e.image_path is not None for e in manifest.frames),
-                             "frame_times": frame_times(cycle, manifest)}
+    return cycle, manifest, {"detect_ms": detect_ms, "frames_ms": images_ms, "detect_workers": n_workers,
+                             "n_images": len(images), "frame_times": frame_times(cycle, manifest, headers)}

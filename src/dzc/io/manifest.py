@@ -4,8 +4,9 @@
 
     {"site": {"lat_deg", "lon_deg", "height_m"},
      "camera": {"focal_length_mm", "pixel_size_um", "width_px", "height_px",
-                "inclinometer_angle_deg"?, "principal_point_px"?},
-     "catalog": "hip2" | "gaia-dr3",
+                "inclinometer_angle_deg"?, "principal_point_px"?,
+                "distortion"?: "camera-distortion.json" (dzc calibrate) | {"k1", "k2", "p1", "p2"}},
+     "catalog": "hip2" | "gaia-dr3" | NAME (imported: dzc catalog import) | "file.csv" (a catalog file),
      "mag_limit"?: float,
      "detection"?: {DetectionSettings fields},
      "frames": [{"position", "time_utc", "rotation_deg", "tilt_arcsec"?: [m, n], "exposure_s"?,
@@ -23,7 +24,8 @@ from pathlib import Path
 
 from ..astrometry import Site, TimeError, instant_from_iso
 from ..camera import CameraError, CameraModel
-from ..catalog import CATALOG_NAMES
+from .distortion import distortion_entry
+from ..catalog import CATALOG_NAMES, known_catalog, looks_like_path, resolve_catalog
 from ..detection.settings import DetectionSettings
 from .errors import InputError
 from .schema import check_consistency, check_schema, check_unknown_keys
@@ -194,9 +196,7 @@ def manifest_from_document(doc: dict, path: str | Path) -> Manifest:
     check_unknown_keys(path, doc)
     site = _site(path, doc)
     camera = _camera(path, doc)
-    catalog = doc.get("catalog", "hip2")
-    if not isinstance(catalog, str) or catalog not in CATALOG_NAMES:
-        raise InputError(path, f"unknown catalog {_short(catalog)} (choose {', '.join(CATALOG_NAMES)})", "catalog")
+    catalog = _catalog(path, doc.get("catalog", "hip2"))
     mag_limit = _number(path, doc, "mag_limit", "manifest", required=False)
     detection, detection_doc = detection_section(path, doc.get("detection"))
     frames = _frames(path, doc)
@@ -205,6 +205,19 @@ def manifest_from_document(doc: dict, path: str | Path) -> Manifest:
     check_schema(path, doc)
     return Manifest(path, site, camera, catalog, tuple(sorted(frames, key=lambda f: f.position)), anchors, mag_limit,
                     detection, detection_doc, **_tilt_settings(path, doc), **_quality_settings(path, doc))
+
+
+def _catalog(path: Path, catalog) -> str:
+    """A bundled or imported catalog's name, or a catalog file's path (relative to the manifest) made absolute."""
+    if isinstance(catalog, str) and catalog not in CATALOG_NAMES and looks_like_path(catalog):
+        file = resolve_catalog(catalog, path.parent)
+        if not Path(file).is_file():
+            raise InputError(path, f"catalog file {_short(catalog)} not found", "catalog")
+        return file
+    if not known_catalog(catalog):
+        raise InputError(path, f"unknown catalog {_short(catalog)} (choose {', '.join(CATALOG_NAMES)}, "
+                               f"an imported one (dzc catalog list) or a catalog file)", "catalog")
+    return catalog
 
 
 def _site(path: Path, doc: dict) -> Site:
@@ -241,6 +254,7 @@ def _camera(path: Path, doc: dict) -> CameraModel:
             height_px=int(height_px),
             principal_point_px=pp,
             inclinometer_angle_deg=_number(path, c, "inclinometer_angle_deg", "camera", required=False, default=0.0),
+            distortion=distortion_entry(path, c["distortion"], c) if c.get("distortion") is not None else None,
         )
     except CameraError as exc:
         raise InputError(path, str(exc).replace("camera ", "", 1), "camera") from None

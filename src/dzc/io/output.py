@@ -47,6 +47,8 @@ __all__ = ["OUTPUT_ENTRIES", "OutputBusy", "OutputError", "OutputFolder", "emit_
 #: What a dzc output folder may hold; a folder holding anything else is never replaced.
 OUTPUT_ENTRIES = frozenset({"result.json", "station.json", "frames", "wcs", "report.html", "plots",
                             "nights", "tables"})  # the last two: a campaign folder (dzc.report.night)
+#: Processes drawing one cycle's report figures (dzc.report.draw: a second one only while a core is idle).
+REPORT_JOBS = 2
 _STAGE_TAG = ".dzc-new-"
 _OLD_TAG = ".dzc-old-"
 
@@ -355,7 +357,7 @@ def _write_files(out_dir: Path, cycle, result, doc: dict, station_doc: dict | No
             from astropy.io import fits
 
             wcs = frame_wcs(fres.solution, cycle.camera, frame_tilt(fin, cycle.camera), instant_from_iso(fin.time_utc),
-                            cycle.site)
+                            getattr(getattr(result, "prior", None), "site", None) or cycle.site)  # its field's site
             header = wcs_header(wcs, {"DZC-POS": fin.position, "IMAGEW": cycle.camera.width_px,
                                       "IMAGEH": cycle.camera.height_px})
             known = times.get(fin.position, {})
@@ -381,8 +383,10 @@ def write_outputs(out_dir: str | os.PathLike, cycle, result, doc: dict, station_
 
     Parameters
     ----------
-    report : bool
-        Also draw the report (``report.html``, ``plots/``) before the folder is swapped in.
+    report : bool or str
+        Also draw the report (``report.html``, ``plots/``) before the folder is swapped in: a level of
+        :mod:`dzc.report.draw` (``none``, ``summary``, ``full``; True is ``full``), its per-frame
+        figures in up to two processes.
     inputs : iterable of path-like
         The cycle's input files (manifest, star lists, images): a folder holding one is refused.
     folder : OutputFolder, optional
@@ -397,7 +401,8 @@ def write_outputs(out_dir: str | os.PathLike, cycle, result, doc: dict, station_
     held: list = []
 
     def fill(staging: Path) -> None:
-        held.extend(write_cycle_folder(staging, cycle, result, doc, station_doc, write_wcs, report=report))
+        held.extend(write_cycle_folder(staging, cycle, result, doc, station_doc, write_wcs, report=report,
+                                       report_jobs=REPORT_JOBS))
 
     own = folder is None
     target = OutputFolder(out_dir, inputs) if own else folder
@@ -416,20 +421,23 @@ def write_outputs(out_dir: str | os.PathLike, cycle, result, doc: dict, station_
 
 
 def write_cycle_folder(folder: Path, cycle, result, doc: dict, station_doc: dict | None = None,
-                       write_wcs: bool = True, report: bool = False) -> list:
+                       write_wcs: bool = True, report: bool | str = False, report_jobs: int = 1) -> list:
     """The files of one cycle (and its report) into ``folder``, a part of a staging folder.
 
-    Returns the warnings of plots that could not be drawn, held (:func:`emit_warnings`) until the
-    folder is in place, so that a failed write (full disk: every plot fails) stays one line.
+    ``report``: the report level (``none``, ``summary``, ``full``; True is ``full``, False ``none``);
+    ``report_jobs``: processes drawing its per-frame figures. Returns the warnings of plots that
+    could not be drawn, held (:func:`emit_warnings`) until the folder is in place, so that a failed
+    write (full disk: every plot fails) stays one line.
     """
     _write_files(Path(folder), cycle, result, doc, station_doc, write_wcs)
-    if not report:
-        return []
+    level = "full" if report is True else (report or "none")
+    if level == "none":
+        return []  # matplotlib is never imported then
     from ..report import write_report
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        write_report(folder, doc, strict_io=True)
+        write_report(folder, doc, strict_io=True, level=level, jobs=report_jobs)
     return list(caught)
 
 
@@ -445,6 +453,6 @@ def rebuild_report(out_dir: str | os.PathLike) -> Path:
 
     with OutputFolder(out_dir) as target:
         keep = [e for e in os.listdir(target.path) if e not in (REPORT_NAME, "plots")]
-        target.write(lambda staging: write_report(staging, load_result(staging), strict_io=True), carry=keep,
-                     check=False)
+        target.write(lambda staging: write_report(staging, load_result(staging), strict_io=True, jobs=REPORT_JOBS),
+                     carry=keep, check=False)
     return Path(out_dir) / REPORT_NAME

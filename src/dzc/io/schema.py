@@ -56,8 +56,17 @@ def _unknown_key_errors(doc: dict):
     )
 
 
+def _certainly_valid(doc: dict) -> bool:
+    """A valid manifest proven so without jsonschema (its import costs ~0.1 s of start-up)."""
+    from .schema_fast import verdict
+
+    return verdict(manifest_schema(), doc) is True
+
+
 def check_unknown_keys(path, doc: dict) -> None:
     """Raise InputError for the first key the schema does not know, naming the closest known one."""
+    if _certainly_valid(doc):
+        return
     for error in _unknown_key_errors(doc):
         known = sorted(error.schema.get("properties", {}))
         unknown = sorted(set(error.instance) - set(known))
@@ -72,6 +81,8 @@ def check_unknown_keys(path, doc: dict) -> None:
 
 def check_schema(path, doc: dict) -> None:
     """Raise InputError for the first remaining schema violation (field path and the schema's reason)."""
+    if _certainly_valid(doc):
+        return
     errors = sorted(_validator().iter_errors(doc), key=lambda e: [str(p) for p in e.absolute_path])
     if errors:
         e = errors[0]

@@ -71,9 +71,13 @@ Modelled and not modelled
   (``astrom["v"]``, ``diurab = 0``); switching it off
   (``Corrections(diurnal_aberration=False)``) redoes the ICRS-GCRS step with
   the observer's velocity set to zero (:func:`dzc.astrometry.astrom_for`).
+* Lens distortion (Brown-Conrady k1, k2, p1, p2, fixed to the camera): the
+  camera's stored one undistorts the measured pixels first; without one it is
+  fitted to the converged frames' stars (:mod:`dzc.positioning.distortion`),
+  and where significant the pixels are undistorted and the iteration rerun.
 * Not modelled: anomalous and lateral refraction (tilted air layers shift the
   zenith directly), seeing beyond what the residuals show, optical distortion
-  beyond affine, inclinometer scale errors and zero drift within a cycle,
+  beyond the Brown-Conrady terms, inclinometer scale errors and zero drift within a cycle,
   flexure that depends on orientation, time-tag (clock) errors (15"/s in
   longitude), catalog systematics. Refraction is not computed (the observed
   places have zero pressure) because its zenith part is a scale.

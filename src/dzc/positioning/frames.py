@@ -15,7 +15,7 @@ from ..astrometry import Corrections, Instant, Site, TimeError, astrom_for, inst
 from ..camera import inclinometer_to_tilt, level_pixels
 from ..catalog import Catalog
 from ..identification.transform import AFFINE_PARAMS, affine_batch, residual_rms
-from ..units import ARCSEC
+from ..units import ARCSEC, MAS
 from .results import FramePosition, PositioningConfig
 
 _LN4 = 2.0 * np.log(2.0)  # median of a chi-square with 2 degrees of freedom
@@ -48,6 +48,9 @@ class PreparedFrames:
     star_frame: np.ndarray
     star_slot: np.ndarray
     ids: np.ndarray | None = None  # (F, S) catalog ids (0 where padded)
+    #: (F, S) per-axis position error (rad) of stars without a known proper motion at the frame's epoch
+    #: (``pm_sigma_mas_yr`` times the years from the catalog epoch), 0 for the others
+    epoch_sigma_rad: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -108,7 +111,9 @@ def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
             t1, t2 = inclinometer_to_tilt(frame.tilt_arcsec[0], frame.tilt_arcsec[1], camera.inclinometer_angle_deg)
             tilt = (t1 / ARCSEC, t2 / ARCSEC)
         ra, dec, px = propagate(catalog.stars[cat], catalog.epoch_jyear, instant.jyear)
-        rows.append((frame.position, instant, xy, ra, dec, px, tilt, ids[det]))
+        years = abs(instant.jyear - catalog.epoch_jyear)
+        ep_sig = np.where(catalog.pm_known(cat), 0.0, config.quality.pm_sigma_mas_yr * years * MAS)
+        rows.append((frame.position, instant, xy, ra, dec, px, tilt, ids[det], ep_sig))
     n_frames = len(rows)
     n_max = max((len(r[2]) for r in rows), default=0)
     valid = np.zeros((n_frames, n_max), bool)
@@ -117,15 +122,16 @@ def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
     dec = np.zeros((n_frames, n_max))
     px = np.zeros((n_frames, n_max))
     star_ids = np.zeros((n_frames, n_max), np.int64)
-    for k, (_p, _i, xy, r, d, p, _t, sid) in enumerate(rows):
+    ep_sigma = np.zeros((n_frames, n_max))
+    for k, (_p, _i, xy, r, d, p, _t, sid, es) in enumerate(rows):
         n = len(xy)
         valid[k, :n] = True
-        xy_px[k, :n], ra[k, :n], dec[k, :n], px[k, :n], star_ids[k, :n] = xy, r, d, p, sid
+        xy_px[k, :n], ra[k, :n], dec[k, :n], px[k, :n], star_ids[k, :n], ep_sigma[k, :n] = xy, r, d, p, sid, es
     star_frame, star_slot = np.nonzero(valid)
     prepared = PreparedFrames(
         positions=np.array([r[0] for r in rows], int), instants=tuple(r[1] for r in rows), valid=valid,
         xy_px=xy_px, ra_rad=ra, dec_rad=dec, parallax_arcsec=px, tilt_arcsec=tuple(r[6] for r in rows),
-        star_frame=star_frame, star_slot=star_slot, ids=star_ids)
+        star_frame=star_frame, star_slot=star_slot, ids=star_ids, epoch_sigma_rad=ep_sigma)
     return prepared, skipped
 
 
@@ -172,29 +178,57 @@ class FrameFits:
     cov_rad2: np.ndarray
 
 
+def _epoch_variance_px2(prep: PreparedFrames, focal_length_px: float) -> np.ndarray | None:
+    """(F, S) pixel variance of the unknown motion of stars without proper motion, in frames that mix
+    them with stars that have one (0 elsewhere); None when no frame mixes them."""
+    if prep.epoch_sigma_rad is None:
+        return None
+    unknown = prep.valid & (prep.epoch_sigma_rad > 0)
+    known = prep.valid & ~unknown
+    mixed = unknown.any(axis=1) & (known.sum(axis=1) >= 4)
+    if not mixed.any():
+        return None
+    return np.where(mixed[:, None] & unknown, (prep.epoch_sigma_rad * focal_length_px) ** 2, 0.0)
+
+
+def _robust_sigma2(r2: np.ndarray, use: np.ndarray) -> np.ndarray:
+    """Per-axis residual variance of each frame on a robust scale, from the stars ``use`` (F, S)."""
+    n = use.sum(axis=1)
+    with warnings.catch_warnings():  # a frame with no star kept: NaN, handled below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(np.where(use, r2, np.nan), axis=1)
+    # residuals of kept stars shrink by 1 - 3/n on average
+    sig2 = np.nan_to_num(med) / _LN4 / np.clip(1.0 - 3.0 / np.maximum(n, 4), 0.25, 1.0)
+    return np.maximum(sig2, _MIN_SIGMA_PX**2)
+
+
 def fit_frames(XY: np.ndarray, xy: np.ndarray, prep: PreparedFrames, principal_px: np.ndarray,
                focal_length_px: float, config: PositioningConfig) -> FrameFits:
     """Affine fit of each frame (tangent-plane ``XY`` -> level pixels ``xy``, both (F, S, 2)) with
-    iterative clipping of stars on a robust scale, then the zenith."""
+    iterative clipping of stars on a robust scale, then the zenith.
+
+    In a frame that mixes stars with and without known proper motions, the latter carry the
+    variance of their unknown motion (``prep.epoch_sigma_rad``) besides the frame's centroid
+    scatter: they are weighted down by ``sigma^2 / (sigma^2 + epoch^2)`` and clipped on that
+    wider scale. Frames of one kind are fitted with equal weights.
+    """
     valid = prep.valid
     keep = valid.copy()
+    extra = _epoch_variance_px2(prep, focal_length_px)
+    weight = keep.astype(float)
     for _round in range(config.max_clip_rounds):
-        coef, inv_normal, center, good, design = affine_batch(XY, xy, keep.astype(float))
+        coef, inv_normal, center, good, design = affine_batch(XY, xy, weight)
         resid = xy - design @ coef
         r2 = np.sum(resid**2, axis=-1)
-        n = keep.sum(axis=1)
-        with warnings.catch_warnings():  # a frame with no star kept: NaN, handled below
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(np.where(keep, r2, np.nan), axis=1)
-        # per-axis variance on a robust scale; residuals of kept stars shrink by 1 - 3/n on average
-        sig2 = np.nan_to_num(med) / _LN4 / np.clip(1.0 - 3.0 / np.maximum(n, 4), 0.25, 1.0)
-        sig2 = np.maximum(sig2, _MIN_SIGMA_PX**2)
-        new = valid & (r2 <= config.star_clip_sigma**2 * sig2[:, None])
-        if np.array_equal(new, keep):
+        sig2 = _robust_sigma2(r2, keep & (extra == 0) if extra is not None else keep)
+        total = sig2[:, None] if extra is None else sig2[:, None] + extra
+        new = valid & (r2 <= config.star_clip_sigma**2 * total)
+        new_weight = new * (sig2[:, None] / total)
+        if np.array_equal(new, keep) and np.allclose(new_weight, weight, rtol=1e-3, atol=0.0):
             break
-        keep = new
+        keep, weight = new, new_weight
     else:
-        coef, inv_normal, center, good, design = affine_batch(XY, xy, keep.astype(float))
+        coef, inv_normal, center, good, design = affine_batch(XY, xy, weight)
         resid = xy - design @ coef
         r2 = np.sum(resid**2, axis=-1)
     n = keep.sum(axis=1)
@@ -209,7 +243,7 @@ def fit_frames(XY: np.ndarray, xy: np.ndarray, prep: PreparedFrames, principal_p
     zen_XY = np.einsum("fij,fj->fi", minv, principal_px[None, :] - offset)
     sum_r2 = np.sum(np.where(keep, r2, 0.0), axis=1)
     dof = np.maximum(2 * n - 6, 1)
-    sigma2 = sum_r2 / dof  # per-axis variance of a star's pixel
+    sigma2 = np.sum(weight * r2, axis=1) / dof  # per-axis variance of a star's pixel of weight 1
     rms = residual_rms(sum_r2, n, AFFINE_PARAMS)
     a = np.concatenate([zen_XY - center, np.ones((len(n), 1))], axis=1)
     q = np.einsum("fi,fij,fj->f", a, inv_normal, a)  # variance factor of the fitted pixel at the zenith

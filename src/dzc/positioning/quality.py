@@ -22,7 +22,10 @@ that are a little too small do not raise alarms):
 And direct checks: the reduced chi-square, the deflection against a plausible
 bound (the site or the clock), repeated frame times (a stuck clock), frames
 without a tilt reading, the image parity against the camera description, a
-catalog without proper motions, and an offset the turns cannot separate.
+catalog without proper motions, and an offset the turns cannot separate. A prior
+that failed (no frame identified about the manifest's zenith, the cycle solved from
+frames identified lost-in-space) is the ``prior`` warning of
+:mod:`dzc.positioning.diagnosis`, first in the order: the site or the clock.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from dataclasses import dataclass
 from itertools import combinations
 
 import numpy as np
-from scipy.stats import chi2 as _chi2
+from scipy.special import chdtri as _chdtri  # chi2.isf without importing scipy.stats (~0.3 s at start-up)
 
 from ..numbers import json_number as _num
 
@@ -86,7 +89,7 @@ class QualityWarning:
 
 
 #: order of the warnings: the most specific cause first (the first line of a suspect run names it)
-_ORDER = ("parity", "clock", "tilt_missing", "tilt", "drift", "groups", "offset", "deflection", "catalog", "chi2")
+_ORDER = ("prior", "parity", "clock", "tilt_missing", "tilt", "drift", "groups", "offset", "deflection", "catalog", "chi2")
 
 
 @dataclass(frozen=True)
@@ -159,7 +162,7 @@ def _extension_test(diag: CycleDiagnostics, extra: np.ndarray, mask: np.ndarray)
     full_prior = None if prior is None else np.pad(prior, ((0, q), (0, q)))
     x, inv, chi_ext = _wls(y, W, np.concatenate([A0, X], axis=2), full_prior)
     scale = max(1.0, chi_ext / dof)
-    ratio = (chi_base - chi_ext) / scale / _chi2.isf(_P_ALARM, q)
+    ratio = (chi_base - chi_ext) / scale / _chdtri(q, _P_ALARM)
     return ratio, x[-q:], inv[-q:, -q:] * scale, chi_ext / dof
 
 
@@ -327,7 +330,7 @@ def _gate_chi2(chi2: float, dof: int, limits: QualityLimits, tilt_mode: str) -> 
     if dof < 2 or tilt_mode == "none":  # without inclinometer the tilt scatter is expected (and in the sigmas)
         return []
     red = chi2 / dof
-    if not red > max(limits.max_reduced_chi2, _chi2.isf(_P_ALARM, dof) / dof):
+    if not red > max(limits.max_reduced_chi2, _chdtri(dof, _P_ALARM) / dof):
         return []
     return [QualityWarning(
         "chi2", f"reduced chi-square {red:.3g} > {limits.max_reduced_chi2:g}: the frames disagree far beyond their "

@@ -49,6 +49,9 @@ class PositioningConfig:
         honest when the turns separate the offset only weakly (a half cycle).
     quality : QualityLimits
         Thresholds of the quality gates (:mod:`dzc.positioning.quality`); a cycle's own ``quality`` overrides.
+    fit_distortion : bool
+        Fit the lens distortion from the cycle's stars (:mod:`dzc.positioning.distortion`) when the camera
+        has none stored, and apply it where significant.
     """
 
     corrections: Corrections = Corrections()
@@ -65,6 +68,7 @@ class PositioningConfig:
     inclinometer_sigma_arcsec: float = 0.0
     offset_prior_px: float = 50.0
     quality: QualityLimits = QualityLimits()
+    fit_distortion: bool = True
 
     def __post_init__(self) -> None:
         checks = [
@@ -237,6 +241,8 @@ class StationResult:
         taken as exact: those of Phi and Lambda cos phi)
     quality : ``"ok"`` or ``"suspect"`` (some quality gate fired)
     warnings : the gates that fired, most specific cause first
+    distortion : :class:`dzc.positioning.distortion.DistortionFit` or None
+        The lens distortion applied (fitted with sigmas, or the camera's calibration) or why none was.
     """
 
     lat_deg: float
@@ -270,6 +276,7 @@ class StationResult:
     xi_eta_correlation: float = math.nan
     quality: str = "ok"
     warnings: tuple[QualityWarning, ...] = ()
+    distortion: object | None = None  # a dzc.positioning.distortion.DistortionFit (None: not fitted)
 
     def __bool__(self) -> bool:
         return True
@@ -317,6 +324,7 @@ class StationResult:
             "xi_eta_correlation": _num(self.xi_eta_correlation, 4),
             "geodetic": {"lat_deg": _num(self.geodetic_lat_deg, 10), "lon_deg": _num(self.geodetic_lon_deg, 10)},
             "offset": self.offset.to_document(),
+            "distortion": self.distortion.to_document() if self.distortion is not None else None,
             "outliers": [int(p) for p in self.outliers],
             "iterations": int(self.iterations),
             "converged": bool(self.converged),

@@ -11,9 +11,11 @@ import numpy as np
 from ..astrometry import Site
 from ..catalog import Catalog, load_catalog
 from ..units import ARCSEC, MAS
+from .distortion import calibration_fit, fit_distortion, undistort_prepared
 from .frames import FrameFits, fit_frames, observed_tangent, prepare_frames
 from .geometry import enu_basis_itrs, tangent_to_latlon, wrap_deg
 from . import quality as Q
+from .diagnosis import prior_warnings
 from .quality import CycleDiagnostics
 from .results import FramePosition, OffsetEstimate, PositioningConfig, PositioningFailure, StationResult
 
@@ -209,6 +211,9 @@ def position_cycle(cycle: "CycleInput", result: "CycleResult", config: Positioni
         per-frame zeniths and residuals, the estimated offset and the outliers.
         ``quality`` ("ok" / "suspect") and ``warnings``: the gates of
         :mod:`dzc.positioning.quality` with the likely cause of each.
+        ``distortion``: the lens distortion (:mod:`dzc.positioning.distortion`): the camera's stored
+        one, applied first, or (``config.fit_distortion``) the one fitted to the converged frames'
+        stars, applied with the iteration rerun where significant.
     PositioningFailure
         Falsy, with the reason, when fewer than ``config.min_frames`` frames
         give a zenith.
@@ -227,17 +232,47 @@ def position_cycle(cycle: "CycleInput", result: "CycleResult", config: Positioni
 
     if len(prep) < config.min_frames:
         return failure(f"only {len(prep)} frames with identified stars (need {config.min_frames})")
-    trial = cycle.site
-    f_level = f  # focal length of the tilt correction: the fitted one after the first pass
+    lens = None
+    if camera.distortion:  # a stored calibration: the measured pixels are undistorted first
+        prep, lens = undistort_prepared(prep, camera.distortion, camera), calibration_fit(camera)
+    # the first trial station: the manifest's site, or the zenith seen when the prior failed (diagnosis.py)
+    done = _converge(cycle, prep, getattr(getattr(result, "prior", None), "site", None) or cycle.site, f, config)
+    if isinstance(done, dict):
+        return failure(f"only {len(prep) - len(done)} frames could be fitted (need {config.min_frames})", done)
+    if lens is None and config.fit_distortion:  # the lens, fitted from the converged frames' stars
+        fits, XY, run = done[0], done[2], done[3]
+        # every identified star: the frames' clipping saw the distortion as noise and would bias it
+        lens = fit_distortion(XY, prep.xy_px, prep.valid & fits.ok[:, None], prep.tilt_arcsec, camera, run.f_fit)
+        if lens:
+            prep = undistort_prepared(prep, lens.distortion, camera)
+            done = _converge(cycle, prep, run.station, f, config, run.f_fit)
+            if isinstance(done, dict):
+                return failure(f"only {len(prep) - len(done)} frames could be fitted (need {config.min_frames})",
+                               done)
+    fits, cfit, XY, run = done
+    diag = _diagnostics(prep, fits, cfit, fit_frames(XY, prep.xy_px, prep, pp, f, config), f, config)
+    cov_offset, cov_epoch, extra_warnings = _extra_covariance(cycle, catalog, prep, diag, f, config)
+    station = _station(cycle, config, prep, skipped, fits, cfit, run, cov_offset + cov_epoch)
+    station = replace(station, distortion=lens)
+    return _assess(cycle, result, station, cfit, diag, config, cov_offset, extra_warnings)
+
+
+def _converge(cycle, prep, trial: Site, f: float, config: PositioningConfig, f_level: float | None = None):
+    """The trial-station iteration: ``(fits, cycle fit, XY, _Iteration)``, or the frames that could not be fitted.
+
+    ``f_level`` is the focal length of the tilt correction (default the nominal ``f``: the fitted one
+    after the first pass).
+    """
+    pp = cycle.camera.principal_px
+    f_level = f if f_level is None else f_level
     converged, change_mas, iterations = False, float("nan"), 0
     for iterations in range(1, config.max_iterations + 1):
         basis = enu_basis_itrs(trial.lat_rad, trial.lon_rad)
         XY = observed_tangent(prep, trial, config.corrections, f)
         fits = fit_frames(XY, prep.level_px(f_level, pp), prep, pp, f, config)
         if fits.ok.sum() < config.min_frames:
-            bad = {int(p): FramePosition(int(p), "skipped", r) for p, r, o in
-                   zip(prep.positions, fits.reason, fits.ok) if not o}
-            return failure(f"only {int(fits.ok.sum())} frames could be fitted (need {config.min_frames})", bad)
+            return {int(p): FramePosition(int(p), "skipped", r) for p, r, o in
+                    zip(prep.positions, fits.reason, fits.ok) if not o}
         cfit = combine_frames(fits, f, config)
         f_level = f * float(np.median(np.sqrt(np.abs(np.linalg.det(fits.matrix[fits.ok])))))
         d_rad = cfit.x[:2] * ARCSEC
@@ -247,11 +282,7 @@ def position_cycle(cycle: "CycleInput", result: "CycleResult", config: Positioni
         if change_mas < config.convergence_mas:
             converged = True
             break
-    diag = _diagnostics(prep, fits, cfit, fit_frames(XY, prep.xy_px, prep, pp, f, config), f, config)
-    cov_offset, cov_epoch, extra_warnings = _extra_covariance(cycle, catalog, prep, diag, f, config)
-    run = _Iteration(fit_basis, trial, iterations, converged, change_mas, f_level)
-    station = _station(cycle, config, prep, skipped, fits, cfit, run, cov_offset + cov_epoch)
-    return _assess(cycle, result, station, cfit, diag, config, cov_offset, extra_warnings)
+    return fits, cfit, XY, _Iteration(fit_basis, trial, iterations, converged, change_mas, f_level)
 
 
 def _cycle_config(cycle, config: PositioningConfig) -> PositioningConfig:
@@ -319,6 +350,7 @@ def _assess(cycle, result, station: StationResult, cfit: CycleFit, diag: CycleDi
     parity = result.model.parity if getattr(result, "model", None) is not None else None
     warnings = list(warnings) + Q.station_gates(cycle, station, parity, limits)
     warnings += Q.model_gates(diag, limits, getattr(cycle, "tilt_mode", "inclinometer"))
+    warnings += prior_warnings(getattr(result, "prior", None), station)  # a prior that failed: site or clock
     used = diag.used
     if used.any():  # the offset's part of the station sigma: the same frames with the offset known
         known = np.linalg.inv(np.linalg.inv(diag.C[used]).sum(axis=0)) * cfit.scale2

@@ -3,6 +3,11 @@
     from dzc.report import write_report, report_from_dir
     write_report("results/", doc)        # doc: the dict that ``dzc solve --out results/`` wrote
     report_from_dir("results/")          # re-reads results/result.json (what ``dzc report DIR`` does)
+    write_report("results/", doc, level="summary")   # the station and residual figures only
+
+Levels (``LEVELS``, :mod:`dzc.report.draw`): ``full`` draws every frame's figures, ``summary``
+only the station's and the cycle's refit residuals (every table either way); ``none`` is no
+report.  Importing this package imports no matplotlib; drawing a figure does.
 
 Optional blocks used when present: ``camera`` (sensor size, default 4096 x 4096),
 ``comparison`` (the same cycle in another mode, for the identification-cost table) and
@@ -14,9 +19,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from .draw import LEVELS, resolve_level
 from .html import REPORT_NAME, render_html, write_report
 
-__all__ = ["write_report", "report_from_dir", "load_result", "render_html", "REPORT_NAME"]
+__all__ = ["write_report", "report_from_dir", "load_result", "render_html", "REPORT_NAME", "LEVELS",
+           "resolve_level"]
 
 
 def load_result(out_dir) -> dict:

@@ -1,5 +1,9 @@
 """A self-contained HTML report of a solved cycle: DIR/report.html and PNGs under DIR/plots/.
 
+What figures it holds depends on the report level (:mod:`dzc.report.draw`): ``full`` every
+frame's, ``summary`` the station and the cycle's refit residuals only (every table either way).
+This module imports no matplotlib: the figures are drawn by :func:`dzc.report.draw.draw_figures`.
+
 Offline: no scripts, no web fonts, no CDN; small CSS inline; images by relative links.
 Every file is written atomically (temporary file in the same folder, then ``os.replace``),
 the PNGs first and report.html last, so an interrupted run leaves the previous report (or
@@ -16,10 +20,9 @@ from pathlib import Path
 from urllib.parse import quote
 
 from ..angles import UNICODE, format_dms
-from . import plots as P
+from . import _geometry as P
 from ._files import atomic_write_text
-
-PLOTS_DIR = "plots"
+from .draw import PLOTS_DIR, draw_figures, frame_label, resolve_level
 REPORT_NAME = "report.html"
 
 CSS = """
@@ -82,12 +85,7 @@ def dms(deg, digits: int = 3, signs: str = "+-") -> str:
     return format_dms(deg, digits, signs, UNICODE)
 
 
-def _frame_label(fr: dict, i: int) -> str:
-    pos = fr.get("position")
-    if isinstance(pos, int) and not isinstance(pos, bool):
-        return f"{pos:02d}"
-    s = "".join(ch for ch in str(pos) if ch.isalnum() or ch in "-_")[:20]
-    return s or f"idx{i:02d}"
+_frame_label = frame_label
 
 
 def _is_anchor_frame(doc: dict, fr: dict) -> bool:
@@ -353,15 +351,25 @@ def _gallery_section(doc: dict, figs: dict, problems: dict) -> str:
     return "".join(out)
 
 
-def render_html(doc: dict, figs: dict, problems: dict | None = None) -> str:
-    """The report page; ``figs`` maps plot keys to paths relative to the report."""
+def _gallery_note(doc: dict) -> str:
+    """In place of the gallery at report level ``summary``."""
+    n = len(doc.get("frames") or [])
+    return ('<h2 id="gallery">Frames one by one</h2>'
+            f'<p class="note">Report level <b>summary</b>: the {n} frames\' own figures (detections, common stars) '
+            "are not drawn; the tables above hold their numbers. <code>dzc report DIR</code> draws them "
+            "(level full), as does <code>dzc solve --report full</code>.</p>")
+
+
+def render_html(doc: dict, figs: dict, problems: dict | None = None, level: str = "full") -> str:
+    """The report page; ``figs`` maps plot keys to paths relative to the report; at ``level``
+    ``summary`` the frames' gallery says how to draw it instead."""
     problems = problems or {}
     nav = ('<nav><a href="#station">station</a><a href="#frames">frames</a><a href="#common">common stars</a>'
            '<a href="#cost">identification cost</a><a href="#reduction">reduction</a>'
            '<a href="#gallery">frame plots</a></nav>')
     body = "".join([_header(doc), _quality_section(doc), nav, _station_section(doc, figs.get("station"), problems), _summary_section(doc),
                     _common_table_section(doc), _cost_section(doc), _model_section(doc, figs.get("residuals"), problems),
-                    _gallery_section(doc, figs, problems)])
+                    _gallery_section(doc, figs, problems) if level == "full" else _gallery_note(doc)])
     title = f"DZC report — {doc.get('manifest', 'cycle')}"
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
             f'<meta name="viewport" content="width=device-width, initial-scale=1">'
@@ -369,37 +377,21 @@ def render_html(doc: dict, figs: dict, problems: dict | None = None) -> str:
 
 
 # --------------------------------------------------------------------------- driver
-def write_report(out_dir, doc: dict, *, strict_io: bool = False) -> Path:
-    """Draw the plots into ``out_dir/plots/`` and write ``out_dir/report.html``; returns its path.
+def write_report(out_dir, doc: dict, *, strict_io: bool = False, level: str = "full", jobs: int = 1) -> Path:
+    """Draw the plots of ``level`` into ``out_dir/plots/`` and write ``out_dir/report.html``; returns its path.
 
+    ``level``: ``full`` (every figure) or ``summary`` (the station and the refit residuals, no
+    per-frame figures; :mod:`dzc.report.draw`); ``jobs``: processes drawing the per-frame figures.
     A plot that cannot be drawn is reported in the page (and as a warning) instead of
     stopping the report; failed frames are shown with their reason. With ``strict_io`` a
     plot that cannot be *written* (``OSError``: full or read-only disk) stops the report:
     ``dzc solve --out`` then writes no folder at all rather than one missing plots."""
+    level = resolve_level(level)
+    if level == "none":
+        raise ValueError("report level none: no report to write")
     out = Path(out_dir)
-    pdir = out / PLOTS_DIR
-    pdir.mkdir(parents=True, exist_ok=True)
-    camera = P.camera_size(doc)
-    figs: dict = {}
-    problems: dict = {}
-
-    def draw(key, fn, arg, name, **kw):
-        try:
-            fn(arg, pdir / name, **kw)
-            figs[key] = f"{PLOTS_DIR}/{name}"
-        except Exception as exc:  # one bad plot must not cost the whole report
-            if strict_io and isinstance(exc, OSError):
-                raise
-            problems[key] = f"{type(exc).__name__}: {exc}"
-            warnings.warn(f"dzc report: plot {name} failed: {exc}", RuntimeWarning, stacklevel=3)
-
-    for i, fr in enumerate(doc.get("frames") or []):
-        lab = _frame_label(fr, i)
-        draw(("frame", lab), P.plot_frame, fr, f"frame_{lab}.png", camera=camera)
-        if fr.get("common_stars"):
-            draw(("common", lab), P.plot_common, fr, f"common_{lab}.png", camera=camera)
-    if P.residual_frames(doc):
-        draw("residuals", P.plot_residuals, doc, "residuals.png")
-    if isinstance(doc.get("station"), dict):
-        draw("station", P.plot_station, doc, "station.png")
-    return atomic_write_text(out / REPORT_NAME, render_html(doc, figs, problems))
+    (out / PLOTS_DIR).mkdir(parents=True, exist_ok=True)
+    figs, problems, failed = draw_figures(doc, out, level, strict_io=strict_io, jobs=jobs)
+    for name, reason in failed:
+        warnings.warn(f"dzc report: plot {name} failed: {reason}", RuntimeWarning, stacklevel=2)
+    return atomic_write_text(out / REPORT_NAME, render_html(doc, figs, problems, level))

@@ -114,7 +114,7 @@ def plot_night_series(night: NightResult, path, dpi: int = 100) -> Path:
     axes[0, 0].legend(fontsize=7, loc="best", ncol=2)
     fig.suptitle(f"{night.station}, night of {night.night}: {night.n_cycles} cycles used, "
                  f"{len(night.rejected)} rejected", fontsize=11)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.08, right=0.985, bottom=0.09, top=0.89, wspace=0.22, hspace=0.22)  # fixed: no layout pass
     return _finish(fig, path, dpi)
 
 
@@ -150,7 +150,7 @@ def plot_allan(night: NightResult, path, dpi: int = 100) -> Path:
     ax.grid(alpha=0.3, which="both")
     if drew:
         ax.legend(fontsize=7)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.14, right=0.97, bottom=0.12, top=0.91)  # fixed margins: no layout pass
     return _finish(fig, path, dpi)
 
 
@@ -208,7 +208,7 @@ def plot_deflection_map(nights: list[NightResult], path, dpi: int = 100) -> Path
     ax.set_title("deflection of the vertical: arrow = (eta east, xi north), station mean; faint: each night",
                  fontsize=9)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.11, right=0.97, bottom=0.1, top=0.93)  # fixed margins: no layout pass
     return _finish(fig, path, dpi)
 
 

@@ -10,7 +10,9 @@ Truth model of frame k (all rotations are exact, no small-angle shortcuts):
   ``beta_k = -parity * rotation_deg_k`` so that the sky image turns by
   +rotation in pixel coordinates (conventions.md);
 * pixel = principal point - f (s_x, parity * s_y) / s_z for the camera-frame
-  direction s (inverted image, mirrored readout for parity -1);
+  direction s (inverted image, mirrored readout for parity -1), then the lens
+  distortion of the spec (:class:`dzc.camera.Distortion` about the true principal
+  point, in readout pixels);
 * inclinometer readings: seed eq. 8 inverted from the elevations of the pixel
   axes, plus zero offsets and reading noise.
 """
@@ -25,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..astrometry import Site, instant_from_iso, observed_enu, zenith_icrs
-from ..camera import CameraModel, rotation_about, tilt_to_inclinometer
+from ..camera import CameraModel, Distortion, corner_radius_px, distort_pixels, rotation_about, tilt_to_inclinometer
 from ..catalog import load_catalog
 from ..units import ARCSEC, DEG
 
@@ -76,6 +78,8 @@ class CycleSpec:
     catalog: str = "hip2"
     anchors: tuple[int, ...] | None = None
     seed: int = 0
+    distortion: tuple[float, ...] = ()  # true lens distortion (k1, k2[, p1, p2]) about the true principal point
+    distortion_corner_px: float = 0.0  # or: a radial k1 moving the farthest corner by this (pixels, outward > 0)
 
     def rotations(self) -> list[float]:
         return list(self.rotations_deg) if self.rotations_deg is not None else seed_schedule(self.n_frames)
@@ -94,7 +98,7 @@ class SimFrame:
     true_id: np.ndarray  # catalog id per detection, 0 for a false detection
     true_xy_px: np.ndarray  # noise-free positions (NaN for false detections)
     true_mag: np.ndarray
-    theta_rad: tuple[float, float]  # true elevations of the pixel axes
+    theta_rad: tuple[float, float]  # true elevations of the pixel axes (true_xy_px: distorted by the lens)
     rotation_pixel_px: np.ndarray  # image of the rotation axis in raw pixels (tilt-corrected: the principal point)
 
 
@@ -107,6 +111,7 @@ class SimCycle:
     true_principal_px: np.ndarray
     true_site: Site  # astronomical
     manifest_site: Site  # geodetic (GNSS) or perturbed prior
+    true_distortion: Distortion | None = None  # the lens's (about the true principal point, true focal length)
 
     def manifest(self, star_files: list[str] | None = None) -> dict:
         cam = {
@@ -147,6 +152,7 @@ class SimCycle:
             "deflection_arcsec": list(self.spec.deflection_arcsec),
             "focal_length_px": self.true_focal_length_px,
             "principal_px": self.true_principal_px.tolist(),
+            "distortion": self.true_distortion.to_document() if self.true_distortion else None,
             "spec": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self.spec).items()},
             "frames": [
                 {
@@ -200,6 +206,7 @@ class _Truth:
     pp_true: np.ndarray
     colli: np.ndarray
     rotations: list
+    distortion: Distortion | None = None
 
 
 def simulate_cycle(spec: CycleSpec) -> SimCycle:
@@ -235,10 +242,23 @@ def simulate_cycle(spec: CycleSpec) -> SimCycle:
     rotations = spec.rotations()
     if len(rotations) != spec.n_frames:
         raise ValueError(f"{len(rotations)} rotation angles for {spec.n_frames} frames")
-    truth = _Truth(catalog, true_site, camera, f_true, pp_true, _small_turn(spec.collimation_arcsec), rotations)
+    lens = _true_distortion(spec, camera, f_true, pp_true)
+    truth = _Truth(catalog, true_site, camera, f_true, pp_true, _small_turn(spec.collimation_arcsec), rotations, lens)
     frames = tuple(_simulate_frame(spec, truth, k, rng) for k in range(spec.n_frames))
     return SimCycle(spec=spec, frames=frames, camera=camera, true_focal_length_px=f_true, true_principal_px=pp_true,
-                    true_site=true_site, manifest_site=manifest_site)
+                    true_site=true_site, manifest_site=manifest_site, true_distortion=lens)
+
+
+def _true_distortion(spec: CycleSpec, camera: CameraModel, f_true: float, pp_true: np.ndarray) -> Distortion | None:
+    """The lens of the spec: its coefficients, or a radial k1 moving the farthest corner by ``distortion_corner_px``."""
+    if spec.distortion and spec.distortion_corner_px:
+        raise ValueError("give the distortion as coefficients or as a corner displacement, not both")
+    if spec.distortion_corner_px:
+        r = corner_radius_px(camera, pp_true)
+        return Distortion(k1=float(spec.distortion_corner_px / (r * (r / f_true) ** 2)))
+    if spec.distortion:
+        return Distortion.from_coefficients(spec.distortion) or None
+    return None
 
 
 def _simulate_frame(spec: CycleSpec, truth: _Truth, k: int, rng: np.random.Generator) -> SimFrame:
@@ -259,6 +279,7 @@ def _simulate_frame(spec: CycleSpec, truth: _Truth, k: int, rng: np.random.Gener
     xy = np.empty((len(cam), 2))
     xy[:, 0] = truth.pp_true[0] - truth.f_true * cam[:, 0] / cam[:, 2]
     xy[:, 1] = truth.pp_true[1] - spec.parity * truth.f_true * cam[:, 1] / cam[:, 2]
+    xy = distort_pixels(xy, truth.distortion, truth.f_true, truth.pp_true)  # the lens, fixed to the sensor
     inside = (xy[:, 0] >= 0) & (xy[:, 0] <= spec.width_px - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= spec.height_px - 1)
     meas, flux, ids, xy, mags = _measure(spec, xy[inside], stars[inside], rng)
     order = np.argsort(-flux)

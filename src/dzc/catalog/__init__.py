@@ -1,4 +1,4 @@
-"""Star catalogs: Hipparcos-2 and Gaia DR3 behind one interface, cached, cone search.
+"""Star catalogs: Hipparcos-2, Gaia DR3 and imported user catalogs behind one interface, cached, cone search.
 
 The bundled text catalogs are parsed once and cached as a compact ``.npy``
 structured array under the user cache directory (``$DZC_CACHE_DIR`` or
@@ -8,6 +8,13 @@ A cone search by unit vectors uses a :class:`scipy.spatial.cKDTree`.
 
 Positions are ICRS at the catalog epoch, in radians; proper motions are in
 mas/yr (``pm_ra_cosdec_mas_yr`` includes the cos(dec) factor), parallax in mas.
+``flags`` marks stars whose proper motion (``NO_PM``) or parallax (``NO_PARALLAX``) is
+unknown (stored as 0).
+
+User catalogs (:func:`import_catalog`, ``dzc catalog import``) are stored under
+``cache_dir()/catalogs/NAME`` (:mod:`dzc.catalog.store`) and searched through a cell index
+(:mod:`dzc.catalog.cells`); :func:`load_catalog` takes a bundled name, an imported name or
+the path of a catalog file (imported on first use).
 """
 
 from __future__ import annotations
@@ -38,13 +45,15 @@ STAR_DTYPE = np.dtype(
         ("pm_ra_cosdec_mas_yr", "<f4"),
         ("pm_dec_mas_yr", "<f4"),
         ("mag", "<f4"),
+        ("flags", "u1"),
     ]
 )
 
-_CACHE_FORMAT = 3  # 3: CRC-32 of the data in the file name
+_CACHE_FORMAT = 4  # 3: CRC-32 of the data in the file name; 4: flags
 
 
-from .errors import CatalogError  # noqa: E402  (defined with the other errors; importable from here)
+from ..errors import CatalogError  # noqa: E402  (defined with the other errors; importable from here)
+from .store import NO_PARALLAX, NO_PM  # noqa: E402
 
 
 def cache_dir() -> Path:
@@ -81,6 +90,7 @@ def parse_hip2(path: str | os.PathLike) -> np.ndarray:
     out["pm_ra_cosdec_mas_yr"] = column(52, 59)
     out["pm_dec_mas_yr"] = column(61, 68)
     out["mag"] = column(130, 136)
+    out["flags"] = 0  # every Hipparcos-2 star has a proper motion and a parallax
     return out
 
 
@@ -115,6 +125,7 @@ def parse_gaia_bin(path: str | os.PathLike) -> np.ndarray:
     out["pm_ra_cosdec_mas_yr"] = 0.0
     out["pm_dec_mas_yr"] = 0.0
     out["mag"] = rec["mag"]
+    out["flags"] = NO_PM | NO_PARALLAX
     return out
 
 
@@ -217,7 +228,8 @@ class Catalog:
     name: str
     stars: np.ndarray
     epoch_jyear: float
-    _tree: cKDTree = field(repr=False, compare=False)
+    _tree: cKDTree = field(repr=False, compare=False)  # or a cells.CellIndex: anything with query_ball_point
+    _id_sorted: np.ndarray | None = field(default=None, repr=False, compare=False)  # rows by id, if stored
 
     @property
     def size(self) -> int:
@@ -243,12 +255,16 @@ class Catalog:
     @cached_property
     def has_proper_motions(self) -> bool:
         """Whether any star has a proper motion (a catalog without them adds an epoch error)."""
-        return bool(np.any(self.stars["pm_ra_cosdec_mas_yr"] != 0) or np.any(self.stars["pm_dec_mas_yr"] != 0))
+        return bool(np.any((np.asarray(self.stars["flags"]) & NO_PM) == 0))
+
+    def pm_known(self, rows: np.ndarray) -> np.ndarray:
+        """Whether each of the catalog ``rows`` has a known proper motion (not flagged ``NO_PM``)."""
+        return (np.asarray(self.stars["flags"][np.asarray(rows, np.intp)]) & NO_PM) == 0
 
     @cached_property
     def _id_order(self) -> tuple[np.ndarray, np.ndarray]:
         # cached on the object (a frozen dataclass keeps its __dict__): no module-level cache keyed by name
-        order = np.argsort(self.stars["id"], kind="stable")
+        order = self._id_sorted if self._id_sorted is not None else np.argsort(self.stars["id"], kind="stable")
         return order, np.asarray(self.stars["id"])[order]
 
 
@@ -270,8 +286,11 @@ def load_catalog(name: str = "hip2") -> Catalog:
 
     Parameters
     ----------
-    name : {"hip2", "gaia-dr3"}
-        Hipparcos-2 (ids: HIP numbers) or the bundled Gaia DR3 extract (ids: source ids).
+    name : str
+        ``"hip2"`` (Hipparcos-2, ids: HIP numbers), ``"gaia-dr3"`` (the bundled Gaia DR3 extract to
+        G = 10, ids: source ids), the name of an imported catalog (:func:`import_catalog`), or the
+        path of a catalog file (a Gaia archive table: imported into the cache on first use and
+        again when the file changes).
 
     Returns
     -------
@@ -285,7 +304,7 @@ def load_catalog(name: str = "hip2") -> Catalog:
         For an unknown name or an unreadable source file.
     """
     if name not in CATALOG_NAMES:
-        raise CatalogError(f"unknown catalog {name!r}; choose one of {', '.join(CATALOG_NAMES)}")
+        return _load_user(name)
     source = _source_path(name)
     if not source.exists():
         raise CatalogError(f"{source}: catalog file of {name!r} is missing")
@@ -293,3 +312,85 @@ def load_catalog(name: str = "hip2") -> Catalog:
     tree = cKDTree(radec_to_unit(np.asarray(stars["ra_rad"]), np.asarray(stars["dec_rad"])))
     epoch = HIP2_EPOCH_JYEAR if name == "hip2" else GAIA_DR3_EPOCH_JYEAR
     return Catalog(name=name, stars=stars, epoch_jyear=epoch, _tree=tree)
+
+
+def _load_user(name: str) -> Catalog:
+    """An imported catalog by name, or a catalog file by path (imported when new or changed)."""
+    from .cells import CellGrid, CellIndex
+
+    stored = name
+    if not store.is_imported(name):
+        if not looks_like_path(name):
+            raise CatalogError(f"unknown catalog {name!r}; choose {', '.join(CATALOG_NAMES)}, an imported "
+                               f"catalog (dzc catalog list) or a catalog file")
+        stored = _import_file(Path(name))
+    stars, offsets, id_order, meta = store.open_imported(stored)
+    # plain ndarray views of the memory map: indexing them skips numpy.memmap's per-call overhead
+    index = CellIndex(CellGrid(meta["zone_deg"]), offsets, np.asarray(stars["ra_rad"]), np.asarray(stars["dec_rad"]))
+    return Catalog(name=name, stars=stars, epoch_jyear=float(meta["epoch_jyear"]), _tree=index, _id_sorted=id_order)
+
+
+def looks_like_path(name: str) -> bool:
+    """Whether a manifest's ``catalog`` names a file rather than a catalog (a folder or a known suffix)."""
+    from .readers import detect_format
+
+    if not isinstance(name, str) or not name:
+        return False
+    if "/" in name or os.sep in name:
+        return True
+    try:
+        detect_format(Path(name))
+    except CatalogError:
+        return False
+    return True
+
+
+def resolve_catalog(name, base_dir) -> str:
+    """A manifest's ``catalog`` as :func:`load_catalog` takes it: a name as it is, a file's path made
+    absolute (relative to ``base_dir``, the manifest's folder)."""
+    if not isinstance(name, str) or name in CATALOG_NAMES or not looks_like_path(name):
+        return name
+    file = Path(name).expanduser()
+    return str((file if file.is_absolute() else Path(base_dir) / file).resolve())
+
+
+def _import_file(source: Path) -> str:
+    """The stored name of a catalog file, imported (Gaia archive column names) unless already current."""
+    import hashlib
+
+    if not source.is_file():
+        raise CatalogError(f"{source}: no such catalog file")
+    resolved = source.resolve()
+    stem = "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in resolved.name)[:40]
+    stored = f"file-{stem}-{hashlib.sha1(str(resolved).encode()).hexdigest()[:10]}"
+    if store.is_imported(stored):
+        try:
+            meta = store.read_meta(stored)
+            st = resolved.stat()
+            if meta.get("source_size") == st.st_size and meta.get("source_mtime") == int(st.st_mtime):
+                return stored
+        except CatalogError:
+            pass
+    store.import_catalog(resolved, stored)
+    return stored
+
+
+def known_catalog(name) -> bool:
+    """Whether ``name`` is a bundled or imported catalog, or looks like a catalog file's path."""
+    return isinstance(name, str) and (name in CATALOG_NAMES or store.is_imported(name) or looks_like_path(name))
+
+
+def catalog_info(name: str) -> dict:
+    """What :func:`import_catalog` stored about an imported catalog (``meta.json``)."""
+    return store.read_meta(name)
+
+
+def list_catalogs() -> list[dict]:
+    """The bundled catalogs (``name``, ``bundled``) and every imported one (its ``meta.json``)."""
+    bundled = [{"name": n, "bundled": True, "epoch_jyear": HIP2_EPOCH_JYEAR if n == "hip2" else GAIA_DR3_EPOCH_JYEAR}
+               for n in CATALOG_NAMES]
+    return bundled + [{**m, "bundled": False} for m in store.list_imported()]
+
+
+from . import store  # noqa: E402
+from .store import import_catalog  # noqa: E402

@@ -1,0 +1,284 @@
+"""The fast paths of identification (issue 14 item 5) give what the direct computations give.
+
+Each vectorised piece is checked against an independent, plainly written reference on varied
+inputs (fixed seeds): the triangle index against the all-pairs definition of eq. 5, the
+hypothesis clustering against an all-pairs count, the batched predictions and catalog fields
+against the per-frame ones, and a whole cycle with the batched steps against the same cycle
+solved frame by frame (ids, methods, station).
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import numpy as np
+import pytest
+
+from dzc.astrometry import instant_from_iso
+from dzc.catalog import load_catalog
+from dzc.cycle import CycleInput, FrameInput, _CycleSolver, solve_cycle
+from dzc.identification import TriangleIndex, build_triangles, fit_affine, fit_similarity
+from dzc.identification.field import sky_patch
+from dzc.identification.solve import CLUSTER_BRUTE_MAX, _cluster
+from dzc.identification.transform import similarity_batch, similarity_from_params
+from dzc.positioning import position_cycle
+from dzc.reduction import ReductionModel, common_stars_direct_many, match_common_stars
+from dzc.simulate import CycleSpec, simulate_cycle
+from dzc.units import PX
+
+
+def _sides_reference(xy: np.ndarray, min_side: float, max_side: float):
+    """Triangles by a loop over index triples and a plain sort (the definition)."""
+    sides, verts = [], []
+    for tri in combinations(range(len(xy)), 3):
+        opp = [np.hypot(*(xy[tri[(k + 1) % 3]] - xy[tri[(k + 2) % 3]])) for k in range(3)]
+        if min(opp) >= min_side and max(opp) <= max_side:
+            order = sorted(range(3), key=lambda k: opp[k])
+            sides.append([opp[k] for k in order])
+            verts.append([tri[k] for k in order])
+    return np.array(sides).reshape(-1, 3), np.array(verts, int).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_triangles_are_those_of_the_definition(seed):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0, 4096, (int(rng.integers(3, 16)), 2))
+    tri = build_triangles(xy, 150.0, 5000.0)
+    sides, verts = _sides_reference(xy, 150.0, 5000.0)
+    assert np.allclose(tri.sides, sides, rtol=0, atol=1e-9 * PX)
+    assert np.array_equal(tri.vertices, verts)
+
+
+def _candidates_reference(obs, cat, scale_tolerance, eps):
+    """Eq. 5 over all (observed, catalog) pairs: every log side within the ball, side ratios agreeing."""
+    lo, lc = np.log(obs.sides), np.log(cat.sides)
+    radius = np.log1p(scale_tolerance) + eps / obs.sides[:, 0]
+    near = np.abs(lo[:, None, :] - lc[None, :, :]).max(axis=2) <= radius[:, None]
+    ratio = obs.sides[:, None, :] / cat.sides[None, :, :]
+    spread = ratio.max(axis=2) - ratio.min(axis=2)
+    ok = near & (spread <= 2.0 * eps / obs.sides[:, :1] + 1e-12)
+    return set(zip(*map(list, np.nonzero(ok))))
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("scale_tolerance, eps", [(0.015, 3.0), (0.105, 3.0), (0.105, 15.0)])
+def test_triangle_index_finds_exactly_the_pairs_of_eq5(seed, scale_tolerance, eps):
+    """A field of 12-30 stars, a frame showing some of them turned, scaled and noisy plus false ones."""
+    rng = np.random.default_rng(100 + seed)
+    cat_xy = rng.uniform(-2500, 2500, (int(rng.integers(12, 31)), 2))
+    theta, scale = rng.uniform(0, 2 * np.pi), 1.0 + rng.uniform(-scale_tolerance, scale_tolerance)
+    rot = scale * np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    seen = rng.permutation(len(cat_xy))[:10]
+    obs_xy = np.vstack([cat_xy[seen] @ rot.T + 2048 + rng.normal(0, 0.4, (10, 2)),
+                        rng.uniform(0, 4096, (3, 2))])
+    cat = build_triangles(cat_xy, 120.0 / (1 + scale_tolerance), 5800.0 * (1 + scale_tolerance))
+    obs = build_triangles(obs_xy, 120.0, 5800.0)
+    oi, ci = TriangleIndex.build(cat).candidates(obs, scale_tolerance, eps)
+    got = set(zip(oi.tolist(), ci.tolist()))
+    assert len(got) == len(oi)  # no pair twice
+    assert got == _candidates_reference(obs, cat, scale_tolerance, eps)
+
+
+def test_triangles_of_coincident_points_match_nothing():
+    """With no shortest side (``min_side`` 0) a repeated point makes zero sides: those triangles have
+    no shape and are never candidates; the others are found as eq. 5 says."""
+    rng = np.random.default_rng(7)
+    cat_xy = rng.uniform(0, 4000, (15, 2))
+    cat_xy[3] = cat_xy[4]
+    obs_xy = cat_xy[:10] + rng.normal(0, 0.2, (10, 2))
+    obs_xy[6] = obs_xy[7]
+    cat, obs = build_triangles(cat_xy, 0.0, 6000.0), build_triangles(obs_xy, 0.0, 6000.0)
+    oi, ci = TriangleIndex.build(cat).candidates(obs, 0.015, 3.0)
+    assert len(oi) > 0 and np.all(obs.sides[oi, 0] > 0) and np.all(cat.sides[ci, 0] > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ref = {(o, c) for o, c in _candidates_reference(obs, cat, 0.015, 3.0)
+               if obs.sides[o, 0] > 0 and cat.sides[c, 0] > 0}  # (eq. 5's tolerance eps / 0 would admit all)
+    assert set(zip(oi.tolist(), ci.tolist())) == ref
+
+
+def _cluster_reference(params, parity, shape_px):
+    """Votes and members of the largest group by an all-pairs loop (first maximum wins, as argmax)."""
+    w, h = shape_px
+    ref = np.array([[0.0, 0.0], [0.5 * w, 0.0], [0.0, 0.5 * h]])
+    feats = []
+    for a, b, tx, ty in params:
+        pts = [(a * x - b * parity * y + tx, b * x + a * parity * y + ty) for x, y in ref]
+        feats.append([p[0] for p in pts] + [p[1] for p in pts])
+    feats = np.array(feats)
+    members = [np.flatnonzero(np.abs(feats - f).max(axis=1) <= 15.0) for f in feats]
+    best = int(np.argmax([len(m) for m in members]))
+    return len(members[best]), members[best]
+
+
+@pytest.mark.parametrize("n, n_true", [(1, 1), (40, 40), (60, 25), (CLUSTER_BRUTE_MAX + 90, 70)])
+def test_hypothesis_clustering_matches_an_all_pairs_count(n, n_true):
+    rng = np.random.default_rng(n)
+    true = np.array([0.93, 0.36, 1500.0, -800.0])
+    params = np.column_stack([rng.uniform(-1, 1, (n, 2)), rng.uniform(-5000, 5000, (n, 2))])
+    params[:n_true] = true + rng.normal(0, [1e-4, 1e-4, 2.0, 2.0], (n_true, 4))
+    params = params[rng.permutation(n)]
+    for parity in (1, -1):
+        votes, members = _cluster(params, parity, (4096, 4096))
+        ref_votes, ref_members = _cluster_reference(params, parity, (4096, 4096))
+        assert votes == ref_votes
+        assert np.array_equal(np.sort(members), ref_members)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_single_set_fits_equal_the_batch_fits(seed):
+    rng = np.random.default_rng(seed)
+    for n in (3, 4, 9, 40):
+        XY = rng.uniform(-2000, 2000, (n, 2))
+        xy = XY @ rng.normal(0, 1, (2, 2)).T + rng.uniform(-100, 100, 2) + rng.normal(0, 0.3, (n, 2))
+        fast, batch = fit_affine(XY, xy), fit_affine(XY, xy, np.ones(n))  # weighted: the batch path
+        assert np.allclose(fast.apply(XY), batch.apply(XY), rtol=0, atol=1e-9 * PX)
+        assert fast.rms_px == pytest.approx(batch.rms_px, abs=1e-9)
+        for parity in (1, -1):
+            sim = fit_similarity(XY, xy, parity)
+            params, rms = similarity_batch(XY[None], xy[None], parity)
+            ref = similarity_from_params(params[0], parity)
+            assert np.allclose(sim.apply(XY), ref.apply(XY), rtol=0, atol=1e-9 * PX)
+            assert sim.rms_px == pytest.approx(float(rms[0]), abs=1e-9)
+
+
+def test_batched_prediction_equals_one_frame_at_a_time():
+    rng = np.random.default_rng(3)
+    for parity in (1, -1):
+        model = ReductionModel(9100.0, np.array([2010.0, 2075.0]), 0.61, parity)
+        xy = rng.uniform(0, 4096, (25, 2))
+        dt, turn = rng.uniform(-500, 500, 7), rng.uniform(-360, 360, 7)
+        many = model.predict_many(xy, 0.4, dt, turn)
+        for k in range(7):
+            assert np.allclose(many[k], model.predict(xy, 0.4, dt[k], turn[k]), rtol=0, atol=1e-9 * PX)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_batched_common_star_test_equals_the_frame_by_frame_one(seed):
+    """Where eq. 25 passes on the prediction as it stands, the batched test returns what
+    match_common_stars returns; a prediction at the noise level always passes it."""
+    rng = np.random.default_rng(seed)
+    preds, dets, boxes, kinds = [], [], [], []
+    for k in range(8):
+        true = rng.uniform(0, 4096, (30, 2))
+        error = [0.3, 0.3, 2.0, 40.0][k % 4]  # noise level, noise level, 2 px off, far off
+        det = np.vstack([true[5:] + rng.normal(0, error, (25, 2)), rng.uniform(0, 4096, (int(rng.integers(0, 9)), 2))])
+        det = det[rng.permutation(len(det))]
+        preds.append(true)
+        dets.append(det)
+        boxes.append((np.zeros(2), np.full(2, 4095.0)))
+        kinds.append(error)
+    direct = common_stars_direct_many(np.array(preds), dets, boxes, common_radius_px=3.0, min_common=5)
+    for pred, det, box, kind, fast in zip(preds, dets, boxes, kinds, direct):
+        full = match_common_stars(pred, det, (4096, 4096), common_radius_px=3.0, min_common=5, box=box)
+        if kind < 1.0:
+            assert fast is not None
+        if fast is not None:
+            assert np.array_equal(fast[0], full[0]) and np.array_equal(fast[1], full[1])
+
+
+def test_batched_catalog_fields_equal_one_frame_at_a_time():
+    sim = simulate_cycle(CycleSpec(lat_deg=-33.9, lon_deg=18.4, seed=2))
+    instants = [instant_from_iso(f.time_utc) for f in sim.frames]
+    patch = sky_patch(load_catalog("hip2"), sim.camera, instants, sim.manifest_site, mag_limit=sim.spec.mag_limit)
+    for radius in (None, 0.02):
+        for inst, fld in zip(instants, patch.fields(instants, sim.camera, radius)):
+            one = patch.field(inst, sim.camera, radius)
+            assert np.array_equal(fld.ids, one.ids)
+            assert np.allclose(fld.XY, one.XY, rtol=0, atol=1e-9 * PX)
+
+
+def _cycle_input(sim) -> CycleInput:
+    frames = tuple(FrameInput(f.position, f.time_utc, f.rotation_deg, f.xy_px, f.flux, f.tilt_arcsec)
+                   for f in sim.frames)
+    return CycleInput(sim.manifest_site, sim.camera, frames, mag_limit=sim.spec.mag_limit)
+
+
+CYCLES = [
+    dict(seed=31, tilt_max_arcsec=8.0, principal_offset_px=(30.0, -20.0), false_fraction=0.2, missing_fraction=0.1),
+    dict(seed=32, parity=-1, lat_deg=-45.0, lon_deg=10.0, rotation_error_deg=0.3, false_fraction=0.3),
+    dict(seed=33, lat_deg=62.0, principal_offset_px=(90.0, 60.0), collimation_arcsec=(60.0, -30.0),
+         rotations_deg=tuple(float(x) for x in np.linspace(0.0, 337.5, 16))),
+]
+
+
+@pytest.mark.parametrize("spec", CYCLES, ids=["tilted", "mirrored-south", "far-axis-even-turns"])
+def test_batched_cycle_gives_the_ids_and_station_of_the_frame_by_frame_cycle(spec, monkeypatch):
+    """Predictions and catalog fields computed for all frames at once change nothing: the same cycle
+    solved with them computed frame by frame has the same ids, methods and station."""
+    sim = simulate_cycle(CycleSpec(**spec))
+    cycle = _cycle_input(sim)
+    fast = solve_cycle(cycle, "common")
+    monkeypatch.setattr(_CycleSolver, "_predict_all", lambda self, frames: None)
+    monkeypatch.setattr(_CycleSolver, "_prefetch_fields", lambda self, positions, narrow: None)
+    monkeypatch.setattr(_CycleSolver, "_by_common_stars_many",  # refine_solution frame by frame
+                        lambda self, frames: [self.results.__setitem__(f.position, self.by_common_stars(f))
+                                              for f in frames])
+    slow = solve_cycle(cycle, "common")
+    assert fast.anchors == slow.anchors
+    for a, b, fr in zip(fast.frames, slow.frames, sim.frames):
+        assert np.array_equal(a.ids, b.ids)
+        assert list(a.methods) == list(b.methods)
+        got = a.ids != 0
+        assert np.array_equal(a.ids[got], fr.true_id[got])  # and no wrong id
+    st_fast, st_slow = position_cycle(cycle, fast), position_cycle(cycle, slow)
+    assert st_fast.lat_deg == pytest.approx(st_slow.lat_deg, abs=1e-6 / 3600)
+    assert st_fast.lon_deg == pytest.approx(st_slow.lon_deg, abs=1e-6 / 3600)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_batched_refit_of_common_stars_equals_match_common_stars(seed):
+    """Predictions a few pixels off (a rotation-axis pixel or angle slightly wrong: a similarity) take
+    the refit of match_common_stars; the batched refit returns what it returns."""
+    rng = np.random.default_rng(10 + seed)
+    preds, dets, boxes = [], [], []
+    for k in range(8):
+        true = rng.uniform(200, 3900, (30, 2))
+        ang, shift = rng.normal(0, 1e-3), rng.normal(0, 1.5, 2)  # up to ~4 px over the field
+        rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+        seen = (true - 2048.0) @ rot.T + 2048.0 + shift
+        det = np.vstack([seen[4:] + rng.normal(0, 0.3, (26, 2)), rng.uniform(0, 4096, (int(rng.integers(0, 9)), 2))])
+        preds.append(true)
+        dets.append(det[rng.permutation(len(det))])
+        boxes.append((np.zeros(2), np.full(2, 4095.0)))
+    fast = common_stars_direct_many(np.array(preds), dets, boxes, common_radius_px=3.0, min_common=5, refit=True)
+    assert sum(f is not None for f in fast) >= 4
+    for pred, det, box, got in zip(preds, dets, boxes, fast):
+        full = match_common_stars(pred, det, (4096, 4096), common_radius_px=3.0, min_common=5, box=box)
+        if got is not None:
+            assert np.array_equal(got[0], full[0]) and np.array_equal(got[1], full[1])
+
+
+def test_batched_refinement_equals_refine_solution_frame_by_frame(monkeypatch):
+    """refine_many gives, frame by frame, what refine_solution gives: the same matches, outliers,
+    scatter and chance probability, or the same failure (starts shifted, detections replaced)."""
+    import dzc.cycle as cycle_module
+    from dzc.identification import IdentifyStats, RefineOptions, refine_solution
+    from dzc.identification.batch import refine_many
+    from dzc.identification.transform import AffineTransform
+
+    calls = []
+    monkeypatch.setattr(cycle_module, "refine_many", lambda *a: calls.append(a) or refine_many(*a))
+    solve_cycle(_cycle_input(simulate_cycle(CycleSpec(**CYCLES[0]))), "common")
+    starts, dets, fields, shape, config, boxes, fluxes, errs = calls[0]
+    rng = np.random.default_rng(3)
+    starts = [AffineTransform(s.matrix, s.offset + (rng.normal(0, 1.0, 2) if k % 3 == 0 else 0.0), s.rms_px,
+                              s.n_points) for k, s in enumerate(starts)]
+    dets = [np.where(np.arange(len(d))[:, None] % 4 == 0, rng.uniform(0, 4096, d.shape), d) if k % 4 == 1 else d
+            for k, d in enumerate(dets)]
+    errs = [np.full((len(d), 2), 0.25) if k % 2 else e for k, (d, e) in enumerate(zip(dets, errs))]
+    many = refine_many(starts, dets, fields, shape, config, boxes, fluxes, errs)
+    assert 0 < sum(not g for g in many) < len(many)  # both verdicts are compared
+    for k, got in enumerate(many):
+        ref = refine_solution(starts[k], dets[k], fields[k], shape, config,
+                              RefineOptions(n_trials=1, recenter=False, box=boxes[k], det_err_px=errs[k]),
+                              stats=IdentifyStats(), det_flux=fluxes[k])
+        assert bool(got) == bool(ref)
+        if not ref:
+            assert got.reason == ref.reason
+            continue
+        for name in ("det_index", "field_index", "outlier_det_index", "outlier_field_index"):
+            assert np.array_equal(getattr(got, name), getattr(ref, name)), name
+        assert got.n_predicted == ref.n_predicted
+        assert got.sigma_px == pytest.approx(ref.sigma_px, rel=1e-9)
+        assert got.log10_false_alarm == pytest.approx(ref.log10_false_alarm, rel=1e-9, abs=1e-9)
+        assert np.allclose(got.residual_px, ref.residual_px, rtol=0, atol=1e-9 * PX)
