@@ -114,11 +114,39 @@ def test_small_square_field_of_0_3_deg(deep_sky):
 
 def test_large_rectangular_field_of_8_deg():
     """4096 x 2732 px behind 264 mm (8 x 5.3 deg) on Hipparcos-2 to mag 9, focal length written 7 %
-    long: every frame identified, none wrong, the fitted focal length within 0.1 %."""
+    long: every frame identified, none wrong, >= 99 % of the stars kept, the fitted focal length
+    within 0.1 %. The frame model is exact out to the corners (tangent plane on the optical axis):
+    a star is dropped only for its own centroid noise, never one less than 2 sigma (0.2 px) off."""
     sim = simulate_cycle(CycleSpec(width_px=4096, height_px=2732, focal_length_mm=264.0, mag_limit=9.0,
                                    focal_error_frac=0.07, false_fraction=0.1, tilt_max_arcsec=8.0, seed=8))
     frames = tuple(FrameInput(f.position, f.time_utc, f.rotation_deg, f.xy_px, f.flux, f.tilt_arcsec)
                    for f in sim.frames)
     result = solve_cycle(CycleInput(sim.manifest_site, sim.camera, frames, mag_limit=9.0), "common")
     _check_ids(sim, result, min_kept=0.9, min_detections=40)
+    stars = [fr.true_id > 0 for fr in sim.frames]
+    kept = [res.ids != 0 for res in result.frames]
+    assert sum(k.sum() for k in kept) >= 0.99 * sum(s.sum() for s in stars)
+    for fr, s, k in zip(sim.frames, stars, kept):
+        noise_px = np.hypot(*(fr.xy_px - fr.true_xy_px)[s & ~k].T)  # the dropped stars' own centroid errors
+        assert np.all(noise_px > 2.0 * sim.spec.centroid_noise_px), (fr.position, noise_px)
     assert abs(result.stats["focal_length_px"] / sim.true_focal_length_px - 1) < 1e-3
+
+
+def test_large_field_frame_model_is_exact_to_the_corners():
+    """A noise-free 8 x 5.3 deg frame identified on its own: with the tangent plane on the optical axis
+    the affine fit reproduces the simulator's pixels (an exact gnomonic projection of the observed
+    places) to < 0.005 px out to the corners, and keeps every star. On the matched stars' mean
+    (the fallback without a principal point, 150 px off the centre here) it left 0.6 px there."""
+    from dzc.identification import field_stars, identify_frame
+
+    sim = simulate_cycle(CycleSpec(width_px=4096, height_px=2732, focal_length_mm=264.0, mag_limit=9.0,
+                                   centroid_noise_px=0.0, n_frames=1, rotations_deg=(0.0,), seed=8))
+    fr, cam = sim.frames[0], sim.camera
+    fld = field_stars(load_catalog("hip2"), cam, instant_from_iso(fr.time_utc), sim.manifest_site, mag_limit=9.0)
+    sol = identify_frame(fr.xy_px, fld, (cam.width_px, cam.height_px), det_flux=fr.flux, principal_px=cam.principal_px)
+    assert sol and np.all(sol.ids == fr.true_id[sol.det_index])
+    assert sol.n_matched == np.sum(fr.true_id > 0)
+    pred = sol.transform.apply(sol.field.XY[sol.field_index])
+    err_px = np.hypot(*(pred - fr.true_xy_px[sol.det_index]).T)
+    corner = np.hypot(*(fr.true_xy_px[sol.det_index] - cam.center_px).T) > 2000.0  # 4.0-4.8 deg off the axis
+    assert corner.sum() >= 3 and err_px.max() < 0.005, (corner.sum(), err_px.max())

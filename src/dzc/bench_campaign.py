@@ -136,13 +136,12 @@ def bench_campaign(repeats: int) -> None:
         print(f"    --jobs 2: {_fmt_s(times[2, 'warm'])}  speed-up {med[1, 'warm'] / med[2, 'warm']:.2f}x")
         _print_efficiency(times, cpu, machine)
 
-        from dask.distributed import Client, LocalCluster
+        from dask.distributed import Client
 
-        from .campaign import comparable, run_cycles
+        from .campaign import comparable, local_cluster, run_cycles
 
         t0 = time.perf_counter()
-        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                          scheduler_port=0, silence_logs=40) as cluster, Client(cluster) as client:
+        with local_cluster(2) as cluster, Client(cluster) as client:
             start_s = time.perf_counter() - t0
             client.run(_warm_import)  # once per worker
             dask_s = []

@@ -297,6 +297,18 @@ def _run_processes(paths: list[str], names: list[str], outputs: list, args: tupl
     return out  # type: ignore[return-value]
 
 
+def local_cluster(n_workers: int):
+    """A Dask ``LocalCluster`` for ``--scheduler local``: one thread per worker process, everything on
+    127.0.0.1 (scheduler, workers, the status page on a free port), and no statistical profiler in the
+    workers (it samples the task thread every 10 ms and took ~5-10 % of a cycle's CPU)."""
+    import dask
+    from dask.distributed import LocalCluster
+
+    with dask.config.set({"distributed.worker.profile.enabled": False}):  # the nannies pass it to the workers
+        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                            dashboard_address="127.0.0.1:0", scheduler_port=0, silence_logs=40)
+
+
 def _result_or_failure(fut, path: str) -> Outcome:
     """The future's outcome; a worker that died (killed, out of memory) is that cycle's failure."""
     try:
@@ -308,15 +320,14 @@ def _result_or_failure(fut, path: str) -> Outcome:
 def _run_dask(paths: list[str], names: list[str], outputs: list, args: tuple, scheduler: str, jobs: int,
               progress: Progress | None, connect_timeout_s: float = 10.0) -> tuple[list[Outcome], str]:
     try:
-        from dask.distributed import Client, LocalCluster, as_completed
+        from dask.distributed import Client, as_completed
     except ImportError:  # pragma: no cover - a dependency of dzc
         raise ValueError("--scheduler needs dask[distributed]: pip install 'dask[distributed]'") from None
     cluster = None
     try:
         if scheduler == "local":
             # loopback only: scheduler, workers and the HTTP status server (a free port) listen on 127.0.0.1
-            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                   dashboard_address="127.0.0.1:0", scheduler_port=0, silence_logs=40)
+            cluster = local_cluster(jobs)
             client = Client(cluster)
             engine = f"dask LocalCluster ({jobs} workers)"
         else:

@@ -431,7 +431,7 @@ class _CycleSolver:
         t0 = time.perf_counter()
         level = self.levels[frame.position]
         sol = identify_frame(level, self.field_of(frame.position), self.shape, self.config.identify, frame.flux,
-                             frame.xy_err_px)
+                             frame.xy_err_px, self.camera.principal_px)  # tangent plane on the optical axis
         st = _stats_dict(sol.stats)
         if why:
             st["fallback_reason"] = why

@@ -531,7 +531,7 @@ def _verify(catalog: Catalog, index: PatternIndex, frame: _Frame, proposal, n_tr
         return None
     shape = (camera.width_px, camera.height_px)
     refine = dict(coarse_radius_px=COARSE_RADIUS_PX, n_trials=max(1, n_trials), det_err_px=options.err_px,
-                  det_tree=frame.tree)
+                  det_tree=frame.tree, principal_px=camera.principal_px)  # tangent plane on the optical axis
     if "n_given" in RefineOptions.__dataclass_fields__:
         refine["n_given"] = 4  # the pattern's four stars match by construction
     sol = refine_solution(start, frame.det, field, shape, options.config, RefineOptions(**refine),

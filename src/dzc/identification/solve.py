@@ -196,6 +196,12 @@ class RefineOptions:
     n_given : int
         Matches the hypothesis fixed by construction (a triangle's three stars): left out of the
         chance-match probability (:func:`dzc.identification.verify.log10_false_alarm`).
+    principal_px : (2,) array or None
+        Where the optical axis meets the detections' pixel frame (the camera's principal point, in
+        level pixels). ``recenter`` puts the tangent plane on the sky seen there, which makes the
+        affine fit exact (gnomonic about the optical axis); None: on the matched stars' mean pixel (star
+        lists with an unknown origin), which leaves a projective error growing as (offset) * r^2 / f^2
+        (0.6-0.8 px at the corners of an 8 deg field whose stars' mean is 150 px off the centre).
     """
 
     coarse_radius_px: float | None = None
@@ -205,6 +211,7 @@ class RefineOptions:
     det_tree: cKDTree | None = None
     det_err_px: np.ndarray | None = None
     n_given: int = 0
+    principal_px: np.ndarray | None = None
 
 
 #: the first match after the triangles: this many eq. 7 radii, at least MIN_COARSE_RADIUS_PX (a similarity
@@ -298,10 +305,11 @@ def _match_and_refit(transform, det_xy, field, config: IdentifyConfig, options: 
         transform = fit
         matches = (pi, di)
         if options.recenter and step == len(steps) - 2:
-            # re-centre the tangent plane on the matched stars: a prior pointing off
-            # by 0.5 deg would otherwise leave ~0.5 px of projective error (their mean,
-            # not the sensor centre, so star lists with another origin work too)
-            centre_xy = det_xy[di].mean(axis=0)
+            # re-centre the tangent plane on the optical axis: a prior pointing off by 0.5 deg
+            # would otherwise leave ~0.5 px of projective error (on the matched stars' mean when the
+            # principal point is not given: star lists with another origin work too)
+            centre_xy = det_xy[di].mean(axis=0) if options.principal_px is None \
+                else np.asarray(options.principal_px, float)
             c_tan = transform.inverse_apply(centre_xy[None])[0] / current_field.focal_length_px
             new_center = tangent_basis(current_field.center_enu).T @ np.array([c_tan[0], c_tan[1], 1.0])
             current_field = current_field.about(new_center)
@@ -439,6 +447,7 @@ def identify_frame(
     config: IdentifyConfig = IdentifyConfig(),
     det_flux: np.ndarray | None = None,
     det_err_px: np.ndarray | None = None,
+    principal_px: np.ndarray | None = None,
 ) -> FrameSolution | IdentificationFailure:
     """Identify the stars of one frame on its own (seed section 2).
 
@@ -453,6 +462,9 @@ def identify_frame(
         used to screen matches photometrically
     det_err_px : (N, 2) 1-sigma centroid errors per axis, optional (the detector's
         ``xy_err_px``): each match is screened against its own error too
+    principal_px : (2,) the principal point in the detections' pixel frame, optional: the final
+        tangent plane is put on the sky seen there (:attr:`RefineOptions.principal_px`; without it,
+        on the matched stars' mean, which leaves a projective error on wide fields)
 
     Returns
     -------
@@ -478,7 +490,8 @@ def identify_frame(
         else:
             near = np.flatnonzero(cos_off >= np.cos(radius))
             candidates = near[:n_cat]
-        result = _identify_with(det_xy, field, shape_px, config, (n_det, candidates), stats, det_flux, det_err_px)
+        result = _identify_with(det_xy, field, shape_px, config, (n_det, candidates), stats, det_flux,
+                                RefineOptions(det_err_px=det_err_px, principal_px=principal_px))
         if result:
             return result
         failure = result
@@ -505,10 +518,10 @@ def _density_scaled(n_cat: int, radius_rad: float, sensor_sr: float) -> int:
     return min(scaled, max(n_cat, MAX_SCALED_CATALOG))
 
 
-def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, det_err_px=None):
+def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, refine=RefineOptions()):
     """One attempt: triangles of the ``n_det`` brightest detections against those of the
     ``candidates`` field stars (``tier = (n_det, candidates)``), clustering of the similarity
-    hypotheses, refinement."""
+    hypotheses, refinement (``refine`` gives its detection errors and principal point)."""
     n_det, candidates = tier
     eps = 2.0 * config.match_radius_px
     diag_px = float(np.hypot(*shape_px))
@@ -564,8 +577,8 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
         return IdentificationFailure(start.reason, stats)
     coarse = max(COARSE_RADIUS_FACTOR * config.match_radius_px, MIN_COARSE_RADIUS_PX)
     return refine_solution(start, det_xy, field, shape_px, config,
-                           RefineOptions(coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons),
-                                         det_err_px=det_err_px, n_given=3),
+                           replace(refine, coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons),
+                                   n_given=3),
                            stats=stats, det_flux=det_flux)
 
 
