@@ -403,3 +403,57 @@ def test_quality_and_instrument_settings_are_checked(tmp_path, cycle_dir):
     m = load_manifest(_edit(cycle_dir, "settings", lambda d: d.update(
         quality={"max_deflection_arcsec": 20}, inclinometer={"sigma_arcsec": 0.2})))
     assert m.quality.max_deflection_arcsec == 20 and m.inclinometer_sigma_arcsec == 0.2 and m.parity == 1
+
+
+def _consistent_set_loop(diag):
+    """The least-median consensus written as a plain loop over frame pairs (the reference)."""
+    from itertools import combinations
+
+    n = len(diag.y)
+    base = np.concatenate([np.broadcast_to(np.eye(2), (n, 2, 2)), diag.G], 2) if diag.with_offset else \
+        np.broadcast_to(np.eye(2), (n, 2, 2))
+    W = np.linalg.inv(diag.C)
+    h = (n - 1) // 2
+    if diag.with_offset:
+        sols = []
+        for i, j in combinations(range(n), 2):
+            A = np.block([[np.eye(2), diag.G[i]], [np.eye(2), diag.G[j]]])
+            if abs(np.linalg.det(A)) > 0.05:
+                sols.append(np.linalg.solve(A, np.concatenate([diag.y[i], diag.y[j]])))
+    else:
+        sols = list(diag.y)
+    best = None
+    for x in sols:
+        r = diag.y - base @ x
+        z2 = np.array([rk @ Wk @ rk for rk, Wk in zip(r, W)])
+        med = float(np.sort(z2)[h])
+        if best is None or med < best[0]:
+            best = (med, z2)
+    med, z2 = best
+    s2 = max(1.0, med / (2.0 * np.log(2.0)))
+    return z2 / s2 <= 25.0, s2
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("with_offset", [True, False])
+def test_consistent_set_equals_the_pairwise_loop(seed, with_offset):
+    """The vectorised consensus of the `groups` gate against the plain loop, with some frames far off."""
+    from dzc.positioning.quality import CycleDiagnostics, consistent_set
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(5, 17))
+    az = np.deg2rad(np.sort(rng.uniform(0, 360, n)))
+    G = -np.stack([[[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]] for a in az])
+    x = np.array([0.3, -0.2, 1.5, -0.7])
+    y = np.einsum("nij,j->ni", np.concatenate([np.broadcast_to(np.eye(2), (n, 2, 2)), G], 2), x)
+    sig = rng.uniform(0.02, 0.08, n)
+    C = sig[:, None, None] ** 2 * np.eye(2)
+    y = y + rng.normal(size=(n, 2)) * sig[:, None]
+    y[rng.choice(n, size=n // 4, replace=False)] += rng.normal(0, 3, size=(n // 4, 2))
+    diag = CycleDiagnostics(positions=np.arange(1, n + 1), y=y, C=C, G=G, used=np.ones(n, bool),
+                            times_s=np.arange(n) * 50.0, u=np.zeros((n, 2)), with_offset=with_offset,
+                            offset_prior=np.zeros((2, 2)))
+    mask, s2 = consistent_set(diag)
+    ref_mask, ref_s2 = _consistent_set_loop(diag)
+    assert np.array_equal(mask, ref_mask)
+    assert s2 == pytest.approx(ref_s2, rel=1e-9)

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from itertools import combinations
 
 import numpy as np
 from scipy.special import chdtri as _chdtri  # chi2.isf without importing scipy.stats (~0.3 s at start-up)
@@ -216,39 +215,40 @@ def _gate_tilt(diag: CycleDiagnostics) -> list[QualityWarning]:
         float(np.linalg.norm(a - np.eye(2))), None)]
 
 
-def _pair_solutions(diag: CycleDiagnostics):
-    """Exact station (and offset) of every pair of frames whose orientations differ enough; else of every frame."""
+def _pair_solutions(diag: CycleDiagnostics) -> np.ndarray:
+    """Exact station (and offset) of every pair of frames whose orientations differ enough, in pair order
+    ``(0, 1), (0, 2), ...``; else of every frame. One row per solution."""
     n = len(diag.y)
-    if diag.with_offset:
-        for i, j in combinations(range(n), 2):
-            A = np.concatenate([np.concatenate([np.eye(2), diag.G[i]], 1), np.concatenate([np.eye(2), diag.G[j]], 1)])
-            if abs(np.linalg.det(A)) > 0.05:  # rotation difference above ~13 deg
-                yield np.linalg.solve(A, np.concatenate([diag.y[i], diag.y[j]]))
-    else:
-        for i in range(n):
-            yield diag.y[i]
+    if not diag.with_offset:
+        return np.asarray(diag.y, float)
+    i, j = np.triu_indices(n, 1)
+    eye = np.broadcast_to(np.eye(2), (len(i), 2, 2))
+    A = np.concatenate([np.concatenate([eye, diag.G[i]], 2), np.concatenate([eye, diag.G[j]], 2)], 1)
+    keep = np.abs(np.linalg.det(A)) > 0.05  # rotation difference above ~13 deg
+    rhs = np.concatenate([diag.y[i[keep]], diag.y[j[keep]]], 1)
+    return np.linalg.solve(A[keep], rhs[..., None])[..., 0]
 
 
 def consistent_set(diag: CycleDiagnostics) -> tuple[np.ndarray, float] | None:
-    """Least-median-of-squares consensus of the fitted frames: (inlier mask, robust scale^2)."""
+    """Least-median-of-squares consensus of the fitted frames: (inlier mask, robust scale^2).
+
+    Every candidate solution (:func:`_pair_solutions`) is scored at once; the first with the smallest
+    median squared z wins."""
     n = len(diag.y)
     if n < 4:
         return None
     base, _prior = _base_design(diag)
     W = np.linalg.inv(diag.C)
     h = (n - 1) // 2  # the largest of the better half: holds with up to half the frames bad
-    best = None
-    for x in _pair_solutions(diag):
-        r = diag.y - base @ x
-        z2 = np.einsum("ki,kij,kj->k", r, W, r)
-        med = float(np.partition(z2, h)[h])
-        if best is None or med < best[0]:
-            best = (med, z2)
-    if best is None:
+    X = _pair_solutions(diag)
+    if len(X) == 0:
         return None
-    med, z2 = best
-    s2 = max(1.0, med / (2.0 * np.log(2.0)))
-    return z2 / s2 <= 25.0, s2
+    r = diag.y[None] - np.einsum("nik,pk->pni", base, X)
+    z2 = np.einsum("pni,nij,pnj->pn", r, W, r)
+    med = np.partition(z2, h, axis=1)[:, h]
+    best = int(np.argmin(med))
+    s2 = max(1.0, float(med[best]) / (2.0 * np.log(2.0)))
+    return z2[best] / s2 <= 25.0, s2
 
 
 def _gate_groups(diag: CycleDiagnostics, limits: QualityLimits) -> list[QualityWarning]:
