@@ -129,3 +129,14 @@ def test_cli_console_out_and_quiet(campaign, tmp_path, capsys):
     assert "identified 16/16" not in quiet and "wrote" not in quiet and err == ""
     assert quiet.splitlines()[-1].startswith("night 2025-11-15 PILLAR-A")
     assert sorted(p.name for p in out_dir.iterdir()) == sorted(Path(p).parent.name for p in good)
+
+
+@pytest.mark.parametrize("n, workers", [(1, 2), (7, 2), (32, 2), (33, 3), (5, 8), (100, 1)])
+def test_dask_batches_cover_every_cycle_once_in_order(n, workers):
+    """Cycles go to Dask in consecutive batches, about TASKS_PER_WORKER per worker, none lost or repeated."""
+    from dzc.campaign import TASKS_PER_WORKER, _batches
+
+    batches = _batches(n, workers)
+    assert [i for b in batches for i in b] == list(range(n))
+    assert all(batches) and len(batches) <= max(1, TASKS_PER_WORKER * workers)
+    assert len(batches) >= min(n, TASKS_PER_WORKER * workers) // 2

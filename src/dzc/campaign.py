@@ -309,12 +309,40 @@ def local_cluster(n_workers: int):
                             dashboard_address="127.0.0.1:0", scheduler_port=0, silence_logs=40)
 
 
+TASKS_PER_WORKER = 4
+
+
+def _batches(n: int, n_workers: int) -> list[list[int]]:
+    """Cycle indices in consecutive batches, about :data:`TASKS_PER_WORKER` per worker thread: one Dask task
+    costs a few milliseconds of scheduling and transfer (more while the workers hold every core), so a
+    task carries several cycles, yet enough tasks remain for the scheduler to balance the workers."""
+    size = max(1, -(-n // (TASKS_PER_WORKER * max(1, n_workers))))
+    return [list(range(k, min(n, k + size))) for k in range(0, n, size)]
+
+
+def solve_batch(items: list[tuple]) -> list[Outcome]:
+    """:func:`solve_task` of each ``(path, mode, compare, keep_objects, name, output)``: one Dask task."""
+    return [solve_task(*item) for item in items]
+
+
+def _batch_or_failures(fut, names: list[str]) -> list[Outcome]:
+    """The batch's outcomes; a worker that died (killed, out of memory) fails each of its cycles."""
+    try:
+        return fut.result()
+    except Exception as exc:
+        return [_worker_failure(name, exc) for name in names]
+
+
 def _result_or_failure(fut, path: str) -> Outcome:
     """The future's outcome; a worker that died (killed, out of memory) is that cycle's failure."""
     try:
         return fut.result()
     except Exception as exc:
-        return Outcome(path, None, f"{path}: worker failed ({exc.__class__.__name__}: {_first_line(exc)})", -1, 0)
+        return _worker_failure(path, exc)
+
+
+def _worker_failure(name: str, exc: BaseException) -> Outcome:
+    return Outcome(name, None, f"{name}: worker failed ({exc.__class__.__name__}: {_first_line(exc)})", -1, 0)
 
 
 def _run_dask(paths: list[str], names: list[str], outputs: list, args: tuple, scheduler: str, jobs: int,
@@ -337,14 +365,19 @@ def _run_dask(paths: list[str], names: list[str], outputs: list, args: tuple, sc
                 raise ValueError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({_first_line(exc)})") from None
             engine = f"dask {scheduler}"
         with client:
-            futures = client.map(solve_task, paths, *[[a] * len(paths) for a in args], names, outputs, pure=False)
-            index = {f.key: i for i, f in enumerate(futures)}
+            batches = _batches(len(paths), sum(client.nthreads().values()) or jobs)
+            futures = [client.submit(solve_batch, [(paths[i], *args, names[i], outputs[i]) for i in batch], pure=False)
+                       for batch in batches]
+            index = {f.key: k for k, f in enumerate(futures)}
             out: list[Outcome | None] = [None] * len(paths)
-            for done, fut in enumerate(as_completed(futures), 1):
-                i = index[fut.key]
-                out[i] = _result_or_failure(fut, names[i])
-                if progress:
-                    progress(done, len(paths), names[i])
+            done = 0
+            for fut in as_completed(futures):
+                batch = batches[index[fut.key]]
+                for i, outcome in zip(batch, _batch_or_failures(fut, [names[i] for i in batch])):
+                    out[i] = outcome
+                    done += 1
+                    if progress:
+                        progress(done, len(paths), names[i])
         return out, engine  # type: ignore[return-value]
     finally:
         if cluster is not None:
