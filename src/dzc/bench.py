@@ -53,17 +53,20 @@ def bench_catalog(repeats: int) -> None:
     print(f"  warm (same process, page cache hot, index rebuilt):  {_fmt(warm)}")
 
 
-def _frames(n: int, seed: int = 0):
+def _frames(n: int, seed: int = 0, max_abs_lat_deg: float = 60.0, first_seed: int = 0):
+    """``n`` single-frame simulations (15 % false, 10 % missing detections) at random sites, dates and
+    turns: ``(simulation, frame, instant)`` each."""
     from .astrometry import instant_from_iso
     from .simulate import CycleSpec, simulate_cycle
 
     rng = np.random.default_rng(seed)
     out = []
     for k in range(n):
-        spec = CycleSpec(lat_deg=float(rng.uniform(-60, 60)), lon_deg=float(rng.uniform(-180, 180)),
+        spec = CycleSpec(lat_deg=float(rng.uniform(-max_abs_lat_deg, max_abs_lat_deg)),
+                         lon_deg=float(rng.uniform(-180, 180)),
                          start_utc=f"2025-{k % 12 + 1:02d}-1{k % 9}T{k % 24:02d}:30:00", n_frames=1,
                          rotations_deg=(float(rng.uniform(0, 360)),), false_fraction=0.15, missing_fraction=0.1,
-                         seed=k)
+                         seed=first_seed + k)
         sim = simulate_cycle(spec)
         fr = sim.frames[0]
         out.append((sim, fr, instant_from_iso(fr.time_utc)))

@@ -15,8 +15,6 @@ import statistics
 import tempfile
 import time
 
-import numpy as np
-
 
 def _fmt(samples: list[float], unit: str = "ms") -> str:
     return (f"median {statistics.median(samples):8.2f} {unit}  (min {min(samples):.2f}, max {max(samples):.2f}, "
@@ -53,26 +51,11 @@ def _index_figures(repeats: int, camera, catalog) -> None:
     print(f"  load from the disk cache:             {_fmt(loads)}")
 
 
-def _frames(n: int, seed: int = 0):
-    from .astrometry import instant_from_iso
-    from .simulate import CycleSpec, simulate_cycle
-
-    rng = np.random.default_rng(seed)
-    out = []
-    for k in range(n):
-        spec = CycleSpec(lat_deg=float(rng.uniform(-80, 80)), lon_deg=float(rng.uniform(-180, 180)),
-                         start_utc=f"2025-{k % 12 + 1:02d}-1{k % 9}T{k % 24:02d}:30:00", n_frames=1,
-                         rotations_deg=(float(rng.uniform(0, 360)),), false_fraction=0.15, missing_fraction=0.1,
-                         seed=100 + k)
-        sim = simulate_cycle(spec)
-        out.append((sim, sim.frames[0], instant_from_iso(sim.frames[0].time_utc)))
-    return out
-
-
 def _frame_figures(repeats: int, catalog) -> None:
+    from .bench import _frames
     from .identification.lost import LostOptions, identify_lost, pattern_index
 
-    frames = _frames(20)
+    frames = _frames(20, max_abs_lat_deg=80.0, first_seed=100)  # anywhere but the poles' caps
     index = pattern_index(catalog, frames[0][0].camera, 10.5)
     ms, solved, wrong = [], set(), 0
     for rep in range(max(1, repeats // 2)):

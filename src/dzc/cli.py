@@ -317,7 +317,7 @@ def _manifest(args) -> int:
     """``dzc manifest FITS_DIR --instrument PROFILE [-o OUT]``: one manifest per cycle found."""
     import json as _json
 
-    from .io.atomic import atomic_write_text
+    from .atomic import atomic_write_text
     from .io.instrument import resolve_profile
     from .io.manifest import manifest_from_document
     from .io.sequence import build_manifests

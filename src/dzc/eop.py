@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import tempfile
 import time
 import zlib
 from dataclasses import dataclass
@@ -30,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_with
 from .catalog import cache_dir
 
 _CACHE_FORMAT = 1
@@ -220,19 +220,10 @@ def _read_cached(path: Path) -> EarthOrientation | None:
 
 def _write_cache(path: Path, eop: EarthOrientation) -> None:
     """Write atomically (temporary file, then rename); a read-only cache directory works uncached."""
-    tmp = None
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **_arrays(eop))
-        os.replace(tmp, path)
+        atomic_write_with(path, lambda fh: np.savez(fh, **_arrays(eop)))
     except OSError:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
+        pass
 
 
 def _remove(paths) -> None:

@@ -20,7 +20,6 @@ the path of a catalog file (imported on first use).
 from __future__ import annotations
 
 import os
-import tempfile
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -52,6 +51,7 @@ STAR_DTYPE = np.dtype(
 _CACHE_FORMAT = 4  # 3: CRC-32 of the data in the file name; 4: flags
 
 
+from ..atomic import atomic_write_with  # noqa: E402
 from ..errors import CatalogError  # noqa: E402  (defined with the other errors; importable from here)
 from .store import NO_PARALLAX, NO_PM  # noqa: E402
 
@@ -190,19 +190,10 @@ def _remove_stale_temporaries(folder: Path, name: str, age_s: float = 600.0) -> 
 
 def _write_cache(path: Path, stars: np.ndarray) -> None:
     """Write the cache atomically (temporary file, then rename); a read-only home works uncached."""
-    tmp = None
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as fh:
-            np.save(fh, stars)
-        os.replace(tmp, path)
+        atomic_write_with(path, lambda fh: np.save(fh, stars))
     except OSError:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
+        pass
 
 
 # --------------------------------------------------------------------------- catalog

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import itertools
-import os
-import tempfile
 import time
 import zipfile
 from dataclasses import dataclass
@@ -31,6 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..astrometry import propagate
+from ..atomic import atomic_write_with
 from ..camera import CameraModel
 from ..catalog import Catalog, cache_dir, radec_to_unit
 from .field import FieldStars, tangent_basis
@@ -317,23 +316,14 @@ def _load(path: Path, catalog_name: str) -> PatternIndex | None:
 
 def _save(path: Path, index: PatternIndex) -> None:
     """Write atomically (temporary file, then rename); a read-only cache folder works uncached."""
-    tmp = None
+    meta = np.array([index.side_rad, np.nan if index.mag_limit is None else index.mag_limit, index.build_s])
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        meta = np.array([index.side_rad, np.nan if index.mag_limit is None else index.mag_limit, index.build_s])
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, meta=meta, **{k: getattr(index, k) for k in _ARRAYS})
-        os.replace(tmp, path)
+        atomic_write_with(path, lambda fh: np.savez(fh, meta=meta, **{k: getattr(index, k) for k in _ARRAYS}))
         for old in path.parent.glob("lost-*.npz"):  # indexes of an older format are never read again
             if f"-v{INDEX_FORMAT}-" not in old.name:
                 old.unlink()
     except OSError:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
+        pass
 
 
 _MEMORY: dict[str, PatternIndex] = {}

@@ -107,7 +107,7 @@ def distortion_document(fit, camera, manifests: list[str], n_cycles: int) -> dic
 
 def write_distortion_file(path: str | Path, doc: dict) -> Path:
     """Write a distortion document as JSON, or TOML when ``path`` ends in ``.toml``."""
-    from .atomic import atomic_write_text
+    from ..atomic import atomic_write_text
 
     path = Path(path)
     if path.suffix.lower() == ".toml":

@@ -42,7 +42,7 @@ from astropy.io import fits
 from astropy.io.fits.verify import VerifyError
 
 from ..errors import DzcError
-from .atomic import atomic_write_with
+from ..atomic import atomic_write_with
 
 __all__ = ["FitsError", "FitsHeaderError", "FitsFrame", "read_fits_image", "read_fits_header", "write_fits_image",
            "frame_time_utc", "ExposureTime", "exposure_time"]

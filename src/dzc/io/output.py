@@ -37,7 +37,7 @@ import numpy as np
 
 from ..astrometry import instant_from_iso
 from ..catalog import load_catalog
-from .atomic import atomic_write_bytes, atomic_write_text
+from ..atomic import atomic_write_bytes, atomic_write_text
 from .errors import OutputBusy, OutputError
 from .inputs import excerpt
 

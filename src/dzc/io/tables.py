@@ -14,7 +14,7 @@ import json
 import math
 from pathlib import Path
 
-from .atomic import atomic_write_text, atomic_write_with
+from ..atomic import atomic_write_text, atomic_write_with
 
 __all__ = ["UNITS", "cycle_rows", "frame_rows", "night_rows", "unit_of", "write_table"]
 

@@ -1,10 +1,10 @@
-"""Atomic writes of the report's files (see :mod:`dzc.io.atomic`)."""
+"""Atomic writes of the report's files (see :mod:`dzc.atomic`)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from ..io.atomic import atomic_write_text, atomic_write_with
+from ..atomic import atomic_write_text, atomic_write_with
 
 __all__ = ["atomic_savefig", "atomic_write_text"]
 
