@@ -80,24 +80,16 @@ def _cones(cat, radius_deg: float, n: int, rng) -> tuple[list[float], int]:
 
 def bench_import(repeats: int) -> None:
     """Print import, load and cone-search figures for each size (see the module docstring)."""
-    from .catalog import load_catalog
+    from .catalog import cache_dir_at, load_catalog
 
     sizes = [int(float(s)) for s in os.environ.get("DZC_BENCH_IMPORT_SIZES", "1e6,1e7").split(",")]
     print(f"import: synthetic Gaia CSV in a {BAND_DEG[1] - BAND_DEG[0]:.0f} deg declination band; import in a "
           "fresh process (wall time, peak RSS), load = memory map + CRC-32, cones at random places")
     with tempfile.TemporaryDirectory(prefix="dzc-bench-import-") as tmp:
         env = {**os.environ, "DZC_CACHE_DIR": str(Path(tmp) / "cache")}
-        old = os.environ.get("DZC_CACHE_DIR")
-        os.environ["DZC_CACHE_DIR"] = env["DZC_CACHE_DIR"]
-        try:
+        with cache_dir_at(env["DZC_CACHE_DIR"]):
             for n in sizes:
                 _bench_size(Path(tmp), n, repeats, env, load_catalog)
-        finally:
-            load_catalog.cache_clear()
-            if old is None:
-                os.environ.pop("DZC_CACHE_DIR", None)
-            else:
-                os.environ["DZC_CACHE_DIR"] = old
 
 
 def _bench_size(tmp: Path, n: int, repeats: int, env: dict, load_catalog) -> None:

@@ -9,7 +9,6 @@ Targets: 5, 10 and 20 ms per frame (median).
 
 from __future__ import annotations
 
-import os
 import statistics
 import tempfile
 import time
@@ -72,7 +71,7 @@ def _identify_times(frames, catalog, repeats: int):
 def bench_identify_deep(repeats: int) -> None:
     """Per-frame identification time at about 30, 100 and 300 detections (deep catalog, small field)."""
     from .astrometry import Site, instant_from_iso, zenith_icrs
-    from .catalog import import_catalog, load_catalog
+    from .catalog import cache_dir_at, import_catalog, load_catalog
     from .simulate import CycleSpec
 
     spec = CycleSpec(**CAMERA)
@@ -80,24 +79,14 @@ def bench_identify_deep(repeats: int) -> None:
     ra, dec = np.rad2deg(np.arctan2(z[1], z[0])) % 360, np.rad2deg(np.arcsin(z[2]))
     print("identify, deep small field: 1530x1020 px, 46'x31', synthetic catalog; one frame on its own "
           "(targets 5 / 10 / 20 ms median at 30 / 100 / 300 detections)")
-    old = os.environ.get("DZC_CACHE_DIR")
-    with tempfile.TemporaryDirectory() as tmp:
-        os.environ["DZC_CACHE_DIR"] = tmp
-        load_catalog.cache_clear()
-        try:
-            path = _write_sky(Path(tmp) / "sky.csv", ra, dec, 1.6, max(g for _n, g, _t in DENSITIES) + 1.0)
-            import_catalog(path, "bench-deep")
-            catalog = load_catalog("bench-deep")
-            for n_wanted, g_limit, target in DENSITIES:
-                frames = _frames("bench-deep", g_limit)
-                n_det = [len(fr.xy_px) for _s, fr, _i in frames]
-                ms, wrong, failed = _identify_times(frames, catalog, max(1, repeats // 2))
-                print(f"  ~{n_wanted:3d} detections (G <= {g_limit}, {min(n_det)}-{max(n_det)}): "
-                      f"median {statistics.median(ms):8.2f} ms  (min {min(ms):.2f}, max {max(ms):.2f}, n={len(ms)}); "
-                      f"target {target:g} ms; {failed} of {len(frames)} frames failed, {wrong} wrong ids")
-        finally:
-            load_catalog.cache_clear()
-            if old is None:
-                os.environ.pop("DZC_CACHE_DIR", None)
-            else:
-                os.environ["DZC_CACHE_DIR"] = old
+    with tempfile.TemporaryDirectory() as tmp, cache_dir_at(tmp):
+        path = _write_sky(Path(tmp) / "sky.csv", ra, dec, 1.6, max(g for _n, g, _t in DENSITIES) + 1.0)
+        import_catalog(path, "bench-deep")
+        catalog = load_catalog("bench-deep")
+        for n_wanted, g_limit, target in DENSITIES:
+            frames = _frames("bench-deep", g_limit)
+            n_det = [len(fr.xy_px) for _s, fr, _i in frames]
+            ms, wrong, failed = _identify_times(frames, catalog, max(1, repeats // 2))
+            print(f"  ~{n_wanted:3d} detections (G <= {g_limit}, {min(n_det)}-{max(n_det)}): "
+                  f"median {statistics.median(ms):8.2f} ms  (min {min(ms):.2f}, max {max(ms):.2f}, n={len(ms)}); "
+                  f"target {target:g} ms; {failed} of {len(frames)} frames failed, {wrong} wrong ids")

@@ -19,6 +19,7 @@ the path of a catalog file (imported on first use).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 import zlib
@@ -66,6 +67,23 @@ def cache_dir() -> Path:
 
 
 # --------------------------------------------------------------------------- parsing
+@contextlib.contextmanager
+def cache_dir_at(path: str | os.PathLike):
+    """For the ``with`` block, ``DZC_CACHE_DIR`` is ``path`` (benchmarks and tests that build their own
+    catalogs); the loaded-catalog memo is cleared on entry and exit, the old setting restored."""
+    old = os.environ.get("DZC_CACHE_DIR")
+    os.environ["DZC_CACHE_DIR"] = str(path)
+    load_catalog.cache_clear()
+    try:
+        yield Path(path)
+    finally:
+        load_catalog.cache_clear()
+        if old is None:
+            os.environ.pop("DZC_CACHE_DIR", None)
+        else:
+            os.environ["DZC_CACHE_DIR"] = old
+
+
 def parse_hip2(path: str | os.PathLike) -> np.ndarray:
     """Parse ESA's Hipparcos-2 ``hip2.dat`` (CDS I/311) into ``STAR_DTYPE``.
 

@@ -15,9 +15,9 @@ from scipy.special import betainc
 
 from .field import FieldStars
 from .matching import _BRUTE_FORCE_PAIRS
-from .solve import (EXTRA_PASS_GROWTH, MAX_RMS_OVER_NOISE, OUTLIER_RADIUS_FACTOR, SCREEN_FLOOR_PX, SCREEN_MAG_FLOOR,
-                    SCREEN_SIGMAS, FrameSolution, IdentificationFailure, IdentifyConfig, IdentifyStats, RefineOptions,
-                    refine_solution)
+from .solve import (EXTRA_PASS_GROWTH, OUTLIER_RADIUS_FACTOR, SCREEN_FLOOR_PX, SCREEN_MAG_FLOOR, SCREEN_SIGMAS,
+                    FrameSolution, IdentificationFailure, IdentifyConfig, IdentifyStats, RefineOptions, refine_solution,
+                    verdict)
 from .transform import AFFINE_PARAMS, COLLINEAR_TOLERANCE, AffineTransform
 from .verify import log10_false_alarm
 
@@ -264,13 +264,9 @@ def _verdict(b: _Batch, config: IdentifyConfig, k: int, arrays, numbers):
     diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa,
             "sigma_px": sigma_used, "match_radius_px": radius}
     stats = IdentifyStats()
-    if n < config.min_matches:
-        return IdentificationFailure(f"only {n} stars identified (need {config.min_matches})", stats, diag)
-    if rms > MAX_RMS_OVER_NOISE * sigma_used * np.sqrt(2.0):
-        return IdentificationFailure(f"residual rms {rms:.2f} px is inconsistent with centroid noise "
-                                     f"{sigma_used:.2f} px", stats, diag)
-    if lfa > config.max_log10_false_alarm:
-        return IdentificationFailure(f"chance-match probability 10^{lfa:.1f} is too high", stats, diag)
+    failure = verdict(n, rms, sigma_used, lfa, config, stats, diag)
+    if failure is not None:
+        return failure
     pi = np.flatnonzero(m)
     oi = np.flatnonzero(far)
     od = fd[oi]

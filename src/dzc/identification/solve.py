@@ -225,6 +225,19 @@ EXTRA_PASS_GROWTH = 2.0
 MAX_RMS_OVER_NOISE = 2.5
 
 
+def verdict(n: int, rms: float, sigma_px: float, lfa: float, config: "IdentifyConfig", stats, diag: dict):
+    """The verification of a refined match (one rule for every path): enough stars, a residual rms
+    consistent with the centroid noise, a chance-match probability low enough; the failure, or None."""
+    if n < config.min_matches:
+        return IdentificationFailure(f"only {n} stars identified (need {config.min_matches})", stats, diag)
+    if rms > MAX_RMS_OVER_NOISE * sigma_px * np.sqrt(2.0):
+        return IdentificationFailure(f"residual rms {rms:.2f} px is inconsistent with centroid noise "
+                                     f"{sigma_px:.2f} px", stats, diag)
+    if lfa > config.max_log10_false_alarm:
+        return IdentificationFailure(f"chance-match probability 10^{lfa:.1f} is too high", stats, diag)
+    return None
+
+
 def refine_solution(transform: AffineTransform, det_xy: np.ndarray, field: FieldStars, shape_px: tuple[int, int],
                     config: IdentifyConfig, options: RefineOptions = RefineOptions(), *,
                     stats: IdentifyStats | None = None,
@@ -345,13 +358,9 @@ def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, opti
     rms = rms_px(residual)
     diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa,
             "sigma_px": sigma_used, "match_radius_px": radius}
-    if n < config.min_matches:
-        return IdentificationFailure(f"only {n} stars identified (need {config.min_matches})", stats, diag)
-    if rms > MAX_RMS_OVER_NOISE * sigma_used * np.sqrt(2.0):
-        return IdentificationFailure(f"residual rms {rms:.2f} px is inconsistent with centroid noise "
-                                     f"{sigma_used:.2f} px", stats, diag)
-    if lfa > config.max_log10_false_alarm:
-        return IdentificationFailure(f"chance-match probability 10^{lfa:.1f} is too high", stats, diag)
+    failure = verdict(n, rms, sigma_used, lfa, config, stats, diag)
+    if failure is not None:
+        return failure
     oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius)
     return FrameSolution(transform, field, di, pi, residual, n_pred, lfa, stats, od, oi, ores, sigma_used, radius)
 
