@@ -299,12 +299,17 @@ def _run_processes(paths: list[str], names: list[str], outputs: list, args: tupl
 
 def local_cluster(n_workers: int):
     """A Dask ``LocalCluster`` for ``--scheduler local``: one thread per worker process, everything on
-    127.0.0.1 (scheduler, workers, the status page on a free port), and no statistical profiler in the
-    workers (it samples the task thread every 10 ms and took ~5-10 % of a cycle's CPU)."""
+    127.0.0.1 (scheduler, workers, the status page on a free port), no statistical profiler in the
+    workers (it samples the task thread every 10 ms) and no ``MALLOC_TRIM_THRESHOLD_`` (Dask's default
+    65536 hands freed memory back to the system at once, so every large array of the next cycle faults
+    its pages in again: ~5 % of a cycle's CPU here). The BLAS thread limits Dask sets are kept."""
     import dask
     from dask.distributed import LocalCluster
 
-    with dask.config.set({"distributed.worker.profile.enabled": False}):  # the nannies pass it to the workers
+    environ = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
+               if k != "MALLOC_TRIM_THRESHOLD_"}
+    settings = {"distributed.worker.profile.enabled": False, "distributed.nanny.pre-spawn-environ": environ}
+    with dask.config.set(settings):  # the nannies pass them to the workers they start
         return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                             dashboard_address="127.0.0.1:0", scheduler_port=0, silence_logs=40)
 
