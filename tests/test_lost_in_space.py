@@ -100,6 +100,15 @@ def _frames_in_band(n: int, seed: int):
     return out
 
 
+def _identify_lost_checked(fr, catalog, camera, index, mag_limit: float):
+    """``identify_lost`` of one simulated frame; where it identifies, every id must be the true one."""
+    sol = identify_lost(fr.xy_px, catalog, camera, index,
+                        LostOptions(instant_from_iso(fr.time_utc).jyear, mag_limit, fr.flux))
+    if sol:
+        assert np.array_equal(sol.solution.ids, fr.true_id[sol.solution.det_index]), "a wrong id"
+    return sol
+
+
 def test_frames_anywhere_in_the_band_are_identified_with_no_prior(band_catalog, cache):
     sims = _frames_in_band(6, seed=11)
     index = pattern_index(band_catalog, sims[0].camera, 10.5)
@@ -108,11 +117,10 @@ def test_frames_anywhere_in_the_band_are_identified_with_no_prior(band_catalog, 
     for sim in sims:
         fr = sim.frames[0]
         inst = instant_from_iso(fr.time_utc)
-        sol = identify_lost(fr.xy_px, band_catalog, sim.camera, index, LostOptions(inst.jyear, 10.5, fr.flux))
+        sol = _identify_lost_checked(fr, band_catalog, sim.camera, index, 10.5)
         if not sol:
             continue
         n_ok += 1
-        assert np.array_equal(sol.solution.ids, fr.true_id[sol.solution.det_index]), "a wrong id"
         assert sol.solution.transform.parity == sim.spec.parity
         # a level camera: the principal point sees the true zenith (ICRS, astrometric)
         sep = np.arccos(np.clip(sol.pointing_icrs @ zenith_icrs(inst, sim.true_site), -1, 1))
@@ -238,11 +246,7 @@ def test_whole_sky_index_fits_its_budget_and_identifies_frames_anywhere(cache):
                                        n_frames=1, rotations_deg=(float(rng.uniform(0, 360)),), false_fraction=0.15,
                                        missing_fraction=0.1, seed=200 + k))
         fr = sim.frames[0]
-        sol = identify_lost(fr.xy_px, hip, sim.camera, index,
-                            LostOptions(instant_from_iso(fr.time_utc).jyear, 10.5, fr.flux))
-        if sol:
-            n_ok += 1
-            assert np.array_equal(sol.solution.ids, fr.true_id[sol.solution.det_index])
+        n_ok += bool(_identify_lost_checked(fr, hip, sim.camera, index, 10.5))
     assert n_ok >= 15
 
 
@@ -280,9 +284,5 @@ def test_a_small_deep_field_is_identified_with_no_prior_from_a_band_catalog(cach
                                        missing_fraction=0.1, rotations_deg=(float(rng.uniform(0, 360)),), seed=k))
         index = index or pattern_index(cat, sim.camera, 14.0, 34.25)
         fr = sim.frames[0]
-        sol = identify_lost(fr.xy_px, cat, sim.camera, index,
-                            LostOptions(instant_from_iso(fr.time_utc).jyear, 14.0, fr.flux))
-        if sol:
-            n_ok += 1
-            assert np.array_equal(sol.solution.ids, fr.true_id[sol.solution.det_index])
+        n_ok += bool(_identify_lost_checked(fr, cat, sim.camera, index, 14.0))
     assert index.nbytes < 200e6 and n_ok >= 6
