@@ -225,3 +225,138 @@ def test_gaia_dr3_catalog_through_the_same_pipeline():
     assert wrong == 0 and frac >= 0.95
     ids = np.concatenate([r.ids[r.ids != 0] for r in result.frames])
     assert np.all(np.abs(ids) > 0) and np.any(ids > 10**9)  # Gaia source_ids (and -HIP for the brightest)
+
+
+# --------------------------------------------------------------------------- the batched common-star stage (issue 14)
+def _table_pairs(px, py, det, frames, radius, use):
+    """The full (rows, predictions, detections) distance table: what SortedDetections.pairs must find."""
+    with np.errstate(invalid="ignore"):  # a detection at infinity
+        dx = px[:, :, None] - det[frames][:, None, :, 0]
+        dy = py[:, :, None] - det[frames][:, None, :, 1]
+        within = (dx * dx + dy * dy <= (radius * radius)[:, None, None]) & use[:, :, None]
+    return set(zip(*(a.tolist() for a in np.nonzero(within))))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sorted_detections_find_the_pairs_of_the_full_distance_table(seed):
+    from dzc.identification.batch import SortedDetections, slots
+
+    rng = np.random.default_rng(seed)
+    n_det = rng.integers(0, 40, 7)
+    n_det[0], n_det[1] = 40, max(n_det[1], 5)
+    span = [4096.0, 3.0, 1e5, 0.0][seed]  # a sensor, a clump narrower than the radius, a wide field, one column
+    dets = [rng.uniform(-0.5 * span, span, (n, 2)) for n in n_det]
+    dets[1][:5] = dets[1][0] + rng.normal(0, 0.5, (5, 2))  # a tight group: several detections per prediction
+    dets[0][7], dets[0][8] = np.nan, (np.inf, 1.0)  # detections nowhere
+    det = np.full((len(dets), 40, 2), np.nan)
+    rows, cols = slots(n_det)
+    flat = np.concatenate(dets)
+    det[rows, cols] = flat
+    index = SortedDetections(flat, rows, cols, 40)
+    frames = np.array([0, 1, 3, 6, 1])  # any frames, one twice
+    pred = det[frames, :30] + rng.normal(0, 2.0, (len(frames), 30, 2))
+    pred[:, 25:] = rng.uniform(-3 * span - 10, 3 * span + 10, (len(frames), 5, 2))  # far off the detections
+    pred[2, 20] = np.nan
+    radius = rng.uniform(0.5, 6.0, len(frames))
+    if seed == 1:
+        radius[:] = 50.0  # wider than the frames' band: windows reach the neighbours
+    use = rng.random(pred.shape[:2]) < 0.8
+    for u in (None, use):
+        got = index.pairs(pred[..., 0], pred[..., 1], frames, radius, u)
+        everyone = np.ones(use.shape, bool) if u is None else u
+        want = _table_pairs(pred[..., 0], pred[..., 1], det, frames, radius, everyone)
+        assert set(zip(*(a.tolist() for a in got))) == want
+        assert len(got[0]) == len(want)  # each pair once
+
+
+def test_detection_boxes_of_a_cycle_equal_detection_box_frame_by_frame():
+    from dzc.cycle import _detection_boxes
+    from dzc.identification.solve import detection_box
+
+    rng = np.random.default_rng(5)
+    levels = {1: rng.uniform(0, 4095, (30, 2)), 2: np.empty((0, 2)), 3: rng.uniform(-2048, 2047, (25, 2)),
+              4: rng.uniform(10, 4000, (1, 2)), 5: rng.uniform(0, 5000, (12, 2))}
+    boxes = _detection_boxes(levels, (4096, 4096))
+    for pos, xy in levels.items():
+        lo, hi = detection_box(xy, (4096, 4096))
+        assert np.array_equal(boxes[pos][0], lo) and np.array_equal(boxes[pos][1], hi)
+
+
+@pytest.mark.parametrize("parity", [1, -1])
+def test_prediction_of_several_anchors_at_once_equals_one_anchor_at_a_time(parity):
+    rng = np.random.default_rng(6)
+    model = ReductionModel(9100.0, np.array([2010.0, 2075.0]), 0.61, parity)
+    src = [rng.uniform(0, 4096, (25, 2)), rng.uniform(0, 4096, (9, 2))]
+    psi = np.array([0.4, -2.1])
+    dt, turn = rng.uniform(-500, 500, (7, 2)), rng.uniform(-360, 360, (7, 2))
+    many = model.predict_sources(src, psi, dt, turn)
+    assert many.shape == (7, 2, 25, 2) and np.all(np.isnan(many[:, 1, 9:]))
+    for k in range(7):
+        for a in range(2):
+            one = model.predict(src[a], psi[a], dt[k, a], turn[k, a])
+            assert np.allclose(many[k, a, :len(src[a])], one, rtol=0, atol=1e-9 * PX)
+
+
+def test_batched_affine_fits_equal_fit_affine():
+    from dzc.identification.batch import fit_affine_many
+    from dzc.identification.transform import fit_affine
+
+    rng = np.random.default_rng(7)
+    n = [3, 9, 40, 2, 5]
+    XY, xy, mask = np.zeros((5, 40, 2)), np.zeros((5, 40, 2)), np.zeros((5, 40), bool)
+    for k, m in enumerate(n):
+        XY[k, :m] = rng.uniform(-2000, 2000, (m, 2))
+        xy[k, :m] = XY[k, :m] @ rng.normal(0, 1, (2, 2)).T + rng.uniform(-100, 100, 2) + rng.normal(0, 0.3, (m, 2))
+        mask[k, :m] = True
+    XY[4, :5, 1] = 3.0 * XY[4, :5, 0]  # collinear
+    fits = fit_affine_many(XY, xy, mask)
+    for k, m in enumerate(n):
+        one = fit_affine(XY[k, :m], xy[k, :m])
+        assert (fits[k] is None) == (not one)
+        if one:
+            assert np.allclose(fits[k].apply(XY[k, :m]), one.apply(XY[k, :m]), rtol=0, atol=1e-9 * PX)
+            assert fits[k].rms_px == pytest.approx(one.rms_px, abs=1e-9) and fits[k].n_points == m
+
+
+def test_batched_common_stars_give_the_frame_by_frame_results(monkeypatch):
+    """Every frame's common stars, residuals and counts from the batched stage equal those of the
+    frame-by-frame path (by_common_stars), on a cycle with a frame that falls back."""
+    from dzc.cycle import _CycleSolver
+
+    sim = simulate_cycle(CycleSpec(seed=23, tilt_max_arcsec=5.0))
+    frames = list(cycle_input(sim).frames)
+    frames[2] = replace(frames[2], rotation_deg=-frames[2].rotation_deg + 17.0)  # one frame falls back
+    cyc = replace(cycle_input(sim), frames=tuple(frames))
+    fast = solve_cycle(cyc, "common")
+    monkeypatch.setattr(_CycleSolver, "_by_common_stars_many", lambda self, todo: [
+        self.results.__setitem__(f.position, self.by_common_stars(f)) for f in todo])
+    slow = solve_cycle(cyc, "common")
+    assert fast.stats["n_fallbacks"] == slow.stats["n_fallbacks"] == 1
+    for a, b in zip(fast.frames, slow.frames):
+        assert (a.status, a.reason, a.anchor) == (b.status, b.reason, b.anchor)
+        assert np.array_equal(a.ids, b.ids) and list(a.methods) == list(b.methods)
+        assert np.allclose(a.residual_px, b.residual_px, rtol=0, atol=1e-9 * PX, equal_nan=True)
+        assert np.array_equal(a.outlier_ids, b.outlier_ids)
+        for name in ("n_common", "n_new", "n_outlier_stars", "fallback_reason"):
+            assert a.stats.get(name) == b.stats.get(name), name
+        for name in ("common_residual_max_px", "common_residual_rms_px", "prediction_max_px", "prediction_rms_px"):
+            assert a.stats.get(name, 0.0) == pytest.approx(b.stats.get(name, 0.0), abs=1e-9), name
+        if a.common_det_index is not None:
+            assert np.array_equal(a.common_det_index, b.common_det_index)
+            assert np.allclose(a.common_residual_px, b.common_residual_px, rtol=0, atol=1e-9 * PX)
+            assert np.allclose(a.common_predicted_xy_px, b.common_predicted_xy_px, rtol=0, atol=1e-9 * PX)
+
+
+def test_a_start_fit_the_batch_finds_degenerate_is_made_by_fit_affine(monkeypatch):
+    """Where the batched fit of a frame's common stars is degenerate, fit_affine of that frame decides (and
+    says why it fails): with every batched fit called degenerate the cycle comes out the same."""
+    import dzc.cycle as cycle_module
+
+    sim = simulate_cycle(CycleSpec(seed=24, tilt_max_arcsec=5.0))
+    fast = solve_cycle(cycle_input(sim), "common")
+    monkeypatch.setattr(cycle_module, "fit_affine_many", lambda XY, xy, mask: [None] * len(XY))
+    slow = solve_cycle(cycle_input(sim), "common")
+    assert fast.stats["n_common"] == slow.stats["n_common"] > 0
+    for a, b in zip(fast.frames, slow.frames):
+        assert np.array_equal(a.ids, b.ids) and list(a.methods) == list(b.methods)
+        assert a.stats.get("fallback_reason") == b.stats.get("fallback_reason")

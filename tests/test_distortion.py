@@ -317,3 +317,61 @@ def test_sweep_no_false_calibration_and_2px_recovered(seed, tmp):
     assert sol.station.distortion.kept[:1] == ("k1",)
     assert median_rms_px(sol) < 1.1 * median_rms_px(ideal)
     assert error_arcsec(sol, sim) < 0.02 * ARCSEC
+
+
+# --------------------------------------------------------------------------- the fit's early exit
+def _synthetic_stars(rng, distortion, n_frames=8, n_stars=40, noise_px=0.05):
+    """``fit_distortion``'s inputs for frames of one lens turned about the principal point: tangent places
+    (times f), their pixels through a per-frame rotation and shift, the lens, centroid noise."""
+    f, pp = CAMERA.focal_length_px, np.asarray(CAMERA.principal_px)
+    XY = rng.uniform(-1900.0, 1900.0, (n_frames, n_stars, 2))
+    turn = np.deg2rad(rng.uniform(0, 360, n_frames))
+    rot = np.stack([np.stack([np.cos(turn), -np.sin(turn)], -1), np.stack([np.sin(turn), np.cos(turn)], -1)], -2)
+    ideal = pp + np.einsum("fij,fsj->fsi", rot, XY) + rng.normal(0, 5.0, (n_frames, 1, 2))
+    xy = distort_pixels(ideal.reshape(-1, 2), distortion, f, pp).reshape(ideal.shape)
+    xy = xy + rng.normal(0, noise_px, xy.shape)
+    keep = rng.uniform(size=(n_frames, n_stars)) > 0.1
+    return XY, xy, keep, (None,) * n_frames
+
+
+def _elimination(D, XY, xy, keep, tilts):
+    """``(rss0, rss, dof, z)`` of ``fit_distortion``'s clipped stars: the no-term and four-term fits, and the
+    largest z of each step of the backward elimination (written out as the module runs it)."""
+    config, f, pp = D.DistortionConfig(), CAMERA.focal_length_px, CAMERA.principal_px
+    frame, slot = np.nonzero(keep)
+    stars = D._Stars(xy[frame, slot], XY[frame, slot], frame, np.repeat(np.eye(3)[None], len(frame), 0), f, f, pp)
+    use, _fit = D._clip(stars, config)
+    rss0 = D._solve(stars, use, np.arange(0), config)[3]
+    coef, cov, _r, rss, dof = D._solve(stars, use, np.arange(4), config)
+    rss4, dof4, terms, zs = rss, dof, list(range(4)), []
+    while terms:
+        z = np.abs(coef[terms]) / np.sqrt(np.diag(cov))
+        zs.append(float(z.max()))
+        if z.min() >= config.min_significance:
+            break
+        terms.pop(int(np.argmin(z)))
+        coef, cov, _r, rss, dof = D._solve(stars, use, np.array(terms, int), config)
+    return rss0, rss4, dof4, zs
+
+
+def test_early_exit_decides_as_the_elimination(monkeypatch):
+    """Where the linear bound shows that no term can reach ``min_significance``, ``fit_distortion`` skips the
+    backward elimination: the fit it returns is the one the elimination gives (lenses from none to a few
+    sigma), and the bound is above every z the elimination meets."""
+    from dzc.positioning import distortion as D
+
+    rng = np.random.default_rng(5)
+    sigma = np.array([2.2e-2, 14.0, 4.4e-5, 4.7e-5])  # about the sigmas of k1, k2, p1, p2 for these stars
+    seen = {"early": 0, "full": 0}
+    for _ in range(24):
+        lens = Distortion(*(rng.normal(size=4) * sigma * rng.choice([0.0, 1.0, 2.0, 4.0])))
+        args = _synthetic_stars(rng, lens)
+        fast = D.fit_distortion(*args, CAMERA)
+        with monkeypatch.context() as m:
+            m.setattr(D, "_none_can_pass", lambda *a: False)
+            full = D.fit_distortion(*args, CAMERA)
+        assert fast.to_document() == full.to_document() and fast.distortion == full.distortion
+        rss0, rss, dof, path_z = _elimination(D, *args)
+        assert max(path_z) <= np.sqrt((rss0 - rss) * (dof + 3) / rss) * (1 + 1e-6)
+        seen["early" if D._none_can_pass(rss0, rss, dof, D.DistortionConfig()) else "full"] += 1
+    assert seen["early"] >= 3 and seen["full"] >= 3, seen  # both branches ran

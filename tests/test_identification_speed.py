@@ -19,8 +19,11 @@ from dzc.catalog import load_catalog
 from dzc.cycle import CycleInput, FrameInput, _CycleSolver, solve_cycle
 from dzc.identification import TriangleIndex, build_triangles, fit_affine, fit_similarity
 from dzc.identification.field import sky_patch
+from dzc.identification.matching import distance_table, match_in_table, match_unique
 from dzc.identification.solve import CLUSTER_BRUTE_MAX, _cluster
-from dzc.identification.transform import similarity_batch, similarity_from_params
+from dzc.identification.transform import (similarity_batch, similarity_from_params, similarity_parities_by_rows,
+                                          solve_2x2)
+from dzc.identification.triangles import triangle_sides
 from dzc.positioning import position_cycle
 from dzc.reduction import ReductionModel, common_stars_direct_many, match_common_stars
 from dzc.simulate import CycleSpec, simulate_cycle
@@ -110,7 +113,8 @@ def _cluster_reference(params, parity, shape_px):
     return len(members[best]), members[best]
 
 
-@pytest.mark.parametrize("n, n_true", [(1, 1), (40, 40), (60, 25), (CLUSTER_BRUTE_MAX + 90, 70)])
+@pytest.mark.parametrize("n, n_true", [(1, 1), (40, 40), (60, 25), (120, 117), (200, 160),
+                                        (CLUSTER_BRUTE_MAX + 90, 70)])
 def test_hypothesis_clustering_matches_an_all_pairs_count(n, n_true):
     rng = np.random.default_rng(n)
     true = np.array([0.93, 0.36, 1500.0, -800.0])
@@ -122,6 +126,46 @@ def test_hypothesis_clustering_matches_an_all_pairs_count(n, n_true):
         ref_votes, ref_members = _cluster_reference(params, parity, (4096, 4096))
         assert votes == ref_votes
         assert np.array_equal(np.sort(members), ref_members)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_deferred_vertices_and_logs_are_those_of_the_sorted_triangles(seed):
+    """triangle_sides sorts the sides alone and the vertices on demand: the triangles, vertices (ties
+    included: points on a grid) and logarithms of the sides are those of the definition."""
+    rng = np.random.default_rng(40 + seed)
+    xy = rng.uniform(0, 4096, (int(rng.integers(3, 25)), 2))
+    if seed % 2:
+        xy = np.round(xy / 512) * 512  # equal sides
+    sides, verts = _sides_reference(xy, 150.0, 5000.0)
+    tri = triangle_sides(xy, 150.0, 5000.0, logs=True)
+    assert np.allclose(tri.sides, sides, rtol=0, atol=1e-9 * PX)
+    assert np.array_equal(tri.vertices(), verts)
+    rows = rng.integers(0, len(verts), 30)
+    assert np.array_equal(tri.vertices(rows), verts[rows])
+    assert np.array_equal(tri.log_sides, np.log(tri.sides))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_matching_on_a_distance_table_equals_match_unique(seed):
+    """One distance table gives match_unique's pairs on both sides of its brute-force limit (a
+    matrix, or the k-d tree's rule: a radius it excludes, ambiguity from nearest detections only)."""
+    rng = np.random.default_rng(60 + seed)
+    for n_pred, n_det in [(30, 40), (150, 60), (200, 120)]:
+        det = rng.uniform(0, 1000, (n_det, 2))
+        pred = np.vstack([det[rng.integers(0, n_det, n_pred // 2)] + rng.normal(0, 1.5, (n_pred // 2, 2)),
+                          rng.uniform(0, 1000, (n_pred - n_pred // 2, 2))])
+        for radius in (1.5, 4.5, 6.0):
+            want = match_unique(pred, det, radius)
+            got = match_in_table(distance_table(pred, det), radius)
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
+def test_two_by_two_solve_equals_numpys():
+    rng = np.random.default_rng(8)
+    for _ in range(2000):
+        m = rng.normal(0, 1, (2, 2)) * 10 ** rng.uniform(-4, 4)
+        v = rng.normal(0, 1, 2) * 10 ** rng.uniform(-4, 4)
+        assert solve_2x2(m, v) == np.linalg.solve(m, v[:, None])[:, 0].tolist()
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -136,6 +180,10 @@ def test_single_set_fits_equal_the_batch_fits(seed):
         for parity in (1, -1):
             sim = fit_similarity(XY, xy, parity)
             params, rms = similarity_batch(XY[None], xy[None], parity)
+            if n == 3:  # the triangles' fits, by rows: the same numbers
+                rows = similarity_parities_by_rows(XY.T[:, :, None].copy(), xy.T[:, :, None].copy())
+                assert np.array_equal(rows[0 if parity == 1 else 1][0], params)
+                assert np.array_equal(rows[0 if parity == 1 else 1][1], rms)
             ref = similarity_from_params(params[0], parity)
             assert np.allclose(sim.apply(XY), ref.apply(XY), rtol=0, atol=1e-9 * PX)
             assert sim.rms_px == pytest.approx(float(rms[0]), abs=1e-9)
@@ -282,3 +330,13 @@ def test_batched_refinement_equals_refine_solution_frame_by_frame(monkeypatch):
         assert got.sigma_px == pytest.approx(ref.sigma_px, rel=1e-9)
         assert got.log10_false_alarm == pytest.approx(ref.log10_false_alarm, rel=1e-9, abs=1e-9)
         assert np.allclose(got.residual_px, ref.residual_px, rtol=0, atol=1e-9 * PX)
+
+
+def test_triple_indices_are_itertools_combinations_in_order():
+    from dzc.identification.triangles import triple_indices
+
+    for n in (0, 1, 2, 3, 4, 7, 24, 41):
+        ref = np.array(list(combinations(range(n), 3)), dtype=np.intp).reshape(-1, 3)
+        got = triple_indices(n)
+        assert got.dtype == np.intp and got.shape == ref.shape
+        np.testing.assert_array_equal(got, ref)

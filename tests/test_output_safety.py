@@ -37,9 +37,9 @@ def cycles(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def a_solved(cycles, tmp_path_factory):
-    """The output folder of the first cycle, report included (copied by each test that needs a previous run)."""
+    """The output folder of the first cycle, full report included (copied by each test that needs a previous run)."""
     out = tmp_path_factory.mktemp("a-solved") / "out"
-    assert main(["solve", str(cycles[0]), "--out", str(out), "--quiet"]) == 0
+    assert main(["solve", str(cycles[0]), "--out", str(out), "--quiet", "--report", "full"]) == 0
     return out
 
 
@@ -241,7 +241,7 @@ def test_full_disk_leaves_the_previous_folder_whole(cycles, previous, tmp_path, 
     before = _snapshot(out)
     capsys.readouterr()
     _failing(monkeypatch, os, "replace", errno.ENOSPC, lambda src, dst, *r: Path(dst).name == failing_file)
-    rc = main(["solve", str(b), "--out", str(out), "--quiet", "--json"])
+    rc = main(["solve", str(b), "--out", str(out), "--quiet", "--json", "--report", "full"])  # frame plots too
     captured = capsys.readouterr()
     assert rc == 2
     _one_error_line(captured.err, str(out), "No space left on device", "not written")
@@ -391,7 +391,8 @@ def test_kill_9_leaves_one_whole_run_and_the_next_run_cleans_up(cycles, previous
     a, b = cycles
     out = previous
     r = subprocess.run([sys.executable, "-c", _KILLER, str(kill_at), "solve", str(b), "--out", str(out), "--quiet",
-                        *([] if report else ["--no-report"])], capture_output=True, text=True, timeout=300, cwd=REPO)
+                        *(["--report", "full"] if report else ["--no-report"])], capture_output=True, text=True,
+                       timeout=300, cwd=REPO)
     assert r.returncode == -9, r.stderr
     winner = Path(json.loads((out / "result.json").read_text())["manifest"])
     assert winner == (b if kill_at == 0 else a)

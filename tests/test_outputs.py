@@ -134,7 +134,7 @@ def test_killed_run_leaves_nothing_half_written(solved, tmp_path, delay_s):
     sim_dir, *_ = solved
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "dzc.cli", "solve", str(sim_dir / "manifest.json"), "--out", str(out),
-                             "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--quiet", "--report", "full"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(delay_s)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -173,7 +173,7 @@ def test_linear_tan_fit_matches_astropy_fit_wcs_from_points(ra0_deg, dec0_deg):
     std = (xy - [w / 2 - 0.5, h / 2 - 0.5]) @ rot.T * scale_rad * [1, -1]  # a mirrored camera
     tangent = (np.deg2rad(ra0_deg), np.deg2rad(dec0_deg))
     ra, dec = erfa.tpsts(std[:, 0], std[:, 1], *tangent)
-    ours = _tan_wcs(xy, ra, dec, tangent)
+    ours = _tan_wcs(xy, ra, dec, tangent).to_astropy()  # as a reader of the WCS file gets it
     world = SkyCoord(ra * u.rad, dec * u.rad, frame="icrs")
     theirs = fit_wcs_from_points((xy[:, 0], xy[:, 1]), world, projection="TAN",
                                  proj_point=SkyCoord(tangent[0] * u.rad, tangent[1] * u.rad, frame="icrs"))
@@ -183,6 +183,88 @@ def test_linear_tan_fit_matches_astropy_fit_wcs_from_points(ra0_deg, dec0_deg):
     assert np.max(a.separation(b).to_value(u.arcsec)) < 0.001 * 3.1  # 1 mpx
     back = np.column_stack(ours.wcs_world2pix(np.rad2deg(ra), np.rad2deg(dec), 0))
     assert np.max(np.abs(back - xy)) < 1e-6
+
+
+def _astropy_wcs_the_old_way(w):
+    """The astropy.wcs WCS of ``w`` built from its numbers (as dzc wrote its WCS files before its own cards:
+    ``to_header(relax=True)`` then astropy.io.fits), read back from those bytes."""
+    import io
+
+    from astropy.io import fits
+    from astropy.wcs import WCS, Sip
+
+    a = WCS(naxis=2)
+    a.wcs.ctype = ["RA---TAN-SIP", "DEC--TAN-SIP"] if w.sip_a is not None else ["RA---TAN", "DEC--TAN"]
+    a.wcs.cunit = ["deg", "deg"]
+    a.wcs.radesys = "ICRS"
+    a.wcs.crval, a.wcs.cd, a.wcs.crpix = w.crval_deg, w.cd_deg, w.crpix
+    a.wcs.set()
+    if w.sip_a is not None:
+        a.sip = Sip(w.sip_a, w.sip_b, None, None, np.array(w.crpix, float))
+    buf = io.BytesIO()
+    fits.PrimaryHDU(header=a.to_header(relax=True)).writeto(buf)
+    return WCS(fits.Header.fromstring(buf.getvalue().decode("ascii"))), fits.Header.fromstring(buf.getvalue().decode())
+
+
+@pytest.mark.parametrize("ra0_deg, dec0_deg, order", [(358.9, 34.1, 2), (0.05, -71.0, 5), (200.0, 0.0, 0),
+                                                      (120.0, 89.5, 3)])
+def test_own_wcs_cards_read_by_astropy_as_astropys_own_header(ra0_deg, dec0_deg, order):
+    """dzc writes the WCS files' cards itself (no astropy import): astropy.wcs reads them to the same
+    pixel -> sky as the header astropy writes for the same numbers (1e-9 deg; round-off in fact), with the
+    same keywords; and dzc's own TAN(-SIP) arithmetic agrees with astropy's both ways."""
+    from astropy.io import fits
+
+    from dzc.io.wcs import TanSipWcs, wcs_header_bytes
+
+    rng = np.random.default_rng(order)
+    angle = rng.uniform(0, 2 * np.pi)
+    cd = 8.6e-4 * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]) @ np.diag([1, -1])
+    sip = None
+    if order:
+        sip = [np.zeros((order + 1, order + 1)) for _ in range(2)]
+        for c in sip:
+            for p in range(order + 1):
+                for q in range(order + 1 - p):
+                    c[p, q] = rng.normal(0, 2.0 / 2048 ** (p + q - 1)) if p + q >= 2 else 0.0
+    w = TanSipWcs(np.array([2048.5, 2048.5]) + rng.normal(0, 20, 2), cd, np.array([ra0_deg, dec0_deg]),
+                  *(sip or (None, None)))
+    raw = wcs_header_bytes(w, [("DZC-POS", 3), ("TIMESYS", "UTC", "time scale"), ("MJD-AVG", 60994.541666666664)])
+    assert len(raw) % 2880 == 0 and raw.isascii()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # header-only file: "more axes than the image"
+        theirs, their_header = _astropy_wcs_the_old_way(w)
+        ours = w.to_astropy()
+    ours_header = fits.Header.fromstring(raw.decode("ascii"))
+    assert [k for k in ours_header if k not in ("DZC-POS", "TIMESYS", "MJD-AVG")] == list(their_header)
+    assert ours_header["DZC-POS"] == 3 and ours_header["MJD-AVG"] == 60994.541666666664
+    xy = rng.uniform(0, 4095, (400, 2)) + 1
+    ra_a, dec_a = theirs.all_pix2world(xy[:, 0], xy[:, 1], 1)
+    ra_b, dec_b = ours.all_pix2world(xy[:, 0], xy[:, 1], 1)
+    ra_c, dec_c = w.pix2world(xy[:, 0], xy[:, 1], 1)
+    for ra, dec in ((ra_b, dec_b), (ra_c, dec_c)):
+        d_deg = np.hypot(((ra - ra_a + 180) % 360 - 180) * np.cos(np.deg2rad(dec_a)), dec - dec_a)
+        assert np.max(d_deg) < 1e-9
+    if not order:  # the TAN inverse dzc fits with, against astropy's
+        back = np.column_stack(w.world2pix_tan(ra_a, dec_a, 1))
+        assert np.max(np.abs(back - np.column_stack(theirs.wcs_world2pix(ra_a, dec_a, 1)))) < 1e-8
+
+
+@pytest.mark.parametrize("key, value, comment", [
+    ("CRPIX1", 2048.4999999673337, "Pixel coordinate of reference point"), ("PC1_2", -3.6502936633906123e-07, ""),
+    ("A_0_2", 6.03635732132228e-11, "SIP distortion coefficient"), ("CDELT1", 1.0, "[deg] increment"),
+    ("LONPOLE", 180, "an int"), ("MJD-AVG", 60994.541666666664, "[d] MJD (UTC) at mid-exposure"),
+    ("CRVAL2", -1e-300, ""), ("X", 1e16, ""), ("SIMPLE", True, "conforms"), ("EXTEND", False, ""),
+    ("CTYPE1", "RA---TAN-SIP", "TAN (gnomonic) projection + SIP distortions"), ("RADESYS", "ICRS", ""),
+    ("DATE-AVG", "2025-11-15T13:00:00.000000", "UTC at mid-exposure"), ("OBJECT", "it's", "a quote"),
+    ("LONG", "x" * 60, "a comment cut at the card's end")])
+def test_fits_cards_are_those_astropy_writes(key, value, comment):
+    from astropy.io import fits
+
+    from dzc.io.wcs import fits_card
+
+    assert fits_card(key, value, comment) == fits.Card(key, value, comment).image
+    back = fits.Card.fromstring(fits_card(key, value, comment)).value
+    assert back == (pytest.approx(value, rel=1e-13) if isinstance(value, float) else value)  # 20 characters
 
 
 def test_quiet_prints_the_quality_and_the_station_only(solved, capsys):

@@ -396,8 +396,9 @@ def test_png_writer_round_trips_through_pillow():
 
 
 def test_cli_report_levels_and_matplotlib_only_for_reports(solved, tmp_path):
-    """``--report none`` and ``--no-report`` write no report and import no matplotlib; ``--report summary``
-    writes the report without per-frame figures; the defaults are full for one manifest, summary for several."""
+    """``--report none`` and ``--no-report`` write no report and import no matplotlib (nor astropy);
+    ``--report summary`` writes the report without per-frame figures, and is the default, for one manifest
+    as for several."""
     import subprocess
     from types import SimpleNamespace
 
@@ -407,17 +408,19 @@ def test_cli_report_levels_and_matplotlib_only_for_reports(solved, tmp_path):
     script = ("import sys; from dzc.cli import main\n"
               f"for i, opt in enumerate(('--no-report', '--report=none')):\n"
               f"    assert main(['solve', {manifest!r}, '--out', {str(tmp_path)!r} + f'/none{{i}}', '--quiet', opt]) == 0\n"
-              "print('matplotlib' in sys.modules)\n")
+              "print('matplotlib' in sys.modules, any(m.split('.')[0] == 'astropy' for m in sys.modules))\n")
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.splitlines()[-1] == "False", "matplotlib imported without a report"
+    mpl, astropy = r.stdout.splitlines()[-1].split()
+    assert mpl == "False", "matplotlib imported without a report"
+    assert astropy == "False", "astropy imported to write the result files (dzc.io.wcs writes its own FITS cards)"
     for i in range(2):
         assert sorted(p.name for p in (tmp_path / f"none{i}").iterdir()) == ["frames", "result.json", "station.json",
                                                                              "wcs"]
-    assert main(["solve", manifest, "--out", str(tmp_path / "summary"), "--quiet", "--report", "summary"]) == 0
-    assert (tmp_path / "summary" / "report.html").is_file()
-    assert _plot_names(tmp_path / "summary") == {"residuals.png", "station.png"}
-    args = SimpleNamespace(no_report=False, report=None)
-    assert (_report_level(args, 1), _report_level(args, 3)) == ("full", "summary")
-    assert _report_level(SimpleNamespace(no_report=False, report="full"), 3) == "full"
-    assert _report_level(SimpleNamespace(no_report=True, report=None), 1) == "none"
+    assert main(["solve", manifest, "--out", str(tmp_path / "default"), "--quiet"]) == 0  # the default: summary
+    assert "Report level <b>summary</b>" in (tmp_path / "default" / "report.html").read_text(encoding="utf-8")
+    assert _plot_names(tmp_path / "default") == {"residuals.png", "station.png"}
+    assert _report_level(SimpleNamespace(no_report=False, report=None)) == "summary"
+    assert _report_level(SimpleNamespace(no_report=False, report="summary")) == "summary"
+    assert _report_level(SimpleNamespace(no_report=False, report="full")) == "full"
+    assert _report_level(SimpleNamespace(no_report=True, report=None)) == "none"

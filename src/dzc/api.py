@@ -153,7 +153,7 @@ class Solution:
         Its format is ``docs/outputs.md`` (``result.json``), versioned by ``format_version`` and
         described by the JSON Schema ``dzc/data/result.schema.json``.
         """
-        return json.loads(json.dumps(self.document))
+        return _json_copy(self.document)
 
     def write(self, out_dir: str | os.PathLike, *, report: bool = True) -> Path:
         """Write the output folder of ``dzc solve --out`` (``docs/outputs.md``); returns ``result.json``'s path."""
@@ -170,6 +170,24 @@ class Solution:
         station = repr(self.station) if self.station else f"station not determined: {self.station.reason}"
         lines = [head, station] + [f"  {f!r}" for f in self.frames]
         return "\n".join(lines)
+
+
+def _json_copy(obj):
+    """``json.loads(json.dumps(obj))`` at a third of its cost: dicts, lists and plain scalars copied as they are
+    (what a dzc document holds); anything else (tuples, numpy scalars, keys that are not strings) as json
+    turns it."""
+    kind = type(obj)
+    if kind is dict:
+        return {k if type(k) is str else _json_key(k): _json_copy(v) for k, v in obj.items()}
+    if kind is list:
+        return [_json_copy(v) for v in obj]
+    if kind is str or kind is float or kind is int or kind is bool or obj is None:
+        return obj
+    return json.loads(json.dumps(obj))
+
+
+def _json_key(key) -> str:
+    return next(iter(json.loads(json.dumps({key: None}))))
 
 
 def solve(manifest: "str | os.PathLike | Mapping | Manifest", *, mode: str = "common",

@@ -4,10 +4,10 @@ The chain for catalog stars at one site and one UTC instant:
 
 1. space motion from the catalog epoch to the date (``erfa.pmsafe``: proper
    motion and parallax, radial velocity taken as 0);
-2. star-independent parameters (``erfa.apco13``): precession-nutation, Earth
-   position and velocity (annual aberration, parallax), light deflection, Earth
-   rotation with UT1-UTC, polar motion, diurnal aberration; no refraction
-   (pressure 0);
+2. star-independent parameters (``erfa.apco13``'s steps, those of the instant alone once per
+   instant): precession-nutation, Earth position and velocity (annual aberration, parallax),
+   light deflection, Earth rotation with UT1-UTC, polar motion, diurnal aberration; no
+   refraction (pressure 0);
 3. ``erfa.atciq`` (ICRS -> CIRS) and ``erfa.atioq`` (CIRS -> observed).
 
 Earth orientation (UT1-UTC, polar motion) comes from astropy's bundled IERS
@@ -236,17 +236,45 @@ class Corrections:
 
 
 def astrom_for(instant: Instant, site: Site, corrections: Corrections = Corrections()):
-    """Star-independent ERFA parameters (``eraASTROM``) for a site and instant, no refraction."""
+    """Star-independent ERFA parameters (``eraASTROM``) for a site and instant, no refraction.
+
+    What ``erfa.apco13`` returns, computed as it does (``eraApco13`` is these same ERFA calls), with the
+    part that depends on the instant alone (:func:`_instant_part`: Earth's ephemeris, precession-nutation,
+    the Earth rotation angle) computed once per instant: a station fit asks for the same frames at
+    several trial sites, and that part is ~95 % of the work.
+    """
     xp = instant.xp_rad if corrections.polar_motion else 0.0
     yp = instant.yp_rad if corrections.polar_motion else 0.0
     dut1 = instant.dut1_s if corrections.dut1 else 0.0
-    astrom, _eo = erfa.apco13(
-        instant.utc1, instant.utc2, dut1, site.lon_rad, site.lat_rad, site.height_m,
-        xp, yp, 0.0, 0.0, 0.0, 0.55,
-    )
+    tt1, tt2, ebpv, ehp, x, y, s, theta, sp = _instant_part(instant.utc1, instant.utc2, dut1)
+    refa, refb = _NO_REFRACTION
+    astrom = erfa.apco(tt1, tt2, ebpv, ehp, x, y, s, theta, site.lon_rad, site.lat_rad, site.height_m,
+                       xp, yp, sp, refa, refb)
     if not corrections.diurnal_aberration:
         astrom = _without_diurnal_aberration(astrom, instant, site, xp, yp, dut1)
     return astrom
+
+
+#: ``erfa.refco`` at pressure 0 (no refraction), as ``astrom_for`` passes it to ``erfa.apco13``'s steps
+_NO_REFRACTION = tuple(float(v) for v in erfa.refco(0.0, 0.0, 0.0, 0.55))
+
+
+@lru_cache(maxsize=4096)
+def _instant_part(utc1: float, utc2: float, dut1: float):
+    """``eraApco13``'s steps before ``eraApco`` (which alone needs the site): TT, the Earth's barycentric
+    position-velocity and heliocentric position (``epv00``), the CIP X, Y (``pnm06a``), the CIO locator s,
+    the Earth rotation angle (UT1) and the TIO locator s'."""
+    tai1, tai2 = erfa.utctai(utc1, utc2)
+    tt1, tt2 = erfa.taitt(tai1, tai2)
+    ut11, ut12 = erfa.utcut1(utc1, utc2, dut1)
+    ehpv, ebpv = erfa.epv00(tt1, tt2)
+    x, y = erfa.bpn2xy(erfa.pnm06a(tt1, tt2))
+    s = erfa.s06(tt1, tt2, x, y)
+    theta = erfa.era00(ut11, ut12)
+    sp = erfa.sp00(tt1, tt2)
+    ehp = np.array(ehpv["p"])
+    ehp.flags.writeable = False  # shared by every caller of the cache
+    return tt1, tt2, ebpv, ehp, x, y, s, theta, sp
 
 
 def _without_diurnal_aberration(astrom, instant: Instant, site: Site, xp: float, yp: float, dut1: float):
@@ -257,20 +285,13 @@ def _without_diurnal_aberration(astrom, instant: Instant, site: Site, xp: float,
     the observer's geocentric velocity set to zero, as ``eraApco`` does it
     otherwise.
     """
-    tai1, tai2 = erfa.utctai(instant.utc1, instant.utc2)
-    tt1, tt2 = erfa.taitt(tai1, tai2)
-    ut11, ut12 = erfa.utcut1(instant.utc1, instant.utc2, dut1)
-    ehpv, ebpv = erfa.epv00(tt1, tt2)
-    x, y = erfa.bpn2xy(erfa.pnm06a(tt1, tt2))
-    s = erfa.s06(tt1, tt2, x, y)
-    theta = erfa.era00(ut11, ut12)
-    sp = erfa.sp00(tt1, tt2)
+    tt1, tt2, ebpv, ehp, x, y, s, theta, sp = _instant_part(instant.utc1, instant.utc2, dut1)
     c2i = erfa.c2ixys(x, y, s)
     pv_cirs = erfa.pvtob(site.lon_rad, site.lat_rad, site.height_m, xp, yp, sp, theta)
     pv = erfa.trxpv(c2i, pv_cirs)
     pv = pv.copy()
     pv["v"] = 0.0
-    still = erfa.apcs(tt1, tt2, pv, ebpv, ehpv["p"])
+    still = erfa.apcs(tt1, tt2, pv, ebpv, ehp)
     out = astrom.copy()
     for key in ("pmt", "eb", "eh", "em", "v", "bm1"):
         out[key] = still[key]

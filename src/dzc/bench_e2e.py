@@ -17,7 +17,9 @@ Breakdown (one new process per run, as ``dzc solve`` pays it): dzc's modules, ca
 (:mod:`dzc.eop`), reading (manifest and star lists; for images the FITS reader and the detector, summed over
 the reading threads, and their wall time together), identification, positioning, outputs (the cycle's files,
 then its report). The floor for the images: reading their bytes (page cache) and one numpy pass over the
-pixels; and sep's ``Background`` + ``extract`` on the same frames where sep is installed.
+pixels; and sep's ``Background`` + ``extract`` on the same frames where sep is installed.  Where a frame's
+time goes: the CPU time per frame of the FITS reader (and of its header parse) and of each stage of the
+detector, in this process on one thread.
 """
 
 from __future__ import annotations
@@ -130,8 +132,11 @@ def stages(manifest_path: str) -> dict:
         write_cycle_folder(Path(tmp) / "files", sol.cycle, sol.result, doc, doc.get("station"), report=False)
         out["outputs: files"] = (time.perf_counter() - t0) * 1000
         t0 = time.perf_counter()
-        write_cycle_folder(Path(tmp) / "report", sol.cycle, sol.result, doc, doc.get("station"), report=True)
-        out["outputs: files + report"] = (time.perf_counter() - t0) * 1000
+        write_cycle_folder(Path(tmp) / "summary", sol.cycle, sol.result, doc, doc.get("station"), report="summary")
+        out["outputs: files + summary report (--out)"] = (time.perf_counter() - t0) * 1000
+        t0 = time.perf_counter()
+        write_cycle_folder(Path(tmp) / "full", sol.cycle, sol.result, doc, doc.get("station"), report="full")
+        out["outputs: files + full report (matplotlib loaded)"] = (time.perf_counter() - t0) * 1000
     out["n_identified"] = int(doc["stats"].get("n_identified_stars", 0))
     return out
 
@@ -176,6 +181,97 @@ def _floor(paths: list[Path], n: int) -> dict[str, list[float]]:
             np.frombuffer(buf, dtype=np.uint16, count=size // 2).max()
             pass_s += time.perf_counter() - t0
         out["one numpy pass (max of the uint16 pixels)"].append(pass_s * 1000)
+    return out
+
+
+#: The detector's stages timed by :func:`_detector_stages`: (function of dzc.detection.detect, label).
+_DETECTOR_STAGES = (
+    ("_as_frame", "2x2 binning (the full-frame pass)"),
+    ("estimate_background", "background and noise mesh"),
+    ("smooth_and_threshold", "smoothing + threshold (binned)"),
+    ("label_regions", "connected regions"),
+    ("find_candidates", "peaks of the regions (2 passes)"),
+    ("measure_psf", "the frame's PSF (adaptive moments)"),
+    ("_screen_artefacts", "hot pixels / cosmic rays"),
+    ("_measure_round", "PSF fits (round PSF)"),
+    ("_measure_elongated", "windowed centroids (trailed PSF)"),
+    ("_select", "selection, flags"),
+)
+
+
+def _detector_stages(paths: list[Path], n: int) -> dict[str, list[float]]:
+    """CPU ms per frame of ``detect_stars`` and of each of its stages (one thread, this process):
+    per stage the median over the frames of each of ``n`` rounds."""
+    import time
+
+    from .detection import detect as det
+    from .io.fits import read_fits_image
+
+    spent: dict[str, float] = {}
+
+    def timed(name, inner):
+        def wrapper(*args, **kwargs):
+            t0 = time.process_time()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                spent[name] = spent.get(name, 0.0) + (time.process_time() - t0) * 1000
+
+        return wrapper
+
+    originals = {name: getattr(det, name) for name, _ in _DETECTOR_STAGES}
+    frames = [read_fits_image(p).data.copy() for p in paths]
+    out: dict[str, list[float]] = {"detect_stars (all of it)": [], **{label: [] for _, label in _DETECTOR_STAGES}}
+    try:
+        for name, inner in originals.items():
+            setattr(det, name, timed(name, inner))
+        for _ in range(n):
+            per_frame: dict[str, list[float]] = {k: [] for k in out}
+            for data in frames:
+                spent.clear()
+                t0 = time.process_time()
+                det.detect_stars(data)
+                per_frame["detect_stars (all of it)"].append((time.process_time() - t0) * 1000)
+                for name, label in _DETECTOR_STAGES:
+                    per_frame[label].append(spent.get(name, 0.0))
+            for key, values in per_frame.items():
+                out[key].append(statistics.median(values))
+    finally:
+        for name, inner in originals.items():
+            setattr(det, name, inner)
+    return out
+
+
+def _reader_parts(paths: list[Path], n: int) -> dict[str, list[float]]:
+    """CPU ms per frame of ``read_fits_image`` (into a reused buffer, as ``dzc solve`` reads) and of
+    its header parse alone, medians over the frames of each of ``n`` rounds."""
+    import time
+
+    import numpy as np
+
+    from .io import fits
+
+    buf: list[np.ndarray] = []
+
+    def reuse(shape):
+        if not buf or buf[0].shape != tuple(shape):
+            buf[:] = [np.empty(shape, dtype=np.float32)]
+        return buf[0]
+
+    out: dict[str, list[float]] = {"read_fits_image (header, pixels to float32, time)": [],
+                                   "of which the header (read_fits_header)": []}
+    for _ in range(n):
+        whole, header = [], []
+        for p in paths:
+            t0 = time.process_time()
+            fits.read_fits_image(p, out=reuse)
+            t1 = time.process_time()
+            fits.read_fits_header(p)
+            t2 = time.process_time()
+            whole.append((t1 - t0) * 1000)
+            header.append((t2 - t1) * 1000)
+        out["read_fits_image (header, pixels to float32, time)"].append(statistics.median(whole))
+        out["of which the header (read_fits_header)"].append(statistics.median(header))
     return out
 
 
@@ -244,6 +340,9 @@ def _images_part(n: int) -> None:
         print(f"    {'dzc solve wall (new process)':40s} {_fmt_ms(walls)}")
         print("    floor, the same frames in this process:")
         for key, samples in _floor(frames, max(3, n)).items():
+            print(f"      {key:44s} {_fmt_ms(samples)}")
+        print("    per frame, CPU, one thread in this process (medians over the frames):")
+        for key, samples in {**_reader_parts(frames, n), **_detector_stages(frames, n)}.items():
             print(f"      {key:44s} {_fmt_ms(samples)}")
         sep_ms = _sep_ms(frames, n)
         if sep_ms is None:

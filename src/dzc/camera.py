@@ -249,6 +249,23 @@ def _turn_rays(xy: np.ndarray, rotation: np.ndarray, f: float, principal_px) -> 
     return np.column_stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz])
 
 
+def level_pixels_frames(xy_px: np.ndarray, tilts_rad, focal_length_px: float, principal_px) -> np.ndarray:
+    """:func:`level_pixels` of the padded rows of several frames at once: ``xy_px`` (F, S, 2), ``tilts_rad``
+    (theta1, theta2) per frame; :func:`leveling_rotation` and :func:`_turn_rays`'s arithmetic element by element,
+    so the pixels are those of the frame-by-frame calls to the bit (:func:`level_pixels_many` is another
+    rotation formula, to 1e-9 px)."""
+    xy = np.asarray(xy_px, float)
+    rotations = np.stack([leveling_rotation(t1, t2) for t1, t2 in tilts_rad]) if len(xy) else np.zeros((0, 3, 3))
+    pp = np.asarray(principal_px, float)
+    f = focal_length_px
+    dx, dy = pp[0] - xy[..., 0], pp[1] - xy[..., 1]  # ray = (-(x - x0), -(y - y0), f), as _turn_rays
+    r = rotations[:, None]  # (F, 1, 3, 3): one rotation for the stars of a frame
+    rx = r[..., 0, 0] * dx + r[..., 0, 1] * dy + r[..., 0, 2] * f
+    ry = r[..., 1, 0] * dx + r[..., 1, 1] * dy + r[..., 1, 2] * f
+    rz = r[..., 2, 0] * dx + r[..., 2, 1] * dy + r[..., 2, 2] * f
+    return np.stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz], axis=-1)
+
+
 def unlevel_pixels(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_length_px: float, principal_px) -> np.ndarray:
     """Inverse of :func:`level_pixels`: level-CCD pixels -> pixels of the tilted CCD."""
     xy = np.asarray(xy_px, float)

@@ -7,6 +7,8 @@ stderr and exit status 2.
 from __future__ import annotations
 
 import argparse
+import functools
+import gc
 import json
 import os
 import sys
@@ -74,6 +76,7 @@ SIMULATE_EPILOG = """examples:
 
 REPORT_EPILOG = """examples:
   dzc solve cycle/manifest.json --out results/ --no-report
+  dzc solve cycle/manifest.json --out results/ --report full  the report with every frame's figures
   dzc solve night/ --out results/ --report full  every cycle's report with its per-frame figures
   dzc report results/              writes results/report.html and results/plots/*.png
 """
@@ -155,7 +158,8 @@ def _parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("report", help="(re)build DIR/report.html from DIR/result.json", epilog=REPORT_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter,
-                       description="Draw the plots and write report.html of a solved cycle's output folder.")
+                       description="Draw the plots (level full: every frame's figures too) and write report.html "
+                                   "of a solved cycle's output folder.")
     r.add_argument("folder", metavar="DIR", help="a folder written by 'dzc solve --out DIR'")
 
     sub.add_parser("demo", help="solve a bundled simulated cycle (star lists, then rendered FITS frames), "
@@ -274,10 +278,13 @@ def _manifest_paths(items: list[str]) -> list[Path]:
     return out
 
 
+@functools.lru_cache(maxsize=1)
 def _shipped_profile_names() -> str:
-    from .io.instrument import shipped_profiles
+    """The shipped profiles' names for the help texts, listed without importing dzc.io.instrument."""
+    from importlib import resources
 
-    return ", ".join(sorted(shipped_profiles())) or "none"
+    folder = resources.files("dzc").joinpath("data/instruments")
+    return ", ".join(sorted(Path(p.name).stem for p in folder.iterdir() if p.name.endswith(".toml"))) or "none"
 
 
 def _instrument_paths(args) -> list[Path]:
@@ -423,17 +430,18 @@ def _report_options(s) -> None:
     """``dzc solve --report LEVEL`` and its alias ``--no-report`` (dzc.report.draw)."""
     rep = s.add_mutually_exclusive_group()
     rep.add_argument("--report", choices=("none", "summary", "full"), default=None,
-                     help="with --out: the report drawn: full (every frame's figures; the default for one manifest), "
-                          "summary (tables, station and residual figures; the default for several), none")
+                     help="with --out: the report drawn: summary (tables, station and residual figures; the "
+                          "default), full (also every frame's figures, as 'dzc report DIR' draws them), none")
     rep.add_argument("--no-report", action="store_true", help="with --out: skip report.html and its plots "
                                                               "(--report none)")
 
 
-def _report_level(args, n_cycles: int) -> str:
-    """``--report`` (``--no-report``: none); by default full for one manifest, summary for several."""
+def _report_level(args) -> str:
+    """``--report`` (``--no-report``: none); by default summary, for one manifest as for several: the
+    per-frame figures (most of the report's cost) are drawn on demand, ``--report full`` or ``dzc report DIR``."""
     if args.no_report:
         return "none"
-    return args.report or ("full" if n_cycles <= 1 else "summary")
+    return args.report or "summary"
 
 
 def _write_cycle_output(args, out: Path, cycle, result, doc: dict, manifest, state: _OutputState):
@@ -446,14 +454,14 @@ def _write_cycle_output(args, out: Path, cycle, result, doc: dict, manifest, sta
                                 if (e.stars_path or e.image_path) is not None]
     try:
         if not state.multi:
-            write_outputs(out, cycle, result, doc, station_doc=doc.get("station"), report=_report_level(args, 1),
+            write_outputs(out, cycle, result, doc, station_doc=doc.get("station"), report=_report_level(args),
                           inputs=inputs, folder=state.lock)
             return
         state.lock.add_inputs(inputs)  # checked again when the folder is swapped in
         if state.staging is None:
             state.staging = state.lock.stage()
         state.held += write_cycle_folder(state.staging / out.name, cycle, result, doc, doc.get("station"),
-                                         report=_report_level(args, 2))
+                                         report=_report_level(args))
     except OutputError as exc:
         state.fail(exc)
     except OSError as exc:
@@ -461,8 +469,20 @@ def _write_cycle_output(args, out: Path, cycle, result, doc: dict, manifest, sta
 
 
 def _solve_cycles(args, paths: list[Path], state: _OutputState) -> int:
+    from . import api, cycle, positioning  # noqa: F401  (imported before the freeze below)
+    from .io import load  # noqa: F401
     from .progress import Progress
 
+    # numpy's, scipy's and dzc's module objects are never garbage: a full collection during the
+    # solve would walk them all (~15-30 ms per run); they go back to the collector afterwards
+    gc.freeze()
+    try:
+        return _solve_cycles_frozen(args, paths, state, Progress)
+    finally:
+        gc.unfreeze()
+
+
+def _solve_cycles_frozen(args, paths: list[Path], state: _OutputState, Progress) -> int:
     if len(paths) > 1 and not getattr(args, "instrument", None):
         return _solve_campaign(args, paths, state)
     docs, failures = [], []
@@ -526,7 +546,7 @@ def _solve_campaign(args, paths: list[Path], state: _OutputState) -> int:
         except OutputError as exc:
             state.fail(exc)
         else:
-            outputs = [(str(state.staging / f), str(Path(args.out) / f), _report_level(args, len(paths)))
+            outputs = [(str(state.staging / f), str(Path(args.out) / f), _report_level(args))
                        for f in folders]
     run = cli_run(args, paths, outputs)
     docs, failures = [], []
@@ -553,7 +573,7 @@ def _solve_campaign(args, paths: list[Path], state: _OutputState) -> int:
         shutil.rmtree(state.staging, ignore_errors=True)
         state.staging = None
     nights = nights_from_documents(docs)
-    if args.out and _report_level(args, len(paths)) != "none" and state.staging is not None and not state.failed:
+    if args.out and _report_level(args) != "none" and state.staging is not None and not state.failed:
         try:
             write_night_outputs(state.staging, docs, nights, dict(zip(map(str, paths), folders)))
         except OutputError as exc:

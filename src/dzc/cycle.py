@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import erfa
 import numpy as np
 
 from .astrometry import Corrections, Site, instant_from_iso
 from .camera import CameraModel, inclinometer_to_tilt, level_pixels_many, undistort_pixels
-from .catalog import Catalog, load_catalog
+from .catalog import Catalog, load_catalog, rows_of_ids
 from .identification import (
     FrameSolution,
     IdentifyConfig,
@@ -23,11 +24,9 @@ from .identification import (
     fit_affine,
     identify_frame,
     refine_solution,
-    rms_px,
 )
-from .identification.batch import refine_many
+from .identification.batch import fit_affine_many, refine_many
 from .identification.field import sky_patch
-from .identification.solve import detection_box
 from .reduction import (ReductionModel, common_stars_direct_many, match_common_stars, psi_from_matrix,
                         rotation_pixel_from_anchors)
 
@@ -336,6 +335,24 @@ NARROW_FIELD_MARGIN_DEG = 0.2
 REVERSE_SENSE_MIN_SIN = 0.05
 
 
+def _detection_boxes(levels: dict, shape_px: tuple[int, int]) -> dict:
+    """:func:`dzc.identification.solve.detection_box` of every frame (``levels``: position -> level pixels)
+    at once: the sensor, or the detections' bounding box where they lie elsewhere."""
+    keys = list(levels)
+    n = np.array([len(levels[k]) for k in keys], int)
+    hi = np.array([shape_px[0] - 1.0, shape_px[1] - 1.0])
+    lo_k, hi_k = np.zeros((len(keys), 2)), np.tile(hi, (len(keys), 1))
+    some = n > 0
+    if some.any():
+        xy = np.concatenate([levels[k] for k in keys]).reshape(-1, 2)
+        start = (np.cumsum(n) - n)[some]  # empty frames left out: each segment ends where the next begins
+        mins, maxs = np.minimum.reduceat(xy, start, axis=0), np.maximum.reduceat(xy, start, axis=0)
+        off = np.any(mins < -0.5, axis=1) | np.any(maxs > hi + 0.5, axis=1)
+        rows = np.flatnonzero(some)[off]
+        lo_k[rows], hi_k[rows] = mins[off], maxs[off]
+    return {k: (lo_k[i], hi_k[i]) for i, k in enumerate(keys)}
+
+
 def _totals(ordered: list[FrameResult], identify_ms: float) -> dict:
     return {
         "identify_ms": identify_ms,
@@ -353,9 +370,9 @@ def _totals(ordered: list[FrameResult], identify_ms: float) -> dict:
     }
 
 
-@dataclass(frozen=True)
-class _Prediction:
-    """An anchor's identified stars predicted into a frame (level pixels) by the reduction model."""
+class _Prediction(NamedTuple):
+    """An anchor's identified stars predicted into a frame (level pixels) by the reduction model (a named
+    tuple: a dozen of them per cycle are made, at a fraction of a frozen dataclass's cost)."""
 
     anchor: int
     src_xy: np.ndarray  # the anchor's level pixels of its identified stars
@@ -391,7 +408,7 @@ class _CycleSolver:
              for f in self.frames], [frame_tilt(f, camera) for f in self.frames], camera.focal_length_px,
             camera.principal_px)))
         # the area each frame's detections cover, computed once (every prediction and refit uses it)
-        self.boxes = {pos: detection_box(xy, self.shape) for pos, xy in self.levels.items()}
+        self.boxes = _detection_boxes(self.levels, self.shape)
         self.times_s = _elapsed_s(self.instants)
         self.narrow_rad = camera.half_diagonal_rad + np.deg2rad(NARROW_FIELD_MARGIN_DEG)
         self._fields: dict = {}
@@ -401,7 +418,10 @@ class _CycleSolver:
         self.anchors: list[int] = []
         self.anchors_chosen = False
         self.model: ReductionModel | None = None
-        self._predictions: dict = {}  # (frame, anchor) -> _Prediction, from _predict_all
+        self._predictions: dict = {}  # (frame, anchor) -> _Prediction, made from _predict_all's arrays
+        self._pred_row: dict = {}  # frame -> its row in _predict_all's arrays
+        self._pred_arrays: tuple = ()
+        self._first_anchor: dict = {}  # frame -> the anchor its common stars are tried with first
         self._direct: dict = {}  # (frame, anchor) -> common stars where the prediction passes eq. 25 as it stands
 
     # ------------------------------------------------------------------ building blocks
@@ -423,6 +443,8 @@ class _CycleSolver:
     def _prefetch_fields(self, positions: list[int], narrow: bool) -> None:
         """:meth:`field_of` of many frames at once (:meth:`dzc.identification.field.SkyPatch.fields`)."""
         todo = [p for p in positions if (p, narrow) not in self._fields]
+        if not todo:
+            return
         fields = self.patch.fields([self.instants[p] for p in todo], self.camera, self._field_radius(narrow))
         self._fields.update({(p, narrow): fld for p, fld in zip(todo, fields)})
 
@@ -463,32 +485,71 @@ class _CycleSolver:
         self._by_common_stars_many(todo)
 
     def _by_common_stars_many(self, frames: list[FrameInput]) -> None:
-        """:meth:`by_common_stars` of every frame of ``frames``, their refinements in one batch
-        (:func:`dzc.identification.batch.refine_many`); each frame's ``frame_ms`` gets its own steps and
-        an equal share of the batch."""
-        starts, ms = {}, {}
+        """:meth:`by_common_stars` of every frame of ``frames``, batched: the frames whose first anchor passed
+        the batched common-star test (:meth:`_predict_all`) get their start transforms in one pass
+        (:meth:`_direct_starts`), the others one by one (:meth:`_common_start`); the refinements run in one
+        batch (:func:`dzc.identification.batch.refine_many`). Each frame's ``frame_ms`` is an equal share of
+        the stage, plus its own identification where it fell back to it."""
+        t0 = time.perf_counter()
         for f in frames:
             self.frame_ms.pop(f.position, None)
-            t0 = time.perf_counter()
-            start = self._common_start(f)
-            if isinstance(start, FrameResult):
-                self.results[f.position] = start
+        starts = self._direct_starts([f for f in frames if self._first_direct(f.position) is not None])
+        for f in frames:
+            if f.position not in starts:
+                starts[f.position] = self._common_start(f)
+        todo = []
+        for f in frames:
+            if isinstance(starts[f.position], FrameResult):
+                self.results[f.position] = starts[f.position]
             else:
-                starts[f.position] = start
-            ms[f.position] = (time.perf_counter() - t0) * 1000
-        t0 = time.perf_counter()
-        todo = [self.by_pos[p] for p in starts]
+                todo.append(f)
         sols = refine_many([starts[f.position][5] for f in todo], [self.levels[f.position] for f in todo],
                            [starts[f.position][4] for f in todo], self.shape, self.config.identify,
                            [self.boxes[f.position] for f in todo], [f.flux for f in todo],
                            [f.xy_err_px for f in todo])
-        share = (time.perf_counter() - t0) * 1000 / max(len(todo), 1)
+        good = [k for k, sol in enumerate(sols) if sol]
+        self.results.update(zip([todo[k].position for k in good], _common_results(
+            [todo[k] for k in good], [self.levels[todo[k].position] for k in good], [sols[k] for k in good],
+            [starts[todo[k].position][:4] for k in good])) if good else ())
         for f, sol in zip(todo, sols):
-            t0 = time.perf_counter()
-            self.results[f.position] = self._common_finish(f, starts[f.position], sol)
-            ms[f.position] += share + (time.perf_counter() - t0) * 1000
+            if not sol:
+                self.results[f.position] = self._common_finish(f, starts[f.position], sol)
+        own = sum(self.frame_ms.get(f.position, 0.0) for f in frames)  # frames that fell back
+        share = ((time.perf_counter() - t0) * 1000 - own) / max(len(frames), 1)
         for f in frames:
-            self.frame_ms.setdefault(f.position, ms[f.position])
+            self.frame_ms[f.position] = self.frame_ms.get(f.position, 0.0) + share
+
+    def _first_direct(self, pos: int):
+        """The common stars the batched test found with the frame's first anchor, or None."""
+        return self._direct.get((pos, self._first_anchor.get(pos)))
+
+    def _direct_starts(self, frames: list[FrameInput]) -> dict:
+        """:meth:`_common_start` of frames whose first anchor passed the batched common-star test, all at
+        once: their common stars looked up in their catalog fields together and the frame transforms
+        refitted from them in one batch (:func:`_common_star_fits`)."""
+        if not frames:
+            return {}
+        preds = [self.predict(f, self._first_anchor[f.position]) for f in frames]
+        found = [self._direct[(f.position, p.anchor)] for f, p in zip(frames, preds)]
+        fields = [self.field_of(f.position, narrow=True) for f in frames]
+        n_in, fits = _common_star_fits(fields, [self.levels[f.position] for f in frames],
+                                       [p.src_ids[pi] for p, (pi, _di) in zip(preds, found)],
+                                       [di for _pi, di in found])
+        out = {}
+        for f, pred, (pi, di), fld, n, fit in zip(frames, preds, found, fields, n_in, fits):
+            stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
+            if n < self.config.min_common:
+                out[f.position] = self.independent(f, "independent",
+                                                   f"only {n} common stars are in the frame's catalog field")
+                continue
+            if fit is None:  # degenerate: the one-frame fit says why
+                rows = fld.index_of_id(pred.src_ids[pi])
+                fit = fit_affine(fld.XY[rows[rows >= 0]], self.levels[f.position][di[rows >= 0]])
+                if not fit:
+                    out[f.position] = self.independent(f, "independent", f"common stars: {fit.reason}")
+                    continue
+            out[f.position] = (pred, pi, di, stats, fld, fit)
+        return out
 
     def _identify_anchors(self) -> set[int]:
         """Identify the anchors on their own; a failed anchor is replaced by the next best frame.
@@ -502,6 +563,7 @@ class _CycleSolver:
         tried: set[int] = set()
         queue = list(candidates)
         wanted = len(candidates) if requested and candidates else 2
+        self._prefetch_fields(queue[:wanted], narrow=False)  # the first anchors' catalog fields at once
         while len(self.anchors) < wanted and (queue or len(tried) < len(self.usable)):
             if not queue:
                 if requested and self.anchors:
@@ -523,47 +585,48 @@ class _CycleSolver:
     # ------------------------------------------------------------------ common stars
     def _predict_all(self, frames: list[FrameInput]) -> None:
         """Every anchor's identified stars predicted into every frame of ``frames`` at once
-        (:meth:`dzc.reduction.ReductionModel.predict_many`), kept for :meth:`predict`."""
-        self._predictions = {}
+        (:meth:`dzc.reduction.ReductionModel.predict_sources`), kept for :meth:`predict`; then the
+        batched common-star test (:func:`dzc.reduction.common_stars_direct_many`) of every frame with the
+        anchor it tries first (:meth:`_anchor_order`), one call for all. A frame whose first anchor fails
+        it tries the anchors one by one (:func:`dzc.reduction.match_common_stars`)."""
+        self._predictions, self._pred_row = {}, {}
         if not frames:
             return
         pos = [f.position for f in frames]
-        lo = np.array([self.boxes[p][0] for p in pos])[:, None, :]
-        hi = np.array([self.boxes[p][1] for p in pos])[:, None, :]
-        xys = {}
-        for a in self.anchors:
-            ares = self.results[a]
-            src = np.nonzero(ares.ids)[0]
-            src_xy, src_ids = ares.level_xy_px[src], ares.ids[src]
-            psi = psi_from_matrix(ares.solution.transform.matrix, self.model.parity)
-            dt = [self.times_s[p] - self.times_s[a] for p in pos]
-            turn = [f.rotation_deg - self.by_pos[a].rotation_deg for f in frames]
-            xy = self.model.predict_many(src_xy, psi, np.array(dt), np.array(turn))
-            n_on = np.all((xy >= lo) & (xy <= hi), axis=2).sum(axis=1).tolist()
-            xys[a] = xy
-            for k, p in enumerate(pos):
-                self._predictions[(p, a)] = _Prediction(a, src_xy, src_ids, xy[k], turn[k], psi, dt[k], n_on[k])
-        # the batched common-star test, for each frame with the anchor it tries first (:meth:`_anchor_order`);
-        # a frame whose first anchor fails tries the next one by one (:func:`match_common_stars`)
-        first = [self._anchor_order_of(p)[0] for p in pos]
-        for a in self.anchors:
-            ks = [k for k, b in enumerate(first) if b == a]
-            if ks:
-                direct = common_stars_direct_many(xys[a][ks], [self.levels[pos[k]] for k in ks],
-                                                  [self.boxes[pos[k]] for k in ks],
-                                                  common_radius_px=self.config.common_radius_px,
-                                                  min_common=self.config.min_common, refit=True)
-                self._direct.update({(pos[k], a): d for k, d in zip(ks, direct)})
-
-    def _anchor_order_of(self, pos: int) -> list[int]:
-        """The anchors in the order :meth:`_anchor_order` tries them for the frame at ``pos`` (predicted)."""
-        return sorted(self.anchors, key=lambda a: (-self._predictions[(pos, a)].n_on_sensor,
-                                                   abs(self._predictions[(pos, a)].dt_s)))
+        anchors = [self.results[a] for a in self.anchors]
+        src = [np.flatnonzero(r.ids) for r in anchors]
+        src_xy = [r.level_xy_px[i] for r, i in zip(anchors, src)]
+        psi = np.array([psi_from_matrix(r.solution.transform.matrix, self.model.parity) for r in anchors])
+        dt = np.array([self.times_s[p] for p in pos])[:, None] - np.array([self.times_s[a] for a in self.anchors])
+        turn = np.array([f.rotation_deg for f in frames])[:, None] - np.array(
+            [self.by_pos[a].rotation_deg for a in self.anchors])
+        xy = self.model.predict_sources(src_xy, psi, dt, turn)  # (frame, anchor, star, 2), NaN padded
+        lo, hi = (np.array([self.boxes[p][j] for p in pos])[:, None, None, :] for j in (0, 1))
+        x, y = xy[..., 0], xy[..., 1]
+        on = (x >= lo[..., 0]) & (x <= hi[..., 0]) & (y >= lo[..., 1]) & (y <= hi[..., 1])
+        n_on = on.sum(axis=2)  # NaN padding is off the sensor
+        # _anchor_order's sort: the most stars on the sensor first, then the nearer in time (stable)
+        first = np.lexsort((np.abs(dt), -n_on), axis=1)[:, 0]
+        self._pred_arrays = ([r.ids[i] for r, i in zip(anchors, src)], src_xy, xy, turn, psi, dt, n_on)
+        self._pred_row = dict(zip(pos, range(len(pos))))
+        self._first_anchor = {p: self.anchors[a] for p, a in zip(pos, first.tolist())}
+        direct = common_stars_direct_many(xy[np.arange(len(pos)), first], [self.levels[p] for p in pos],
+                                          [self.boxes[p] for p in pos], common_radius_px=self.config.common_radius_px,
+                                          min_common=self.config.min_common, refit=True)
+        self._direct.update({(p, self._first_anchor[p]): d for p, d in zip(pos, direct)})
 
     def predict(self, frame: FrameInput, anchor: int, turn_deg: float | None = None) -> _Prediction:
         """The anchor's identified stars predicted into ``frame`` (seed eqs. 20-24)."""
-        if turn_deg is None and (frame.position, anchor) in self._predictions:
-            return self._predictions[(frame.position, anchor)]
+        key = (frame.position, anchor)
+        if turn_deg is None and key in self._predictions:
+            return self._predictions[key]
+        if turn_deg is None and frame.position in self._pred_row:  # from _predict_all's arrays
+            k, a = self._pred_row[frame.position], self.anchors.index(anchor)
+            ids, src_xy, xy, turn, psi, dt, n_on = self._pred_arrays
+            self._predictions[key] = pred = _Prediction(anchor, src_xy[a], ids[a], xy[k, a, :len(ids[a])],
+                                                        float(turn[k, a]), float(psi[a]), float(dt[k, a]),
+                                                        int(n_on[k, a]))
+            return pred
         ares = self.results[anchor]
         src = np.nonzero(ares.ids)[0]
         src_xy = ares.level_xy_px[src]
@@ -641,38 +704,148 @@ class _CycleSolver:
         return pred, pi, di, stats, fld, start
 
     def _common_finish(self, frame: FrameInput, start, sol) -> FrameResult:
-        """The frame's result from its refined solution (:func:`_common_result`), or the fallback."""
+        """The frame's result from its refined solution (:func:`_common_results`), or the fallback."""
         if not sol:
             return self.independent(frame, "independent", f"common stars did not verify: {sol.reason}")
-        pred, pi, di, stats = start[:4]
-        return _common_result(frame, self.levels[frame.position], sol, pred, pi, di, stats)
+        return _common_results([frame], [self.levels[frame.position]], [sol], [start[:4]])[0]
 
 
-def _common_result(frame, det, sol, pred: _Prediction, pi, di, stats: dict) -> FrameResult:
-    """The frame's result: a common star keeps its id only where eq. 7 with the refitted transform agrees."""
-    res = _result_from_solution(frame, det, sol, "new", stats)
-    agree = res.ids[di] == pred.src_ids[pi]
-    pi, di = pi[agree], di[agree]
-    res.methods[di] = "common"
-    row = np.full(len(det), -1)
-    row[sol.det_index] = np.arange(len(sol.det_index))
-    common_resid = sol.residual_px[row[di]]  # measured minus the refitted frame transform
-    raw_resid = det[di] - pred.xy[pi]  # measured minus the reduction model
-    res.anchor = pred.anchor
-    res.common_residual_px = common_resid
-    res.common_det_index = di
-    res.common_anchor_xy_px = pred.src_xy[pi]
-    res.common_predicted_xy_px = pred.xy[pi]
-    res.stats.update({
-        "anchor": pred.anchor,
-        "n_common": int(len(di)),
-        "n_new": int(len(sol.det_index) - len(di)),  # the common stars are identified stars of the frame
-        "common_residual_max_px": float(np.abs(common_resid).max()) if len(di) else 0.0,
-        "common_residual_rms_px": rms_px(common_resid),
-        "prediction_max_px": float(np.abs(raw_resid).max()) if len(di) else 0.0,
-        "prediction_rms_px": rms_px(raw_resid),
-    })
-    return res
+def _global_rows(parts: list, first: np.ndarray) -> np.ndarray:
+    """Indices local to each frame (``parts``) made indices into the frames' arrays concatenated
+    (frame ``k``'s first row at ``first[k]``)."""
+    return np.concatenate(parts).astype(np.intp, copy=False) + np.repeat(first, [len(p) for p in parts])
+
+
+def _solutions_per_detection(sols: list, n_det: list):
+    """What :func:`_result_from_solution` fills per detection, for many frames at once over their
+    detections concatenated: ``(rows, residual, ids, methods, residual_px, outlier_ids,
+    outlier_residual_px)``, ``rows`` the matched detections and ``residual`` (n, 2) their residuals."""
+    first = np.cumsum(n_det) - n_det
+    total = int(np.sum(n_det))
+    n_fld = [len(s.field) for s in sols]
+    f_ids = np.concatenate([s.field.ids for s in sols])
+    # each frame's first detection and first field star, repeated for its matches and its outliers
+    starts = np.stack([first, np.cumsum(n_fld) - n_fld])
+    at = np.repeat(starts, [len(s.det_index) for s in sols], axis=1)
+    at_out = np.repeat(starts, [len(s.outlier_det_index) for s in sols], axis=1)
+    rows = np.concatenate([s.det_index for s in sols]) + at[0]
+    res = np.concatenate([s.residual_px for s in sols]).reshape(-1, 2)
+    ids = np.zeros(total, np.int64)
+    ids[rows] = f_ids[np.concatenate([s.field_index for s in sols]) + at[1]]
+    methods = np.full(total, "", dtype=object)
+    methods[rows] = "new"
+    resid = np.full(total, np.nan)
+    resid[rows] = np.hypot(res[:, 0], res[:, 1])
+    out_rows = np.concatenate([s.outlier_det_index for s in sols]).astype(np.intp) + at_out[0]
+    out_res = np.concatenate([s.outlier_residual_px for s in sols]).reshape(-1, 2)
+    out_ids = np.zeros(total, np.int64)
+    out_ids[out_rows] = f_ids[np.concatenate([s.outlier_field_index for s in sols]).astype(np.intp) + at_out[1]]
+    out_resid = np.full(total, np.nan)
+    out_resid[out_rows] = np.hypot(out_res[:, 0], out_res[:, 1])
+    return rows, res, ids, methods, resid, out_ids, out_resid
+
+
+def _common_results(frames: list, dets: list, sols: list, starts: list) -> list[FrameResult]:
+    """The frames' results (verified ``sols``; ``starts`` their ``(prediction, pred_index, det_index,
+    stats)``): a common star keeps its id only where eq. 7 with the refitted transform agrees.
+
+    :func:`_result_from_solution` and the common stars of every frame at once, over the frames'
+    detections concatenated; each frame's arrays are then its slice.
+    """
+    n_det = [len(d) for d in dets]
+    first = np.cumsum(n_det) - n_det
+    rows, res, ids, methods, resid, out_ids, out_resid = _solutions_per_detection(sols, n_det)
+    preds, pis = [s[0] for s in starts], [s[1] for s in starts]
+    c_rows = _global_rows([s[2] for s in starts], first)
+    n_src = [len(p.src_ids) for p in preds]
+    c_src = _global_rows(pis, np.cumsum(n_src) - n_src)  # the common stars among the predictions concatenated
+    agree = ids[c_rows] == np.concatenate([p.src_ids for p in preds])[c_src]
+    c_rows, c_src = c_rows[agree], c_src[agree]
+    c_frame = np.repeat(np.arange(len(frames)), [len(pi) for pi in pis])[agree]
+    src_xy = np.concatenate([p.src_xy for p in preds]).reshape(-1, 2)[c_src]
+    pred_xy = np.concatenate([p.xy for p in preds]).reshape(-1, 2)[c_src]
+    methods[c_rows] = "common"
+    row = np.full(len(ids), -1)
+    row[rows] = np.arange(len(rows))
+    common_resid = res[row[c_rows]]  # measured minus the refitted frame transform
+    raw_resid = np.concatenate(dets).reshape(-1, 2)[c_rows] - pred_xy  # measured minus the reduction model
+    c_local = c_rows - first[c_frame]
+    n_c = np.bincount(c_frame, minlength=len(frames))
+    c_end, d_end = np.cumsum(n_c).tolist(), np.cumsum(n_det).tolist()
+    worst, rms = _per_frame_max_rms([common_resid, raw_resid], c_frame, n_c)
+    # FrameSolution.focal_length_px of every frame: sqrt |det| of the transform times the field's focal length
+    (a1, b1), (a2, b2) = np.array([s.transform.matrix for s in sols]).transpose(1, 2, 0)
+    focal = (np.sqrt(np.abs(a1 * b2 - b1 * a2)) * np.array([s.field.focal_length_px for s in sols])).tolist()
+    out = []
+    for k, (frame, sol, (pred, _pi, _di, stats)) in enumerate(zip(frames, sols, starts)):
+        a, b = d_end[k] - n_det[k], d_end[k]
+        c, d = c_end[k] - int(n_c[k]), c_end[k]
+        st = {**stats, "n_outlier_stars": int(len(sol.outlier_det_index)),
+              "focal_length_px": focal[k], "sigma_px": float(sol.sigma_px),
+              "match_radius_px": float(sol.match_radius_px), "anchor": pred.anchor, "n_common": d - c,
+              "n_new": int(len(sol.det_index) - (d - c)),  # the common stars are identified stars of the frame
+              "common_residual_max_px": worst[0][k], "common_residual_rms_px": rms[0][k],
+              "prediction_max_px": worst[1][k], "prediction_rms_px": rms[1][k]}
+        out.append(FrameResult(frame.position, "identified", None, ids[a:b], methods[a:b], resid[a:b], dets[k], sol,
+                               st, anchor=pred.anchor, common_residual_px=common_resid[c:d],
+                               common_det_index=c_local[c:d], common_anchor_xy_px=src_xy[c:d],
+                               common_predicted_xy_px=pred_xy[c:d], outlier_ids=out_ids[a:b],
+                               outlier_residual_px=out_resid[a:b]))
+    return out
+
+
+def _per_frame_max_rms(residuals: list, frame_of: np.ndarray, n_per_frame: np.ndarray) -> tuple[list, list]:
+    """Per frame, the largest ``|dx|, |dy|`` (0 for none) and :func:`dzc.identification.rms_px` (NaN for
+    none) of each of ``residuals`` ((n, 2) arrays whose rows belong to frames ``frame_of``, in frame order):
+    lists of Python floats."""
+    K = len(n_per_frame)
+    some = n_per_frame > 0
+    start = (np.cumsum(n_per_frame) - n_per_frame)[some]
+    worst, rms = [], []
+    for r in residuals:
+        x, y = r[:, 0], r[:, 1]
+        top = np.zeros(K)
+        if len(r):
+            top[some] = np.maximum.reduceat(np.maximum(np.abs(x), np.abs(y)), start)
+        ss = np.bincount(frame_of, weights=x * x + y * y, minlength=K)
+        worst.append(top.tolist())
+        rms.append(np.where(some, np.sqrt(ss / np.maximum(n_per_frame, 1)), np.nan).tolist())
+    return worst, rms
+
+
+def _rows_in_fields(fields: list, ids: np.ndarray, frame_of: np.ndarray) -> np.ndarray:
+    """Where each of ``ids`` is in the catalog field of its frame (``fields[frame_of]``), as an index into
+    the fields' stars concatenated; -1 where absent. :meth:`FieldStars.index_of_id` of every frame in one
+    lookup: a (frame, id) pair is one sortable key, the frame times the number of ids plus the id's rank."""
+    f_ids = np.concatenate([f.ids for f in fields])
+    uniq = np.unique(f_ids)
+    f_key = np.repeat(np.arange(len(fields)), [len(f) for f in fields]) * len(uniq) + np.searchsorted(uniq, f_ids)
+    order = np.argsort(f_key, kind="stable")
+    rank = np.minimum(np.searchsorted(uniq, ids), max(len(uniq) - 1, 0))
+    found = uniq[rank] == ids if len(uniq) else np.zeros(len(ids), bool)
+    return rows_of_ids(order, f_key[order], np.where(found, frame_of * len(uniq) + rank, -1))
+
+
+def _common_star_fits(fields: list, dets: list, ids: list, det_index: list) -> tuple[list, list]:
+    """The common stars of many frames (catalog ``ids`` found at detections ``det_index``) in their catalog
+    fields, and per frame the affine fit of their catalog places to their detections, all in one batch:
+    ``(n_in_field, fits)``, a fit None where :func:`fit_affine_many` finds it degenerate."""
+    K = len(fields)
+    n_q = [len(i) for i in ids]
+    frame_of = np.repeat(np.arange(K), n_q)
+    rows = _rows_in_fields(fields, np.concatenate(ids), frame_of)
+    ok = rows >= 0
+    n_in = np.bincount(frame_of[ok], minlength=K)
+    det_start = np.cumsum([0] + [len(d) for d in dets[:-1]])
+    det_rows = np.concatenate(det_index) + np.repeat(det_start, n_q)
+    k, rows, det_rows = frame_of[ok], rows[ok], det_rows[ok]
+    S = max(int(n_in.max()), 1)
+    at = k * S + np.arange(len(k)) - np.repeat(np.cumsum(n_in) - n_in, n_in)  # each frame's pairs in their order
+    XY, xy, mask = np.zeros((K, S, 2)), np.zeros((K, S, 2)), np.zeros((K, S), bool)
+    XY.reshape(-1, 2)[at] = np.concatenate([f.XY for f in fields])[rows]
+    xy.reshape(-1, 2)[at] = np.concatenate(dets)[det_rows]
+    mask.reshape(-1)[at] = True
+    return n_in.tolist(), fit_affine_many(XY, xy, mask)
 
 
 def _elapsed_s(instants: dict) -> dict:

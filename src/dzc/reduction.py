@@ -24,6 +24,7 @@ import numpy as np
 
 from .camera import rotation_about, rotations_about
 from .identification import fit_similarity, match_unique
+from .identification.batch import SortedDetections, slots
 from .identification.matching import _BRUTE_FORCE_PAIRS as BRUTE_FORCE_PAIRS
 from .identification.solve import detection_box
 from .units import DEG, EARTH_ROTATION_RAD_S
@@ -73,6 +74,34 @@ class ReductionModel:
         earth = rotations_about(axis, -EARTH_ROTATION_RAD_S * np.asarray(dt_s, float))
         total = np.swapaxes(_rz_many(psi_target), 1, 2) @ earth @ _rz(psi_source_rad)
         rp = r @ np.swapaxes(total, 1, 2)
+        out = -self.focal_length_px * rp[..., :2] / rp[..., 2:3]
+        return out * flip + self.rotation_pixel_px
+
+    def predict_sources(self, xy_px: list[np.ndarray], psi_source_rad: np.ndarray, dt_s: np.ndarray,
+                        d_rotation_deg: np.ndarray) -> np.ndarray:
+        """:meth:`predict_many` of ``A`` source frames (a cycle's anchors) into ``K`` target frames at once.
+
+        ``xy_px`` holds each source's stars, ``psi_source_rad`` is ``(A,)``, ``dt_s`` and ``d_rotation_deg``
+        ``(K, A)``. Returns ``(K, A, N, 2)``, each source's stars padded with NaN to the longest list:
+        the Earth rotation, the instrument turn and the projection of every (frame, anchor) pair in
+        one pass.
+        """
+        n_src, n_max = len(xy_px), max((len(x) for x in xy_px), default=0)
+        src = np.full((n_src, n_max, 2), np.nan)
+        for a, xy in enumerate(xy_px):
+            src[a, :len(xy)] = xy
+        flip = np.array([1.0, float(self.parity)])
+        r = np.empty((n_src, n_max, 3))
+        r[..., :2] = (src - self.rotation_pixel_px) * flip
+        r[..., 2] = -self.focal_length_px
+        dt_s, turn = np.asarray(dt_s, float), np.asarray(d_rotation_deg, float)
+        psi_source = np.asarray(psi_source_rad, float)
+        psi_target = psi_source - self.parity * turn * DEG
+        axis = np.array([0.0, np.cos(self.lat_rad), np.sin(self.lat_rad)])
+        earth = rotations_about(axis, -EARTH_ROTATION_RAD_S * dt_s.ravel()).reshape(dt_s.shape + (3, 3))
+        total = np.swapaxes(_rz_many(psi_target.ravel()).reshape(dt_s.shape + (3, 3)), -1, -2) @ earth \
+            @ _rz_many(psi_source)
+        rp = r @ np.swapaxes(total, -1, -2)
         out = -self.focal_length_px * rp[..., :2] / rp[..., 2:3]
         return out * flip + self.rotation_pixel_px
 
@@ -134,28 +163,32 @@ def rotation_pixel_from_anchors(
     returns its pixel, or None when the two frames' rotations are too close for
     the pixel to be determined (|rotation difference| < 30 deg).
     """
-    from .identification.field import tangent_about
-
-    def pixel(transform, center, v_tan):
-        v = np.array([v_tan[0], v_tan[1], 1.0])
-        v /= np.linalg.norm(v)
-        return transform.apply(tangent_about(v[None], center) * focal_length_px)[0]
+    from .identification.field import tangent_basis
 
     ang = abs(transform_a.rotation_rad - transform_b.rotation_rad)
     ang = min(ang, 2 * np.pi - ang)
     if ang < 30 * DEG:
         return None
+    bases_t = np.stack([tangent_basis(center_a).T, tangent_basis(center_b).T])
+    matrices_t = np.stack([transform_a.matrix.T, transform_b.matrix.T])
+    offsets = np.stack([transform_a.offset, transform_b.offset])[:, None, :]
+
+    def pixels(v_tan):  # frame a's and frame b's pixels of tangent points (P, 2) about the zenith, at once
+        v = np.column_stack([v_tan, np.ones(len(v_tan))])
+        v /= np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
+        local = v @ bases_t  # (2, P, 3): the points in each frame's tangent basis
+        return (local[..., :2] / local[..., 2:3] * focal_length_px) @ matrices_t + offsets
+
     t = np.zeros(2)
+    h = 1e-6
+    steps = np.array([[0.0, 0.0], [h, 0.0], [0.0, h]])  # the point and its two finite-difference neighbours
     for _ in range(2):  # nearly linear: the second step is below 1e-6 px
-        r = pixel(transform_a, center_a, t) - pixel(transform_b, center_b, t)
-        jac = np.empty((2, 2))
-        h = 1e-6
-        for j in range(2):
-            dt = np.zeros(2)
-            dt[j] = h
-            jac[:, j] = (pixel(transform_a, center_a, t + dt) - pixel(transform_b, center_b, t + dt) - r) / h
-        t = t - np.linalg.solve(jac, r)
-    return 0.5 * (pixel(transform_a, center_a, t) + pixel(transform_b, center_b, t))
+        pa, pb = pixels(t + steps)
+        d = pa - pb
+        jac = ((d[1:] - d[0]) / h).T
+        t = t - np.linalg.solve(jac, d[0])
+    pa, pb = pixels(t[None])
+    return 0.5 * (pa[0] + pb[0])
 
 
 @dataclass(frozen=True)
@@ -233,8 +266,9 @@ def common_stars_direct_many(preds: np.ndarray, dets: list[np.ndarray], boxes: l
     """Step 1 of :func:`match_common_stars` (eq. 25 on the prediction as it stands) for many frames at once.
 
     ``preds`` ``(K, N, 2)`` are one anchor's stars predicted into ``K`` frames
-    (:meth:`ReductionModel.predict_many`), ``dets`` and ``boxes`` those frames' level detections and
-    detection boxes. One padded distance table serves all frames. Returns per frame
+    (:meth:`ReductionModel.predict_many`; NaN rows: no star), ``dets`` and ``boxes`` those frames' level
+    detections and detection boxes. The pairs within the radius are found for all frames at once
+    (:class:`dzc.identification.batch.SortedDetections`). Returns per frame
     ``(pred_index, det_index)`` where step 1 accepts the prediction (exactly what
     :func:`match_common_stars` returns then), else None: :func:`match_common_stars` decides.
     With ``refit``, frames whose eq. 25 match has enough stars but not all at the noise level take
@@ -245,69 +279,77 @@ def common_stars_direct_many(preds: np.ndarray, dets: list[np.ndarray], boxes: l
     n_det = np.array([len(d) for d in dets], int)
     if len(dets) == 0 or preds.shape[1] == 0 or n_det.max() == 0:
         return out
-    det = np.full((len(dets), int(n_det.max()), 2), np.nan)  # padding: NaN is near nothing
-    for k, d in enumerate(dets):
-        det[k, :len(d)] = d
-    lo = np.array([b[0] for b in boxes], float)[:, None, :] - PREDICTION_MARGIN_PX
-    hi = np.array([b[1] for b in boxes], float)[:, None, :] + PREDICTION_MARGIN_PX
-    inside = np.all((preds > lo) & (preds < hi), axis=2)
+    K, N = preds.shape[0], int(n_det.max())
+    rows, cols = slots(n_det)
+    flat = np.concatenate(dets).reshape(-1, 2)
+    det_x, det_y = np.full(K * N, np.nan), np.full(K * N, np.nan)  # padding: NaN is near nothing
+    det_x[rows * N + cols], det_y[rows * N + cols] = flat[:, 0], flat[:, 1]
+    det_x, det_y = det_x.reshape(K, N), det_y.reshape(K, N)
+    px, py = preds[..., 0], preds[..., 1]
+    lo = np.array([b[0] for b in boxes], float) - PREDICTION_MARGIN_PX
+    hi = np.array([b[1] for b in boxes], float) + PREDICTION_MARGIN_PX
+    inside = (px > lo[:, :1]) & (px < hi[:, :1]) & (py > lo[:, 1:]) & (py < hi[:, 1:])
     n_cand = np.count_nonzero(inside, axis=1)
-    tight = common_radius_px * np.sqrt(2.0)
-    # match_unique's distance table (its brute-force path), predictions outside the box left out
-    dx = preds[:, :, None, 0] - det[:, None, :, 0]
-    dy = preds[:, :, None, 1] - det[:, None, :, 1]
-    within = (dx * dx + dy * dy <= tight * tight) & inside[:, :, None]
-    det_index = within.argmax(axis=2)
-    single = (within.sum(axis=2) == 1) & (np.take_along_axis(within.sum(axis=1), det_index, axis=1) == 1)
-    close = np.all(np.abs(np.take_along_axis(det, det_index[..., None], axis=1) - preds) <= 0.5 * common_radius_px,
-                   axis=2)
-    accept = ((np.count_nonzero(single, axis=1) >= np.maximum(min_common, n_cand // 3))
-              & np.all(close | ~single, axis=1) & (n_cand >= min_common) & (n_det >= min_common)
-              & (n_cand * n_det <= BRUTE_FORCE_PAIRS))  # larger sets: match_unique's k-d tree path decides
-    for k in np.flatnonzero(accept):
-        pi = np.flatnonzero(single[k])
-        out[k] = (pi, det_index[k, pi])
+    index = SortedDetections(flat, rows, cols, N)
+    frames = np.arange(K)[:, None]
+    tight = np.full(K, common_radius_px * np.sqrt(2.0))
+    # match_unique's test (its brute-force path), predictions outside the box left out
+    single, det_index = index.unique(px, py, frames[:, 0], tight, inside)
+    half = 0.5 * common_radius_px
+    far = (np.abs(det_x[frames, det_index] - px) > half) | (np.abs(det_y[frames, det_index] - py) > half)
+    n_far = np.count_nonzero(single & far, axis=1)
     enough = ((np.count_nonzero(single, axis=1) >= np.maximum(min_common, n_cand // 3)) & (n_cand >= min_common)
-              & (n_det >= min_common) & (n_cand * n_det <= BRUTE_FORCE_PAIRS) & ~accept)
+              & (n_det >= min_common) & (n_cand * n_det <= BRUTE_FORCE_PAIRS))  # larger: the k-d tree path decides
+    accept = enough & (n_far == 0)
+    for k, found in zip(np.flatnonzero(accept).tolist(), _per_row(single[accept], det_index[accept])):
+        out[k] = found
+    enough &= ~accept
     if refit and enough.any():
         k = np.flatnonzero(enough)
-        for j, found in zip(k, _refit_many(preds[k], det[k], inside[k], single[k], det_index[k], common_radius_px,
-                                           min_common)):
+        for j, found in zip(k, _refit_many((index, det_x[k], det_y[k], k, tight[k]), preds[k], inside[k], single[k],
+                                           det_index[k], common_radius_px, min_common)):
             out[j] = found
     return out
 
 
-def _refit_many(preds, det, inside, single, det_index, common_radius_px: float, min_common: int) -> list:
+def _refit_many(where, preds, inside, single, det_index, common_radius_px: float, min_common: int) -> list:
     """Steps 2-3 of :func:`match_common_stars` from its eq. 25 match (``single``, ``det_index``; enough
-    stars), every frame at once: the similarity fit (parity +1) of the matched stars, their
-    prediction refitted, eq. 25 again; per frame ``(pred_index, det_index)`` or None."""
-    w = single[..., None]
-    n = single.sum(axis=1)[:, None]
-    xy = np.take_along_axis(det, det_index[..., None], axis=1)
-    XY = np.where(w, preds, 0.0)
-    mX, mx = XY.sum(axis=1) / n, np.where(w, xy, 0.0).sum(axis=1) / n
-    P = np.where(w, preds - mX[:, None, :], 0.0)
-    q = np.where(w, xy - mx[:, None, :], 0.0)
-    denom = np.sum(P * P, axis=(1, 2))
-    a = (np.sum(P[..., 0] * q[..., 0], axis=1) + np.sum(P[..., 1] * q[..., 1], axis=1)) / denom
-    b = (np.sum(P[..., 0] * q[..., 1], axis=1) - np.sum(P[..., 1] * q[..., 0], axis=1)) / denom
-    tx = mx[:, 0] - (a * mX[:, 0] - b * mX[:, 1])
-    ty = mx[:, 1] - (b * mX[:, 0] + a * mX[:, 1])
-    rx = preds[..., 0] * a[:, None] - preds[..., 1] * b[:, None] + tx[:, None]
-    ry = preds[..., 0] * b[:, None] + preds[..., 1] * a[:, None] + ty[:, None]
-    tight = common_radius_px * np.sqrt(2.0)
-    dx = rx[:, :, None] - det[:, None, :, 0]
-    dy = ry[:, :, None] - det[:, None, :, 1]
-    within = (dx * dx + dy * dy <= tight * tight) & inside[:, :, None]
-    di = within.argmax(axis=2)
-    one = (np.add.reduce(within, axis=2) == 1) & (np.take_along_axis(np.add.reduce(within, axis=1), di, axis=1) == 1)
-    hit = np.take_along_axis(det, di[..., None], axis=1)
-    ok = one & (np.abs(hit[..., 0] - rx) <= common_radius_px) & (np.abs(hit[..., 1] - ry) <= common_radius_px)
-    out = []
-    for k in range(len(ok)):
-        pi = np.flatnonzero(ok[k])
-        out.append((pi, di[k, pi]) if len(pi) >= min_common and denom[k] > 0 else None)
+    stars), every frame at once: the similarity fit (parity +1) of the matched stars, their prediction
+    refitted, eq. 25 again; per frame ``(pred_index, det_index)`` or None. ``where`` is ``(index, det_x,
+    det_y, frames, tight)``: the batch's sorted detections, these frames' detections (R, N each), their
+    rows in the batch and eq. 25's radius. Coordinates one array each: every operation runs along rows."""
+    index, det_x, det_y, frames, tight = where
+    rows = np.arange(len(frames))[:, None]
+    X, Y = preds[..., 0], preds[..., 1]
+    x, y = det_x[rows, det_index], det_y[rows, det_index]
+    n = single.sum(axis=1)
+    mX, mY = np.where(single, X, 0.0).sum(axis=1) / n, np.where(single, Y, 0.0).sum(axis=1) / n
+    mx, my = np.where(single, x, 0.0).sum(axis=1) / n, np.where(single, y, 0.0).sum(axis=1) / n
+    PX, PY = np.where(single, X - mX[:, None], 0.0), np.where(single, Y - mY[:, None], 0.0)
+    qx, qy = np.where(single, x - mx[:, None], 0.0), np.where(single, y - my[:, None], 0.0)
+    denom = (PX * PX + PY * PY).sum(axis=1)
+    a = ((PX * qx).sum(axis=1) + (PY * qy).sum(axis=1)) / denom
+    b = ((PX * qy).sum(axis=1) - (PY * qx).sum(axis=1)) / denom
+    tx = mx - (a * mX - b * mY)
+    ty = my - (b * mX + a * mY)
+    rx = X * a[:, None] - Y * b[:, None] + tx[:, None]
+    ry = X * b[:, None] + Y * a[:, None] + ty[:, None]
+    one, di = index.unique(rx, ry, frames, tight, inside)
+    ok = one & (np.abs(det_x[rows, di] - rx) <= common_radius_px) \
+        & (np.abs(det_y[rows, di] - ry) <= common_radius_px)
+    good = (ok.sum(axis=1) >= min_common) & (denom > 0)
+    out: list = [None] * len(ok)
+    for k, found in zip(np.flatnonzero(good).tolist(), _per_row(ok[good], di[good])):
+        out[k] = found
     return out
+
+
+def _per_row(mask: np.ndarray, det_index: np.ndarray) -> list:
+    """Per row of ``mask`` (R, P): ``(pred_index, det_index)`` of its True entries, all rows taken out at once."""
+    rows, pi = np.nonzero(mask)
+    di = det_index[rows, pi]
+    end = np.cumsum(mask.sum(axis=1)).tolist()
+    return [(pi[a:b], di[a:b]) for a, b in zip([0] + end[:-1], end)]
 
 
 def vote_shift(diffs: np.ndarray, cell_px: float) -> np.ndarray | None:

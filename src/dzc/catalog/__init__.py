@@ -4,7 +4,8 @@ The bundled text catalogs are parsed once and cached as a compact ``.npy``
 structured array under the user cache directory (``$DZC_CACHE_DIR`` or
 ``$XDG_CACHE_HOME/dzc`` or ``~/.cache/dzc``); later loads memory-map it and check its
 CRC-32 (a damaged cache is rebuilt).
-A cone search by unit vectors uses a :class:`scipy.spatial.cKDTree`.
+A cone search by unit vectors uses a :class:`scipy.spatial.cKDTree`, itself cached beside the stars
+(:mod:`dzc.catalog.tree`: a new process maps it in ~1 ms instead of building it in ~50 ms).
 
 Positions are ICRS at the catalog epoch, in radians; proper motions are in
 mas/yr (``pm_ra_cosdec_mas_yr`` includes the cos(dec) factor), parallax in mas.
@@ -54,7 +55,10 @@ _CACHE_FORMAT = 4  # 3: CRC-32 of the data in the file name; 4: flags
 
 from ..atomic import atomic_write_with  # noqa: E402
 from ..errors import CatalogError  # noqa: E402  (defined with the other errors; importable from here)
-from .store import NO_PARALLAX, NO_PM  # noqa: E402
+#: ``flags`` bits of ``STAR_DTYPE``.
+NO_PM = 1  # proper motion unknown (stored as 0): the position stays at the catalog epoch
+NO_PARALLAX = 2  # parallax unknown (stored as 0)
+from .tree import cached_tree  # noqa: E402
 
 
 def cache_dir() -> Path:
@@ -164,12 +168,13 @@ def _checksum(stars: np.ndarray) -> int:
     return zlib.crc32(np.ascontiguousarray(stars).view(np.uint8))
 
 
-def _load_cached(name: str, source: Path) -> np.ndarray:
-    """The parsed catalog from the cache, or parsed from ``source`` and cached.
+def _load_cached(name: str, source: Path) -> tuple[np.ndarray, str]:
+    """The parsed catalog from the cache, or parsed from ``source`` and cached; and the cache file's stem.
 
     The cache file's name carries the source's size and mtime and the CRC-32 of the
     array (``NAME-vF-SIZE-MTIME-CRC.npy``); a file whose data do not match its CRC
-    (damaged on disk, truncated, overwritten) is discarded and rebuilt.
+    (damaged on disk, truncated, overwritten) is discarded and rebuilt. The stem names
+    the stars' k-d tree cache (:mod:`dzc.catalog.tree`).
     """
     stat = source.stat()
     stem = f"{name}-v{_CACHE_FORMAT}-{stat.st_size}-{int(stat.st_mtime)}"
@@ -182,7 +187,7 @@ def _load_cached(name: str, source: Path) -> np.ndarray:
         try:
             arr = np.load(cached, mmap_mode="r")
             if arr.dtype == STAR_DTYPE and arr.ndim == 1 and f"{_checksum(arr):08x}" == cached.stem[len(stem) + 1:]:
-                return arr
+                return arr, cached.stem
         except (OSError, ValueError, EOFError):
             pass  # a damaged or empty cache is rebuilt below
         try:
@@ -192,8 +197,9 @@ def _load_cached(name: str, source: Path) -> np.ndarray:
     stars = parse_hip2(source) if name == "hip2" else parse_gaia_bin(source)
     stars = stars[np.isfinite(stars["ra_rad"]) & np.isfinite(stars["dec_rad"])]
     _remove_stale_temporaries(folder, name)
-    _write_cache(folder / f"{stem}-{_checksum(stars):08x}.npy", stars)
-    return stars
+    stem = f"{stem}-{_checksum(stars):08x}"
+    _write_cache(folder / f"{stem}.npy", stars)
+    return stars, stem
 
 
 def _remove_stale_temporaries(folder: Path, name: str, age_s: float = 600.0) -> None:
@@ -273,8 +279,14 @@ class Catalog:
     @cached_property
     def _id_order(self) -> tuple[np.ndarray, np.ndarray]:
         # cached on the object (a frozen dataclass keeps its __dict__): no module-level cache keyed by name
-        order = self._id_sorted if self._id_sorted is not None else np.argsort(self.stars["id"], kind="stable")
-        return order, np.asarray(self.stars["id"])[order]
+        ids = np.asarray(self.stars["id"])
+        if self._id_sorted is not None:
+            order = self._id_sorted
+        elif len(ids) and np.all(ids[1:] > ids[:-1]):  # Hipparcos-2 comes sorted: the stable argsort's answer
+            return np.arange(len(ids)), np.ascontiguousarray(ids)  # contiguous: searchsorted copies a strided one
+        else:
+            order = np.argsort(ids, kind="stable")
+        return order, ids[order]
 
 
 def rows_of_ids(order: np.ndarray, sorted_ids: np.ndarray, ids) -> np.ndarray:
@@ -317,14 +329,17 @@ def load_catalog(name: str = "hip2") -> Catalog:
     source = _source_path(name)
     if not source.exists():
         raise CatalogError(f"{source}: catalog file of {name!r} is missing")
-    stars = _load_cached(name, source)
-    tree = cKDTree(radec_to_unit(np.asarray(stars["ra_rad"]), np.asarray(stars["dec_rad"])))
+    stars, stem = _load_cached(name, source)
+    # the tree a build gives, from its cache: building it is most of a new process's catalog load
+    tree = cached_tree(cache_dir(), stem,
+                       lambda: radec_to_unit(np.asarray(stars["ra_rad"]), np.asarray(stars["dec_rad"])))
     epoch = HIP2_EPOCH_JYEAR if name == "hip2" else GAIA_DR3_EPOCH_JYEAR
     return Catalog(name=name, stars=stars, epoch_jyear=epoch, _tree=tree)
 
 
 def _load_user(name: str) -> Catalog:
     """An imported catalog by name, or a catalog file by path (imported when new or changed)."""
+    from . import store
     from .cells import CellGrid, CellIndex
 
     stored = name
@@ -367,6 +382,8 @@ def _import_file(source: Path) -> str:
     """The stored name of a catalog file, imported (Gaia archive column names) unless already current."""
     import hashlib
 
+    from . import store
+
     if not source.is_file():
         raise CatalogError(f"{source}: no such catalog file")
     resolved = source.resolve()
@@ -386,20 +403,37 @@ def _import_file(source: Path) -> str:
 
 def known_catalog(name) -> bool:
     """Whether ``name`` is a bundled or imported catalog, or looks like a catalog file's path."""
-    return isinstance(name, str) and (name in CATALOG_NAMES or store.is_imported(name) or looks_like_path(name))
+    if not isinstance(name, str):
+        return False
+    if name in CATALOG_NAMES:
+        return True
+    from . import store
+
+    return store.is_imported(name) or looks_like_path(name)
 
 
 def catalog_info(name: str) -> dict:
     """What :func:`import_catalog` stored about an imported catalog (``meta.json``)."""
+    from . import store
+
     return store.read_meta(name)
 
 
 def list_catalogs() -> list[dict]:
     """The bundled catalogs (``name``, ``bundled``) and every imported one (its ``meta.json``)."""
+    from . import store
+
     bundled = [{"name": n, "bundled": True, "epoch_jyear": HIP2_EPOCH_JYEAR if n == "hip2" else GAIA_DR3_EPOCH_JYEAR}
                for n in CATALOG_NAMES]
     return bundled + [{**m, "bundled": False} for m in store.list_imported()]
 
 
-from . import store  # noqa: E402
-from .store import import_catalog  # noqa: E402
+def __getattr__(name: str):
+    """``store`` and ``import_catalog``, imported on first use: a bundled catalog needs neither the store nor
+    the readers and cells behind it (their import is part of every ``dzc solve``'s start otherwise)."""
+    if name in ("store", "import_catalog"):
+        from importlib import import_module
+
+        store = import_module(".store", __name__)  # not ``from . import``: that asks this hook again
+        return store if name == "store" else store.import_catalog
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -27,15 +27,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CatalogError
+from . import NO_PARALLAX, NO_PM  # noqa: F401  (the flags bits are defined with STAR_DTYPE)
 from .cells import CellGrid, cell_offsets
 from .readers import detect_format, integer_ids, parse_columns, read_chunks
 
 STORE_FORMAT = 1
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-
-#: ``flags`` bits of ``STAR_DTYPE``.
-NO_PM = 1  # proper motion unknown (stored as 0): the position stays at the catalog epoch
-NO_PARALLAX = 2  # parallax unknown (stored as 0)
 
 
 @dataclass(frozen=True)

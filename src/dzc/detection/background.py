@@ -26,9 +26,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
-__all__ = ["BackgroundMesh", "FullResolutionGrid", "bilinear_map", "bin2x2", "estimate_background", "interpolation_matrix"]
+__all__ = ["BackgroundMesh", "FullResolutionGrid", "bilinear_map", "bin2x2", "bin2x2_checked", "estimate_background",
+           "interpolation_matrix"]
 
 _IQR_TO_SIGMA = 1.0 / 1.3489795
 _MIN_SAMPLES = 16
@@ -46,18 +46,26 @@ def bin2x2(image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     not a half-frame array (a fresh array of tens of MB costs more in page faults than its sums).
     ``out``: a float32 array of the binned shape to fill (default: a new one).
     """
+    return bin2x2_checked(image, out)[0]
+
+
+def bin2x2_checked(image: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+    """:func:`bin2x2` and whether every binned pixel is finite, each block looked at while it is in
+    the CPU cache (a separate ``np.isfinite(binned).all()`` reads the binned image once more)."""
     h2, w2 = image.shape[0] // 2, image.shape[1] // 2
     if h2 == 0 or w2 == 0:
         raise ValueError(f"image of shape {image.shape} is too small to bin 2x2")
     if out is None:
         out = np.empty((h2, w2), dtype=np.float32)
     rows = np.empty((min(_BIN_BLOCK_ROWS, h2), image.shape[1]), dtype=np.float32)
+    finite = True
     for v0 in range(0, h2, _BIN_BLOCK_ROWS):
         v1 = min(v0 + _BIN_BLOCK_ROWS, h2)
         r = rows[: v1 - v0]
         np.add(image[2 * v0 : 2 * v1 : 2], image[2 * v0 + 1 : 2 * v1 : 2], out=r, dtype=np.float32)
         np.add(r[:, 0 : 2 * w2 : 2], r[:, 1 : 2 * w2 : 2], out=out[v0:v1])
-    return out
+        finite = finite and bool(np.isfinite(out[v0:v1]).all())
+    return out, finite
 
 
 def interpolation_matrix(coord: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -211,19 +219,29 @@ class FullResolutionGrid:
 
 
 def _row_search(s: np.ndarray, n_valid: np.ndarray, values: np.ndarray, right: bool) -> np.ndarray:
-    """Vectorised per-row ``searchsorted`` on the first ``n_valid`` entries of sorted rows."""
-    rows = np.arange(s.shape[0])
-    lo = np.zeros(s.shape[0], dtype=np.int64)
-    hi = n_valid.astype(np.int64).copy()
-    while True:
-        active = lo < hi
-        if not active.any():
-            return lo
-        mid = (lo + hi) // 2
-        v = s[rows, np.minimum(mid, s.shape[1] - 1)]
-        go = (v <= values) if right else (v < values)
-        lo = np.where(active & go, mid + 1, lo)
-        hi = np.where(active & ~go, mid, hi)
+    """Vectorised per-row ``searchsorted`` on the first ``n_valid`` entries of sorted rows.
+
+    Binary lifting: each row's count grows by the powers of two, largest first, while the entry
+    below the new count still passes the comparison; a handful of numpy calls per step on one
+    value per row (the gathers from the flat sorted array).
+    """
+    nrow, ncol = s.shape
+    if ncol == 0:
+        return np.zeros(nrow, dtype=np.int64)
+    flat = s.reshape(-1)
+    last = np.arange(nrow, dtype=np.int64) * ncol - 1  # + count: the row's entry count - 1
+    n = np.asarray(n_valid).astype(np.int64)
+    t = np.asarray(values)
+    pos = np.zeros(nrow, dtype=np.int64)
+    step = 1 << max(ncol.bit_length() - 1, 0)
+    while step:
+        cand = pos + step
+        ok = cand <= n
+        v = flat[last + np.minimum(cand, ncol)]
+        ok &= (v <= t) if right else (v < t)
+        pos += step * ok
+        step >>= 1
+    return pos
 
 
 def _clipped_stats(samples: np.ndarray, n_iter: int = 5, clip_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
@@ -303,14 +321,30 @@ def _median_filter_plane_safe(mesh: np.ndarray, size: int) -> np.ndarray:
             head = np.repeat(p, r, axis=axis)
             tail = np.repeat(p, r, axis=axis)
         p = np.concatenate([head, p, tail], axis=axis)
-    out = ndimage.median_filter(p, size=size, mode="nearest")
-    return out[r : r + mesh.shape[0], r : r + mesh.shape[1]]
+    return _median_window(p, size)[r : r + mesh.shape[0], r : r + mesh.shape[1]]
+
+
+def _median_window(p: np.ndarray, size: int) -> np.ndarray:
+    """``scipy.ndimage.median_filter(p, size=size, mode="nearest")`` for a small finite mesh: the
+    median of the ``size`` x ``size`` shifted copies (edges replicated), element by element; for an
+    odd ``size`` it is one of the values, as the rank filter's."""
+    if size % 2 == 0 or not np.isfinite(p).all():
+        from scipy import ndimage
+
+        return ndimage.median_filter(p, size=size, mode="nearest")
+    r = size // 2
+    q = np.pad(p, r, mode="edge")
+    h, w = p.shape
+    stack = np.stack([q[dy : dy + h, dx : dx + w] for dy in range(size) for dx in range(size)])
+    return np.median(stack, axis=0)
 
 
 def _fill_nearest(mesh: np.ndarray) -> np.ndarray:
     bad = ~np.isfinite(mesh)
     if not bad.any():
         return mesh
+    from scipy import ndimage  # only when boxes are empty or invalid
+
     idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
     return mesh[tuple(idx)]
 
@@ -350,9 +384,10 @@ def estimate_background(binned: np.ndarray, box_px: int = 128, filter_size: int 
     # noise from differences of horizontally adjacent pixels: blind to gradients
     if bw >= 2:
         last = bw - 1 - (bw - 1) % step if bw - 1 >= step else bw - 1
-        left = view[:, ::step, :, 0:last:step]
-        right = view[:, ::step, :, 1 : last + 1 : step]
-        diffs = (left - right).transpose(0, 2, 1, 3).reshape(ny * nx, -1)
+        left = view[:, ::step, :, 0:last:step].transpose(0, 2, 1, 3)
+        right = view[:, ::step, :, 1 : last + 1 : step].transpose(0, 2, 1, 3)
+        # subtracted straight into the (box, sample) layout: one pass, no intermediate array
+        diffs = np.subtract(left, right, out=np.empty(left.shape, dtype=np.result_type(left, right))).reshape(ny * nx, -1)
         sig = _diff_sigma(diffs)
     else:
         _, sig = _clipped_stats(samples)

@@ -217,10 +217,12 @@ def _lm_step(st: _LmState, data, weight, xs, ys, frozen, options: GaussFitOption
     wflat = weight.reshape(nb, 1, h * w)
     act = np.flatnonzero(~st.done)
     na = act.size
-    jf = st.jac[act].reshape(na, npar, h * w)
-    jw = jf * wflat[act]
+    # while every stamp is still active, its arrays are used as they are (no gathered copies)
+    sel = slice(None) if na == nb else act
+    jf = st.jac[sel].reshape(na, npar, h * w)
+    jw = jf * wflat[sel]
     hess = jw @ jf.transpose(0, 2, 1)
-    grad = jw @ st.resid[act].reshape(na, h * w, 1)
+    grad = jw @ st.resid[sel].reshape(na, h * w, 1)
     hess[:, frozen, :] = 0.0
     hess[:, :, frozen] = 0.0
     grad[:, frozen] = 0.0
@@ -232,9 +234,9 @@ def _lm_step(st: _LmState, data, weight, xs, ys, frozen, options: GaussFitOption
     p_new[:, :, 1:3] = np.clip(p_new[:, :, 1:3], lo_xy[act], hi_xy[act])
     p_new[:, :, 3] = np.clip(p_new[:, :, 3], *options.sigma_bounds_px)
     b_new = st.bkg[act] + step[:, NPAR_STAR * k]
-    jac_n, m_new, _ = _jacobian(p_new, b_new, xs[act], ys[act])
-    r_new = data[act] - m_new
-    chi2_new = np.einsum("bhw,bhw->b", weight[act] * r_new, r_new)
+    jac_n, m_new, _ = _jacobian(p_new, b_new, xs[sel], ys[sel])
+    r_new = data[sel] - m_new
+    chi2_new = np.einsum("bhw,bhw->b", weight[sel] * r_new, r_new)
     better = (chi2_new <= st.chi2[act]) & np.isfinite(chi2_new)
     move = np.maximum(np.abs(step[:, ix]).max(axis=1), np.abs(step[:, iy]).max(axis=1))
     acc = act[better]

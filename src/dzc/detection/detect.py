@@ -17,13 +17,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .background import BackgroundMesh, bin2x2, estimate_background
+from .background import BackgroundMesh, bin2x2, bin2x2_checked, estimate_background
 from .fitted import CandidateFits
 from .measure import FitContext, measure_candidates, psf_sigma_from_fits, split_blends
 from .psf import MIN_PSF_STARS, PsfModel, measure_psf
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
 from .scratch import scratch
-from .segment import Candidates, PeakSearch, find_candidates, label_regions, smooth121, trail_regions
+from .segment import (Candidates, PeakSearch, find_candidates, label_regions, smooth121, smooth_and_threshold,
+                      trail_regions)
 from .shapes import SaturatedCores, ShapeLimits, artefact_mask, classify_shapes, light_beside_artefacts, sharp_peaks
 from .windowed import in_saturated_wings, measure_windowed, shape_tests_windowed
 
@@ -204,10 +205,10 @@ def detect_stars(
         raise DetectionError(f"background estimate failed: {exc}") from exc
     mesh = _floor_noise(mesh, spread)
     diag = dict(background_adu=mesh.level_adu, noise_adu=mesh.noise_adu, image_shape=img.shape)
-    smoothed = smooth121(binned, normalise=False, work=scratch)
+    _, above = smooth_and_threshold(binned, mesh, threshold_sigma, keep=False)
+    grid, psf, cands = _segment(img, (binned, above), mesh, threshold_sigma, float(saturation_adu), psf_sigma_px,
+                                deblend)
     del binned
-    grid, psf, cands = _segment(img, smoothed, mesh, threshold_sigma, float(saturation_adu), psf_sigma_px, deblend)
-    del smoothed
     n_streak = cands.n_streak_regions
     if cands.x_px.size == 0:
         return Detections.empty(n_rejected_streak=n_streak, **diag)
@@ -231,10 +232,12 @@ def detect_stars(
     return det
 
 
-def _segment(img, smoothed, mesh, threshold_sigma, saturation_adu, psf_sigma_px, deblend):
-    """Thresholding and labelling of the smoothed binned frame, the frame's PSF and the candidate
-    peaks; returns (full-resolution grid, PsfModel, Candidates)."""
-    regions = label_regions(smoothed, mesh, threshold_sigma, max_regions=_MAX_REGIONS)
+def _segment(img, binned_above, mesh, threshold_sigma, saturation_adu, psf_sigma_px, deblend):
+    """Labelling of the smoothed binned frame (``binned_above``: the binned frame and the pixels of
+    its smoothing above the threshold, :func:`.segment.smooth_and_threshold`), the frame's PSF and
+    the candidate peaks; returns (full-resolution grid, PsfModel, Candidates)."""
+    binned, above = binned_above
+    regions = label_regions(binned, mesh, threshold_sigma, max_regions=_MAX_REGIONS, above=above)
     grid = mesh.full_resolution(*img.shape)
     # the brightest pixel of each region is enough to measure the PSF; peaks are searched once it is known
     psf = measure_psf(img, grid, find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=1)),
@@ -242,7 +245,10 @@ def _segment(img, smoothed, mesh, threshold_sigma, saturation_adu, psf_sigma_px,
     max_peaks = _MAX_PEAKS_PER_REGION if deblend else 1
     if not psf.elongated:
         return grid, psf, find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=max_peaks))
-    regions = trail_regions(smoothed, mesh, psf, threshold_sigma, max_regions=_MAX_REGIONS)
+    # a trail: its matched filter starts from the smoothed frame (smoothed again: only the round
+    # PSF's regions, the usual case, are found without keeping it)
+    regions = trail_regions(smooth121(binned, normalise=False, work=scratch), mesh, psf, threshold_sigma,
+                            max_regions=_MAX_REGIONS)
     # peaks of one trail are not separate stars: deblend only well beyond the trail's own extent
     search = PeakSearch(max_peaks_per_region=max_peaks, min_separation_px=TRAIL_SEPARATION_MAJOR * psf.major_px,
                         dip_fraction=TRAIL_DIP_FRACTION)
@@ -261,8 +267,8 @@ def _as_frame(image) -> tuple[np.ndarray, np.ndarray, float]:
         pass  # no NaN possible; stamps are converted where they are cut (saves a full-frame copy)
     elif img.dtype != np.float32:
         img = img.astype(np.float32)
-    binned = bin2x2(img, out=scratch("binned", (img.shape[0] // 2, img.shape[1] // 2)))
-    if not np.isfinite(binned).all():
+    binned, all_finite = bin2x2_checked(img, out=scratch("binned", (img.shape[0] // 2, img.shape[1] // 2)))
+    if not all_finite:
         finite = np.isfinite(img)
         if not finite.any():
             raise DetectionError("image is all NaN (or infinite)")

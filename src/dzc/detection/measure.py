@@ -21,15 +21,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.special import erf
 
 from .background import FullResolutionGrid
 from .centroid import NPAR_STAR, fit_gaussians
 from .fitted import CandidateFits, SplitPairs
-from .segment import Candidates
+from .segment import Candidates, connected_labels
 from .shapes import saturated_core, saturated_core_shape, windowed_moments
 
 __all__ = ["DEFAULT_SIGMA_PX", "FitContext", "measure_candidates", "psf_sigma_from_fits", "split_blends"]
@@ -110,9 +108,7 @@ def _groups(cands: Candidates, radius_px: float) -> np.ndarray:
     if pairs.size:
         rows.append(pairs[:, 0])
         cols.append(pairs[:, 1])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(r.size), (r, c)), shape=(n, n))
-    return connected_components(graph, directed=False)[1]
+    return connected_labels(n, np.concatenate(rows), np.concatenate(cols))[1]
 
 
 def psf_sigma_from_fits(res: CandidateFits, min_count: int = 1) -> float | None:
@@ -288,7 +284,8 @@ def _initial_guess(ctx, seeds: _Seeds, i, origin, bk, d, good, sig_pix):
     box = np.where(good[ys0 : cy + 2, xs0 : cx + 2], np.clip(d[ys0 : cy + 2, xs0 : cx + 2], 0.0, None), 0.0)
     tot = box.sum()
     if tot > 0:
-        yy, xx = np.mgrid[ys0 : ys0 + box.shape[0], xs0 : xs0 + box.shape[1]]
+        xx = np.arange(xs0, xs0 + box.shape[1])[None, :]  # the columns of np.mgrid, broadcast
+        yy = np.arange(ys0, ys0 + box.shape[0])[:, None]
         xy = ((box * xx).sum() / tot + x0, (box * yy).sum() / tot + y0)
     else:
         xy = (cands.x_px[i], cands.y_px[i])

@@ -7,8 +7,11 @@ x = 2u, 2u+1 and y = 2v, 2v+1.
 Detection runs on the 2x2-binned image smoothed with the 3x3 binomial kernel
 ``[1, 2, 1] x [1, 2, 1] / 16`` (together close to a matched filter for a PSF of
 sigma ~1.5-2 px), against a threshold of ``threshold_sigma`` times the noise of
-that smoothed image, which is ``0.375 * sigma_binned`` for white noise.  Each
-connected region (8-connectivity, scipy.ndimage.label) is then examined at
+that smoothed image, which is ``0.375 * sigma_binned`` for white noise (the
+smoothing and the comparison in one pass by blocks of rows, the smoothed image
+not kept: :func:`smooth_and_threshold`).  Each connected region (8-connectivity:
+:func:`connected_labels` on the sparse graph of the pixels above threshold,
+``scipy.ndimage.label`` for crowded frames) is then examined at
 full resolution on a small stamp: local maxima of the lightly smoothed
 (same binomial kernel) background-subtracted stamp are peaks; a fainter peak
 is kept as a separate star (deblending) only if the smoothed profile dips
@@ -23,9 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from .background import BackgroundMesh, FullResolutionGrid, bilinear_map
 
@@ -41,33 +41,55 @@ THRESHOLD_BLOCK = 4
 _SMALL_AREA = 9
 
 
-def smooth121(a: np.ndarray, normalise: bool = True, work=None) -> np.ndarray:
+#: Rows smoothed per block in :func:`smooth121` (a block's pair sums stay in the CPU cache).
+_SMOOTH_BLOCK_ROWS = 32
+
+
+def smooth121(a: np.ndarray, normalise: bool = True, work=None, on_block=None) -> np.ndarray:
     """3x3 binomial smoothing ([1,2,1] along each axis), edges replicated.
 
-    Done as two pair sums per axis ([1,1] * [1,1] = [1,2,1]) into preallocated
-    buffers.  With ``normalise=False`` the result is 16 times the normalised one
-    (saves a pass over large images).  ``work``: a callable ``(name, shape) ->
-    float32 array`` giving the buffers (and the result) to fill, such as
-    :func:`.scratch.scratch`; default: new arrays.
+    Done as two pair sums per axis ([1,1] * [1,1] = [1,2,1]), by blocks of rows: the pair sums of
+    a block are two small buffers that stay in the CPU cache, each output pixel the same float32
+    sums as a pass over the whole image would give.  With ``normalise=False`` the result is 16 times
+    the normalised one (saves a pass over large images).  ``work``: a callable ``(name, shape) ->
+    float32 array`` giving the result array to fill, such as :func:`.scratch.scratch`; default: a
+    new array.  ``on_block(r0, r1, rows)``, if given, is called with each block of rows of the
+    unnormalised result as soon as it is done (while it is in the cache).
     """
     a = np.asarray(a, dtype=np.float32)
     h, w = a.shape
     if h < 2 or w < 2:
         return a.copy()
-    t = np.empty((h + 1, w), dtype=np.float32) if work is None else work("smooth121_t", (h + 1, w))
-    np.add(a[:-1], a[1:], out=t[1:-1])
-    np.multiply(a[0], 2.0, out=t[0])
-    np.multiply(a[-1], 2.0, out=t[-1])
-    v = np.add(t[:-1], t[1:], out=None if work is None else work("smooth121_v", (h, w)))
-    del t
-    u = np.empty((h, w + 1), dtype=np.float32) if work is None else work("smooth121_u", (h, w + 1))
-    np.add(v[:, :-1], v[:, 1:], out=u[:, 1:-1])
-    np.multiply(v[:, 0], 2.0, out=u[:, 0])
-    np.multiply(v[:, -1], 2.0, out=u[:, -1])
-    np.add(u[:, :-1], u[:, 1:], out=v)
+    v = np.empty((h, w), dtype=np.float32) if work is None else work("smooth121_v", (h, w))
+    n = min(_SMOOTH_BLOCK_ROWS, h)
+    t_buf = np.empty((n + 1, w), dtype=np.float32)
+    u_buf = np.empty((n, w + 1), dtype=np.float32)
+    for r0 in range(0, h, n):
+        r1 = min(r0 + n, h)
+        _smooth_block(a, r0, r1, t_buf[: r1 - r0 + 1], u_buf[: r1 - r0], v[r0:r1])
+        if on_block is not None:
+            on_block(r0, r1, v[r0:r1])
     if normalise:
         v *= np.float32(1.0 / 16.0)
     return v
+
+
+def _smooth_block(a: np.ndarray, r0: int, r1: int, t: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
+    """Rows ``r0:r1`` of the unnormalised [1,2,1] x [1,2,1] smoothing of ``a`` into ``out``; ``t``
+    (r1 - r0 + 1, w) and ``u`` (r1 - r0, w + 1) are the vertical and horizontal pair sums."""
+    h = a.shape[0]
+    # t[k - r0] = a[k - 1] + a[k], the edge rows doubled (t[0] = 2 a[0], t[h] = 2 a[h - 1])
+    k0, k1 = max(r0, 1), min(r1, h - 1)
+    np.add(a[k0 - 1 : k1], a[k0 : k1 + 1], out=t[k0 - r0 : k1 - r0 + 1])
+    if r0 == 0:
+        np.multiply(a[0], 2.0, out=t[0])
+    if r1 == h:
+        np.multiply(a[h - 1], 2.0, out=t[h - r0])
+    np.add(t[:-1], t[1:], out=out)
+    np.add(out[:, :-1], out[:, 1:], out=u[:, 1:-1])
+    np.multiply(out[:, 0], 2.0, out=u[:, 0])
+    np.multiply(out[:, -1], 2.0, out=u[:, -1])
+    np.add(u[:, :-1], u[:, 1:], out=out)
 
 
 @dataclass(frozen=True)
@@ -162,6 +184,7 @@ def label_regions(
     threshold_sigma: float,
     max_regions: int = 20000,
     noise_factor: float = SMOOTH_NOISE_FACTOR,
+    above: np.ndarray | None = None,
 ) -> list[Region]:
     """Connected regions (8-connectivity) of the smoothed binned image above threshold.
 
@@ -170,15 +193,24 @@ def label_regions(
     ``noise_factor`` of the binned noise).  When few pixels are above threshold (the usual case) the regions
     are found as connected components of the sparse pixel-adjacency graph,
     otherwise with ``scipy.ndimage.label``.  At most ``max_regions`` (the
-    largest) are returned.
+    largest) are returned.  ``above``: the sorted flat indices of the pixels above the threshold
+    when they are known (:func:`smooth_and_threshold`); only the image's shape is used then.
     """
-    thr_mesh = 16.0 * (mesh.level_binned + threshold_sigma * noise_factor * mesh.sigma_binned)
-    mask = _threshold_mask(smoothed16_binned, mesh, thr_mesh, 16.0 * threshold_sigma * noise_factor)
-    idx = np.flatnonzero(mask)
-    hb, wb = mask.shape
+    hb, wb = smoothed16_binned.shape
+    if above is None:
+        thr_mesh = 16.0 * (mesh.level_binned + threshold_sigma * noise_factor * mesh.sigma_binned)
+        idx = np.flatnonzero(_threshold_mask(smoothed16_binned, mesh, thr_mesh, 16.0 * threshold_sigma * noise_factor))
+    else:
+        idx = above
     if idx.size == 0:
         return []
-    if idx.size > max(200000, mask.size // 50):
+    if idx.size > max(200000, (hb * wb) // 50):
+        from scipy import ndimage  # only for crowded masks: its import (~40 ms) is not on the usual path
+
+        mask = np.zeros(hb * wb, dtype=bool)
+        mask[idx] = True
+        mask = mask.reshape(hb, wb)
+
         labels, _ = ndimage.label(mask, structure=_EIGHT)
         regions = [Region(sl, labels[sl] == i + 1) for i, sl in enumerate(ndimage.find_objects(labels)) if sl is not None]
     else:
@@ -188,6 +220,77 @@ def label_regions(
         keep = np.sort(np.argsort(-areas, kind="stable")[:max_regions])
         regions = [regions[i] for i in keep]
     return regions
+
+
+def smooth_and_threshold(binned: np.ndarray, mesh: BackgroundMesh, threshold_sigma: float, work=None,
+                         keep: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
+    """:func:`smooth121` of the binned image (``normalise=False``) and the sorted flat indices of its
+    pixels above the threshold of :func:`label_regions` (its ``above``), the comparison made block by
+    block as the smoothing produces them (the same comparisons as :func:`_threshold_mask`).
+
+    ``keep=False``: the smoothed image is not kept (None is returned for it; its blocks pass through
+    one small buffer): a frame's regions need only the indices, and the 16 MB of a 4096 x 4096 frame's
+    smoothed image are written and read again for nothing.
+    """
+    binned = np.asarray(binned, dtype=np.float32)
+    hb, wb = binned.shape
+    b = THRESHOLD_BLOCK
+    thr_mesh = 16.0 * (mesh.level_binned + threshold_sigma * SMOOTH_NOISE_FACTOR * mesh.sigma_binned)
+    k16 = 16.0 * threshold_sigma * SMOOTH_NOISE_FACTOR
+    if hb % b or wb % b or hb < 2 * b or wb < 2 * b or _SMOOTH_BLOCK_ROWS % b:
+        sm = smooth121(binned, normalise=False, work=work)
+        return sm, np.flatnonzero(_threshold_mask(sm, mesh, thr_mesh, k16))
+    thr = _BorderThresholds.of(mesh, thr_mesh, k16, hb, wb)
+    parts: list[np.ndarray] = []
+    if keep:
+        sm = smooth121(binned, normalise=False, work=work,
+                       on_block=lambda r0, r1, rows: parts.append(thr.above(r0, r1, rows)))
+        return sm, np.concatenate(parts)
+    n = min(_SMOOTH_BLOCK_ROWS, hb)
+    t_buf, u_buf = np.empty((n + 1, wb), dtype=np.float32), np.empty((n, wb + 1), dtype=np.float32)
+    rows = np.empty((n, wb), dtype=np.float32)
+    for r0 in range(0, hb, n):
+        r1 = min(r0 + n, hb)
+        _smooth_block(binned, r0, r1, t_buf[: r1 - r0 + 1], u_buf[: r1 - r0], rows[: r1 - r0])
+        parts.append(thr.above(r0, r1, rows[: r1 - r0]))
+    return None, np.concatenate(parts)
+
+
+@dataclass(frozen=True)
+class _BorderThresholds:
+    """The thresholds of :func:`_threshold_mask`: per block of ``THRESHOLD_BLOCK`` rows and columns
+    (``block`` (hb / b, wb / b)), and exact ones on the outer rows (``rows`` (2, wb)) and columns
+    (``cols`` (hb, 2)), raised there (:func:`_border_extras`)."""
+
+    block: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+
+    @classmethod
+    def of(cls, mesh: BackgroundMesh, thr_mesh: np.ndarray, k16: float, hb: int, wb: int) -> _BorderThresholds:
+        b = THRESHOLD_BLOCK
+        block = bilinear_map(thr_mesh, np.arange(hb // b) * b + 0.5 * (b - 1), mesh.centres_v,
+                             np.arange(wb // b) * b + 0.5 * (b - 1), mesh.centres_u).astype(np.float32)
+        ends_y, ends_x = np.array([0, hb - 1]), np.array([0, wb - 1])
+        rows = bilinear_map(thr_mesh, ends_y, mesh.centres_v, np.arange(wb), mesh.centres_u)  # (2, wb)
+        cols = bilinear_map(thr_mesh, np.arange(hb), mesh.centres_v, ends_x, mesh.centres_u)  # (hb, 2)
+        extra_rows, extra_cols = _border_extras(mesh, hb, wb, k16)
+        return cls(block, rows + extra_rows, cols + extra_cols)
+
+    def above(self, r0: int, r1: int, sm_rows: np.ndarray) -> np.ndarray:
+        """Flat indices of the pixels of rows ``r0:r1`` (``sm_rows``, ``r0`` and ``r1`` multiples of the
+        block) above their threshold."""
+        b = THRESHOLD_BLOCK
+        hb, wb = self.cols.shape[0], sm_rows.shape[1]
+        rep = np.repeat(self.block[r0 // b : r1 // b], b, axis=1)[:, None, :]
+        mask = np.greater(sm_rows.reshape((r1 - r0) // b, b, wb), rep).reshape(r1 - r0, wb)
+        lo, hi = max(r0, 1), min(r1, hb - 1)  # the outer columns of the inner rows, then the outer rows
+        mask[lo - r0 : hi - r0, [0, -1]] = sm_rows[lo - r0 : hi - r0][:, [0, -1]] > self.cols[lo:hi]
+        if r0 == 0:
+            mask[0] = sm_rows[0] > self.rows[0]
+        if r1 == hb:
+            mask[-1] = sm_rows[-1] > self.rows[1]
+        return np.flatnonzero(mask) + r0 * wb
 
 
 def _threshold_mask(sm: np.ndarray, mesh: BackgroundMesh, thr_mesh: np.ndarray, k16: float) -> np.ndarray:
@@ -246,6 +349,59 @@ def _raise_border_threshold(thr: np.ndarray, mesh: BackgroundMesh, k16: float) -
     thr[1:-1, [0, -1]] += extra_cols[1:-1].astype(thr.dtype)
 
 
+#: Rounds of :func:`connected_labels` before scipy.sparse.csgraph takes over, and the most nodes it labels itself.
+_MAX_LABEL_ROUNDS = 24
+_MAX_LABEL_NODES = 20000
+
+
+def connected_labels(n: int, rows: np.ndarray, cols: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of the undirected graph on ``n`` nodes with edges ``rows[i] - cols[i]``:
+    ``(count, labels)`` as ``scipy.sparse.csgraph.connected_components(..., directed=False)`` numbers
+    them (by the smallest node of each component), without importing scipy.sparse.csgraph (~20 ms).
+
+    Each node's label falls to the smallest label among its neighbours' and is then short-cut to
+    its label's label, until nothing changes: every label is then its component's smallest node.
+    Star regions and groups settle in a few rounds; a long winding component (whose rounds grow
+    with its length) goes to scipy after ``_MAX_LABEL_ROUNDS``, and so do graphs of more than
+    ``_MAX_LABEL_NODES`` nodes (crowded masks, where scipy's import is the lesser cost).
+    """
+    lab = np.arange(n, dtype=np.int64)
+    a = np.concatenate([rows, cols]).astype(np.int64)
+    b = np.concatenate([cols, rows]).astype(np.int64)
+    for _ in range(_MAX_LABEL_ROUNDS if 0 < a.size and n <= _MAX_LABEL_NODES else 0):
+        new = lab.copy()
+        np.minimum.at(new, a, lab[b])
+        new = new[new]
+        if np.array_equal(new, lab):
+            break
+        lab = new
+    else:
+        if a.size:
+            from scipy.sparse import coo_matrix
+            from scipy.sparse.csgraph import connected_components
+
+            graph = coo_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n, n))
+            count, labels = connected_components(graph, directed=False)
+            return int(count), labels
+    roots, labels = np.unique(lab, return_inverse=True)
+    return int(roots.size), labels.astype(np.int32)
+
+
+def connected_component(mask: np.ndarray, seed_yx: tuple[int, int]) -> np.ndarray:
+    """The 8-connected component of the boolean ``mask`` that holds pixel ``seed_yx`` (set in it), as a
+    boolean array of ``mask``'s shape: ``labels == labels[seed_yx]`` of ``scipy.ndimage.label`` with
+    the 3x3 structure."""
+    out = np.zeros(mask.shape, dtype=bool)
+    h, w = mask.shape
+    for reg in _sparse_regions(np.flatnonzero(mask), h, w):
+        sy, sx = reg.slices
+        if sy.start <= seed_yx[0] < sy.stop and sx.start <= seed_yx[1] < sx.stop and reg.mask[seed_yx[0] - sy.start,
+                                                                                              seed_yx[1] - sx.start]:
+            out[sy, sx] = reg.mask
+            return out
+    return out
+
+
 def _sparse_regions(idx: np.ndarray, hb: int, wb: int) -> list[Region]:
     """8-connected components of the sorted flat pixel indices ``idx``."""
     n = idx.size
@@ -259,9 +415,7 @@ def _sparse_regions(idx: np.ndarray, hb: int, wb: int) -> list[Region]:
         hit &= (xn >= 0) & (xn < wb)
         rows.append(np.flatnonzero(hit))
         cols.append(pos[hit])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(n, n))
-    ncomp, comp = connected_components(graph, directed=False)
+    ncomp, comp = connected_labels(n, np.concatenate(rows), np.concatenate(cols))
     order = np.argsort(comp, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(comp[order]) != 0])
     bounds = np.r_[starts, n]

@@ -35,7 +35,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
+
+from .segment import connected_component
 
 __all__ = [
     "ArtefactLimits",
@@ -108,9 +109,19 @@ def saturated_core(image: np.ndarray, x_px: int, y_px: int, saturation_adu: floa
         sat = image[y0 : y_px + radius_px + 1, x0 : x_px + radius_px + 1] >= saturation_adu
     if not sat[y_px - y0, x_px - x0]:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    lab, _ = ndimage.label(sat, structure=np.ones((3, 3), dtype=bool))
-    yy, xx = np.nonzero(lab == lab[y_px - y0, x_px - x0])
+    yy, xx = np.nonzero(connected_component(sat, (y_px - y0, x_px - x0)))
     return xx + x0, yy + y0
+
+
+def _dilate3x3(mask: np.ndarray) -> np.ndarray:
+    """Binary dilation by the 3x3 square (pixels beyond the border unset), as two 3-pixel passes."""
+    rows = mask.copy()
+    rows[1:] |= mask[:-1]
+    rows[:-1] |= mask[1:]
+    out = rows.copy()
+    out[:, 1:] |= rows[:, :-1]
+    out[:, :-1] |= rows[:, 1:]
+    return out
 
 
 def saturated_core_shape(raw: np.ndarray, peak_yx: tuple[int, int], saturation_adu: float, background_adu: float) -> tuple[int, float, float]:
@@ -130,10 +141,9 @@ def saturated_core_shape(raw: np.ndarray, peak_yx: tuple[int, int], saturation_a
             return 0, 1.0, 1.0
         d2 = ((near - np.asarray(peak_yx)) ** 2).sum(axis=1)
         peak_yx = tuple(near[np.argmin(d2)])
-    lab, _ = ndimage.label(sat, structure=np.ones((3, 3), dtype=bool))
-    core = lab == lab[peak_yx]
+    core = connected_component(sat, tuple(int(v) for v in peak_yx))
     n = int(core.sum())
-    ring = ndimage.binary_dilation(core, structure=np.ones((3, 3), dtype=bool)) & ~core & np.isfinite(raw)
+    ring = _dilate3x3(core) & ~core & np.isfinite(raw)
     height = max(saturation_adu - background_adu, 1e-9)
     ring_ratio = float((np.mean(raw[ring]) - background_adu) / height) if ring.any() else 1.0
     yy, xx = np.nonzero(core)

@@ -4,8 +4,11 @@ Each frame of a cycle found by its common stars is refined the same way (one eq.
 own scatter, maybe a second, screening, verification; no coarse radius, no re-centring). Those
 frames are a few dozen stars each, so per-call overhead, not arithmetic, sets the cost: here every
 step runs once for all frames, on arrays padded to the largest frame (NaN padding is near nothing),
-with masks for the matches. The decisions are those of :func:`refine_solution`, step by step;
-frames it would match by a k-d tree (large ones) are refined by it.
+with masks for the matches. Points are held coordinate-major, ``(frames, 2, points)``: every
+operation then runs along contiguous rows. The matches come from the detections sorted once per
+batch (:class:`SortedDetections`), not from a table of every prediction-detection distance. The
+decisions are those of :func:`refine_solution`, step by step; frames it would match by a k-d tree
+(large ones) are refined by it.
 """
 
 from __future__ import annotations
@@ -47,45 +50,138 @@ def refine_many(starts: list[AffineTransform], dets: list[np.ndarray], fields: l
     return out
 
 
+def slots(lengths) -> tuple[np.ndarray, np.ndarray]:
+    """``(row, column)`` of every element of lists of these lengths laid out as the rows of a padded array."""
+    lengths = np.asarray(lengths, np.intp)
+    row = np.repeat(np.arange(len(lengths)), lengths)
+    return row, np.arange(len(row)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+
+
+class SortedDetections:
+    """Every frame's detections sorted by x, the frames one after another along one axis.
+
+    The detections within a radius of many predictions of many frames are then found by two binary
+    searches per prediction (candidates within the radius in x), and the distance is computed only for
+    those: no (frames, predictions, detections) table, whose allocation alone costs more than the
+    rest of a match here.
+    """
+
+    def __init__(self, xy: np.ndarray, frame: np.ndarray, index: np.ndarray, n_det: int):
+        """``xy`` (T, 2): the detections of all frames, each ``index``-th of its ``frame``; at most
+        ``n_det`` per frame."""
+        self.n_det = n_det
+        xs = xy[:, 0]
+        finite = xs[np.isfinite(xs)]  # a detection at NaN or infinity is near nothing: its key sorts past every band
+        self.x0 = float(finite.min()) if len(finite) else 0.0
+        self.span = (float(finite.max()) - self.x0 if len(finite) else 0.0) + 1.0
+        self.band = 3.0 * self.span  # a frame's keys: its band of this width
+        key = frame * self.band + (xs - self.x0)
+        order = np.argsort(key, kind="stable")
+        self.key, self.frame, self.index = key[order], frame[order], index[order]
+        self.x, self.y = xs[order], xy[order, 1]
+
+    def _near(self, px: np.ndarray, py: np.ndarray, frames: np.ndarray, radius: np.ndarray, use):
+        """:meth:`pairs` as ``(prediction (flat index into px), detection (its position in the sorted
+        lists), row)``."""
+        R, M = px.shape
+        # clipped into the frame's band: the candidates stay a superset (no detection lies beyond the clip)
+        key = frames[:, None] * self.band + np.clip(px - self.x0, -self.span, 2.0 * self.span)
+        if use is not None:
+            key = np.where(use, key, np.nan)  # NaN: no candidates
+        # dx * dx <= r * r implies |dx| <= r (1 + u); the keys' own rounding on top
+        reach = (radius * (1.0 + 1e-9) + 8.0 * np.spacing((len(radius) + 1) * self.band))[:, None]
+        lo = np.searchsorted(self.key, (key - reach).ravel(), "left")
+        count = np.searchsorted(self.key, (key + reach).ravel(), "right") - lo
+        cand = np.repeat(np.arange(R * M), count)
+        at = np.arange(len(cand)) + np.repeat(lo - (np.cumsum(count) - count), count)
+        row = cand // M
+        if len(reach) and reach.max() >= self.span:  # a window may reach a neighbouring frame's band
+            keep = self.frame[at] == frames[row]
+            cand, at, row = cand[keep], at[keep], row[keep]
+        dx, dy = px.reshape(-1)[cand] - self.x[at], py.reshape(-1)[cand] - self.y[at]
+        ok = dx * dx + dy * dy <= (radius * radius)[row]
+        return cand[ok], at[ok], row[ok]
+
+    def pairs(self, px: np.ndarray, py: np.ndarray, frames: np.ndarray, radius: np.ndarray,
+              use: np.ndarray | None = None):
+        """The ``(row, prediction, detection)`` index triples with ``dx * dx + dy * dy <= radius * radius``
+        (the test of the full table, operation for operation: the same pairs) for predictions ``px``,
+        ``py`` (R, M) of the frames ``frames`` (R,), ``radius`` (R,); ``use`` (R, M) leaves predictions out.
+        In no particular order within a prediction."""
+        cand, at, row = self._near(px, py, frames, radius, use)
+        return row, cand - row * px.shape[1], self.index[at]
+
+    def unique(self, px: np.ndarray, py: np.ndarray, frames: np.ndarray, radius: np.ndarray,
+               use: np.ndarray | None = None):
+        """:func:`dzc.identification.matching.match_unique` (its brute-force path) of every frame:
+        ``(matched (R, M) bool, det_index (R, M))``, a prediction with one detection within the radius
+        that is near no other prediction; ``use`` leaves predictions out entirely. ``det_index`` is the
+        matched detection where ``matched``, meaningless elsewhere (every use is masked)."""
+        R, M = px.shape
+        flat, at, row = self._near(px, py, frames, radius, use)
+        j = self.index[at]
+        det = row * self.n_det + j
+        one = ((np.bincount(flat, minlength=R * M)[flat] == 1)
+               & (np.bincount(det, minlength=R * self.n_det)[det] == 1))
+        det_index = np.zeros(R * M, np.intp)
+        det_index[flat] = j
+        matched = np.zeros(R * M, bool)
+        matched[flat[one]] = True
+        return matched.reshape(R, M), det_index.reshape(R, M)
+
+
 class _Batch:
-    """The frames' arrays, padded: field ``XY`` (K, M, 2) and ``mag`` (K, M), detections (K, N, 2), their
-    fluxes and errors (K, N[, 2]); NaN where a frame has fewer."""
+    """The frames' arrays, padded, coordinate-major: field ``XY`` (K, 2, M) and ``mag`` (K, M), detections
+    ``det`` (K, 2, N), their fluxes and larger axis errors (K, N); NaN where a frame has fewer."""
 
     @classmethod
     def of(cls, starts, dets, fields, boxes, fluxes, errs) -> "_Batch":
         b = cls()
-        K, M, N = len(dets), max(len(f) for f in fields), max(len(d) for d in dets)
-        b.XY, b.mag = np.full((K, M, 2), np.nan), np.full((K, M), np.nan)
-        b.det, b.flux, b.err = np.full((K, N, 2), np.nan), np.full((K, N), np.nan), np.full((K, N, 2), np.nan)
-        for k, (d, f) in enumerate(zip(dets, fields)):
-            b.XY[k, :len(f)], b.mag[k, :len(f)], b.det[k, :len(d)] = f.XY, f.mag, d
-            if fluxes[k] is not None:
-                b.flux[k, :len(d)] = fluxes[k]
-            if errs[k] is not None:
-                b.err[k, :len(d)] = np.asarray(errs[k], float).reshape(-1, 2)
+        n_fld, n_det = [len(f) for f in fields], [len(d) for d in dets]
+        K, M, N = len(dets), max(n_fld), max(n_det)
+        fk, fj = slots(n_fld)
+        dk, dj = slots(n_det)
+        f_at, d_at = fk * (2 * M) + fj, dk * (2 * N) + dj  # x's flat positions; y's are a row further
+        b.XY = _scattered(np.concatenate([f.XY for f in fields]).T, (K, 2, M), (f_at, f_at + M))
+        b.mag = _scattered(np.concatenate([f.mag for f in fields])[None], (K, M), (fk * M + fj,))
+        det = np.concatenate(dets).reshape(-1, 2)
+        b.det = _scattered(det.T, (K, 2, N), (d_at, d_at + N))
+        b.flux, b.err = np.full((K, N), np.nan), np.full((K, N), np.nan)
+        if any(f is not None for f in fluxes):
+            flux = np.concatenate([np.full(n, np.nan) if f is None else f for f, n in zip(fluxes, n_det)])
+            b.flux = _scattered(flux[None], (K, N), (dk * N + dj,))
+        if any(e is not None for e in errs):  # a match's own error: the larger of its two axes'
+            err = np.concatenate([np.full((n, 2), np.nan) if e is None else np.asarray(e, float).reshape(-1, 2)
+                                  for e, n in zip(errs, n_det)])
+            b.err = _scattered(np.max(err, axis=1)[None], (K, N), (dk * N + dj,))
         b.starts, b.dets, b.fields, b.boxes = starts, dets, fields, boxes
-        b.n_det = np.array([len(d) for d in dets])
+        b.n_det = np.array(n_det)
+        b.rows = np.arange(K)[:, None]
+        b.index = SortedDetections(det, dk, dj, N)
         return b
+
+    def matched_xy(self, frames: np.ndarray, det_index: np.ndarray) -> np.ndarray:
+        """The detections ``det_index`` (R, M) of the frames ``frames``, (R, 2, M)."""
+        N = self.det.shape[2]
+        return self.det.reshape(-1).take((frames * (2 * N))[:, None, None] + _AXIS_STEP * N + det_index[:, None, :])
+
+
+def _scattered(values: np.ndarray, shape: tuple, flat_positions: tuple) -> np.ndarray:
+    """A NaN array of ``shape`` holding each row of ``values`` at its flat positions (padding: NaN)."""
+    out = np.full(shape, np.nan)
+    flat = out.reshape(-1)
+    for v, at in zip(values, flat_positions):
+        flat[at] = v
+    return out
+
+
+_AXIS_STEP = np.array([0, 1])[None, :, None]
+_ADJUGATE_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
 
 
 def _apply(matrix: np.ndarray, offset: np.ndarray, XY: np.ndarray) -> np.ndarray:
-    """Each frame's affine of its points: (K, 2, 2), (K, 2), (K, M, 2) -> (K, M, 2)."""
-    return XY @ np.swapaxes(matrix, 1, 2) + offset[:, None, :]
-
-
-def _match(pred: np.ndarray, det: np.ndarray, radius: np.ndarray, use: np.ndarray | None = None):
-    """:func:`dzc.identification.matching.match_unique` (its brute-force path) of every frame:
-    ``(matched (K, M) bool, det_index (K, M))``; ``use`` leaves predictions out entirely."""
-    dx = pred[:, :, None, 0] - det[:, None, :, 0]
-    dy = pred[:, :, None, 1] - det[:, None, :, 1]
-    within = dx * dx + dy * dy <= (radius * radius)[:, None, None]
-    if use is not None:
-        within &= use[:, :, None]
-    per_pred = np.add.reduce(within, axis=2)
-    per_det = np.add.reduce(within, axis=1)
-    det_index = within.argmax(axis=2)
-    matched = (per_pred == 1) & (np.take_along_axis(per_det, det_index, axis=1) == 1)
-    return matched, det_index
+    """Each frame's affine of its points: (K, 2, 2), (K, 2), (K, 2, M) -> (K, 2, M)."""
+    return matrix @ XY + offset[:, :, None]
 
 
 def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -94,43 +190,67 @@ def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     s = np.sort(np.where(mask, values, np.inf), axis=1)
     n = mask.sum(axis=1)
     rows = np.arange(len(s))
-    hi = s[rows, np.minimum(n // 2, s.shape[1] - 1)]
-    lo = s[rows, np.maximum(n // 2 - 1, 0)]
+    half = n // 2
+    hi = s[rows, np.minimum(half, s.shape[1] - 1)]
+    lo = s[rows, np.maximum(half - 1, 0)]
     return np.where(n == 0, np.nan, np.where(n % 2 == 1, hi, 0.5 * (lo + hi)))
 
 
 def _robust_sigma(resid: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """1.4826 times the median absolute deviation over both axes of the matched residuals, per frame."""
-    med = np.stack([_masked_median(resid[..., 0], m), _masked_median(resid[..., 1], m)], axis=1)
-    dev = np.abs(resid - med[:, None, :]).reshape(len(m), -1)
-    return 1.4826 * _masked_median(dev, np.repeat(m, 2, axis=1))
+    """1.4826 times the median absolute deviation over both axes of the matched residuals (K, 2, M), per
+    frame (the medians of both axes in one call)."""
+    K, _, M = resid.shape
+    med = _masked_median(resid.reshape(2 * K, M), np.repeat(m, 2, axis=0)).reshape(K, 2, 1)
+    return 1.4826 * _masked_median(np.abs(resid - med).reshape(K, 2 * M), np.concatenate([m, m], axis=1))
 
 
 def _fit(XY: np.ndarray, xy: np.ndarray, m: np.ndarray):
-    """Unweighted affine fits of the matched points of every frame (the closed form of
+    """Unweighted affine fits of the matched points (K, 2, M) of every frame (the closed form of
     :func:`dzc.identification.transform.fit_affine`): ``(matrix, offset, rms, ok, resid)``."""
     n = m.sum(axis=1)
-    w = m[..., None]
     nf = np.maximum(n, 1)[:, None]
-    center = np.where(w, XY, 0.0).sum(axis=1) / nf
-    P = np.where(w, XY - center[:, None, :], 0.0)
+    w = m[:, None, :]
+    center = np.where(w, XY, 0.0).sum(axis=2) / nf
+    P = np.where(w, XY - center[:, :, None], 0.0)
     q = np.where(w, xy, 0.0)
-    S = np.swapaxes(P, 1, 2) @ P
+    PT = np.swapaxes(P, 1, 2)
+    S = P @ PT  # [[sxx, sxy], [sxy, syy]]
     sxx, sxy, syy = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
     spread = sxx * syy - sxy * sxy
     ok = (n >= 3) & (spread > COLLINEAR_TOLERANCE * (sxx + syy) ** 2)
-    adj = np.stack([np.stack([syy, -sxy], -1), np.stack([-sxy, sxx], -1)], 1)
-    matrix = np.swapaxes(adj @ (np.swapaxes(P, 1, 2) @ q), 1, 2) / np.where(ok, spread, 1.0)[:, None, None]
-    offset = q.sum(axis=1) / nf - (matrix @ center[..., None])[..., 0]
+    # the normal equations' solution by the adjugate: [[syy, -sxy], [-sxy, sxx]] (P^T q) / spread
+    Pq = P @ np.swapaxes(q, 1, 2)  # [[Px.x, Px.y], [Py.x, Py.y]]
+    matrix = np.swapaxes((S[:, ::-1, ::-1] * _ADJUGATE_SIGN) @ Pq, 1, 2)
+    matrix /= np.where(ok, spread, 1.0)[:, None, None]
+    offset = q.sum(axis=2) / nf - (matrix @ center[:, :, None])[:, :, 0]
     resid = xy - _apply(matrix, offset, XY)
-    ss = np.where(m, resid[..., 0] ** 2 + resid[..., 1] ** 2, 0.0).sum(axis=1)
+    ss = np.where(m, (resid * resid).sum(axis=1), 0.0).sum(axis=1)
     rms = np.sqrt(ss / np.maximum(n - AFFINE_PARAMS / 2, 1.0))
     return matrix, offset, rms, ok, resid
 
 
+def fit_affine_many(XY: np.ndarray, xy: np.ndarray, mask: np.ndarray) -> list:
+    """:func:`dzc.identification.transform.fit_affine` (unweighted) of many point sets at once.
+
+    ``XY``, ``xy`` are ``(K, S, 2)``, ``mask`` ``(K, S)`` says which points each set has. Returns per set an
+    :class:`AffineTransform`, or None where the fit is degenerate (fewer than 3 points, collinear):
+    :func:`fit_affine` of that set says why.
+    """
+    matrix, offset, rms, ok, _resid = _fit(np.swapaxes(XY, 1, 2), np.swapaxes(xy, 1, 2), mask)
+    n = mask.sum(axis=1).tolist()
+    return [AffineTransform(matrix[k], offset[k], r, n[k]) if good else None
+            for k, (good, r) in enumerate(zip(ok.tolist(), rms.tolist()))]
+
+
+def _radius(sigma: np.ndarray, config: IdentifyConfig) -> np.ndarray:
+    """:meth:`IdentifyConfig.radius_for_sigma` of every frame."""
+    return np.maximum(1.0, 5.0 * np.clip(sigma, config.centroid_sigma_px, config.max_centroid_sigma_px))
+
+
 def _passes(b: _Batch, config: IdentifyConfig):
     """:func:`dzc.identification.solve._match_and_refit` without coarse radius or re-centring, every frame:
-    ``(matrix, offset, fit_rms, m, det_index, sigma, resid, failures)``."""
+    ``(matrix, offset, fit_rms, m, det_index, sigma, resid, failures, robust)``, ``robust`` the robust
+    scatter of the last matches (:func:`_robust_sigma`, before the degrees of freedom)."""
     K = len(b.starts)
     matrix = np.array([s.matrix for s in b.starts])
     offset = np.array([s.offset for s in b.starts])
@@ -138,51 +258,50 @@ def _passes(b: _Batch, config: IdentifyConfig):
     rms0 = np.array([s.rms_px for s in b.starts], float) / np.sqrt(2.0)
     sigma = np.where((n_start >= 6) & np.isfinite(rms0), rms0, config.centroid_sigma_px)
     failures: list = [None] * K
-    m = np.zeros(b.XY.shape[:2], bool)
-    di = np.zeros(b.XY.shape[:2], np.intp)
+    m = np.zeros(b.mag.shape, bool)
+    di = np.zeros(b.mag.shape, np.intp)
     resid = np.zeros(b.XY.shape)
-    fit_rms = np.full(K, np.nan)
+    fit_rms, robust = np.full(K, np.nan), np.full(K, np.nan)
     idx = np.arange(K)  # the frames this pass matches: all, then those whose first match grew
     for step in range(2):
-        radius = np.maximum(1.0, 5.0 * np.clip(sigma[idx], config.centroid_sigma_px, config.max_centroid_sigma_px))
-        XY, det = (b.XY, b.det) if step == 0 else (b.XY[idx], b.det[idx])
-        mk, dk = _match(_apply(matrix[idx], offset[idx], XY), det, radius)
+        radius = _radius(sigma[idx], config)
+        XY = b.XY if step == 0 else b.XY[idx]
+        pred = _apply(matrix[idx], offset[idx], XY)
+        mk, dk = b.index.unique(pred[:, 0], pred[:, 1], idx, radius)
         nk = mk.sum(axis=1)
-        mat, off, rms_k, ok, res = _fit(XY, np.take_along_axis(det, dk[..., None], axis=1), mk)
+        mat, off, rms_k, ok, res = _fit(XY, b.matched_xy(idx, dk), mk)
         for j in np.flatnonzero((nk < 4) | ~ok):
             failures[idx[j]] = IdentificationFailure(
                 f"only {nk[j]} stars match the predicted field within {radius[j]:.1f} px", IdentifyStats(),
                 {"n_matched": int(nk[j])}) if nk[j] < 4 else IdentificationFailure(
                 "the stars of the affine fit are collinear", IdentifyStats())
         g = (nk >= 4) & ok
-        up = idx[g]
-        matrix[up], offset[up], m[up], di[up], resid[up], fit_rms[up] = mat[g], off[g], mk[g], dk[g], res[g], rms_k[g]
-        n = nk[g]
+        if step == 0 and g.all():  # the usual first pass: every frame fitted, its arrays taken as they are
+            matrix, offset, m, di, resid, fit_rms, up, n = mat, off, mk, dk, res, rms_k, idx, nk
+            robust = _robust_sigma(res, mk)
+        else:
+            up = idx[g]
+            matrix[up], offset[up], m[up], di[up], resid[up] = mat[g], off[g], mk[g], dk[g], res[g]
+            fit_rms[up], n = rms_k[g], nk[g]
+            robust[up] = _robust_sigma(res[g], mk[g])
         dof = np.sqrt(n / np.maximum(n - AFFINE_PARAMS / 2, 1.0))
-        measured = np.where(n >= 6, _robust_sigma(res[g], mk[g]) * dof, rms_k[g] / np.sqrt(2.0))
+        measured = np.where(n >= 6, robust[up] * dof, rms_k[g] / np.sqrt(2.0))
         sigma[up] = np.where(np.isfinite(measured), measured, sigma[up])
         idx = up[n >= EXTRA_PASS_GROWTH * np.maximum(n_start[up], 3)]
         if len(idx) == 0:
             break
-    return matrix, offset, fit_rms, m, di, sigma, resid, failures
+    return matrix, offset, fit_rms, m, di, sigma, resid, failures, robust
 
 
-def _rms(resid: np.ndarray, m: np.ndarray, n_params: int) -> np.ndarray:
-    """:func:`dzc.identification.transform.rms_px` of each frame's matched residuals."""
-    n = m.sum(axis=1)
-    ss = np.where(m, resid[..., 0] ** 2 + resid[..., 1] ** 2, 0.0).sum(axis=1)
-    return np.sqrt(ss / np.maximum(n - n_params / 2, 1.0))
-
-
-def _screen(b: _Batch, resid, m, di, radius) -> np.ndarray:
-    """:func:`dzc.identification.solve.screen_matches` of every frame: the matches kept (K, M)."""
-    sigma = _robust_sigma(resid, m)
-    own = SCREEN_SIGMAS * np.max(np.take_along_axis(b.err, di[..., None], axis=1), axis=2)
+def _screen(b: _Batch, resid, m, di, radius, sigma) -> np.ndarray:
+    """:func:`dzc.identification.solve.screen_matches` of every frame: the matches kept (K, M); ``sigma`` is
+    each frame's robust scatter of these matches (:func:`_robust_sigma`, kept from the last pass)."""
+    own = SCREEN_SIGMAS * b.err[b.rows, di]
     limit = np.maximum(np.maximum(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma)[:, None],
                        np.where(np.isfinite(own), own, 0.0))
     limit = np.minimum(limit, radius[:, None])
-    keep = m & (resid[..., 0] ** 2 + resid[..., 1] ** 2 <= limit * limit)
-    flux = np.take_along_axis(b.flux, di, axis=1)
+    keep = m & ((resid * resid).sum(axis=1) <= limit * limit)
+    flux = b.flux[b.rows, di]
     good = m & (flux > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
         delta = b.mag + 2.5 * np.log10(np.where(good, flux, 1.0))
@@ -190,20 +309,18 @@ def _screen(b: _Batch, resid, m, di, radius) -> np.ndarray:
     spread = 1.4826 * _masked_median(np.abs(offset), good)
     photometric = (good.sum(axis=1) >= 6)[:, None] & good
     keep &= ~photometric | (np.abs(offset) <= np.maximum(SCREEN_MAG_FLOOR, 6.0 * spread)[:, None])
-    n = m.sum(axis=1)
-    return np.where((n < 6)[:, None], m, keep)
+    return np.where((m.sum(axis=1) < 6)[:, None], m, keep)
 
 
 def _refine_batch(b: _Batch, config: IdentifyConfig) -> list:
     """:func:`refine_solution`'s steps for the batch: passes, screening and its refit, verification."""
-    matrix, offset, fit_rms, m, di, sigma, resid, failures = _passes(b, config)
-    radius = np.maximum(1.0, 5.0 * np.clip(sigma, config.centroid_sigma_px, config.max_centroid_sigma_px))
-    keep = _screen(b, resid, m, di, radius)
+    matrix, offset, fit_rms, m, di, sigma, resid, failures, robust = _passes(b, config)
+    radius = _radius(sigma, config)
+    keep = _screen(b, resid, m, di, radius, robust)
     n_keep = keep.sum(axis=1)
     refit = (n_keep < m.sum(axis=1)) & (n_keep >= 4)
     if refit.any():
-        xy = np.take_along_axis(b.det, di[..., None], axis=1)
-        mat, off, rms_k, ok, _res = _fit(b.XY, xy, keep)
+        mat, off, rms_k, ok, _res = _fit(b.XY, b.matched_xy(np.arange(len(m)), di), keep)
         m = np.where(refit[:, None], keep, m)
         upd = refit & ok
         matrix[upd], offset[upd], fit_rms[upd] = mat[upd], off[upd], rms_k[upd]
@@ -213,32 +330,25 @@ def _refine_batch(b: _Batch, config: IdentifyConfig) -> list:
 def _verify_batch(b: _Batch, config: IdentifyConfig, state, failures: list) -> list:
     """:func:`dzc.identification.solve._verify` of every frame not failed yet."""
     matrix, offset, fit_rms, m, di, sigma, radius = state
+    K, N = len(m), b.det.shape[2]
+    frames = np.arange(K)
     pred = _apply(matrix, offset, b.XY)
-    lo = np.array([bx[0] for bx in b.boxes], float)[:, None, :]
-    hi = np.array([bx[1] for bx in b.boxes], float)[:, None, :]
-    inside = np.all((pred >= lo) & (pred <= hi), axis=2)
+    lo = np.array([bx[0] for bx in b.boxes], float)
+    hi = np.array([bx[1] for bx in b.boxes], float)
+    inside = np.all((pred >= lo[:, :, None]) & (pred <= hi[:, :, None]), axis=1)
     n_pred = inside.sum(axis=1)
-    xy = np.take_along_axis(b.det, di[..., None], axis=1)
-    resid = xy - pred
-    rms = _rms(resid, m, 0)
+    resid = b.matched_xy(frames, di) - pred
     n = m.sum(axis=1)
+    rms = np.sqrt(np.where(m, (resid * resid).sum(axis=1), 0.0).sum(axis=1) / np.maximum(n, 1.0))
     sigma_used = np.clip(sigma, config.centroid_sigma_px, config.max_centroid_sigma_px)
     # far matches: every prediction on the sensor takes part, matched stars and detections excluded after
-    fm, fd = _match(pred, b.det, OUTLIER_RADIUS_FACTOR * radius, inside)
-    taken = np.zeros((len(m), b.det.shape[1] + 1), bool)  # the last column takes the unmatched
-    np.put_along_axis(taken, np.where(m, di, b.det.shape[1]), True, axis=1)
-    far = fm & ~m & ~np.take_along_axis(taken, fd, axis=1)
-    area = np.prod(np.maximum(hi[:, 0] - lo[:, 0], 1.0), axis=1)
-    lfa = _log10_false_alarm_many(n, n_pred, b.n_det, radius, area)
+    fm, fd = b.index.unique(pred[:, 0], pred[:, 1], frames, OUTLIER_RADIUS_FACTOR * radius, inside)
+    taken = np.zeros((K, N + 1), bool)  # the last column takes the unmatched
+    taken[b.rows, np.where(m, di, N)] = True
+    far = fm & ~m & ~taken[b.rows, fd]
+    lfa = _log10_false_alarm_many(n, n_pred, b.n_det, radius, np.prod(np.maximum(hi - lo, 1.0), axis=1))
     numbers = np.column_stack([n, n_pred, rms, sigma_used, radius, fit_rms, lfa]).tolist()
-    out = []
-    for k in range(len(m)):
-        if failures[k] is not None:
-            out.append(failures[k])
-            continue
-        out.append(_verdict(b, config, k, (matrix[k], offset[k], m[k], di[k], resid[k], far[k], fd[k], pred[k]),
-                            numbers[k]))
-    return out
+    return _verdicts(b, config, (matrix.copy(), offset.copy(), m, di, resid, far, fd, pred), numbers, failures)
 
 
 def _log10_false_alarm_many(n_matched, n_predicted, n_det, radius_px, area_px2) -> np.ndarray:
@@ -256,21 +366,32 @@ def _log10_false_alarm_many(n_matched, n_predicted, n_det, radius_px, area_px2) 
     return out
 
 
-def _verdict(b: _Batch, config: IdentifyConfig, k: int, arrays, numbers):
-    """One frame's verdict and solution (the tests of :func:`dzc.identification.solve._verify`)."""
+def _verdicts(b: _Batch, config: IdentifyConfig, arrays, numbers: list, failures: list) -> list:
+    """Every frame's verdict and solution (the tests of :func:`dzc.identification.solve._verify`): the
+    matched and the far stars of all frames taken out at once, each frame's its slice."""
     matrix, offset, m, di, resid, far, fd, pred = arrays
-    n, n_pred, rms, sigma_used, radius, fit_rms, lfa = numbers
-    n, n_pred = int(n), int(n_pred)
-    diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa,
-            "sigma_px": sigma_used, "match_radius_px": radius}
-    stats = IdentifyStats()
-    failure = verdict(n, rms, sigma_used, lfa, config, stats, diag)
-    if failure is not None:
-        return failure
-    pi = np.flatnonzero(m)
-    oi = np.flatnonzero(far)
-    od = fd[oi]
-    transform = AffineTransform(matrix.copy(), offset.copy(), fit_rms, len(pi))
-    return FrameSolution(transform, b.fields[k], di[pi], pi, resid[pi], n_pred, lfa, stats, od, oi,
-                         b.dets[k][od] - pred[oi], sigma_used, radius)
-
+    mk, pi = np.nonzero(m)
+    det_index, residual = di[mk, pi], resid[mk, :, pi]
+    ok, oi = np.nonzero(far)
+    od = fd[ok, oi]
+    outlier_residual = b.det[ok, :, od] - pred[ok, :, oi]
+    m_end, o_end = np.cumsum(m.sum(axis=1)).tolist(), np.cumsum(far.sum(axis=1)).tolist()
+    o_start = [0] + o_end[:-1]
+    out = []
+    for k, (n, n_pred, rms, sigma_used, radius, fit_rms, lfa) in enumerate(numbers):
+        if failures[k] is not None:
+            out.append(failures[k])
+            continue
+        n, n_pred = int(n), int(n_pred)
+        diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa,
+                "sigma_px": sigma_used, "match_radius_px": radius}
+        stats = IdentifyStats()
+        failure = verdict(n, rms, sigma_used, lfa, config, stats, diag)
+        if failure is not None:
+            out.append(failure)
+            continue
+        a, z = slice(m_end[k] - n, m_end[k]), slice(o_start[k], o_end[k])
+        out.append(FrameSolution(AffineTransform(matrix[k], offset[k], fit_rms, n), b.fields[k], det_index[a], pi[a],
+                                 residual[a], n_pred, lfa, stats, od[z], oi[z], outlier_residual[z], sigma_used,
+                                 radius))
+    return out

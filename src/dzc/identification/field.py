@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from dataclasses import dataclass
 
 import erfa
 import numpy as np
@@ -42,6 +43,10 @@ class FieldStars:
     def __len__(self) -> int:
         return len(self.ids)
 
+    def __getstate__(self) -> dict:
+        # what identification keeps on a field (its catalog triangles) is rebuilt where needed, not shipped
+        return {k: v for k, v in self.__dict__.items() if k != "_triangle_cache"}
+
     def index_of_id(self, ids) -> np.ndarray:
         """Indices of catalog ids in this field (``-1`` where not in it): :func:`dzc.catalog.rows_of_ids`."""
         order = np.argsort(self.ids, kind="stable")
@@ -50,22 +55,24 @@ class FieldStars:
     def about(self, center_enu: np.ndarray) -> "FieldStars":
         """The same stars with their theoretical coordinates about another tangent point."""
         c = np.asarray(center_enu, float)
-        c = c / np.linalg.norm(c)
-        return replace(self, center_enu=c, XY=tangent_about(self.enu, c) * self.focal_length_px)
+        c = c / math.sqrt(c.dot(c))  # np.linalg.norm's arithmetic, without its checks
+        return type(self)(self.catalog_index, self.ids, self.mag, self.enu, c,
+                          tangent_about(self.enu, c) * self.focal_length_px, self.focal_length_px)
 
 
 def tangent_basis(center_enu: np.ndarray) -> np.ndarray:
     """Rows east', north', centre: east' is ENU east made perpendicular to the centre."""
     c = np.asarray(center_enu, float)
-    east = np.array([1.0, 0.0, 0.0]) - c[0] * c
-    east /= np.sqrt(east @ east)
-    north = np.array([c[1] * east[2] - c[2] * east[1], c[2] * east[0] - c[0] * east[2], c[0] * east[1] - c[1] * east[0]])
-    return np.array([east, north, c])
+    c0, c1, c2 = c.tolist()  # Python floats: the same operations, without a numpy scalar each
+    east = np.array([1.0 - c0 * c0, 0.0 - c0 * c1, 0.0 - c0 * c2])
+    east /= np.sqrt(np.dot(east, east))  # (np.dot: the same product as @, cheaper on small arrays)
+    e0, e1, e2 = east.tolist()
+    return np.array([[e0, e1, e2], [c1 * e2 - c2 * e1, c2 * e0 - c0 * e2, c0 * e1 - c1 * e0], [c0, c1, c2]])
 
 
 def tangent_about(enu: np.ndarray, center_enu: np.ndarray) -> np.ndarray:
     """Gnomonic standard coordinates (N, 2) of unit vectors about ``center_enu``."""
-    local = np.asarray(enu, float) @ tangent_basis(center_enu).T
+    local = np.dot(np.asarray(enu, float), tangent_basis(center_enu).T)
     return local[:, :2] / local[:, 2:3]
 
 

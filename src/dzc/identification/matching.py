@@ -44,19 +44,60 @@ def match_unique(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float, det_
 
 #: Below this many pairs a distance matrix beats a k-d tree query.
 _BRUTE_FORCE_PAIRS = 6000
+#: Up to this many pairs a refinement matches on one distance table (:func:`distance_table`), which
+#: also serves its last checks; beyond, a k-d tree of the detections (a deep field: hundreds by hundreds)
+TABLE_MAX_PAIRS = 24000
+
+
+def distance_table(pred_xy: np.ndarray, det_xy: np.ndarray) -> np.ndarray:
+    """Squared distances (P, D) of predictions and detections, as :func:`match_unique` computes them."""
+    dx = pred_xy[:, 0:1] - det_xy[:, 0]
+    dy = pred_xy[:, 1:2] - det_xy[:, 1]
+    dx *= dx  # (in place: dx * dx + dy * dy without two more tables)
+    dy *= dy
+    dx += dy
+    return dx
+
+
+def match_in_table(d2: np.ndarray, radius_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`match_unique`'s pairs ``(pred_index, det_index)`` from a :func:`distance_table`.
+
+    The same decision as :func:`match_unique` on the same points: for a table of up to
+    ``_BRUTE_FORCE_PAIRS`` entries that of its distance matrix; for a larger one that of its k-d
+    tree, reproduced on the table (a detection strictly inside the radius, a detection claimed
+    ambiguously only by predictions it is the nearest of), so a refinement may use one table for
+    several checks whatever the size. (Two detections exactly as far from a prediction, inside the
+    radius, leave it unmatched either way; which of them it claims may differ from the tree's pick.)
+    """
+    if d2.size <= _BRUTE_FORCE_PAIRS:
+        return _unique_in_table(d2 <= radius_px * radius_px)
+    within = d2 < radius_px * radius_px  # the tree's distance_upper_bound is exclusive
+    # on the pairs within (a few per prediction): counts by bincount, not reductions over the table
+    n_det = d2.shape[1]
+    rows, cols = np.divmod(within.ravel().nonzero()[0], n_det)
+    per_pred = np.bincount(rows, minlength=d2.shape[0])
+    one = per_pred.take(rows) == 1
+    pred_index, det_index = rows[one], cols[one]  # (the one detection within: the nearest)
+    claimed = np.bincount(det_index, minlength=n_det)
+    multi = (per_pred > 1).nonzero()[0]
+    if len(multi):  # predictions with several within claim their nearest (argmin: the first of equals)
+        claimed += np.bincount(d2.take(multi, axis=0).argmin(axis=1), minlength=n_det)
+    single = claimed.take(det_index) == 1
+    return pred_index[single], det_index[single]
+
+
+def _unique_in_table(within: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The unambiguous pairs of a boolean table: one detection for the prediction, one prediction for it."""
+    # the pairs within (a few per prediction) and their counts by bincount: reductions over the whole
+    # table cost several times more
+    rows, cols = np.divmod(within.ravel().nonzero()[0], within.shape[1])
+    one = (np.bincount(rows, minlength=within.shape[0]).take(rows) == 1) \
+        & (np.bincount(cols, minlength=within.shape[1]).take(cols) == 1)
+    return rows[one], cols[one]
 
 
 def _match_brute(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float):
     """:func:`match_unique` by a full distance matrix (small sets)."""
-    dx = pred_xy[:, 0:1] - det_xy[:, 0]
-    dy = pred_xy[:, 1:2] - det_xy[:, 1]
-    d2 = dx * dx + dy * dy
-    within = d2 <= radius_px * radius_px
-    # counts by add.reduce: np.count_nonzero with an axis is a Python wrapper (astype + sum)
-    per_pred = np.add.reduce(within, axis=1)
-    per_det = np.add.reduce(within, axis=0)
-    pred_index = (per_pred == 1).nonzero()[0]
-    det_index = within[pred_index].argmax(axis=1)
-    single = per_det[det_index] == 1
-    pred_index, det_index = pred_index[single], det_index[single]
+    d2 = distance_table(pred_xy, det_xy)
+    pred_index, det_index = _unique_in_table(d2 <= radius_px * radius_px)
     return pred_index, det_index, np.sqrt(d2[pred_index, det_index])

@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .field import FieldStars, tangent_basis
-from .matching import _BRUTE_FORCE_PAIRS, match_unique
+from .matching import TABLE_MAX_PAIRS, distance_table, match_in_table, match_unique
 from .transform import (AffineTransform, FitFailure, fit_affine, fit_affine_residuals, fit_similarity, rms_px,
-                        similarity_batch_parities)
-from .triangles import TriangleIndex, build_triangles
+                        similarity_rows_params, similarity_rows_rms, similarity_rows_shared, solve_2x2)
+from .triangles import TriangleIndex, triangle_sides
 from .verify import log10_false_alarm
 
 
@@ -55,7 +56,7 @@ class IdentifyConfig:
     max_log10_false_alarm: float = -6.0
     max_hypotheses: int = 600
 
-    @property
+    @cached_property  # (the config is frozen: asked several times per frame, computed once)
     def match_radius_px(self) -> float:
         """eq. 7 tolerance before a frame's scatter is measured: 5 sigma per axis, at least 1 px."""
         return self.radius_for_sigma(self.centroid_sigma_px)
@@ -66,7 +67,7 @@ class IdentifyConfig:
         sigma = min(max(float(sigma_px), self.centroid_sigma_px), self.max_centroid_sigma_px)
         return max(1.0, 5.0 * sigma)
 
-    @property
+    @cached_property
     def log_scale_tolerance(self) -> float:
         """Largest |log(scale)| of the fitted transform: a written focal length ``f (1 +- tol)``
         scales the image by ``1 / (1 +- tol)``, at most ``-log(1 - tol)``."""
@@ -162,15 +163,19 @@ class IdentificationFailure:
 def detection_box(det_xy: np.ndarray, shape_px: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """The area the detections cover: the sensor, or their bounding box when they lie elsewhere
     (a star list measured from another origin)."""
-    lo, hi = np.zeros(2), np.array([shape_px[0] - 1.0, shape_px[1] - 1.0])
-    if len(det_xy) and (np.any(det_xy.min(axis=0) < -0.5) or np.any(det_xy.max(axis=0) > hi + 0.5)):
-        lo, hi = det_xy.min(axis=0), det_xy.max(axis=0)
-    return lo, hi
+    w1, h1 = shape_px[0] - 1.0, shape_px[1] - 1.0
+    if len(det_xy):
+        # per column in Python floats (a reduction along the short axis costs several times more)
+        x, y = det_xy[:, 0], det_xy[:, 1]
+        (x0, x1), (y0, y1) = (np.minimum.reduce(x), np.maximum.reduce(x)), (np.minimum.reduce(y), np.maximum.reduce(y))
+        if x0 < -0.5 or y0 < -0.5 or x1 > w1 + 0.5 or y1 > h1 + 0.5:
+            return np.array([x0, y0]), np.array([x1, y1])
+    return np.zeros(2), np.array([w1, h1])
 
 
 def _inside(xy: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    lo, hi = box
-    return (xy[:, 0] >= lo[0]) & (xy[:, 0] <= hi[0]) & (xy[:, 1] >= lo[1]) & (xy[:, 1] <= hi[1])
+    within = (xy >= box[0]) & (xy <= box[1])
+    return within[:, 0] & within[:, 1]
 
 
 @dataclass(frozen=True)
@@ -252,22 +257,22 @@ def refine_solution(transform: AffineTransform, det_xy: np.ndarray, field: Field
     """
     stats = stats or IdentifyStats()
     det_xy = np.asarray(det_xy, float)
-    if options.det_tree is None and len(field) * len(det_xy) > _BRUTE_FORCE_PAIRS:
+    if options.det_tree is None and len(field) * len(det_xy) > TABLE_MAX_PAIRS:
         # every match of the passes queries a tree of the detections: one, built once
         options = replace(options, det_tree=cKDTree(det_xy))
     fitted = _match_and_refit(transform, det_xy, field, config, options, stats)
     if not isinstance(fitted, tuple):
         return fitted
-    transform, current_field, pi, di, sigma, resid = fitted
+    transform, current_field, pi, di, sigma, (resid, robust), prediction = fitted
     radius = config.radius_for_sigma(sigma)
-    keep = screen_matches(resid, radius,
-                          None if det_flux is None else np.asarray(det_flux, float)[di], current_field.mag[pi],
-                          None if options.det_err_px is None else np.asarray(options.det_err_px, float)[di])
+    flux = None if det_flux is None else np.asarray(det_flux, float).take(di)
+    err = None if options.det_err_px is None else np.asarray(options.det_err_px, float).take(di, axis=0)
+    keep = screen_matches(resid, radius, flux, current_field.mag.take(pi), err, robust)
     if not keep.all() and keep.sum() >= 4:
         pi, di = pi[keep], di[keep]
-        transform = fit_affine(current_field.XY[pi], det_xy[di]) or transform
+        transform = fit_affine(current_field.XY.take(pi, axis=0), det_xy.take(di, axis=0)) or transform
     box = detection_box(det_xy, shape_px) if options.box is None else options.box
-    return _verify(transform, current_field, det_xy, (pi, di, sigma), config, box, options, stats)
+    return _verify(transform, current_field, det_xy, (pi, di, sigma, prediction), config, box, options, stats)
 
 
 def measured_sigma_px(residual_px: np.ndarray, n_params: int = 6) -> float:
@@ -277,15 +282,41 @@ def measured_sigma_px(residual_px: np.ndarray, n_params: int = 6) -> float:
     that a few chance matches in a wide first match do not inflate it; below, the rms with the
     fit's degrees of freedom taken out. NaN for fewer than 4 matches.
     """
+    return _scatter_px(residual_px, n_params)[0]
+
+
+def _scatter_px(residual_px: np.ndarray, n_params: int = 6) -> tuple[float, float | None]:
+    """``(measured_sigma_px(residual_px), robust)``: ``robust`` the :func:`_robust_sigma_px` it scales
+    (None below 6 matches), which :func:`screen_matches` takes too."""
     r = np.asarray(residual_px, float).reshape(-1, 2)
     n = len(r)
     if n < 4:
-        return float("nan")
+        return float("nan"), None
     if n >= 6:
         # the median of |r| underestimates sigma when the fit takes out degrees of freedom
         dof = math.sqrt(n / max(n - n_params / 2, 1.0))
-        return 1.4826 * float(_median(np.abs(r - _median(r)).ravel())) * dof
-    return rms_px(r, n_params) / np.sqrt(2.0)
+        robust = _robust_sigma_px(r)
+        return robust * dof, robust
+    return rms_px(r, n_params) / np.sqrt(2.0), None
+
+
+def _match_pass(transform: AffineTransform, XY: np.ndarray, det_xy: np.ndarray, radius_px: float, det_tree):
+    """One match of the predicted field: ``(pred_xy, table, pred_index, det_index)``, the pairs of
+    :func:`match_unique`; ``table`` its :func:`distance_table` (None beyond ``TABLE_MAX_PAIRS``: the tree)."""
+    pred = transform.apply(XY)
+    if len(pred) * len(det_xy) > TABLE_MAX_PAIRS:
+        pi, di, _d = match_unique(pred, det_xy, radius_px, det_tree)
+        return pred, None, pi, di
+    table = distance_table(pred, det_xy)
+    return (pred, table) + match_in_table(table, radius_px)
+
+
+def _same_pairs(pairs, pi: np.ndarray, di: np.ndarray) -> bool:
+    """``pairs == (pi, di)`` (np.array_equal's test, without its conversions): their bytes, for index
+    arrays of one dtype (another dtype reads as different: a refit of the same pairs, the same numbers)."""
+    return (pairs is not None and pairs[0].shape == pi.shape and pairs[1].shape == di.shape
+            and pairs[0].dtype == pi.dtype and pairs[1].dtype == di.dtype
+            and pairs[0].tobytes() == pi.tobytes() and pairs[1].tobytes() == di.tobytes())
 
 
 def _match_and_refit(transform, det_xy, field, config: IdentifyConfig, options: RefineOptions,
@@ -293,67 +324,88 @@ def _match_and_refit(transform, det_xy, field, config: IdentifyConfig, options: 
     """Match at the coarse radius (if any), then at eq. 7's, refitting each time (and re-centring the
     tangent plane before the last with ``recenter``); each eq. 7 radius comes from the scatter the
     previous fit shows (a start transform without a coarse radius: its own rms when it has one).
-    Returns ``(transform, field, pi, di, sigma_px, residual_px)`` or a failure."""
+    Returns ``(transform, field, pi, di, sigma_px, (residual_px, robust), prediction)`` or a failure
+    (``robust``: :func:`_scatter_px`'s);
+    ``prediction`` is ``(transform, pred_xy, table)`` of the last match when its transform is the
+    result (:func:`_match_pass`), for the verification to use, else None."""
     n_eq7 = 2 if options.recenter else 1
     # a start fitted elsewhere (common stars) carries its scatter; triangles' similarity does not
     sigma = float(transform.rms_px) / np.sqrt(2.0) if transform.n_points >= 6 else config.centroid_sigma_px
-    if not np.isfinite(sigma):
+    if not math.isfinite(sigma):  # (a Python float: math, not a numpy call)
         sigma = config.centroid_sigma_px
     # every eq. 7 match is taken at the scatter the fit before it measured (after a coarse match: there)
     steps = ([options.coarse_radius_px] if options.coarse_radius_px else []) + [None] * n_eq7
     current_field = field
-    matches = None
+    fitted = None  # the pairs whose fit on current_field is `transform`
     n_start = transform.n_points
     for step, r in enumerate(steps):
         r = config.radius_for_sigma(sigma) if r is None else r
-        pred = transform.apply(current_field.XY)
-        pi, di, _d = match_unique(pred, det_xy, r, options.det_tree)  # match_unique builds a tree for large sets
+        pred, table, pi, di = _match_pass(transform, current_field.XY, det_xy, r, options.det_tree)
         if len(pi) < 4:
             return IdentificationFailure(
                 f"only {len(pi)} stars match the predicted field within {r:.1f} px", stats,
                 {"n_matched": int(len(pi))})
-        fit, resid = fit_affine_residuals(current_field.XY[pi], det_xy[di])
-        if not fit:
-            return IdentificationFailure(fit.reason, stats)
-        transform = fit
-        matches = (pi, di)
+        refitted = not _same_pairs(fitted, pi, di)
+        if refitted:  # (the same pairs on the same plane: the fit they give is `transform`, its residuals `resid`)
+            fit, resid = fit_affine_residuals(current_field.XY.take(pi, axis=0), det_xy.take(di, axis=0))
+            if not fit:
+                return IdentificationFailure(fit.reason, stats)
+            transform, fitted = fit, (pi, di)
         if options.recenter and step == len(steps) - 2:
-            # re-centre the tangent plane on the optical axis: a prior pointing off by 0.5 deg
-            # would otherwise leave ~0.5 px of projective error (on the matched stars' mean when the
-            # principal point is not given: star lists with another origin work too)
-            centre_xy = det_xy[di].mean(axis=0) if options.principal_px is None \
-                else np.asarray(options.principal_px, float)
-            c_tan = transform.inverse_apply(centre_xy[None])[0] / current_field.focal_length_px
-            new_center = tangent_basis(current_field.center_enu).T @ np.array([c_tan[0], c_tan[1], 1.0])
-            current_field = current_field.about(new_center)
-            refit, refit_resid = fit_affine_residuals(current_field.XY[pi], det_xy[di])
-            if refit:
-                transform, resid = refit, refit_resid
-            else:
-                resid = det_xy[di] - transform.apply(current_field.XY[pi])
-        measured = measured_sigma_px(resid)
-        if np.isfinite(measured):
-            sigma = measured
+            current_field, transform, resid, fitted = _recentre(transform, current_field, det_xy, (pi, di),
+                                                                options.principal_px)
+            refitted = True
+        if refitted:
+            measured, robust = _scatter_px(resid)
+            if math.isfinite(measured):
+                sigma = measured
         if len(steps) == 1 and len(pi) >= EXTRA_PASS_GROWTH * max(n_start, 3):
             # a start from a few stars in one corner (common stars of a small field) extrapolates
             # poorly: the fit of the many stars it found predicts the rest once more
             steps.append(None)
-    return (transform, current_field) + matches + (sigma, resid)
+    prediction = None if refitted else (transform, pred, table)
+    return transform, current_field, pi, di, sigma, (resid, robust), prediction
+
+
+def _recentre(transform, field, det_xy, pairs, principal_px):
+    """Re-centre the tangent plane on the optical axis and refit ``pairs`` there: a prior pointing off
+    by 0.5 deg would otherwise leave ~0.5 px of projective error (on the matched stars' mean when the
+    principal point is not given: star lists with another origin work too). Returns ``(field,
+    transform, residual_px, fitted)``; ``fitted`` the pairs when ``transform`` is their fit on the new
+    plane, None when that refit failed (the old transform is kept)."""
+    pi, di = pairs
+    det_m = det_xy.take(di, axis=0)
+    centre_xy = np.add.reduce(det_m, axis=0) / len(det_m) if principal_px is None \
+        else np.asarray(principal_px, float)  # (the mean, without np.mean's Python layers)
+    # transform.inverse_apply of one point: the same numbers (solve_2x2)
+    c_tan = np.array(solve_2x2(transform.matrix, centre_xy - transform.offset)) / field.focal_length_px
+    new_center = np.dot(tangent_basis(field.center_enu).T, np.array([c_tan[0], c_tan[1], 1.0]))  # (np.dot: cheaper @)
+    field = field.about(new_center)
+    XY_m = field.XY.take(pi, axis=0)
+    refit, refit_resid = fit_affine_residuals(XY_m, det_m)
+    if refit:
+        return field, refit, refit_resid, pairs
+    return field, transform, det_m - transform.apply(XY_m), None
 
 
 def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, options: RefineOptions,
             stats: IdentifyStats) -> FrameSolution | IdentificationFailure:
     """The frame's verdict: enough stars, an rms at the frame's centroid scatter (at most the
-    config's largest), a small chance-match probability at the frame's eq. 7 radius."""
-    pi, di, sigma = matches
+    config's largest), a small chance-match probability at the frame's eq. 7 radius.
+    ``matches = (pi, di, sigma_px, prediction)``: ``prediction`` as :func:`_match_and_refit` returns it."""
+    pi, di, sigma, prediction = matches
     radius = config.radius_for_sigma(sigma)
     sigma_used = min(max(sigma, config.centroid_sigma_px), config.max_centroid_sigma_px)
-    pred = transform.apply(field.XY)
+    if prediction is not None and prediction[0] is transform:  # the last match's prediction: the same numbers
+        pred, table = prediction[1], prediction[2]
+    else:
+        pred, table = transform.apply(field.XY), None
     inside = _inside(pred, box)
-    n_pred = int(inside.sum())
-    residual = det_xy[di] - pred[pi]
+    n_pred = int(np.count_nonzero(inside))
+    residual = det_xy.take(di, axis=0) - pred.take(pi, axis=0)
     n = len(pi)
-    area = float(np.prod(np.maximum(box[1] - box[0], 1.0)))
+    (w, h) = np.maximum(box[1] - box[0], 1.0).tolist()
+    area = w * h
     lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, options.n_trials, options.n_given)
     rms = rms_px(residual)
     diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa,
@@ -361,7 +413,7 @@ def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, opti
     failure = verdict(n, rms, sigma_used, lfa, config, stats, diag)
     if failure is not None:
         return failure
-    oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius)
+    oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius, table)
     return FrameSolution(transform, field, di, pi, residual, n_pred, lfa, stats, od, oi, ores, sigma_used, radius)
 
 
@@ -370,28 +422,32 @@ OUTLIER_RADIUS_FACTOR = 3.0
 
 
 def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.ndarray, inside: np.ndarray,
-                radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                radius_px: float, table: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Predicted field stars left unmatched whose one detection within ``radius_px`` is unambiguous.
 
     A star of a double, or one whose catalog motion is poor, sits beyond the eq. 7 radius or the
     screen (a real frame: 2 px off while the rest fit at 0.2 px). When it is the only detection
     within ``radius_px`` of its prediction, that detection is near no other prediction, and it is
     not already matched, it is the star: reported (with its id) instead of dropped without a word,
-    and kept out of the fits. Returns ``(field_index, det_index, residual_px)``.
+    and kept out of the fits. ``table``: the :func:`distance_table` of ``pred_xy`` when the caller
+    has it. Returns ``(field_index, det_index, residual_px)``.
     """
     empty = (np.empty(0, np.intp), np.empty(0, np.intp), np.empty((0, 2)))
-    cand = np.nonzero(inside)[0]
+    cand = inside.nonzero()[0]
     if len(cand) == 0 or len(det_xy) == 0:
         return empty
     # every prediction on the sensor takes part, so a detection near a matched star is ambiguous
-    a, b, _d = match_unique(pred_xy[cand], det_xy, radius_px)
+    if table is None:
+        a, b, _d = match_unique(pred_xy.take(cand, axis=0), det_xy, radius_px)
+    else:
+        a, b = match_in_table(table.take(cand, axis=0), radius_px)
     matched_field = np.zeros(len(pred_xy), bool)
     matched_field[pi] = True
     matched_det = np.zeros(len(det_xy), bool)
     matched_det[di] = True
     ok = ~matched_field[cand[a]] & ~matched_det[b]
     fi, dj = cand[a][ok], b[ok]
-    return fi, dj, det_xy[dj] - pred_xy[fi]
+    return fi, dj, det_xy.take(dj, axis=0) - pred_xy.take(fi, axis=0)
 
 
 #: A true star lies beyond this many sigma (2-D Gaussian) with probability exp(-k^2/2) = 0.4 %.
@@ -405,13 +461,15 @@ SCREEN_MAG_FLOOR = 2.5
 def _median(x: np.ndarray) -> np.ndarray:
     """Median along the first axis by sorting: for the few dozen values here, several times
     faster than ``np.median``'s general machinery."""
-    s = np.sort(x, axis=0)
+    s = x.copy()
+    s.sort(axis=0)  # (np.sort's copy and sort without its Python wrapper)
     n = len(s)
     return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
 
 
 def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray | None,
-                   catalog_mag: np.ndarray, err_px: np.ndarray | None = None) -> np.ndarray:
+                   catalog_mag: np.ndarray, err_px: np.ndarray | None = None,
+                   robust_sigma_px: float | None = None) -> np.ndarray:
     """Which matches to keep: the last guard against a false detection near a missing star.
 
     A catalog star that is not detected can still "match" a false detection
@@ -426,27 +484,38 @@ def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray |
     With ``err_px`` (each detection's 1-sigma centroid error per axis, from its fit) a match may
     also lie ``SCREEN_SIGMAS`` of its own error away: on a broad PSF the faint stars scatter
     several times more than the bright ones that set the robust sigma.  The eq. 7 radius stays
-    the bound.
+    the bound. ``robust_sigma_px``: that robust sigma when the caller has it (:func:`_robust_sigma_px`).
     """
     r = np.asarray(residual_px, float)
-    keep = np.ones(len(r), bool)
     if len(r) < 6:
-        return keep
-    sigma = 1.4826 * _median(np.abs(r - _median(r)).ravel())
-    limit = np.full(len(r), max(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma))
+        return np.ones(len(r), bool)
+    sigma = _robust_sigma_px(r) if robust_sigma_px is None else robust_sigma_px
+    limit = max(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma)
     if err_px is not None:
         own = SCREEN_SIGMAS * np.max(np.asarray(err_px, float).reshape(-1, 2), axis=1)
         limit = np.maximum(limit, np.where(np.isfinite(own), own, 0.0))
     limit = np.minimum(limit, radius_px)
-    keep = r[:, 0] ** 2 + r[:, 1] ** 2 <= limit * limit
+    r0, r1 = r[:, 0], r[:, 1]
+    keep = r0 * r0 + r1 * r1 <= limit * limit
     if flux is not None:
         good = flux > 0
-        if good.sum() >= 6:
-            delta = np.asarray(catalog_mag, float)[good] + 2.5 * np.log10(flux[good])
-            offset = delta - _median(delta)
-            spread = 1.4826 * _median(np.abs(offset))
-            keep[good] &= np.abs(offset) <= max(SCREEN_MAG_FLOOR, 6.0 * spread)
+        if good.all():  # (the usual case: no indexing)
+            keep &= _magnitude_agrees(np.asarray(catalog_mag, float) + 2.5 * np.log10(flux))
+        elif good.sum() >= 6:
+            keep[good] &= _magnitude_agrees(np.asarray(catalog_mag, float)[good] + 2.5 * np.log10(flux[good]))
     return keep
+
+
+def _magnitude_agrees(delta: np.ndarray) -> np.ndarray:
+    """Catalog minus instrumental magnitudes within ``max(SCREEN_MAG_FLOOR, 6 sigma)`` of their median."""
+    offset = delta - _median(delta)
+    spread = 1.4826 * _median(np.abs(offset))
+    return np.abs(offset) <= max(SCREEN_MAG_FLOOR, 6.0 * spread)
+
+
+def _robust_sigma_px(r: np.ndarray) -> float:
+    """1.4826 times the median absolute deviation of (n, 2) residuals over both axes."""
+    return 1.4826 * float(_median(np.abs(r - _median(r)).ravel()))
 
 
 def identify_frame(
@@ -488,16 +557,18 @@ def identify_frame(
     failure: IdentificationFailure | None = None
     # the sensor's half-diagonal on the sky, for a focal length up to focal_tolerance shorter than written
     half_diag_rad = float(np.arctan(0.5 * np.hypot(*shape_px) / field.focal_length_px * np.exp(config.log_scale_tolerance)))
-    cos_off = field.enu @ field.center_enu
-    sensor_sr = float(np.prod(shape_px)) / field.focal_length_px**2
-    field_rad = float(np.arccos(np.clip(cos_off.min(), -1.0, 1.0)))
+    cos_off = np.dot(field.enu, field.center_enu)  # (np.dot: the same product as @, cheaper)
+    sensor_sr = float(shape_px[0]) * float(shape_px[1]) / field.focal_length_px**2
+    field_rad = None  # the whole field's radius, for the tiers that search it (taken when first needed)
     for n_det, n_cat, margin_deg in config.triangle_tiers:
+        if margin_deg is None and field_rad is None:
+            field_rad = float(np.arccos(min(max(float(cos_off.min()), -1.0), 1.0)))
         radius = field_rad if margin_deg is None else half_diag_rad + np.deg2rad(margin_deg)
         n_cat = _density_scaled(n_cat, radius, sensor_sr)
         if margin_deg is None:
             candidates = np.arange(min(n_cat, len(field)))
         else:
-            near = np.flatnonzero(cos_off >= np.cos(radius))
+            near = (cos_off >= np.cos(radius)).nonzero()[0]
             candidates = near[:n_cat]
         result = _identify_with(det_xy, field, shape_px, config, (n_det, candidates), stats, det_flux,
                                 RefineOptions(det_err_px=det_err_px, principal_px=principal_px))
@@ -523,7 +594,7 @@ def _density_scaled(n_cat: int, radius_rad: float, sensor_sr: float) -> int:
     as many catalog stars expected on the sensor as the tier has on the reference camera (within
     ``MAX_DENSITY_FACTOR`` and ``MAX_SCALED_CATALOG``)."""
     ratio = 2.0 * np.pi * (1.0 - np.cos(radius_rad)) / max(sensor_sr, 1e-12)
-    scaled = int(round(n_cat * min(max(ratio / REFERENCE_AREA_RATIO, 1.0), MAX_DENSITY_FACTOR)))
+    scaled = int(round(float(n_cat * min(max(ratio / REFERENCE_AREA_RATIO, 1.0), MAX_DENSITY_FACTOR))))
     return min(scaled, max(n_cat, MAX_SCALED_CATALOG))
 
 
@@ -534,61 +605,117 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
     n_det, candidates = tier
     eps = 2.0 * config.match_radius_px
     diag_px = float(np.hypot(*shape_px))
-    obs = build_triangles(det_xy[:n_det], config.min_side_px, diag_px)
-    cat_xy = field.XY[candidates]
+    obs = triangle_sides(det_xy[:n_det], config.min_side_px, diag_px, logs=True)
+    cat_xy = field.XY.take(candidates, axis=0)
     # the catalog's triangles in the nominal scale: the image may be up to exp(+-log_tol) larger
     log_tol = config.log_scale_tolerance
-    cat = build_triangles(cat_xy, config.min_side_px * np.exp(-log_tol), diag_px * np.exp(log_tol))
-    index = TriangleIndex.build(cat)
+    cat, index = _catalog_triangles(field, candidates, config.min_side_px * np.exp(-log_tol), diag_px * np.exp(log_tol))
     stats.triangles_built += len(obs) + len(cat)
     oi, ci = index.candidates(obs, float(np.expm1(log_tol)), eps)
     stats.triangle_comparisons += len(oi)
     if len(oi) == 0:
         return IdentificationFailure("no catalog triangle matches the observed ones", stats)
 
-    det_pts = det_xy[obs.vertices[oi]]
-    cat_pts = cat_xy[cat.vertices[ci]]
-    best = None
-    for parity, (params, rms) in zip((1, -1), similarity_batch_parities(cat_pts, det_pts)):
-        scale = np.hypot(params[:, 0], params[:, 1])
-        # sqrt(2) eps: the 3-point rms has 1 degree of freedom (residual_rms); the test is the one it
-        # always was, sum of squared residuals <= 2 eps^2
-        ok = (rms <= np.sqrt(2.0) * eps) & (np.abs(np.log(np.maximum(scale, 1e-300))) <= log_tol)
-        if not ok.any():
-            continue
-        idx = np.nonzero(ok)[0]
-        if len(idx) > config.max_hypotheses:
-            idx = idx[np.argsort(rms[idx])[: config.max_hypotheses]]
-        votes, members = _cluster(params[idx], parity, shape_px)
-        if best is None or votes > best[0]:
-            best = (votes, parity, idx[members])
+    # the vertices in side order, of the candidates only
+    obs_vertices, cat_vertices = obs.vertices(oi), cat.vertices(ci)
+    # laid out (coordinate, vertex, pair): the fits run on rows of all pairs
+    det_pts = det_xy.T.take(obs_vertices.T, axis=1)
+    cat_pts = cat_xy.T.take(cat_vertices.T, axis=1)
+    best = _vote(similarity_rows_shared(cat_pts, det_pts), config, shape_px)
     if best is None:
         return IdentificationFailure("no triangle pair is consistent with a similarity transform", stats)
     votes, parity, members = best
     stats.hypotheses += votes
-    det_ids = obs.vertices[oi[members]].ravel()
-    cat_ids = cat.vertices[ci[members]].ravel()
-    # the (detection, star) pairs in lexicographic order with their votes: one 1-D unique of a
-    # combined key (np.unique with axis=0 costs several times more)
-    keys, counts = np.unique(det_ids * len(cat_xy) + cat_ids, return_counts=True)
-    pairs = np.column_stack(np.divmod(keys, len(cat_xy)))
-    # keep, for each detection, its most voted catalog star, and one detection per star
-    order = np.argsort(-counts, kind="stable")
+    det_ids = obs_vertices.take(members, axis=0).ravel()
+    cat_ids = cat_vertices.take(members, axis=0).ravel()
+    pair_det, pair_cat = _voted_pairs(det_ids, cat_ids, len(cat_xy))
+    start = fit_similarity(cat_xy.take(pair_cat, axis=0), det_xy.take(pair_det, axis=0), parity)
+    if not start:
+        return IdentificationFailure(start.reason, stats)
+    coarse = max(COARSE_RADIUS_FACTOR * config.match_radius_px, MIN_COARSE_RADIUS_PX)
+    # (RefineOptions written out: dataclasses.replace's generic machinery costs several times more)
+    options = RefineOptions(coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons),
+                            recenter=refine.recenter, box=refine.box, det_tree=refine.det_tree,
+                            det_err_px=refine.det_err_px, n_given=3, principal_px=refine.principal_px)
+    return refine_solution(start, det_xy, field, shape_px, config, options, stats=stats, det_flux=det_flux)
+
+
+#: catalog triangle indexes kept on one field (the tiers and side ranges of a few cameras)
+CATALOG_CACHE_SIZE = 8
+
+
+def _catalog_triangles(field: FieldStars, candidates: np.ndarray, min_side: float, max_side: float):
+    """The triangles of the ``candidates`` field stars and their :class:`TriangleIndex`, kept on the
+    field: a field identified again (another star list of the same pointing) does not rebuild them.
+    The field is frozen (its stars never change), so the key is what selects: stars and side range."""
+    cache = field.__dict__.setdefault("_triangle_cache", {})  # (a frozen dataclass: no setattr)
+    key = (candidates.tobytes(), float(min_side), float(max_side))
+    found = cache.get(key)
+    if found is None:
+        cat = triangle_sides(field.XY.take(candidates, axis=0), min_side, max_side, logs=True)
+        found = (cat, TriangleIndex.build(cat))
+        if len(cache) >= CATALOG_CACHE_SIZE:
+            cache.pop(next(iter(cache)))
+        cache[key] = found
+    return found
+
+
+def _vote(shared: tuple, config: IdentifyConfig, shape_px: tuple[int, int]):
+    """The parity and the largest group of consistent triangle-pair hypotheses: ``(votes, parity,
+    members)`` or None. ``shared``: :func:`similarity_rows_shared` of the pairs. Parity +1 first; the
+    other is fitted and clustered only when it could gather more votes (ties go to the first)."""
+    eps, log_tol = 2.0 * config.match_radius_px, config.log_scale_tolerance
+    n_pairs = len(shared[4])
+    best = None
+    for parity in (1, -1):
+        if best is not None and n_pairs <= best[0]:
+            break  # no more hypotheses than that (votes must exceed the best to win)
+        a, b, rms = similarity_rows_rms(shared, parity)
+        # sqrt(2) eps: the 3-point rms has 1 degree of freedom (residual_rms); the test is the one it
+        # always was, sum of squared residuals <= 2 eps^2; the scale tested on those that pass it
+        # (the mirrored parity: few), the shifts computed for the survivors only
+        idx = (rms <= np.sqrt(2.0) * eps).nonzero()[0]
+        if len(idx) == 0 or (best is not None and len(idx) <= best[0]):
+            continue
+        a, b = a.take(idx), b.take(idx)
+        scale_ok = (np.abs(np.log(np.maximum(np.hypot(a, b), 1e-300))) <= log_tol).nonzero()[0]
+        if len(scale_ok) < len(idx):
+            idx, a, b = idx.take(scale_ok), a.take(scale_ok), b.take(scale_ok)
+        if len(idx) == 0 or (best is not None and len(idx) <= best[0]):
+            continue
+        if len(idx) > config.max_hypotheses:
+            keep = np.argsort(rms.take(idx))[: config.max_hypotheses]
+            idx, a, b = idx.take(keep), a.take(keep), b.take(keep)
+        votes, members = _cluster(similarity_rows_params(shared, parity, a, b, idx), parity, shape_px)
+        if best is None or votes > best[0]:
+            best = (votes, parity, idx[members])
+    return best
+
+
+def _voted_pairs(det_ids: np.ndarray, cat_ids: np.ndarray, n_cat: int) -> tuple[np.ndarray, np.ndarray]:
+    """(detection, star) pairs of the winning hypotheses' vertices: for each detection its most voted
+    catalog star, one detection per star, most votes first (ties in lexicographic order). Returns
+    ``(det_index, cat_index)``."""
+    # the pairs in lexicographic order with their votes: one 1-D unique of a combined key (np.unique
+    # with axis=0 costs several times more), written out (np.unique's own layers cost more still)
+    keys = det_ids * n_cat + cat_ids
+    keys.sort()
+    first = np.empty(len(keys), bool)
+    first[:1] = True
+    np.not_equal(keys[1:], keys[:-1], out=first[1:])
+    starts = first.nonzero()[0]
+    ends = np.empty_like(starts)
+    ends[:-1] = starts[1:]
+    ends[-1:] = len(keys)
+    det, cat = np.divmod(keys.take(starts), n_cat)
+    order = (starts - ends).argsort(kind="stable")  # most votes first
     used_d, used_c, keep = set(), set(), []
-    for k, (d, c) in zip(order.tolist(), pairs[order].tolist()):  # Python ints: no numpy scalar per pair
+    for k, d, c in zip(order.tolist(), det.take(order).tolist(), cat.take(order).tolist()):  # Python ints
         if d not in used_d and c not in used_c:
             used_d.add(d)
             used_c.add(c)
             keep.append(k)
-    pairs = pairs[keep]
-    start = fit_similarity(cat_xy[pairs[:, 1]], det_xy[pairs[:, 0]], parity)
-    if not start:
-        return IdentificationFailure(start.reason, stats)
-    coarse = max(COARSE_RADIUS_FACTOR * config.match_radius_px, MIN_COARSE_RADIUS_PX)
-    return refine_solution(start, det_xy, field, shape_px, config,
-                           replace(refine, coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons),
-                                   n_given=3),
-                           stats=stats, det_flux=det_flux)
+    return det.take(keep), cat.take(keep)
 
 
 def _cluster(params: np.ndarray, parity: int, shape_px: tuple[int, int]) -> tuple[int, np.ndarray]:
@@ -598,30 +725,71 @@ def _cluster(params: np.ndarray, parity: int, shape_px: tuple[int, int]) -> tupl
     spread over the field; two agree when those land within 15 px.
     """
     w, h = shape_px
-    ref = np.array([[0.0, 0.0], [0.5 * w, 0.0], [0.0, 0.5 * h]])
+    # the images of (0, 0), (w / 2, 0) and (0, h / 2), x then y, one row each (the terms that vanish
+    # at a zero coordinate left out: the same numbers)
+    x1, y2 = 0.5 * w, parity * (0.5 * h)
     a, b, tx, ty = params.T
-    yref = parity * ref[:, 1]
-    px = a[:, None] * ref[None, :, 0] - b[:, None] * yref[None, :] + tx[:, None]
-    py = b[:, None] * ref[None, :, 0] + a[:, None] * yref[None, :] + ty[:, None]
-    feats = np.concatenate([px, py], axis=1)
-    n = len(feats)
-    if np.ptp(feats, axis=0).max() <= CLUSTER_RADIUS_PX:
+    n = len(a)
+    feats = np.empty((6, n))  # (written row by row: np.stack's Python layers cost more than the arithmetic)
+    feats[0], feats[3] = tx, ty
+    np.add(a * x1, tx, out=feats[1])
+    np.subtract(tx, b * y2, out=feats[2])
+    np.add(b * x1, ty, out=feats[4])
+    np.add(a * y2, ty, out=feats[5])
+    if (np.maximum.reduce(feats, axis=1) - np.minimum.reduce(feats, axis=1)).max() <= CLUSTER_RADIUS_PX:
         return n, np.arange(n)  # all agree (the usual case: every surviving hypothesis is the true one)
+    found = _cluster_about_core(feats) if CLUSTER_CORE_MIN < n <= CLUSTER_BRUTE_MAX else None
+    if found is not None:
+        return found
     if n <= CLUSTER_BRUTE_MAX:
         within = np.ones((n, n), bool)
-        for col in feats.T:
+        for col in feats:
             within &= np.abs(col[:, None] - col[None, :]) <= CLUSTER_RADIUS_PX
         counts = np.count_nonzero(within, axis=1)
         best = int(np.argmax(counts))
         return int(counts[best]), np.flatnonzero(within[best])
-    row, col = _pairs_within(feats, CLUSTER_RADIUS_PX)
+    row, col = _pairs_within(feats.T, CLUSTER_RADIUS_PX)
     counts = np.bincount(row, minlength=n)
     best = int(np.argmax(counts))
     return int(counts[best]), col[row == best]
 
 
+def _cluster_about_core(feats: np.ndarray) -> tuple[int, np.ndarray] | None:
+    """:func:`_cluster`'s count when most hypotheses agree and a few do not (a false triangle pair or two).
+
+    The hypotheses within ``0.49 CLUSTER_RADIUS_PX`` of the median on every feature (``feats``: one
+    row per feature) all agree with one another (triangle inequality, with room for rounding); only
+    the others are compared with everyone, a few rows instead of the n x n table, for the same counts
+    and members. None when that core holds fewer than ``1 - CLUSTER_MAX_OUTSIDE`` of them.
+    """
+    n = feats.shape[1]
+    centre = np.partition(feats, n // 2, axis=1)[:, n // 2]
+    core = np.maximum.reduce(np.abs(feats - centre[:, None]), axis=0) <= 0.49 * CLUSTER_RADIUS_PX
+    out = (~core).nonzero()[0]
+    if len(out) > CLUSTER_MAX_OUTSIDE * n:
+        return None
+    # each outside hypothesis against all: who agrees with it (the relation is symmetric), all features
+    # in one (feature, outside, all) table (a loop over the features costs five calls each)
+    close = np.abs(feats.take(out, axis=1)[:, :, None] - feats[:, None, :]) <= CLUSTER_RADIUS_PX
+    within = np.logical_and.reduce(close, axis=0)
+    counts = np.empty(n, np.intp)
+    counts[out] = np.add.reduce(within, axis=1)
+    counts[core] = int(core.sum()) + np.add.reduce(within[:, core], axis=0)
+    best = int(counts.argmax())
+    if core[best]:
+        members = core.copy()
+        members[out] = within[:, best]
+    else:
+        members = within[int(np.searchsorted(out, best))]
+    return int(counts[best]), members.nonzero()[0]
+
+
 #: two similarity hypotheses agree when they send each reference point within this of each other (px)
 CLUSTER_RADIUS_PX = 15.0
+#: above this many hypotheses, those close to the median are counted as a whole (:func:`_cluster_about_core`)
+CLUSTER_CORE_MIN = 8
+#: the largest fraction of hypotheses outside that core for it to be worth it
+CLUSTER_MAX_OUTSIDE = 0.25
 #: up to this many hypotheses their agreement is one n x n table; beyond, sorted windows
 CLUSTER_BRUTE_MAX = 256
 

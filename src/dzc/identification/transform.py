@@ -44,7 +44,8 @@ class AffineTransform:
     n_points: int = 0
 
     def apply(self, XY: np.ndarray) -> np.ndarray:
-        return np.asarray(XY, float) @ self.matrix.T + self.offset
+        # (np.dot: the same product as @, without the matmul ufunc's overhead on these small arrays)
+        return np.dot(np.asarray(XY, float), self.matrix.T) + self.offset
 
     def inverse_apply(self, xy: np.ndarray) -> np.ndarray:
         return np.linalg.solve(self.matrix, (np.asarray(xy, float) - self.offset).T).T
@@ -80,6 +81,27 @@ class AffineTransform:
         """Angle of the map's rotation part (counterclockwise in pixels), parity removed."""
         m = self.matrix @ np.diag([1.0, float(self.parity)])
         return float(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))
+
+
+def solve_2x2(matrix: np.ndarray, vector) -> list[float]:
+    """``np.linalg.solve(matrix, vector)`` of a 2 x 2 system, in Python floats: LAPACK's partial
+    pivoting and its operations (the multiplier by the pivot's reciprocal), the same numbers without
+    the general machinery (a few microseconds instead of tens). Tiny or zero pivots go to LAPACK."""
+    (a, b), (c, d) = matrix.tolist()
+    x, y = vector.tolist() if isinstance(vector, np.ndarray) else vector
+    if abs(c) > abs(a):
+        a, b, c, d, x, y = c, d, a, b, y, x
+    if abs(a) >= _SAFE_MIN:
+        l = c * (1.0 / a)
+        u = d - l * b
+        if abs(u) >= _SAFE_MIN:
+            x2 = (y - l * x) / u
+            return [(x - x2 * b) / a, x2]
+    return np.linalg.solve(np.asarray(matrix, float), np.asarray(vector, float)[:, None])[:, 0].tolist()
+
+
+#: LAPACK's safe minimum (dlamch('S')): below, it divides by a pivot instead of multiplying by its reciprocal
+_SAFE_MIN = float(np.finfo(float).tiny)
 
 
 #: parameters of the two fits: the degrees of freedom :func:`residual_rms` takes out
@@ -194,15 +216,16 @@ def fit_affine_residuals(XY: np.ndarray, xy: np.ndarray) -> tuple[AffineTransfor
     n = len(XY)
     if n < 3:
         return FitFailure(f"an affine fit needs 3 stars, got {n}", n), None
-    center = XY.sum(axis=0) / n
+    center = np.add.reduce(XY, axis=0) / n  # (XY.sum(axis=0) without its Python wrapper)
     P = XY - center
-    (sxx, sxy), (_syx, syy) = (P.T @ P).tolist()
+    # (np.dot: the same products as @, cheaper on these small arrays)
+    (sxx, sxy), (_syx, syy) = np.dot(P.T, P).tolist()
     spread = sxx * syy - sxy * sxy
     if not spread > COLLINEAR_TOLERANCE * (sxx + syy) ** 2:
         return FitFailure("the stars of the affine fit are collinear", n), None
-    matrix = (np.array([[syy, -sxy], [-sxy, sxx]]) @ (P.T @ xy)).T / spread
-    offset = xy.sum(axis=0) / n - matrix @ center
-    resid = xy - (XY @ matrix.T + offset)
+    matrix = np.dot(np.array([[syy, -sxy], [-sxy, sxx]]), np.dot(P.T, xy)).T / spread
+    offset = np.add.reduce(xy, axis=0) / n - np.dot(matrix, center)
+    resid = xy - (np.dot(XY, matrix.T) + offset)
     # residual_rms in Python floats (the same IEEE operations)
     rms = math.sqrt(float(np.einsum("ij,ij->", resid, resid)) / max(n - AFFINE_PARAMS / 2, 1.0))
     return AffineTransform(matrix, offset, rms, n), resid
@@ -218,21 +241,24 @@ def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int) -> AffineTransfo
     n = len(XY)
     if n < 2:
         return FitFailure(f"a similarity fit needs 2 stars, got {n}", n)
-    if not np.any(XY != XY[0]):
+    if not (XY != XY[0]).any():
         return FitFailure("the stars of the similarity fit coincide", n)
     # :func:`similarity_batch` of one set, written out (a third of the numpy calls)
-    XY = XY * np.array([1.0, float(parity)])
-    mX, mx = XY.sum(axis=0) / n, xy.sum(axis=0) / n
+    if parity != 1:  # (times 1: the same numbers, skipped)
+        XY = XY * np.array([1.0, float(parity)])
+    mX, mx = np.add.reduce(XY, axis=0) / n, np.add.reduce(xy, axis=0) / n
     P, p = XY - mX, xy - mx
-    denom = float(np.sum(P * P))
-    (pp_xx, pp_xy), (pp_yx, pp_yy) = (P.T @ p).tolist()  # sums of P_i p_j
+    denom = float(np.add.reduce(P * P, axis=None))
+    (pp_xx, pp_xy), (pp_yx, pp_yy) = np.dot(P.T, p).tolist()  # sums of P_i p_j
     a, b = (pp_xx + pp_yy) / denom, (pp_xy - pp_yx) / denom
     rot = np.array([[a, -b], [b, a]])
-    resid = P @ rot.T - p
+    resid = np.dot(P, rot.T) - p  # (np.dot: the same product as @, cheaper here)
     # residual_rms in Python floats (the same IEEE operations)
-    rms = math.sqrt(float(np.sum(resid * resid)) / max(n - SIMILARITY_PARAMS / 2, 1.0)) if n > 2 else 0.0
-    tx, ty = (mx - rot @ mX).tolist()
-    return AffineTransform(rot * np.array([1.0, float(parity)]), np.array([tx, ty]), rms, n)
+    rms = math.sqrt(float(np.add.reduce(resid * resid, axis=None)) / max(n - SIMILARITY_PARAMS / 2, 1.0)) if n > 2 \
+        else 0.0
+    tx, ty = (mx - np.dot(rot, mX)).tolist()
+    matrix = rot if parity == 1 else rot * np.array([1.0, float(parity)])
+    return AffineTransform(matrix, np.array([tx, ty]), rms, n)
 
 
 def similarity_batch(XY: np.ndarray, xy: np.ndarray, parity: int) -> tuple[np.ndarray, np.ndarray]:
@@ -274,30 +300,72 @@ def similarity_batch_parities(XY: np.ndarray, xy: np.ndarray) -> list[tuple[np.n
     """
     XY = np.asarray(XY, float)
     xy = np.asarray(xy, float)
+    return similarity_parities_by_rows(np.ascontiguousarray(XY.transpose(2, 1, 0)),
+                                       np.ascontiguousarray(xy.transpose(2, 1, 0)))
+
+
+def similarity_parities_by_rows(XY: np.ndarray, xy: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`similarity_batch_parities` of point sets laid out ``(2, N, K)`` (coordinate, point, set).
+
+    Every operation runs on rows of the ``K`` sets: numpy's reductions along a short last axis (the
+    3 points of a triangle) cost several times more than the arithmetic. The sums are taken point by
+    point, x before y: for up to 3 points the order numpy's reductions take (the same numbers as
+    :func:`similarity_batch`); for more, numpy may pair the terms otherwise (the same to rounding).
+    """
+    shared = similarity_rows_shared(XY, xy)
+    return [similarity_rows_fit(shared, parity) for parity in (1, -1)]
+
+
+def similarity_rows_shared(XY: np.ndarray, xy: np.ndarray) -> tuple:
+    """What the two parities' fits of :func:`similarity_parities_by_rows` share (means, centred
+    points, their products), for :func:`similarity_rows_fit`."""
     n = XY.shape[1]
-    # ndarray methods and Python scalars where numpy's wrappers cost more than the arithmetic (the same
-    # operations: mean = sum / n, x**2 = x * x, residual_rms's denominator)
-    mX = XY.sum(axis=1, keepdims=True) / n
-    mx = xy.sum(axis=1, keepdims=True) / n
-    P, p = XY - mX, xy - mx
-    denom = (P * P).sum(axis=(1, 2))
-    xx, yy = P[..., 0] * p[..., 0], P[..., 1] * p[..., 1]
-    xy_, yx = P[..., 0] * p[..., 1], P[..., 1] * p[..., 0]
-    dof = max(n - SIMILARITY_PARAMS / 2, 1.0)
-    out = []
-    for parity in (1, -1):
-        P1, mY = (P[..., 1], mX[:, 0, 1]) if parity == 1 else (-P[..., 1], -mX[:, 0, 1])
-        a = (xx + yy if parity == 1 else xx - yy).sum(axis=1) / denom
-        b = (xy_ - yx if parity == 1 else xy_ + yx).sum(axis=1) / denom
-        ex = a[:, None] * P[..., 0] - b[:, None] * P1 - p[..., 0]
-        ey = b[:, None] * P[..., 0] + a[:, None] * P1 - p[..., 1]
-        rms = np.sqrt((ex * ex + ey * ey).sum(axis=1) / dof)
-        params = np.empty((len(a), 4))
-        params[:, 0], params[:, 1] = a, b
-        params[:, 2] = mx[:, 0, 0] - (a * mX[:, 0, 0] - b * mY)
-        params[:, 3] = mx[:, 0, 1] - (b * mX[:, 0, 0] + a * mY)
-        out.append((params, rms))
-    return out
+    mX = np.add.reduce(XY, axis=1) / n
+    mx = np.add.reduce(xy, axis=1) / n
+    P, p = XY - mX[:, None], xy - mx[:, None]
+    Q = P * P
+    denom = Q[0, 0] + Q[1, 0]
+    for j in range(1, n):
+        denom = denom + Q[0, j] + Q[1, j]
+    (Px, Py), (px, py) = P, p
+    return (mX, mx, P, p, denom, (Px * px, Py * py, Px * py, Py * px))
+
+
+def similarity_rows_fit(shared: tuple, parity: int) -> tuple[np.ndarray, np.ndarray]:
+    """One parity's ``(params, rms_px)`` of :func:`similarity_parities_by_rows` from
+    :func:`similarity_rows_shared`."""
+    a, b, rms = similarity_rows_rms(shared, parity)
+    return similarity_rows_params(shared, parity, a, b), rms
+
+
+def similarity_rows_rms(shared: tuple, parity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(a, b, rms_px)`` of :func:`similarity_rows_fit`: the rotation-scale and the residual rms of
+    every set, without the shifts (a caller that keeps few of the sets asks them of those only,
+    :func:`similarity_rows_params`)."""
+    mX, mx, (Px, Py), (px, py), denom, (xx, yy, xy_, yx) = shared
+    dof = max(Px.shape[0] - SIMILARITY_PARAMS / 2, 1.0)
+    P1 = Py if parity == 1 else -Py
+    a = np.add.reduce(xx + yy if parity == 1 else xx - yy, axis=0) / denom
+    b = np.add.reduce(xy_ - yx if parity == 1 else xy_ + yx, axis=0) / denom
+    ex = a * Px - b * P1 - px
+    ey = b * Px + a * P1 - py
+    return a, b, np.sqrt(np.add.reduce(ex * ex + ey * ey, axis=0) / dof)
+
+
+def similarity_rows_params(shared: tuple, parity: int, a: np.ndarray, b: np.ndarray,
+                           rows: np.ndarray | None = None) -> np.ndarray:
+    """The ``(k, 4)`` params ``[a, b, tx, ty]`` of :func:`similarity_rows_fit` from
+    :func:`similarity_rows_rms`'s ``a, b``; of the sets ``rows`` only when given (``a``, ``b``
+    then of those rows too): the same numbers."""
+    mX, mx = shared[0], shared[1]
+    if rows is not None:
+        mX, mx = mX.take(rows, axis=1), mx.take(rows, axis=1)
+    mY = mX[1] if parity == 1 else -mX[1]
+    params = np.empty((len(a), 4))
+    params[:, 0], params[:, 1] = a, b
+    params[:, 2] = mx[0] - (a * mX[0] - b * mY)
+    params[:, 3] = mx[1] - (b * mX[0] + a * mY)
+    return params
 
 
 def similarity_from_params(params: np.ndarray, parity: int) -> AffineTransform:

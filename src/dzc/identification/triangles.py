@@ -15,9 +15,8 @@ observed triangle, the single largest cost of identifying a frame).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
-from itertools import combinations
 
 import numpy as np
 
@@ -27,7 +26,10 @@ def triple_indices(n: int) -> np.ndarray:
     """All index triples i < j < k of ``n`` points, (C(n, 3), 3)."""
     if n < 3:
         return np.empty((0, 3), np.intp)
-    return np.array(list(combinations(range(n), 3)), dtype=np.intp)
+    i, j = np.triu_indices(n, 1)  # the pairs i < j in lexicographic order, then k from j + 1 to n - 1
+    count = n - 1 - j
+    k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count) + np.repeat(j, count) + 1
+    return np.stack([np.repeat(i, count), np.repeat(j, count), k], axis=1).astype(np.intp)
 
 
 @lru_cache(maxsize=64)
@@ -54,31 +56,95 @@ class Triangles:
         return len(self.sides)
 
 
-def _exchange(a, b, va, vb):
-    """One compare-exchange of a sorting network: (min, max) of the sides, their vertices alongside."""
-    swap = a > b
-    return np.where(swap, b, a), np.where(swap, a, b), np.where(swap, vb, va), np.where(swap, va, vb)
+#: the stable ascending order of the sides (a, b, c) opposite a triple's vertices i, j, k, by the code
+#: ``4 (a > b) + 2 (b > c) + (a > c)`` (codes 1 and 6 cannot occur): what a stable sort of the sides gives
+_STABLE_ORDER = np.array([[0, 1, 2], [0, 1, 2], [0, 2, 1], [2, 0, 1], [1, 0, 2], [1, 2, 0], [2, 1, 0], [2, 1, 0]],
+                         np.intp)
+
+
+@dataclass(frozen=True)
+class TriangleSides:
+    """Triangles of a point set, their vertices put in side order only where asked (:meth:`vertices`).
+
+    Sorting the sides alone is a few ``minimum``/``maximum`` calls; carrying the vertices along is a
+    dozen ``where`` calls over every triangle, while a frame needs them for a hundred candidates.
+
+    Attributes
+    ----------
+    sides : (T, 3) sorted side lengths
+    triples : (T, 3) point indices i < j < k
+    opposite : (3, T) the sides opposite i, j and k
+    log_sides : (T, 3) ``log(sides)`` (the logarithms of the point distances, sorted the same way:
+        a twentieth of the logarithms), or None when not asked for
+    """
+
+    sides: np.ndarray
+    triples: np.ndarray
+    opposite: np.ndarray
+    log_sides: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.sides)
+
+    def vertices(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """(len(rows), 3) point indices of triangles ``rows`` (all by default), vertex k opposite
+        ``sides[:, k]`` (ties in the order of the triple, as a stable sort leaves them)."""
+        a, b, c = self.opposite if rows is None else self.opposite.take(rows, axis=1)
+        t = self.triples if rows is None else self.triples.take(rows, axis=0)
+        order = _STABLE_ORDER.take((a > b) * 4 + (b > c) * 2 + (a > c), axis=0)
+        return t.take(order + 3 * np.arange(len(t))[:, None])  # (take_along_axis, without its Python layers)
+
+    def triangles(self) -> Triangles:
+        return Triangles(self.sides, self.vertices())
+
+
+def _sorted3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(sides, (shortest, longest))``: the three values of each column sorted, (T, 3)."""
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    out = np.empty((len(a), 3))
+    shortest, longest = np.minimum(lo, c, out=out[:, 0]), np.maximum(hi, c, out=out[:, 2])
+    np.maximum(lo, np.minimum(hi, c), out=out[:, 1])
+    return out, (shortest, longest)
+
+
+def triangle_sides(xy: np.ndarray, min_side: float, max_side: float, logs: bool = False) -> TriangleSides:
+    """All triangles of the points whose sides lie within [min_side, max_side] (:func:`build_triangles`
+    with the vertex order deferred); ``logs``: with :attr:`TriangleSides.log_sides`."""
+    xy = np.asarray(xy, float)
+    tri = triple_indices(len(xy))
+    if len(tri) == 0:
+        return TriangleSides(np.empty((0, 3)), np.empty((0, 3), np.intp), np.empty((3, 0)),
+                             np.empty((0, 3)) if logs else None)
+    # per coordinate (a broadcast over a short last axis and einsum cost several times more; the same
+    # numbers: dx^2 + dy^2)
+    x, y = xy[:, 0], xy[:, 1]
+    dist = x[:, None] - x
+    dy = y[:, None] - y
+    dist *= dist
+    dy *= dy
+    dist += dy
+    dist = np.sqrt(dist, out=dist).ravel()
+    # side opposite vertex i is j-k, opposite j is i-k, opposite k is i-j
+    index = _side_indices(len(xy))
+    opposite = dist.take(index)
+    sides, (shortest, longest) = _sorted3(*opposite)
+    inside = (shortest >= min_side) & (longest <= max_side)
+    keep = None if inside.all() else inside.nonzero()[0]  # (often all: the takes cost more than the test)
+    log_sides = None
+    if logs:
+        with np.errstate(divide="ignore"):  # the zero diagonal; a zero side (coincident points): log -inf
+            log_dist = np.log(dist)
+        # log is monotonic: the sorted logarithms of the distances are those of the sorted sides
+        log_sides = _sorted3(*log_dist.take(index))[0]
+    if keep is None:
+        return TriangleSides(sides, tri, opposite, log_sides)
+    return TriangleSides(sides.take(keep, axis=0), tri.take(keep, axis=0), opposite.take(keep, axis=1),
+                         None if log_sides is None else log_sides.take(keep, axis=0))
 
 
 def build_triangles(xy: np.ndarray, min_side: float, max_side: float) -> Triangles:
     """All triangles of the points whose sides lie within [min_side, max_side]."""
-    xy = np.asarray(xy, float)
-    tri = triple_indices(len(xy))
-    if len(tri) == 0:
-        return Triangles(np.empty((0, 3)), np.empty((0, 3), np.intp))
-    d = xy[:, None, :] - xy[None, :, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d)).ravel()
-    # side opposite vertex i is j-k, opposite j is i-k, opposite k is i-j
-    a, b, c = dist[_side_indices(len(xy))]
-    keep = np.flatnonzero((np.minimum(np.minimum(a, b), c) >= min_side)
-                          & (np.maximum(np.maximum(a, b), c) <= max_side))
-    a, b, c = a[keep], b[keep], c[keep]
-    va, vb, vc = tri[keep].T
-    # three compare-exchanges sort the sides (stable, as the argsort they replace)
-    a, b, va, vb = _exchange(a, b, va, vb)
-    b, c, vb, vc = _exchange(b, c, vb, vc)
-    a, b, va, vb = _exchange(a, b, va, vb)
-    return Triangles(np.column_stack([a, b, c]), np.column_stack([va, vb, vc]))
+    return triangle_sides(xy, min_side, max_side).triangles()
 
 
 #: the key of :meth:`TriangleIndex.candidates`: bin of one shape coordinate times this plus the other
@@ -90,19 +156,37 @@ _KEY_SLACK = 1e-9
 
 @dataclass(frozen=True)
 class TriangleIndex:
-    """Catalog triangles and the logarithms of their sides (the search space of eq. 5)."""
+    """Catalog triangles and the logarithms of their sides (the search space of eq. 5).
 
-    triangles: Triangles
+    ``shape`` holds each triangle's shape coordinates ``(log s0 - log s2, log s1 - log s2)``, +inf
+    for a degenerate one (a zero side: never in a search range).
+    """
+
+    triangles: Triangles | TriangleSides
     log_sides: np.ndarray
+    shape: np.ndarray = field(default_factory=lambda: np.empty((2, 0)))
 
     @classmethod
-    def build(cls, triangles: Triangles) -> "TriangleIndex":
+    def build(cls, triangles: Triangles | TriangleSides) -> "TriangleIndex":
         if not len(triangles):
             return cls(triangles, np.empty((0, 3)))
-        with np.errstate(divide="ignore"):  # a zero side (coincident points): log -inf, never matched
-            return cls(triangles, np.log(triangles.sides))
+        log_sides = getattr(triangles, "log_sides", None)
+        if log_sides is None:
+            with np.errstate(divide="ignore"):  # a zero side (coincident points): log -inf
+                log_sides = np.log(triangles.sides)
+        if triangles.sides[:, 0].min() > 0:
+            shape = np.empty((2, len(log_sides)))  # (row by row: np.stack's Python layers cost more)
+            longest = log_sides[:, 2]
+            np.subtract(log_sides[:, 0], longest, out=shape[0])
+            np.subtract(log_sides[:, 1], longest, out=shape[1])
+            return cls(triangles, log_sides, shape)
+        with np.errstate(invalid="ignore"):  # -inf - -inf
+            shape = np.stack([log_sides[:, 0] - log_sides[:, 2], log_sides[:, 1] - log_sides[:, 2]])
+        shape[:, ~(np.isfinite(shape[0]) & np.isfinite(shape[1]))] = np.inf
+        return cls(triangles, log_sides, shape)
 
-    def candidates(self, observed: Triangles, scale_tolerance: float, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    def candidates(self, observed: Triangles | TriangleSides, scale_tolerance: float,
+                   eps: float) -> tuple[np.ndarray, np.ndarray]:
         """Pairs (observed, catalog) of triangles satisfying eq. 5 up to a common scale.
 
         ``scale_tolerance`` is the allowed fractional scale error (focal length),
@@ -112,56 +196,73 @@ class TriangleIndex:
         empty = (np.empty(0, np.intp), np.empty(0, np.intp))
         if len(observed) == 0 or len(self.triangles) == 0:
             return empty
-        sides, rows = observed.sides, None
+        sides, rows, log_obs = observed.sides, None, getattr(observed, "log_sides", None)
         if not sides[:, 0].min() > 0:  # a zero side (coincident points) has no shape: matches nothing
             rows = np.flatnonzero(sides[:, 0] > 0)
             sides = sides[rows]
+            log_obs = None if log_obs is None else log_obs[rows]
             if len(rows) == 0:
                 return empty
-        log_obs = np.log(sides)
-        radius = np.log1p(scale_tolerance) + eps / sides[:, 0]
-        spread_max = 2.0 * eps / sides[:, 0] + 1e-12
+        if log_obs is None:
+            log_obs = np.log(sides)
+        rel = eps / sides[:, 0]
+        radius = np.log1p(scale_tolerance) + rel
+        spread_max = 2.0 * rel + 1e-12  # (2 eps / s0: the doubling is exact, the same numbers)
         obs_idx, cat_idx = self._near(log_obs, radius, spread_max)
         if len(obs_idx) == 0:
             return empty
-        # eq. 5 with the common scale taken out: the three side ratios must agree
-        ratio = sides[obs_idx] / self.triangles.sides[cat_idx]
-        spread = ratio.max(axis=1) - ratio.min(axis=1)
-        ok = spread <= spread_max[obs_idx]
-        return (obs_idx[ok] if rows is None else rows[obs_idx[ok]]), cat_idx[ok]
+        # every log side within the ball (eq. 5's scale range) and, the common scale taken out,
+        # the three side ratios agreeing: both tests on the pairs in the shape boxes
+        # (``take`` and column-wise maxima: fancy row indexing and reductions along a short axis cost several
+        # times more)
+        diff = np.abs(log_obs.take(obs_idx, axis=0) - self.log_sides.take(cat_idx, axis=0))
+        near = np.maximum(np.maximum(diff[:, 0], diff[:, 1]), diff[:, 2]) <= radius.take(obs_idx)
+        ratio = sides.take(obs_idx, axis=0) / self.triangles.sides.take(cat_idx, axis=0)
+        r0, r1, r2 = ratio[:, 0], ratio[:, 1], ratio[:, 2]
+        spread = np.maximum(np.maximum(r0, r1), r2) - np.minimum(np.minimum(r0, r1), r2)
+        ok = (near & (spread <= spread_max.take(obs_idx))).nonzero()[0]
+        obs_idx = obs_idx.take(ok)
+        return (obs_idx if rows is None else rows.take(obs_idx)), cat_idx.take(ok)
 
     def _near(self, log_obs: np.ndarray, radius: np.ndarray, spread_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pairs whose log sides differ by at most ``radius`` (per observed triangle) on every side,
-        among those whose shapes can pass the ratio test of :meth:`candidates`.
+        """Pairs whose shapes lie close enough to pass the tests of :meth:`candidates`, ordered by
+        observed triangle, then by catalog key.
 
         Side ratios ``rho_k`` (observed / catalog) of at least ``exp(-radius)`` that differ by at most
         ``spread_max`` differ in log by at most ``g = log(1 + spread_max exp(radius))``, so the shapes
         ``(log s0 - log s2, log s1 - log s2)`` lie within ``g`` of each other: a small box, whatever
         the scale tolerance. Catalog triangles are sorted by (bin of the first shape coordinate, the
         second) with bins ``2 median(g)`` wide, so most boxes meet one or two bins; each (triangle, bin)
-        is one range of the sorted keys (``searchsorted``), and the pairs in it are tested exactly.
+        is one range of the sorted keys (``searchsorted``).
         """
-        cat = self.log_sides
-        cu, cv = cat[:, 0] - cat[:, 2], cat[:, 1] - cat[:, 2]
+        cu, cv = self.shape
         ou, ov = log_obs[:, 0] - log_obs[:, 2], log_obs[:, 1] - log_obs[:, 2]
         g = np.log1p(spread_max * np.exp(radius)) + _KEY_SLACK
-        width = 2.0 * float(np.median(g)) + 4.0 * _KEY_SLACK
-        with np.errstate(invalid="ignore"):
-            key = np.floor(cu / width) * _KEY_STRIDE + cv
-        key[~np.isfinite(key)] = np.inf  # degenerate catalog triangles: beyond every range
-        order = np.argsort(key)
-        key = key[order]
+        width = 2.0 * _median(g) + 4.0 * _KEY_SLACK
+        key = np.floor(cu / width) * _KEY_STRIDE + cv  # degenerate triangles: +inf, beyond every range
+        order = key.argsort()
+        key = key.take(order)
         first = np.floor((ou - g) / width)
         n_bins = (np.floor((ou + g) / width) - first).astype(np.intp) + 1
-        row = np.repeat(np.arange(len(log_obs)), n_bins)  # one (observed triangle, bin) per row
-        bins = first[row] + (np.arange(len(row)) - np.repeat(np.cumsum(n_bins) - n_bins, n_bins))
-        mid = ov[row] + bins * _KEY_STRIDE
-        lo = np.searchsorted(key, mid - g[row], "left")
-        counts = np.searchsorted(key, mid + g[row], "right") - lo
+        row = np.arange(len(log_obs)).repeat(n_bins)  # one (observed triangle, bin) per row
+        bins = first.take(row) + (np.arange(len(row)) - (n_bins.cumsum() - n_bins).repeat(n_bins))
+        mid = ov.take(row) + bins * _KEY_STRIDE
+        g_row = g.take(row)
+        lo = key.searchsorted(mid - g_row, "left")
+        counts = key.searchsorted(mid + g_row, "right") - lo
         total = int(counts.sum())
         if total == 0:
             return np.empty(0, np.intp), np.empty(0, np.intp)
-        obs_idx = np.repeat(row, counts)
-        cat_idx = order[np.arange(total) + np.repeat(lo - (np.cumsum(counts) - counts), counts)]
-        near = np.abs(log_obs[obs_idx] - cat[cat_idx]).max(axis=1) <= radius[obs_idx]
-        return obs_idx[near], cat_idx[near]
+        obs_idx = row.repeat(counts)
+        cat_idx = order.take(np.arange(total) + (lo - (counts.cumsum() - counts)).repeat(counts))
+        return obs_idx, cat_idx
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array by one partition (its general machinery costs several times more)."""
+    n = len(x)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2.0)

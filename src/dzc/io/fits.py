@@ -17,7 +17,17 @@ as the exposure start and EXPTIME/2 is added; without it DATE-OBS is used as
 is.  ``TIMESYS`` (default UTC) gives the scale of these keywords.
 ``time_note`` says which rule applied.  With an instrument profile the
 keywords, the shutter delay and the start convention are the profile's:
-:func:`exposure_time` (mid = start + shutter delay + EXPTIME/2).
+:func:`exposure_time` (mid = start + shutter delay + EXPTIME/2).  UTC times
+written ``YYYY-MM-DDThh:mm:ss[.f]`` are computed without astropy.time (ERFA, with
+astropy's two-part arithmetic step by step: the same strings); other scales and
+forms are astropy.time's.
+
+Plain files (the primary HDU or the first image extension, BITPIX 8/16/32/64/-32/-64, no
+compression, no groups, every card a standard ``KEYWORD = value``, COMMENT or HISTORY card) are read
+here without astropy (its import costs ~0.25 s, once per process): the 2880-byte header blocks are
+parsed as astropy parses them and the pixels memory-mapped with numpy.  Anything else (compressed
+images, other HDUs, HIERARCH or CONTINUE cards, a repeated keyword, a card astropy would have to
+repair or reject, a truncated file) goes to ``astropy.io.fits``, which gives the values or the error.
 
 Errors: every problem is a :class:`FitsError` naming the file, on one line.
 A corrupt header card (astropy's ``VerifyError``, raised lazily when a value
@@ -30,25 +40,24 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
+import sys
 import threading
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from astropy.io import fits
-from astropy.io.fits.verify import VerifyError
 
 from ..errors import DzcError
 from ..atomic import atomic_write_with
 
-__all__ = ["FitsError", "FitsHeaderError", "FitsFrame", "read_fits_image", "read_fits_header", "write_fits_image",
+__all__ = ["FitsError", "FitsHeaderError", "FitsFrame", "FitsHeader", "read_fits_image", "read_fits_header", "write_fits_image",
            "frame_time_utc", "ExposureTime", "exposure_time"]
 
 _OPEN_LOCK = threading.RLock()
-_IMAGE_HDUS = (fits.PrimaryHDU, fits.ImageHDU, fits.CompImageHDU)
 _TIME_SCALES = {"UTC": "utc", "TT": "tt", "TAI": "tai", "TDB": "tdb", "TCG": "tcg", "TCB": "tcb", "UT1": "ut1"}
 
 
@@ -75,8 +84,21 @@ def _verify_message(exc: Exception) -> str:
     return text if len(text) <= 160 else text[:157] + "..."
 
 
-def _parse_all_cards(header: fits.Header, name: str) -> None:
+def _verify_error() -> type[Exception]:
+    """astropy's ``VerifyError`` when astropy.io.fits is loaded (only its headers raise it), else a class
+    nothing raises: an ``except`` clause names it without importing astropy."""
+    module = sys.modules.get("astropy.io.fits.verify")
+    return module.VerifyError if module is not None else _NeverRaised
+
+
+class _NeverRaised(Exception):
+    """Stands for astropy's ``VerifyError`` while astropy.io.fits is not loaded."""
+
+
+def _parse_all_cards(header, name: str) -> None:
     """Parse every card now: astropy parses values lazily and raises ``VerifyError`` on first use."""
+    from astropy.io.fits.verify import VerifyError
+
     for index, card in enumerate(header.cards):
         try:
             card.value  # noqa: B018 (the parse is the point)
@@ -92,8 +114,9 @@ class FitsFrame:
     ----------
     data : numpy.ndarray
         2-D float32 array in physical units (BZERO/BSCALE applied), ``data[y, x]``.
-    header : astropy.io.fits.Header
-        Header of the HDU the image came from.
+    header : FitsHeader or astropy.io.fits.Header
+        Header of the HDU the image came from: a :class:`FitsHeader` for a plain file (read without
+        astropy), astropy's header otherwise; both are mappings keyword -> value.
     time_utc : str or None
         Mid-exposure time, ISO 8601 UTC, or None when the header has no usable time.
     time_note : str
@@ -101,27 +124,33 @@ class FitsFrame:
     """
 
     data: np.ndarray
-    header: fits.Header
+    header: Mapping[str, Any]
     time_utc: str | None
     time_note: str
 
 
-def _select_hdu(hdul: fits.HDUList, hdu: int | str | None, name: str) -> fits.hdu.base._BaseHDU:
+def _select_hdu(hdul, hdu: int | str | None, name: str):
+    """The HDU of an open ``astropy.io.fits.HDUList`` to read (see :func:`read_fits_image`)."""
+    from astropy.io import fits
+
+    image_hdus = (fits.PrimaryHDU, fits.ImageHDU, fits.CompImageHDU)
     if hdu is not None:
         try:
             chosen = hdul[hdu]
         except (KeyError, IndexError) as exc:
             raise FitsError(f"{name}: no HDU {hdu!r} ({len(hdul)} HDUs in file)") from exc
-        if not isinstance(chosen, _IMAGE_HDUS) or chosen.header.get("NAXIS", 0) < 2:
+        if not isinstance(chosen, image_hdus) or chosen.header.get("NAXIS", 0) < 2:
             raise FitsError(f"{name}: HDU {hdu!r} holds no image of 2 or more dimensions")
         return chosen
     for candidate in hdul:
-        if isinstance(candidate, _IMAGE_HDUS) and _naxis(candidate) >= 2:
+        if isinstance(candidate, image_hdus) and _naxis(candidate) >= 2:
             return candidate
     raise FitsError(f"{name}: no image HDU with 2-D data")
 
 
-def _naxis(h: fits.hdu.base._BaseHDU) -> int:
+def _naxis(h) -> int:
+    from astropy.io import fits
+
     if isinstance(h, fits.CompImageHDU):
         return int(h.header.get("NAXIS", 0))
     shape = [int(h.header.get(f"NAXIS{i}", 0)) for i in range(1, int(h.header.get("NAXIS", 0)) + 1)]
@@ -158,6 +187,15 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
         without ``plane`` or plane out of range; all pixels zero or NaN.
     """
     name = os.fspath(path)
+    plain = _plain_image(name, hdu)
+    if plain is not None:
+        header, raw = plain
+        data = _plane(raw, plane, name)
+        data = _scale(data, header, None if out is None else out(data.shape))
+        del raw  # the memory map closes with its last reference
+        _check_not_empty(data, name)
+        time_utc, note = frame_time_utc(header)
+        return FitsFrame(data=data, header=header, time_utc=time_utc, time_note=note)
     with _opened(name, "image") as hdul:
         chosen = _select_hdu(hdul, hdu, name)
         header = chosen.header.copy()
@@ -172,7 +210,7 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
     return FitsFrame(data=data, header=header, time_utc=time_utc, time_note=note)
 
 
-def read_fits_header(path: str | os.PathLike, hdu: int | str | None = None) -> fits.Header:
+def read_fits_header(path: str | os.PathLike, hdu: int | str | None = None) -> Mapping[str, Any]:
     """The header of the image HDU :func:`read_fits_image` would read, every card parsed (no pixel data read).
 
     Raises
@@ -183,10 +221,181 @@ def read_fits_header(path: str | os.PathLike, hdu: int | str | None = None) -> f
         Missing, non-FITS or truncated file, no image HDU.
     """
     name = os.fspath(path)
+    plain = _complete(_plain_header(name, hdu), name)
+    if plain is not None:
+        return plain[0]
     with _opened(name, "file") as hdul:
         header = _select_hdu(hdul, hdu, name).header.copy()
         _parse_all_cards(header, name)
     return header
+
+
+# --------------------------------------------------------------------------- plain files without astropy
+_CARD = 80
+_BLOCK = 2880
+#: Header blocks searched for the END card (more: astropy decides).
+_MAX_HEADER_BLOCKS = 100
+_KEYWORD = re.compile(r"[A-Z0-9_-]{0,8} *")
+#: A card's value field as astropy reads it: a quoted string ('' an escaped quote), a logical, an
+#: integer or a real (D or E exponent, either case), then an optional comment.
+_VALUE = re.compile(r" *(?:'(?P<s>(?:[^']|'')*)'|(?P<b>[TF])|(?P<i>[+-]?[0-9]+)|"
+                    r"(?P<f>[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[EeDd][+-]?[0-9]+)?)) *(?:/.*)?")
+_COMMENTARY = ("COMMENT", "HISTORY", "")
+_DTYPES = {8: "u1", 16: ">i2", 32: ">i4", 64: ">i8", -32: ">f4", -64: ">f8"}
+_END_CARD = "END".ljust(_CARD)
+
+
+class FitsHeader(Mapping):
+    """The header of a plain FITS image read without astropy: keyword -> value, as astropy's gives them.
+
+    Values are ``str`` (trailing blanks dropped, ``''`` unescaped), ``bool``, ``int`` or ``float``;
+    keywords are looked up in any case.  The commentary cards (COMMENT, HISTORY, blank keyword) are
+    ``commentary`` (keyword, text) pairs, not keys.
+    """
+
+    def __init__(self, values: Mapping[str, Any], commentary: tuple[tuple[str, str], ...] = ()):
+        self._values = dict(values)
+        self.commentary = tuple(commentary)
+
+    def __getitem__(self, key: str) -> Any:
+        return self._values[key.upper() if isinstance(key, str) else key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def copy(self) -> FitsHeader:
+        return FitsHeader(self._values, self.commentary)
+
+    def __repr__(self) -> str:
+        return f"FitsHeader({self._values!r})"
+
+
+def _card_value(field: str) -> Any:
+    """The value of a card's value field (after ``= ``); None where astropy would have a say (undefined,
+    complex, malformed)."""
+    m = _VALUE.fullmatch(field)
+    if m is None:
+        return None
+    if m.group("s") is not None:
+        return m.group("s").replace("''", "'").rstrip(" ")
+    if m.group("b") is not None:
+        return m.group("b") == "T"
+    if m.group("i") is not None:
+        return int(m.group("i"))
+    return float(m.group("f").replace("D", "E").replace("d", "e"))
+
+
+def _parse_header(fh, offset: int) -> tuple[FitsHeader, int] | None:
+    """The header starting at byte ``offset`` and the offset of its data; None unless every card is
+    a plain one (see the module docstring) and END ends it with blank padding."""
+    values: dict[str, Any] = {}
+    commentary = []
+    fh.seek(offset)
+    for n_blocks in range(1, _MAX_HEADER_BLOCKS + 1):
+        block = fh.read(_BLOCK)
+        if len(block) < _BLOCK or not block.isascii():
+            return None
+        text = block.decode("ascii")
+        if not text.isprintable():
+            return None
+        for start in range(0, _BLOCK, _CARD):
+            card = text[start : start + _CARD]
+            if card == _END_CARD:
+                if text[start + _CARD :].strip(" "):
+                    return None  # bytes after END: astropy's to judge
+                return FitsHeader(values, tuple(commentary)), offset + n_blocks * _BLOCK
+            keyword = card[:8].rstrip(" ")
+            if not _KEYWORD.fullmatch(card[:8]) or " " in keyword or keyword == "END":
+                return None
+            if keyword in _COMMENTARY:
+                commentary.append((keyword, card[8:].rstrip(" ")))
+                continue
+            value = _card_value(card[10:]) if card[8:10] == "= " else None
+            if value is None or keyword in values:
+                return None  # HIERARCH, CONTINUE, undefined or odd values, repeated keywords: astropy's
+            values[keyword] = value
+    return None
+
+
+def _int_card(header: FitsHeader, key: str, default: int | None = None) -> int | None:
+    value = header.get(key, default)
+    return value if type(value) is int else None
+
+
+def _image_layout(header: FitsHeader) -> tuple[int, tuple[int, ...]] | None:
+    """BITPIX and the axes (NAXIS1 first) of a primary HDU or IMAGE extension; None for anything else."""
+    bitpix, naxis = _int_card(header, "BITPIX"), _int_card(header, "NAXIS")
+    if bitpix not in _DTYPES or naxis is None or not 0 <= naxis <= 999 or "GROUPS" in header:
+        return None
+    axes = tuple(_int_card(header, f"NAXIS{i}") for i in range(1, naxis + 1))
+    if any(n is None or n < 0 for n in axes):
+        return None
+    if "XTENSION" in header and (header["XTENSION"] != "IMAGE" or _int_card(header, "PCOUNT", 0) != 0
+                                 or _int_card(header, "GCOUNT", 1) != 1):
+        return None
+    return bitpix, axes
+
+
+def _is_image(axes: tuple[int, ...]) -> bool:
+    return len(axes) >= 2 and all(n > 0 for n in axes)
+
+
+def _plain_header(name: str, hdu: int | str | None) -> tuple[FitsHeader, int, int, tuple[int, ...]] | None:
+    """(header, data offset, BITPIX, axes) of the image HDU to read in a plain file: the primary HDU, or
+    the first extension after a primary without data; None where astropy must read the file."""
+    if not (hdu is None or (type(hdu) is int and hdu in (0, 1))) or not os.path.isfile(name):
+        return None
+    try:
+        with open(name, "rb") as fh:
+            parsed = _parse_header(fh, 0)
+            if parsed is None or parsed[0].get("SIMPLE") is not True:
+                return None
+            header, offset = parsed
+            layout = _image_layout(header)
+            if layout is None or "XTENSION" in header:
+                return None
+            if hdu == 0 or (hdu is None and _is_image(layout[1])):
+                return (header, offset, *layout) if _is_image(layout[1]) else None
+            if layout[1]:  # primary data before the extension: astropy's
+                return None
+            parsed = _parse_header(fh, offset)
+            if parsed is None or parsed[0].get("XTENSION") != "IMAGE":
+                return None
+            header, offset = parsed
+            layout = _image_layout(header)
+            return (header, offset, *layout) if layout is not None and _is_image(layout[1]) else None
+    except OSError:
+        return None
+
+
+def _complete(found: tuple[FitsHeader, int, int, tuple[int, ...]] | None, name: str):
+    """``found`` (see :func:`_plain_header`) when the file holds all of its pixels, else None (astropy
+    words the truncation)."""
+    if found is None:
+        return None
+    _, offset, bitpix, axes = found
+    try:
+        size = os.path.getsize(name)
+    except OSError:
+        return None
+    return found if size >= offset + abs(bitpix) // 8 * int(np.prod(axes, dtype=np.int64)) else None
+
+
+def _plain_image(name: str, hdu: int | str | None) -> tuple[FitsHeader, np.ndarray] | None:
+    """The header and the memory-mapped raw pixels (``[..., y, x]``, FITS byte order) of a plain file;
+    None where astropy must read it (a truncated file among them: astropy words the error)."""
+    found = _complete(_plain_header(name, hdu), name)
+    if found is None:
+        return None
+    header, offset, bitpix, axes = found
+    try:
+        raw = np.memmap(name, dtype=np.dtype(_DTYPES[bitpix]), mode="r", offset=offset, shape=tuple(reversed(axes)))
+    except (OSError, ValueError):
+        return None
+    return header, np.asarray(raw)
 
 
 @contextlib.contextmanager
@@ -194,6 +403,9 @@ def _opened(name: str, what: str):
     """``fits.open`` read-only and memory-mapped, every astropy failure inside as one FitsError naming the file."""
     if not os.path.isfile(name):
         raise FitsError(f"{name}: no such file")
+    from astropy.io import fits
+    from astropy.io.fits.verify import VerifyError
+
     try:
         # one file at a time: warnings.catch_warnings swaps the process's filters (not thread-safe),
         # and frames read on several threads (dzc.io.load) would leave them swapped
@@ -272,8 +484,123 @@ def exposure_time(header: Mapping[str, Any], name: str, date_key: str = "DATE-OB
     return ExposureTime(_iso_utc(start), exposure_s, _iso_utc(mid))
 
 
+@dataclass(frozen=True)
+class _Utc:
+    """A UTC instant as astropy holds it (two-part JD, normalised by :func:`_day_frac`): the UTC times of
+    :func:`frame_time_utc` without astropy.time (its import costs ~0.2 s), computed step by step as
+    astropy 8 computes them, so that the strings are astropy's to the last digit."""
+
+    jd1: float
+    jd2: float
+
+
+#: ``YYYY-MM-DDThh:mm:ss[.f...]``: what astropy's fast ``isot`` parser reads (the rest is astropy's).
+_ISOT = re.compile(r"([0-9]{4})-([0-9]{2})-([0-9]{2})T([0-9]{2}):([0-9]{2}):([0-9]{2})(?:\.([0-9]+))?")
+#: Years read without astropy.time (beyond them ERFA may warn of a dubious year: astropy's to word).
+_UTC_YEARS = (1972, 2030)
+
+
+def _two_sum(a: float, b: float) -> tuple[float, float]:
+    """``a + b`` and its rounding error (Shewchuk), as ``astropy.time.utils.two_sum``."""
+    x = a + b
+    eb = x - a
+    ea = x - eb
+    return x, (a - ea) + (b - eb)
+
+
+def _split(a: float) -> tuple[float, float]:
+    c = 134217729.0 * a  # 2**27 + 1
+    high = c - (c - a)
+    return high, a - high
+
+
+def _two_product(a: float, b: float) -> tuple[float, float]:
+    """``a * b`` and its rounding error, as ``astropy.time.utils.two_product``."""
+    x = a * b
+    ah, al = _split(a)
+    bh, bl = _split(b)
+    y = x - ah * bh
+    y -= al * bh
+    y -= ah * bl
+    return x, al * bl - y
+
+
+def _day_frac(val1: float, val2: float, divisor: float | None = None) -> tuple[float, float]:
+    """``astropy.time.utils.day_frac`` (astropy 8) for scalars: the sum (divided by ``divisor``) as a
+    whole number and a fraction within +-0.5, exactly."""
+    sum12, err12 = _two_sum(val1, val2)
+    if divisor is not None:
+        q1 = sum12 / divisor
+        p1, p2 = _two_product(q1, divisor)
+        d1, d2 = _two_sum(sum12, -p1)
+        d2 += err12
+        d2 -= p2
+        sum12, err12 = _two_sum(q1, (d1 + d2) / divisor)
+    day = float(np.round(sum12))
+    frac, check = _two_sum(sum12 - day, err12)
+    day += float(np.round(frac) if frac * np.sign(check) != 0.5 else np.round(frac + 2 * check))
+    return day, (sum12 - day) + err12
+
+
+def _utc_from_isot(value: str) -> _Utc | None:
+    """The UTC instant of ``value`` as astropy's fast ``isot`` parser and ``dtf2d`` give it; None for
+    anything else (other forms, leap seconds, invalid dates, years outside ``_UTC_YEARS``)."""
+    import erfa
+
+    m = _ISOT.fullmatch(value)
+    if m is None or not _UTC_YEARS[0] <= int(m.group(1)) <= _UTC_YEARS[1] or int(m.group(6)) >= 60:
+        return None
+    frac, mult = 0.0, 0.1
+    for digit in m.group(7) or "":  # summed digit by digit, as astropy's C parser does
+        frac += int(digit) * mult
+        mult /= 10.0
+    from ..eop import earth_orientation
+
+    earth_orientation()  # ERFA's leap seconds brought up to date, as astropy does
+    try:
+        jd1, jd2 = erfa.dtf2d("UTC", *(int(g) for g in m.groups()[:5]), float(int(m.group(6))) + frac)
+    except ValueError:
+        return None
+    return _Utc(*_day_frac(float(jd1), float(jd2)))
+
+
+def _isot_time(value: str, scale: str):
+    """The instant of an ISO 8601 string: a :class:`_Utc` for plain UTC strings, else an astropy
+    ``Time``; ValueError if it is none."""
+    utc = _utc_from_isot(value) if scale == "utc" else None
+    if utc is not None:
+        return utc
+    from astropy.time import Time
+
+    return Time(value, format="isot", scale=scale)
+
+
+def _mjd_time(mjd: float, scale: str):
+    from astropy.time import Time
+
+    return Time(mjd, format="mjd", scale=scale)
+
+
+def _plus_s(t, seconds: float):
+    """``t`` plus ``seconds`` of elapsed time: through TAI, as ``Time + TimeDelta(seconds, format="sec")``."""
+    if not isinstance(t, _Utc):
+        from astropy.time import TimeDelta
+
+        return t + TimeDelta(seconds, format="sec")
+    import erfa
+
+    dt1, dt2 = _day_frac(float(seconds), 0.0, divisor=86400.0)
+    tai1, tai2 = _day_frac(*(float(v) for v in erfa.utctai(t.jd1, t.jd2)))
+    tai1, tai2 = _day_frac(tai1 + dt1, tai2 + dt2)
+    return _Utc(*_day_frac(*(float(v) for v in erfa.taiutc(tai1, tai2))))
+
+
 def _iso_utc(t) -> str:
     """ISO 8601 UTC with microseconds (astropy's default ``isot`` keeps milliseconds only)."""
+    if isinstance(t, _Utc):
+        from ..eop import utc_isot  # erfa.d2dtf, formatted as astropy's isot
+
+        return utc_isot(t.jd1, t.jd2)
     t = t.utc
     t.precision = 6
     return t.isot
@@ -299,12 +626,15 @@ def _plane(raw: np.ndarray, plane: int | None, name: str) -> np.ndarray:
 #: Rows converted per block in :func:`_scale` (a block of a 4096-px frame stays in the CPU cache
 #: between the multiply and the add).
 _SCALE_BLOCK_ROWS = 32
-#: Stride of the subsample that shows a frame is neither all NaN nor all zero (every pixel is looked at
-#: only when that subsample is).
-_PROBE_STEP = 7
+#: Pixels per block of :func:`_unsigned16` (its uint16 buffer stays in the CPU cache).
+_U16_BLOCK_PIXELS = 1 << 18
+#: Stride of the rows that show a frame is neither all NaN nor all zero (every pixel is looked at only
+#: when those rows are): whole rows are contiguous, a strided subsample of columns touches a cache line
+#: per value.
+_PROBE_ROW_STEP = 97
 
 
-def _scale(raw: np.ndarray, header: fits.Header, data: np.ndarray | None = None) -> np.ndarray:
+def _scale(raw: np.ndarray, header: Mapping[str, Any], data: np.ndarray | None = None) -> np.ndarray:
     """``BZERO + BSCALE * raw`` as float32, in one pass from the memory map (integer ``BLANK`` -> NaN).
 
     The byte swap of big-endian FITS data, the conversion and the scaling are one ufunc call per
@@ -317,7 +647,9 @@ def _scale(raw: np.ndarray, header: fits.Header, data: np.ndarray | None = None)
     blank = header.get("BLANK") if raw.dtype.kind in "iu" else None
     if data is None or data.shape != raw.shape or data.dtype != np.float32 or not data.flags.c_contiguous:
         data = np.empty(raw.shape, dtype=np.float32)  # the one copy out of the memory map
-    if bscale == 1.0:
+    if bscale == 1.0 and bzero == 32768.0 and raw.dtype == np.dtype(">i2") and raw.ndim == 2:
+        _unsigned16(raw, data)
+    elif bscale == 1.0:
         if bzero == 0.0:
             np.copyto(data, raw, casting="unsafe")
         else:
@@ -333,13 +665,26 @@ def _scale(raw: np.ndarray, header: fits.Header, data: np.ndarray | None = None)
     return data
 
 
+def _unsigned16(raw: np.ndarray, data: np.ndarray) -> None:
+    """``32768 + raw`` of big-endian int16 pixels (the FITS form of unsigned 16-bit) into float32 ``data``:
+    by blocks of rows, the sign bit flipped (the unsigned value, exact) into a small native uint16
+    buffer, then converted; ~15 % less than numpy's cast and add of the swapped int16."""
+    rows = max(1, _U16_BLOCK_PIXELS // max(raw.shape[1], 1))
+    unsigned = raw.view(">u2")
+    buf = np.empty((min(rows, raw.shape[0]), raw.shape[1]), dtype=np.uint16)
+    for r0 in range(0, raw.shape[0], rows):
+        block = unsigned[r0 : r0 + rows]
+        np.bitwise_xor(block, np.uint16(0x8000), out=buf[: block.shape[0]])
+        np.copyto(data[r0 : r0 + rows], buf[: block.shape[0]])
+
+
 def _check_not_empty(data: np.ndarray, name: str) -> None:
     """FitsError when every pixel is NaN (or infinite) or every finite pixel is zero.
 
-    A sparse subsample with a finite non-zero pixel settles it; the whole frame is examined only
-    when the subsample has none.
+    A finite non-zero pixel in a sparse subsample of rows settles it; the whole frame is examined
+    only when the subsample has none.
     """
-    probe = data[::_PROBE_STEP, ::_PROBE_STEP]
+    probe = data[::_PROBE_ROW_STEP]
     if np.any(np.isfinite(probe) & (probe != 0)):
         return
     finite = np.isfinite(data)
@@ -363,8 +708,6 @@ def frame_time_utc(header: Mapping[str, Any]) -> tuple[str | None, str]:
     (str or None, str)
         ISO 8601 UTC time with microseconds, and a note on the rule used.
     """
-    from astropy.time import Time, TimeDelta
-
     timesys = str(header.get("TIMESYS", "UTC")).strip().upper() or "UTC"
     scale = _TIME_SCALES.get(timesys)
     sys_note = ""
@@ -375,9 +718,9 @@ def frame_time_utc(header: Mapping[str, Any]) -> tuple[str | None, str]:
 
     try:
         if "DATE-MID" in header and str(header["DATE-MID"]).strip():
-            return fmt(Time(_iso(str(header["DATE-MID"])), format="isot", scale=scale)), "DATE-MID (mid-exposure)" + sys_note
+            return fmt(_isot_time(_iso(str(header["DATE-MID"])), scale)), "DATE-MID (mid-exposure)" + sys_note
         if "MJD-MID" in header:
-            return fmt(Time(float(header["MJD-MID"]), format="mjd", scale=scale)), "MJD-MID (mid-exposure)" + sys_note
+            return fmt(_mjd_time(float(header["MJD-MID"]), scale)), "MJD-MID (mid-exposure)" + sys_note
         start, key = None, None
         if "DATE-OBS" in header and str(header["DATE-OBS"]).strip():
             value = _iso(str(header["DATE-OBS"]))
@@ -389,19 +732,19 @@ def frame_time_utc(header: Mapping[str, Any]) -> tuple[str | None, str]:
                         break
                 else:
                     return None, f"DATE-OBS {header['DATE-OBS']!r} has no time of day" + sys_note
-            start, key = Time(value, format="isot", scale=scale), key or "DATE-OBS"
+            start, key = _isot_time(value, scale), key or "DATE-OBS"
         elif "MJD-OBS" in header:
-            start, key = Time(float(header["MJD-OBS"]), format="mjd", scale=scale), "MJD-OBS"
+            start, key = _mjd_time(float(header["MJD-OBS"]), scale), "MJD-OBS"
         if start is None:
             return None, "no time keyword (DATE-MID, MJD-MID, DATE-OBS, MJD-OBS)"
         for ekey in ("EXPTIME", "EXPOSURE"):
             if ekey in header:
                 exptime_s = float(header[ekey])
                 if np.isfinite(exptime_s) and exptime_s >= 0:
-                    mid = start + TimeDelta(exptime_s / 2.0, format="sec")
+                    mid = _plus_s(start, exptime_s / 2.0)
                     return fmt(mid), f"{key} taken as exposure start, + {ekey}/2 = {exptime_s / 2.0:g} s" + sys_note
         return fmt(start), f"{key} used as mid-exposure (no EXPTIME)" + sys_note
-    except (ValueError, TypeError, VerifyError) as exc:
+    except (ValueError, TypeError, _verify_error()) as exc:
         return None, f"unparseable time keywords: {exc}".splitlines()[0]
 
 
@@ -441,6 +784,8 @@ def write_fits_image(path: str | os.PathLike, data_uint16: np.ndarray, header_di
         if arr.dtype.kind not in "iu" or (arr.size and (arr.min() < 0 or arr.max() > 65535)):
             raise FitsError(f"{os.fspath(path)}: data must be uint16 (or integers in 0..65535), got {arr.dtype}")
         arr = arr.astype(np.uint16)
+    from astropy.io import fits
+
     out = Path(path)
     header = fits.Header()
     for key, value in (header_dict or {}).items():

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -158,7 +157,11 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[
     n_workers = detect_workers(len(images))
     frames, headers = [], {}
     detect_ms = 0.0
-    pool = ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="dzc-detect") if n_workers > 1 else None
+    pool = None
+    if n_workers > 1:  # images only: a star list's cycle does without the thread pool's import
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="dzc-detect")
     # numpy and scipy release the GIL in their full-frame passes: the frames are read and detected
     # concurrently, each on its own; the results are those of the serial loop, in order
     detected = (pool.map if pool is not None else map)(lambda e: _image_frame(e, manifest), images)

@@ -24,7 +24,6 @@ from __future__ import annotations
 import ctypes
 import errno
 import fcntl
-import io
 import json
 import os
 import shutil
@@ -346,7 +345,7 @@ def _write_files(out_dir: Path, cycle, result, doc: dict, station_doc: dict | No
                  write_wcs: bool = True) -> Path:
     """The files of a solved cycle into the folder ``out_dir`` (``result.json`` last); returns its path."""
     from ..cycle import frame_tilt  # the same tilt the cycle used
-    from .wcs import frame_wcs, time_cards, wcs_header
+    from .wcs import frame_wcs, time_cards, wcs_header_bytes
 
     out = Path(out_dir)
     catalog = load_catalog(cycle.catalog)
@@ -354,18 +353,13 @@ def _write_files(out_dir: Path, cycle, result, doc: dict, station_doc: dict | No
     for fin, fres in zip(cycle.frames, result.frames):
         atomic_write_text(out / "frames" / f"frame_{fin.position:02d}.csv", frame_csv(fin.position, fin, fres, catalog))
         if write_wcs and fres.solution:
-            from astropy.io import fits
-
+            # cards written by dzc.io.wcs itself: astropy.io.fits and astropy.wcs cost ~0.4 s to import
             wcs = frame_wcs(fres.solution, cycle.camera, frame_tilt(fin, cycle.camera), instant_from_iso(fin.time_utc),
                             getattr(getattr(result, "prior", None), "site", None) or cycle.site)  # its field's site
-            header = wcs_header(wcs, {"DZC-POS": fin.position, "IMAGEW": cycle.camera.width_px,
-                                      "IMAGEH": cycle.camera.height_px})
             known = times.get(fin.position, {})
-            for key, value, comment in time_cards(fin.time_utc, known.get("start_utc"), known.get("exposure_s")):
-                header[key] = (value, comment)
-            buf = io.BytesIO()
-            fits.PrimaryHDU(header=header).writeto(buf)
-            atomic_write_bytes(out / "wcs" / f"frame_{fin.position:02d}.wcs", buf.getvalue())
+            extra = [("DZC-POS", fin.position), ("IMAGEW", cycle.camera.width_px), ("IMAGEH", cycle.camera.height_px),
+                     *time_cards(fin.time_utc, known.get("start_utc"), known.get("exposure_s"))]
+            atomic_write_bytes(out / "wcs" / f"frame_{fin.position:02d}.wcs", wcs_header_bytes(wcs, extra))
     if station_doc is not None:
         from .results import FORMAT_VERSION
 

@@ -15,6 +15,12 @@ the WCS file.
 Sky coordinates are ICRS astrometric places at the epoch of the frame (the
 catalog moved by proper motion to that date).
 
+The WCS is a :class:`TanSipWcs` (numpy and ERFA only) and its file is written by
+:func:`wcs_header_bytes`, the cards astropy.wcs ``to_header(relax=True)`` and
+astropy.io.fits would write (values to at most 20 characters, as astropy.io.fits
+writes them): importing those two costs ~0.4 s, more than writing a cycle's files.
+``TanSipWcs.to_astropy()`` reads the cards back into an ``astropy.wcs.WCS``.
+
 Time cards (FITS standard, WCS Paper VII): ``DATE-OBS`` is the exposure start
 and ``EXPTIME`` its length (written only when the exposure is known: image
 frames, or a manifest's ``exposure_s``), ``DATE-AVG`` / ``MJD-AVG`` the
@@ -24,7 +30,7 @@ All to the microsecond.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import erfa
 import numpy as np
@@ -57,9 +63,94 @@ SIP_DEGREE_DISTORTED = 5
 DISTORTED_GRID = 20
 
 
+@dataclass(frozen=True, eq=False)
+class TanSipWcs:
+    """A celestial TAN WCS with optional SIP terms, in FITS conventions, without astropy.
+
+    ``crpix`` is 1-based (FITS pixels), ``cd_deg`` the CD matrix (degrees per pixel), ``crval_deg``
+    the tangent point (ICRS); ``sip_a`` / ``sip_b`` the forward SIP coefficients ``A_p_q`` / ``B_p_q``
+    as ``(order + 1, order + 1)`` arrays, or None.  Intermediate world coordinates are the gnomonic
+    standard coordinates about ``crval_deg`` (``erfa.tpxes``; ``LONPOLE`` 180, as wcslib's default for
+    TAN), so :meth:`pix2world` and :meth:`world2pix_tan` agree with astropy.wcs at round-off level.
+    Written as FITS cards by :meth:`cards` (:func:`wcs_header_bytes`); :meth:`to_astropy` reads them
+    back through astropy.wcs, as any FITS reader would.
+    """
+
+    crpix: np.ndarray
+    cd_deg: np.ndarray
+    crval_deg: np.ndarray
+    sip_a: np.ndarray | None = None
+    sip_b: np.ndarray | None = None
+
+    def _sip(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The forward SIP offsets ``f(u, v), g(u, v)`` (pixels) at offsets from ``CRPIX``."""
+        f, g = np.zeros_like(u), np.zeros_like(v)
+        if self.sip_a is not None:
+            for p, q in zip(*np.nonzero(self.sip_a)):
+                f = f + self.sip_a[p, q] * u ** p * v ** q
+            for p, q in zip(*np.nonzero(self.sip_b)):
+                g = g + self.sip_b[p, q] * u ** p * v ** q
+        return f, g
+
+    def pix2world(self, x: np.ndarray, y: np.ndarray, origin: int) -> tuple[np.ndarray, np.ndarray]:
+        """(ra, dec) in degrees of pixels ``x, y`` (``origin`` 1: FITS pixels; 0: 0-based), SIP included."""
+        u = np.asarray(x, float) + (1 - origin) - self.crpix[0]
+        v = np.asarray(y, float) + (1 - origin) - self.crpix[1]
+        f, g = self._sip(u, v)
+        xi, eta = np.deg2rad(self.cd_deg @ np.vstack([u + f, v + g]))
+        ra, dec = erfa.tpsts(xi, eta, *np.deg2rad(self.crval_deg))
+        return np.rad2deg(np.mod(ra, 2 * np.pi)), np.rad2deg(dec)
+
+    def world2pix_tan(self, ra_deg: np.ndarray, dec_deg: np.ndarray, origin: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels of sky places through the TAN part alone (the SIP terms are not inverted):
+        ``wcs_world2pix`` of astropy.wcs for a WCS without SIP."""
+        xi, eta = erfa.tpxes(np.deg2rad(ra_deg), np.deg2rad(dec_deg), *np.deg2rad(self.crval_deg))[:2]
+        p = np.linalg.solve(self.cd_deg, np.rad2deg(np.vstack([xi, eta])))
+        return p[0] + self.crpix[0] - (1 - origin), p[1] + self.crpix[1] - (1 - origin)
+
+    def cards(self) -> list[tuple]:
+        """The WCS as FITS cards ``(keyword, value, comment)``, those astropy.wcs ``to_header(relax=True)``
+        writes (the CD matrix as ``PC`` with ``CDELT`` 1, SIP coefficients that are not zero, no inverse
+        SIP: readers invert the forward SIP themselves)."""
+        sip = self.sip_a is not None
+        proj = ("TAN (gnomonic) projection + SIP distortions" if sip else "TAN (gnomonic) projection")
+        out: list[tuple] = [("WCSAXES", 2, "Number of coordinate axes")]
+        out += [(f"CRPIX{i + 1}", float(self.crpix[i]), "Pixel coordinate of reference point") for i in range(2)]
+        out += [(f"PC{i + 1}_{j + 1}", float(self.cd_deg[i, j]), "Coordinate transformation matrix element")
+                for i in range(2) for j in range(2)]
+        out += [(f"CDELT{i + 1}", 1.0, "[deg] Coordinate increment at reference point") for i in range(2)]
+        out += [(f"CUNIT{i + 1}", "deg", "Units of coordinate increment and value") for i in range(2)]
+        out += [("CTYPE1", "RA---TAN-SIP" if sip else "RA---TAN", proj),
+                ("CTYPE2", "DEC--TAN-SIP" if sip else "DEC--TAN", proj)]
+        out += [(f"CRVAL{i + 1}", float(self.crval_deg[i]), "[deg] Coordinate value at reference point")
+                for i in range(2)]
+        out += [("LONPOLE", 180.0, "[deg] Native longitude of celestial pole"),
+                ("LATPOLE", float(self.crval_deg[1]), "[deg] Native latitude of celestial pole"),
+                ("MJDREF", 0.0, "[d] MJD of fiducial time"), ("RADESYS", "ICRS", "Equatorial coordinate system")]
+        for axis, (name, coef) in enumerate((("A", self.sip_a), ("B", self.sip_b))):
+            if coef is None:
+                continue
+            out.append((f"{name}_ORDER", coef.shape[0] - 1, f"SIP polynomial order, axis {axis}, detector to sky"))
+            out += [(f"{name}_{p}_{q}", float(coef[p, q]), "SIP distortion coefficient")
+                    for p in range(coef.shape[0]) for q in range(coef.shape[0] - p) if coef[p, q] != 0]
+        return out
+
+    def to_astropy(self):
+        """An ``astropy.wcs.WCS`` read from :meth:`cards`, as a reader of the WCS file gets it."""
+        import warnings
+
+        from astropy.io import fits
+        from astropy.wcs import WCS
+
+        with warnings.catch_warnings():  # a header-only file: "more axes (2) than the image (0)" says nothing here
+            warnings.filterwarnings("ignore", message=".*more axes.*")
+            return WCS(fits.Header.fromstring(wcs_header_bytes(self).decode("ascii")))
+
+
 def frame_wcs(solution: FrameSolution, camera: CameraModel, tilt_rad: tuple[float, float], instant: Instant,
-              site: Site, corrections: Corrections = Corrections(), grid: int = 12):
-    """An ``astropy.wcs.WCS`` (1-based FITS pixels, as the standard wants) for an identified frame.
+              site: Site, corrections: Corrections = Corrections(), grid: int = 12) -> TanSipWcs:
+    """The WCS (1-based FITS pixels, as the standard wants) of an identified frame (:class:`TanSipWcs`;
+    ``.to_astropy()`` for an ``astropy.wcs.WCS``).
 
     A camera with a lens distortion gets SIP terms (``CTYPE`` ``-SIP``, ``A_p_q`` / ``B_p_q``) of
     degree :data:`SIP_DEGREE_DISTORTED` (:func:`_with_lens_sip`, on a grid of :data:`DISTORTED_GRID`
@@ -79,36 +170,28 @@ def frame_wcs(solution: FrameSolution, camera: CameraModel, tilt_rad: tuple[floa
         ra, dec = pixels_to_icrs(xy, solution, camera, tilt_rad, instant, site, corrections)
         return _with_lens_sip(wcs, xy, ra, dec, (w, h), SIP_DEGREE_DISTORTED)
     ra, dec = ra[:-1], dec[:-1]
-    back = np.column_stack(wcs.wcs_world2pix(np.rad2deg(ra), np.rad2deg(dec), 0))
+    back = np.column_stack(wcs.world2pix_tan(np.rad2deg(ra), np.rad2deg(dec), 0))
     if np.max(np.abs(back - xy)) > 1e-3:
         wcs = _with_lens_sip(wcs, xy, ra, dec, (w, h), 2)
     return wcs
 
 
-def _tan_wcs(xy: np.ndarray, ra_rad: np.ndarray, dec_rad: np.ndarray, tangent_rad: tuple[float, float]):
+def _tan_wcs(xy: np.ndarray, ra_rad: np.ndarray, dec_rad: np.ndarray, tangent_rad: tuple[float, float]) -> TanSipWcs:
     """The TAN WCS (ICRS, ``CRVAL`` at ``tangent_rad``) that best maps the 0-based pixels ``xy`` to
     ``ra_rad, dec_rad``: standard coordinates about the tangent point (``erfa.tpxes``) are linear in
     the pixels, so ``CD`` and ``CRPIX`` come from one linear least-squares fit (what astropy's
     ``fit_wcs_from_points`` finds iteratively, ~100x slower)."""
-    from astropy.wcs import WCS
-
-    xi, eta = erfa.tpxes(ra_rad, dec_rad, *tangent_rad)
+    xi, eta = erfa.tpxes(ra_rad, dec_rad, *tangent_rad)[:2]
     p1 = xy + 1.0  # FITS pixels are 1-based
     design = np.column_stack([np.ones(len(xy)), p1])
     coef, *_ = np.linalg.lstsq(design, np.rad2deg(np.column_stack([xi, eta])), rcond=None)
     cd = coef[1:].T  # (xi, eta) = c0 + CD @ p
-    wcs = WCS(naxis=2)
-    wcs.wcs.ctype = ["RA---TAN", "DEC--TAN"]
-    wcs.wcs.cunit = ["deg", "deg"]
-    wcs.wcs.radesys = "ICRS"
-    wcs.wcs.crval = [np.rad2deg(tangent_rad[0]) % 360.0, np.rad2deg(tangent_rad[1])]
-    wcs.wcs.cd = cd
-    wcs.wcs.crpix = -np.linalg.solve(cd, coef[0])
-    wcs.wcs.set()
-    return wcs
+    crval = np.array([np.rad2deg(tangent_rad[0]) % 360.0, np.rad2deg(tangent_rad[1])])
+    return TanSipWcs(-np.linalg.solve(cd, coef[0]), cd, crval)
 
 
-def _with_lens_sip(wcs, xy: np.ndarray, ra: np.ndarray, dec: np.ndarray, size: tuple[int, int], degree: int):
+def _with_lens_sip(wcs: TanSipWcs, xy: np.ndarray, ra: np.ndarray, dec: np.ndarray, size: tuple[int, int],
+                   degree: int) -> TanSipWcs:
     """The TAN ``wcs`` of the ideal camera with SIP terms (2 <= p + q <= ``degree``)
     taking the measured pixels ``xy`` (0-based) to the pixels the TAN part puts their sky places ``ra, dec`` at.
 
@@ -116,30 +199,19 @@ def _with_lens_sip(wcs, xy: np.ndarray, ra: np.ndarray, dec: np.ndarray, size: t
     first pass with the constant and linear terms too moves them into ``CRPIX`` and the matrix (SIP has
     none); the second fits the polynomial about the new ``CRPIX``.
     """
-    from astropy.wcs import Sip
-
-    out = wcs.deepcopy()
-    out.sip = None
+    out = replace(wcs, sip_a=None, sip_b=None)
     for lowest in (0, 2):
-        q = np.column_stack(out.wcs_world2pix(np.rad2deg(ra), np.rad2deg(dec), 0))
-        crpix = np.array(out.wcs.crpix, float)  # 1-based
+        q = np.column_stack(out.world2pix_tan(np.rad2deg(ra), np.rad2deg(dec), 0))
+        crpix = np.array(out.crpix, float)  # 1-based
         terms, coef = _sip_terms(xy, q, crpix, size, lowest, degree)
         if lowest == 0:  # fold the constant and linear terms into CRPIX and the matrix
             c0 = coef[terms.index((0, 0))]
             m = np.eye(2) + np.column_stack([coef[terms.index((1, 0))], coef[terms.index((0, 1))]])
-            if out.wcs.has_cd():
-                out.wcs.cd = np.asarray(out.wcs.cd) @ m
-            else:
-                out.wcs.pc = np.asarray(out.wcs.get_pc()) @ m
-            out.wcs.crpix = crpix - np.linalg.solve(m, c0)
-            out.wcs.set()
+            out = replace(out, cd_deg=np.asarray(out.cd_deg) @ m, crpix=crpix - np.linalg.solve(m, c0))
     a, b = np.zeros((degree + 1, degree + 1)), np.zeros((degree + 1, degree + 1))
     for (p, r), (ca, cb) in zip(terms, coef):
         a[p, r], b[p, r] = ca, cb
-    out.sip = Sip(a, b, None, None, np.array(out.wcs.crpix, float))
-    for axis in range(2):
-        out.wcs.ctype[axis] = out.wcs.ctype[axis].split("-SIP")[0] + "-SIP"
-    return out
+    return replace(out, sip_a=a, sip_b=b)
 
 
 def _sip_terms(xy: np.ndarray, q: np.ndarray, crpix: np.ndarray, size, lowest: int, deg: int):
@@ -153,25 +225,63 @@ def _sip_terms(xy: np.ndarray, q: np.ndarray, crpix: np.ndarray, size, lowest: i
     return terms, coef * np.array([scale ** (p + r) for p, r in terms])[:, None]
 
 
-def wcs_header(wcs, extra: dict | None = None):
-    """A FITS header with the WCS (relax=True keeps SIP keywords) and provenance cards.
+# --------------------------------------------------------------------------- FITS header cards
+def fits_card(key: str, value, comment: str = "") -> str:
+    """One 80-character FITS card ``KEY = value / comment``, formatted as astropy.io.fits formats it
+    (fixed format: strings quoted from column 11, numbers and logicals right-justified to column 30,
+    floats in at most 20 characters)."""
+    if not (len(key) <= 8 and key == key.upper() and all(c.isalnum() or c in "-_" for c in key)):
+        raise ValueError(f"FITS keyword {key!r}: at most 8 characters, upper case, digits, '-' or '_'")
+    if isinstance(value, (bool, np.bool_)):
+        text = f"{'T' if value else 'F':>20}"
+    elif isinstance(value, (int, np.integer)):
+        text = f"{int(value):>20d}"
+    elif isinstance(value, (float, np.floating)):
+        if not np.isfinite(value):
+            raise ValueError(f"FITS card {key}: {value!r} is not a finite number")
+        text = f"{_fits_float(float(value)):>20}"
+    elif isinstance(value, str):
+        text = f"'{value.replace(chr(39), chr(39) * 2):8}'"
+        text = f"{text:20}"
+    else:
+        raise TypeError(f"FITS card {key}: value of type {type(value).__name__}")
+    card = f"{key:8}= {text}" + (f" / {comment}" if comment else "")
+    if len(text) > 70 or not card.isascii() or not card.isprintable():
+        raise ValueError(f"FITS card {key}: {value!r} is not printable ASCII of at most 68 characters")
+    return card[:80].ljust(80)
 
-    ``fit_wcs_from_points`` gives no inverse SIP polynomial, yet ``to_header``
-    writes ``AP_ORDER`` / ``BP_ORDER`` for it: an order without coefficients,
-    which some readers take as an identity inverse and others reject.  They
-    are dropped (readers invert the forward SIP themselves).
-    """
-    header = wcs.to_header(relax=True)
-    for axis in ("A", "B"):
-        for prefix in (axis, f"{axis}P"):
-            order = f"{prefix}_ORDER"
-            if order in header and not any(k.startswith(f"{prefix}_") and k != order and
-                                           k[len(prefix) + 1:len(prefix) + 2].isdigit() for k in header):
-                del header[order]
-    header["RADESYS"] = "ICRS"
-    for key, value in (extra or {}).items():
-        header[key] = value
-    return header
+
+def _fits_float(value: float) -> str:
+    """``repr`` of ``value`` with ``E`` and at most 20 characters (digits of the significand cut, as
+    astropy.io.fits does): ``1.0``, ``-3.6502936633906E-07``."""
+    text = repr(value).upper()
+    if "." not in text and "E" not in text:
+        text += ".0"  # a float stays a float for the reader
+    if len(text) > 20:
+        e = text.find("E")
+        text = text[:20] if e < 0 else text[:20 - (len(text) - e)] + text[e:]
+    return text
+
+
+def fits_header_bytes(cards) -> bytes:
+    """A FITS primary header without data (``SIMPLE``, ``BITPIX`` 8, ``NAXIS`` 0, then ``cards``,
+    ``(keyword, value[, comment])`` each, then ``END``), padded to whole 2880-byte blocks."""
+    lines = [fits_card("SIMPLE", True, "conforms to FITS standard"), fits_card("BITPIX", 8, "array data type"),
+             fits_card("NAXIS", 0, "number of array dimensions")]
+    seen = {"SIMPLE", "BITPIX", "NAXIS"}
+    for key, value, *comment in cards:
+        if key in seen:
+            raise ValueError(f"FITS keyword {key} twice in one header")
+        seen.add(key)
+        lines.append(fits_card(key, value, *comment))
+    text = "".join(lines) + "END".ljust(80)
+    return (text + " " * (-len(text) % 2880)).encode("ascii")
+
+
+def wcs_header_bytes(wcs: TanSipWcs, extra=()) -> bytes:
+    """The WCS file's bytes: a header-only FITS file with ``wcs``'s cards and then ``extra`` cards
+    (``(keyword, value[, comment])``: provenance, time cards)."""
+    return fits_header_bytes([*wcs.cards(), *extra])
 
 
 def time_cards(mid_utc: str, start_utc: str | None = None, exposure_s: float | None = None) -> list[tuple]:

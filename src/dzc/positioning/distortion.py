@@ -143,7 +143,7 @@ class DistortionFit:
                 f"{self.rms_before_px:.3f} -> {self.rms_after_px:.3f} px")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)  # private, never compared or shown: half the methods to make at import
 class _Stars:
     """The stars of the fit, flat: measured pixels, tangent places, frame of each, levelling rotation of each."""
 
@@ -168,7 +168,7 @@ def _level(stars: _Stars, coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.column_stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz]), ideal
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)  # private, never compared or shown: half the methods to make at import
 class _Projector:
     """Removes each frame's least-squares affine part (in ``XY``) from per-star arrays, all frames at once.
 
@@ -239,18 +239,52 @@ def _subset(stars: _Stars, use: np.ndarray) -> _Stars:
     return replace(stars, xy=stars.xy[use], XY=stars.XY[use], frame=stars.frame[use], rotation=stars.rotation[use])
 
 
-def _clip(stars: _Stars, config: DistortionConfig) -> np.ndarray:
-    """Stars kept after clipping on the full four-term fit (two rounds, robust per-axis scale)."""
+def _clip(stars: _Stars, config: DistortionConfig):
+    """Stars kept after clipping on the full four-term fit (two rounds, robust per-axis scale), and that fit on
+    them where the last round made it (None where the second round still changed the set)."""
     use = np.ones(len(stars.xy), bool)
     for _ in range(2):
-        _c, _cov, resid, _rss, _dof = _solve(stars, use, np.arange(4), config)
-        r2 = np.sum(resid**2, axis=1)
+        fit = _solve(stars, use, np.arange(4), config)
+        r2 = np.sum(fit[2]**2, axis=1)
         sig2 = float(np.median(r2[use])) / (2.0 * np.log(2.0))
         new = r2 <= config.clip_sigma**2 * max(sig2, 1e-8)
         if np.array_equal(new, use):
-            break
+            return use, fit  # the fit of the stars kept: fit_distortion's four-term fit, not made twice
         use = new
-    return use
+    return use, None
+
+
+#: :func:`_none_can_pass` asks the linear bound to stay below this fraction of ``min_significance``
+_BOUND_MARGIN = 0.9
+
+
+def _none_can_pass(rss0: float, rss: float, dof: int, config: DistortionConfig) -> bool:
+    """Whether no coefficient of any subset of the four terms can reach ``min_significance``: backward
+    elimination would drop them all, so its fits need not be made.
+
+    For linear least squares the z of term ``j`` in a set ``S`` is exactly
+    ``z^2 = (rss(S - j) - rss(S)) dof(S) / rss(S)``; for nested sets ``rss(S - j) <= rss0`` (no term) and
+    ``rss(S) >= rss`` (all four), and ``dof(S) <= dof + 3`` (one term), so every z of the elimination is at
+    most ``sqrt((rss0 - rss) (dof + 3) / rss)``. The fit is linear up to the undistortion's dependence on
+    the coefficients (relative ~``k r^2``, 1e-3 for a lens at a few pixels in the corners) and Gauss-Newton's
+    last step: :data:`_BOUND_MARGIN` leaves a hundredfold room for them.
+    """
+    if not rss > 0 or dof < 1:
+        return False
+    return max(rss0 - rss, 0.0) * (dof + 3) / rss < (_BOUND_MARGIN * config.min_significance) ** 2
+
+
+def _eliminate(stars: _Stars, use: np.ndarray, fit, config: DistortionConfig):
+    """Backward elimination from the four-term ``fit``: ``(terms left, coef, cov, rss, dof)`` of the last fit."""
+    coef, cov, _r, rss, dof = fit
+    terms = list(range(4))
+    while terms:
+        z = np.abs(coef[terms]) / np.sqrt(np.diag(cov))
+        if z.min() >= config.min_significance:
+            break
+        terms.pop(int(np.argmin(z)))
+        coef, cov, _r, rss, dof = _solve(stars, use, np.array(terms, int), config)
+    return terms, coef, cov, rss, dof
 
 
 def fit_distortion(XY: np.ndarray, xy_px: np.ndarray, keep: np.ndarray, tilts_arcsec, camera,
@@ -290,19 +324,17 @@ def fit_distortion(XY: np.ndarray, xy_px: np.ndarray, keep: np.ndarray, tilts_ar
     if len(frame) < config.min_stars or 2 * len(frame) - 6 * n_frames - 4 < 10:
         return DistortionFit(None, "none", reason=f"too few stars to fit it ({len(frame)} in {n_frames} frames)",
                              n_stars=len(frame), n_frames=n_frames)
-    use = _clip(stars, config)
+    use, full = _clip(stars, config)
     n_use = int(use.sum())
     _c0, _cv0, _r0, rss0, dof0 = _solve(stars, use, np.arange(0), config)
-    coef, cov, _r, rss, dof = _solve(stars, use, np.arange(4), config)
+    full = full if full is not None else _solve(stars, use, np.arange(4), config)
+    coef, cov, _r, rss, dof = full
     values = {n: float(coef[i]) for i, n in enumerate(NAMES)}
     sigmas = {n: float(np.sqrt(cov[i, i])) for i, n in enumerate(NAMES)}
-    terms = list(range(4))
-    while terms:
-        z = np.abs(coef[terms]) / np.sqrt(np.diag(cov))
-        if z.min() >= config.min_significance:
-            break
-        terms.pop(int(np.argmin(z)))
-        coef, cov, _r, rss, dof = _solve(stars, use, np.array(terms, int), config)
+    if _none_can_pass(rss0, rss, dof, config):
+        terms = []  # what the elimination would end with (and its rms_after is rms0 either way)
+    else:
+        terms, coef, cov, rss, dof = _eliminate(stars, use, full, config)
     rms0, rms1 = np.sqrt(rss0 / (2 * n_use)), np.sqrt(rss / (2 * n_use))
     common = dict(values=values, sigmas=sigmas, rms_before_px=float(rms0), n_stars=n_use, n_frames=n_frames)
     if not terms:

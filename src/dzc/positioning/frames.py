@@ -5,14 +5,13 @@ All frames of a cycle are handled at once on padded (frames, stars) arrays.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import erfa
 import numpy as np
 
 from ..astrometry import Corrections, Instant, Site, TimeError, astrom_for, instant_from_iso, propagate
-from ..camera import inclinometer_to_tilt, level_pixels
+from ..camera import inclinometer_to_tilt, level_pixels_frames
 from ..catalog import Catalog
 from ..identification.transform import AFFINE_PARAMS, affine_batch, residual_rms
 from ..units import ARCSEC, MAS
@@ -63,11 +62,16 @@ class PreparedFrames:
         nominal focal length would leave 1 % of each frame's tilt in its zenith.
         """
         out = self.xy_px.copy()
-        for k, tilt in enumerate(self.tilt_arcsec):
-            if tilt is not None:
-                n = int(self.valid[k].sum())
-                out[k, :n] = level_pixels(self.xy_px[k, :n], tilt[0] * ARCSEC, tilt[1] * ARCSEC,
-                                          focal_length_px, principal_px)
+        tilts = [(k, t[0] * ARCSEC, t[1] * ARCSEC) for k, t in enumerate(self.tilt_arcsec) if t is not None]
+        tilted = [(k, t1, t2) for k, t1, t2 in tilts if t1 != 0.0 or t2 != 0.0]  # a zero tilt: the pixels as they are
+        if tilted:  # all frames at once (a frame's stars are the first valid[k].sum() of its row)
+            rows = np.array([k for k, _t1, _t2 in tilted])
+            level = level_pixels_frames(self.xy_px[rows], [(t1, t2) for _k, t1, t2 in tilted], focal_length_px,
+                                      principal_px)
+            stars = np.arange(out.shape[1]) < self.valid[rows].sum(axis=1)[:, None]
+            sub = out[rows]
+            sub[stars] = level[stars]
+            out[rows] = sub
         return out
 
 
@@ -191,12 +195,23 @@ def _epoch_variance_px2(prep: PreparedFrames, focal_length_px: float) -> np.ndar
     return np.where(mixed[:, None] & unknown, (prep.epoch_sigma_rad * focal_length_px) ** 2, 0.0)
 
 
+def _row_nanmedian(a: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(a, axis=1)`` of a 2-D array (NaN for a row of NaNs), without the masked arrays numpy takes
+    for small arrays (~10 times slower): the same values, the mean of the two middle ones of an even count."""
+    n = np.count_nonzero(~np.isnan(a), axis=1)
+    if a.shape[1] == 0:
+        return np.full(len(a), np.nan)
+    s = np.sort(a, axis=1)  # NaNs last
+    h, rows = n // 2, np.arange(len(a))
+    low = s[rows, np.where(n % 2 == 1, h, np.maximum(h - 1, 0))]
+    high = s[rows, np.minimum(h, a.shape[1] - 1)]
+    return np.where(n > 0, (low + high) / 2.0, np.nan)
+
+
 def _robust_sigma2(r2: np.ndarray, use: np.ndarray) -> np.ndarray:
     """Per-axis residual variance of each frame on a robust scale, from the stars ``use`` (F, S)."""
     n = use.sum(axis=1)
-    with warnings.catch_warnings():  # a frame with no star kept: NaN, handled below
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(np.where(use, r2, np.nan), axis=1)
+    med = _row_nanmedian(np.where(use, r2, np.nan))  # a frame with no star kept: NaN, handled below
     # residuals of kept stars shrink by 1 - 3/n on average
     sig2 = np.nan_to_num(med) / _LN4 / np.clip(1.0 - 3.0 / np.maximum(n, 4), 0.25, 1.0)
     return np.maximum(sig2, _MIN_SIGMA_PX**2)

@@ -15,7 +15,6 @@ from .distortion import calibration_fit, fit_distortion, undistort_prepared
 from .frames import FrameFits, fit_frames, observed_tangent, prepare_frames
 from .geometry import enu_basis_itrs, tangent_to_latlon, wrap_deg
 from . import quality as Q
-from .diagnosis import prior_warnings
 from .quality import CycleDiagnostics
 from .results import FramePosition, OffsetEstimate, PositioningConfig, PositioningFailure, StationResult
 
@@ -350,7 +349,10 @@ def _assess(cycle, result, station: StationResult, cfit: CycleFit, diag: CycleDi
     parity = result.model.parity if getattr(result, "model", None) is not None else None
     warnings = list(warnings) + Q.station_gates(cycle, station, parity, limits)
     warnings += Q.model_gates(diag, limits, getattr(cycle, "tilt_mode", "inclinometer"))
-    warnings += prior_warnings(getattr(result, "prior", None), station)  # a prior that failed: site or clock
+    if getattr(result, "prior", None) is not None:  # a prior that failed: site or clock
+        from .diagnosis import prior_warnings  # (loaded only then: a cycle with a good prior does without it)
+
+        warnings += prior_warnings(result.prior, station)
     used = diag.used
     if used.any():  # the offset's part of the station sigma: the same frames with the offset known
         known = np.linalg.inv(np.linalg.inv(diag.C[used]).sum(axis=0)) * cfit.scale2
@@ -361,7 +363,7 @@ def _assess(cycle, result, station: StationResult, cfit: CycleFit, diag: CycleDi
     return replace(station, quality="suspect" if ordered else "ok", warnings=ordered)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False, repr=False)  # private, never compared or shown: half the methods to make at import
 class _Iteration:
     """Where the trial-station iteration ended: the last fit's ENU basis, the station, the counters."""
 

@@ -3,9 +3,10 @@
 Levels (``dzc solve --report LEVEL``):
 
 - ``none``: no report (``--no-report``);
-- ``summary``: report.html with every table, the station figure and the refit residuals of all
-  frames (``station.png``, ``residuals.png``), no per-frame figures;
-- ``full``: also each frame's detections (``frame_NN.png``) and common stars (``common_NN.png``).
+- ``summary`` (the default of ``dzc solve --out``): report.html with every table, the station figure
+  and the refit residuals of all frames (``station.png``, ``residuals.png``), no per-frame figures;
+- ``full`` (``dzc report DIR``): also each frame's detections (``frame_NN.png``) and common stars
+  (``common_NN.png``).
 
 Per-frame figures are drawn with one painter per figure type (:mod:`dzc.report.figures`), and
 with ``jobs`` > 1 in that many processes: forked (nothing is imported again), only from a
@@ -34,14 +35,14 @@ MIN_PARALLEL = 8
 
 def resolve_level(level, n_cycles: int = 1) -> str:
     """The report level: ``level`` if given (True means ``full``, False/None ``none``), else ``auto``:
-    ``full`` for one cycle, ``summary`` for several (each cycle's frames can be drawn later by
-    ``dzc report DIR``)."""
+    ``summary``, for one cycle (``n_cycles``) as for several, as ``dzc solve --out`` draws by default: the
+    per-frame figures are most of a report's cost and are drawn on demand (``full``, ``dzc report DIR``)."""
     if level is True:
         return "full"
     if level is False or level is None:
         return "none"
     if level == "auto":
-        return "full" if n_cycles <= 1 else "summary"
+        return "summary"
     if level not in LEVELS:
         raise ValueError(f"report level {level!r}: expected one of {', '.join(LEVELS)} or auto")
     return level

@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Ellipse
+from matplotlib.transforms import offset_copy
 
 from ._geometry import (DEFAULT_CAMERA, METHOD_COLORS, OTHER_COLOR, X_LABEL, Y_LABEL, camera_size,  # noqa: F401
                         common_arrays, frame_covariance, frame_stars, frame_title, marker_sizes, nice_number, num,
@@ -112,7 +114,9 @@ def plot_residuals(doc: dict, path, *, exaggeration: float | None = None, key_px
         anchor = fr.get("anchor")
         grid.ax.title.set_text(f"frame {fr.get('position', '?')} (anchor {anchor if anchor is not None else '—'}): "
                                f"n {len(u)}, rms {rms:.3f} px")
-        arts = [grid.ax.scatter(x, y, s=4, c="black", zorder=2), grid.ax.quiver(x, y, u, v, **quiver)]
+        # the dots as a marker line: the look of scatter(s=4) (2 pt, 1.5 pt edge) at a third of its cost
+        arts = [*grid.ax.plot(x, y, ls="none", marker="o", ms=2, mew=1.5, color="black", zorder=2, scalex=False,
+                              scaley=False), grid.ax.quiver(x, y, u, v, **quiver)]
         for a in arts + [grid.ax.title]:
             a.draw(renderer)
         for a in arts:
@@ -146,34 +150,24 @@ def _ellipse_en(cov_nn_ne: np.ndarray, k: float, **kw) -> Ellipse:
 def plot_station(doc: dict, path, *, k_sigma: float = 2.0, dpi: int = DPI) -> Path:
     """Per-frame zenith estimates as north/east offsets (arcsec) from the final station, with
     their ``k_sigma`` error ellipses, outliers marked, and the station's own ellipse.
-    Raises ValueError when the document has no usable station block."""
+    Raises ValueError when the document has no usable station block.
+
+    Drawn with few artists (one marker line per kind, ellipses added without data-limit updates, labels as
+    offset text, the title at a fixed place): the limits are set here, so matplotlib's autoscaling and
+    title placement would only cost time."""
     st = doc.get("station")
     if not isinstance(st, dict) or _num(st.get("lat_deg")) is None or _num(st.get("lon_deg")) is None:
         raise ValueError("the document has no station with lat_deg and lon_deg")
     pts = zenith_offsets_arcsec(st)
     fig = _figure(7.0, 6.2)
     ax = fig.add_axes([0.12, 0.1, 0.62, 0.8])
-    ext = [0.0]
-    for p in pts:
-        e, nn = p["east"], p["north"]
-        color = "tab:red" if p["outlier"] else "tab:blue"
-        if p["cov"] is not None:
-            ell = _ellipse_en(p["cov"], k_sigma, fill=False, edgecolor=color, lw=0.8,
-                              ls="--" if p["outlier"] else "-", alpha=0.7)
-            ell.set_center((e, nn))
-            ax.add_patch(ell)
-            r = k_sigma * math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(p["cov"])))))
-        else:
-            r = 0.0
-        ext.append(max(abs(e), abs(nn)) + r)
-        ax.plot(e, nn, "x" if p["outlier"] else "o", color=color, ms=7 if p["outlier"] else 4, mew=1.5)
-        ax.annotate(str(p["position"]), (e, nn), xytext=(4, 3), textcoords="offset points", fontsize=7, color=color)
+    ext = [0.0] + _frame_zeniths(ax, pts, k_sigma)
     sn, se = station_sigmas_arcsec(st)
     if sn is not None and se is not None:
-        ell = _ellipse_en(np.diag([sn * sn, se * se]), k_sigma, fill=False, edgecolor="black", lw=1.8, zorder=6)
-        ax.add_patch(ell)
+        ax.add_artist(_ellipse_en(np.diag([sn * sn, se * se]), k_sigma, fill=False, edgecolor="black", lw=1.8,
+                                  zorder=6))
         ext.append(k_sigma * max(sn, se))
-    ax.plot(0, 0, marker="*", color="black", ms=8, ls="none", zorder=5)
+    ax.plot(0, 0, marker="*", color="black", ms=8, ls="none", zorder=5, scalex=False, scaley=False)
     lim = 1.15 * max(ext) if max(ext) > 0 else 1.0
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
@@ -185,11 +179,37 @@ def plot_station(doc: dict, path, *, k_sigma: float = 2.0, dpi: int = DPI) -> Pa
     ax.tick_params(labelsize=7)
     n_out = sum(p["outlier"] for p in pts)
     ax.set_title(f"Zenith per frame around the station: {len(pts)} frames, {n_out} outlier{'' if n_out == 1 else 's'}; "
-                 f"{k_sigma:g}σ ellipses", fontsize=9)
-    ax.plot([], [], "o", color="tab:blue", ms=4, label="frame zenith")
-    ax.plot([], [], "x", color="tab:red", ms=7, mew=1.5, label="outlier (rejected)")
-    ax.plot([], [], "*", color="black", ms=8, label="station")
-    ax.plot([], [], color="black", lw=1.8, label=f"station {k_sigma:g}σ")
-    ax.plot([], [], color="tab:blue", lw=0.8, label=f"frame {k_sigma:g}σ")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
+                 f"{k_sigma:g}σ ellipses", fontsize=9, y=1.0)  # a fixed place: no search for overlapping labels
+    handles = [Line2D([], [], ls="none", marker="o", color="tab:blue", ms=4),
+               Line2D([], [], ls="none", marker="x", color="tab:red", ms=7, mew=1.5),
+               Line2D([], [], ls="none", marker="*", color="black", ms=8),
+               Line2D([], [], color="black", lw=1.8), Line2D([], [], color="tab:blue", lw=0.8)]
+    labels = ["frame zenith", "outlier (rejected)", "station", f"station {k_sigma:g}σ", f"frame {k_sigma:g}σ"]
+    ax.legend(handles, labels, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
     return _finish(fig, path, dpi)
+
+
+def _frame_zeniths(ax, pts: list[dict], k_sigma: float) -> list[float]:
+    """Each frame's zenith (a dot, a cross if an outlier), its ellipse and its position as a label; returns
+    how far each reaches from the station (arcsec), for the limits."""
+    ext = []
+    for outlier, color, style in ((False, "tab:blue", dict(marker="o", ms=4)),
+                                  (True, "tab:red", dict(marker="x", ms=7))):
+        sel = [p for p in pts if p["outlier"] == outlier]
+        if sel:  # one line of markers per kind, not one per frame
+            ax.plot([p["east"] for p in sel], [p["north"] for p in sel], ls="none", color=color, mew=1.5,
+                    scalex=False, scaley=False, **style)
+    label_shift = offset_copy(ax.transData, fig=ax.figure, x=4, y=3, units="points")
+    for p in pts:
+        e, nn = p["east"], p["north"]
+        color = "tab:red" if p["outlier"] else "tab:blue"
+        r = 0.0
+        if p["cov"] is not None:
+            ell = _ellipse_en(p["cov"], k_sigma, fill=False, edgecolor=color, lw=0.8,
+                              ls="--" if p["outlier"] else "-", alpha=0.7)
+            ell.set_center((e, nn))
+            ax.add_artist(ell)  # not add_patch: the limits are set by the caller
+            r = k_sigma * math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(p["cov"])))))
+        ext.append(max(abs(e), abs(nn)) + r)
+        ax.text(e, nn, str(p["position"]), transform=label_shift, fontsize=7, color=color, ha="left", va="baseline")
+    return ext
