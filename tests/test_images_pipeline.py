@@ -57,13 +57,22 @@ def test_identification_from_images_matches_true_star_lists(rendered):
     assert cloudy.status == "failed" and cloudy.reason
 
 
-def test_frames_detected_on_threads_equal_the_serial_loop(rendered, monkeypatch):
-    """Frames read and detected on several threads (each into its reused frame buffer) give what one
-    thread and a direct ``detect_stars`` on a fresh read give, bit for bit and in order."""
+@pytest.mark.parametrize("threads", ["1", "0"], ids=["threads", "forked-processes"])
+def test_frames_detected_in_parallel_equal_the_serial_loop(rendered, monkeypatch, threads):
+    """Frames read and detected on several threads or forked processes (each into its reused frame
+    buffer) give what one worker and a direct ``detect_stars`` on a fresh read give, bit for bit and
+    in order."""
     from dzc.detection import detect_stars
     from dzc.io.fits import read_fits_image
-    from dzc.io.load import WORKERS_ENV
+    from dzc.io.load import THREADS_ENV, WORKERS_ENV, _detection_pool
 
+    monkeypatch.setenv(THREADS_ENV, threads)
+    # a thread an earlier test left running would turn the fork off; this test is about the results
+    monkeypatch.setattr("dzc.io.load.threading.active_count", lambda: 1)
+    pool = _detection_pool(2)
+    kind = type(pool).__name__
+    pool.shutdown()
+    assert kind == ("ThreadPoolExecutor" if threads == "1" else "ProcessPoolExecutor")
     _sim, manifest = rendered
     runs = {}
     for workers in ("1", "3"):
@@ -72,9 +81,10 @@ def test_frames_detected_on_threads_equal_the_serial_loop(rendered, monkeypatch)
         assert stats["detect_workers"] == int(workers)
         runs[workers] = cycle.frames
     for one, many in zip(runs["1"], runs["3"], strict=True):
-        assert (one.position, one.failure) == (many.position, many.failure)
+        assert (one.position, one.failure, one.time_utc) == (many.position, many.failure, many.time_utc)
         np.testing.assert_array_equal(one.xy_px, many.xy_px, strict=True)
         np.testing.assert_array_equal(one.flux, many.flux, strict=True)
+        np.testing.assert_array_equal(one.xy_err_px, many.xy_err_px, strict=True)
     entries = {e.position: e for e in _m.frames}
     first = runs["3"][0]
     det = detect_stars(read_fits_image(entries[first.position].image_path).data).reliable()
