@@ -360,3 +360,76 @@ def test_a_start_fit_the_batch_finds_degenerate_is_made_by_fit_affine(monkeypatc
     for a, b in zip(fast.frames, slow.frames):
         assert np.array_equal(a.ids, b.ids) and list(a.methods) == list(b.methods)
         assert a.stats.get("fallback_reason") == b.stats.get("fallback_reason")
+
+
+def test_second_pass_with_the_first_pass_matches_keeps_its_fit(monkeypatch):
+    """Where the second eq. 7 pass finds the first pass's matches again (the usual case), the batch keeps
+    the first pass's fit instead of refitting: the solutions are refine_solution's, frame by frame."""
+    import dzc.cycle as cycle_module
+    import dzc.identification.batch as batch
+    from dzc.identification import IdentifyStats, RefineOptions, refine_solution
+
+    calls = []
+    monkeypatch.setattr(cycle_module, "refine_many", lambda *a: calls.append(a) or batch.refine_many(*a))
+    sim = simulate_cycle(CycleSpec(seed=1, lat_deg=-33.9, lon_deg=18.4, start_utc="2025-02-15T20:00:00",
+                                   tilt_max_arcsec=8.0, principal_offset_px=(30.0, -20.0),
+                                   collimation_arcsec=(60.0, 0.0), false_fraction=0.2, missing_fraction=0.1,
+                                   rotation_error_deg=0.1))
+    solve_cycle(cycle_input(sim), "common")
+    starts, dets, fields, shape, config, boxes, fluxes, errs = calls[0]
+    sigmas, matches = [], []
+    robust, unique = batch._robust_sigma, batch.SortedDetections.unique
+    monkeypatch.setattr(batch, "_robust_sigma", lambda *a: sigmas.append(1) or robust(*a))
+    monkeypatch.setattr(batch.SortedDetections, "unique", lambda *a, **k: matches.append(1) or unique(*a, **k))
+    many = batch.refine_many(starts, dets, fields, shape, config, boxes, fluxes, errs)
+    assert len(matches) == 3 and len(sigmas) == 1  # two passes and the verification matched, one fitted
+    for k, got in enumerate(many):
+        ref = refine_solution(starts[k], dets[k], fields[k], shape, config,
+                              RefineOptions(n_trials=1, recenter=False, box=boxes[k], det_err_px=errs[k]),
+                              stats=IdentifyStats(), det_flux=fluxes[k])
+        assert bool(got) == bool(ref)
+        for name in ("det_index", "field_index", "outlier_det_index", "outlier_field_index"):
+            assert np.array_equal(getattr(got, name), getattr(ref, name)), name
+        assert got.sigma_px == pytest.approx(ref.sigma_px, rel=1e-9)
+        assert np.allclose(got.transform.matrix, ref.transform.matrix, rtol=0, atol=1e-12)
+        assert np.allclose(got.residual_px, ref.residual_px, rtol=0, atol=1e-9 * PX)
+
+
+def test_fields_of_many_instants_equal_field_one_by_one():
+    """SkyPatch.fields (every frame's stars taken out at once) gives field's stars and places, bit for bit."""
+    from dzc.identification.field import sky_patch
+
+    sim = simulate_cycle(CycleSpec(seed=5, n_frames=6))
+    cat = load_catalog("hip2")
+    instants = [instant_from_iso(f.time_utc) for f in sim.frames]
+    patch = sky_patch(cat, sim.camera, instants, sim.manifest_site, mag_limit=sim.spec.mag_limit)
+    for radius in (None, 0.02):
+        for one, many in zip((patch.field(i, sim.camera, radius) for i in instants),
+                             patch.fields(instants, sim.camera, radius)):
+            assert len(one) == len(many) > 0
+            for name in ("catalog_index", "ids", "mag", "enu", "center_enu", "XY"):
+                assert np.array_equal(getattr(one, name), getattr(many, name)), name
+            assert one.focal_length_px == many.focal_length_px
+
+
+def test_row_pick_is_fancy_indexing_row_by_row():
+    from dzc.identification.batch import row_pick
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(5, 7))
+    index = rng.integers(0, 7, size=(5, 4))
+    assert np.array_equal(row_pick(a, index), a[np.arange(5)[:, None], index])
+    assert row_pick(np.zeros((0, 3)), np.zeros((0, 2), np.intp)).shape == (0, 2)
+
+
+def test_patch_propagation_is_propagate_bit_for_bit():
+    """sky_patch's space motion (erfa.ufunc.pmsafe's status read by dzc) is astrometry.propagate's, parallax-0
+    stars included."""
+    from dzc.astrometry import propagate
+    from dzc.identification.field import _propagated
+
+    cat = load_catalog("hip2")
+    stars = cat.stars[cat.cone(np.array([0.0, 0.6, 0.8]), 0.1)]
+    assert np.any(stars["parallax_mas"] <= 0)
+    for got, ref in zip(_propagated(stars, cat.epoch_jyear, 2025.7), propagate(stars, cat.epoch_jyear, 2025.7)):
+        assert np.array_equal(got, ref)

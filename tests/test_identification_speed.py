@@ -19,9 +19,11 @@ from dzc.catalog import load_catalog
 from dzc.cycle import CycleInput, FrameInput, _CycleSolver, solve_cycle
 from dzc.identification import TriangleIndex, build_triangles, fit_affine, fit_similarity
 from dzc.identification.field import sky_patch
-from dzc.identification.matching import distance_table, match_in_table, match_unique
+from dzc.identification.matching import (distance_table, match_in_pairs, match_in_table, match_unique, near_pairs,
+                                         pairs_moved)
 from dzc.identification.solve import CLUSTER_BRUTE_MAX, _cluster
 from dzc.identification.transform import (similarity_batch, similarity_from_params, similarity_parities_by_rows,
+                                          similarity_rows_passing_bound, similarity_rows_rms, similarity_rows_shared,
                                           solve_2x2)
 from dzc.identification.triangles import triangle_sides
 from dzc.positioning import position_cycle
@@ -158,6 +160,73 @@ def test_matching_on_a_distance_table_equals_match_unique(seed):
             want = match_unique(pred, det, radius)
             got = match_in_table(distance_table(pred, det), radius)
             assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
+@pytest.mark.parametrize("parity", (1, -1))
+def test_the_closed_form_bound_counts_every_set_the_rms_test_passes(parity):
+    """similarity_rows_passing_bound never undercounts: each set whose rms passes (near the limit
+    too) passes the bound."""
+    rng = np.random.default_rng(80 + parity)
+    k, eps = 3000, 3.0
+    XY = rng.uniform(-2000, 2000, (2, 3, k))
+    scale, turn = rng.uniform(0.9, 1.1, k), rng.uniform(0, 2 * np.pi, k)
+    c, s = scale * np.cos(turn), scale * np.sin(turn)
+    Y = parity * XY[1]
+    xy = np.stack([c * XY[0] - s * Y, s * XY[0] + c * Y]) + rng.uniform(-1000, 1000, (2, 1, k))
+    xy += rng.normal(0, 1, xy.shape) * rng.uniform(0, 2 * eps, k)  # from exact to well beyond the limit
+    shared = similarity_rows_shared(XY, xy)
+    rms = similarity_rows_rms(shared, parity)[2]
+    limit = np.sqrt(2.0) * eps
+    assert 0 < np.count_nonzero(rms <= limit) < k
+    for j in range(0, k, 7):  # set by set: a bound per set
+        one = similarity_rows_shared(XY[:, :, j:j + 1], xy[:, :, j:j + 1])
+        assert similarity_rows_passing_bound(one, parity, limit) >= int(rms[j] <= limit)
+    assert similarity_rows_passing_bound(shared, parity, limit) >= np.count_nonzero(rms <= limit)
+
+
+def test_both_ways_to_the_side_logarithms_agree(monkeypatch):
+    """Few points take the logarithms of the sorted sides, more those of the distances: the same numbers."""
+    import dzc.identification.triangles as triangles
+
+    rng = np.random.default_rng(70)
+    for n in (4, 9, 12, 16):
+        xy = rng.uniform(0, 4096, (n, 2))
+        xy[1] = xy[0] + (100.0, 0.0)  # a side below the range: some triangles left out
+        few = triangle_sides(xy, 200.0, 5000.0, logs=True)
+        monkeypatch.setattr(triangles, "FEW_POINTS_FOR_SIDE_LOGS", 0)
+        many = triangle_sides(xy, 200.0, 5000.0, logs=True)
+        monkeypatch.undo()
+        for name in ("sides", "triples", "opposite", "log_sides"):
+            assert np.array_equal(getattr(few, name), getattr(many, name))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_matching_on_near_pairs_equals_the_table(seed):
+    """The pairs a refinement keeps from its first table give that table's matches after the
+    predictions moved less than the margin (both sides of the brute-force limit, a subset of the
+    predictions, exact ties), and decline when they moved farther."""
+    rng = np.random.default_rng(90 + seed)
+    for n_pred, n_det in [(30, 40), (150, 60), (200, 120)]:
+        det = rng.uniform(0, 300, (n_det, 2))
+        pred0 = np.vstack([det[rng.integers(0, n_det, n_pred // 2)] + rng.normal(0, 2.0, (n_pred // 2, 2)),
+                           rng.uniform(0, 300, (n_pred - n_pred // 2, 2))])
+        pred0[:4], det[:4] = np.round(pred0[:4]), np.round(det[:4])  # equal distances
+        near = near_pairs(distance_table(pred0, det), pred0, 9.0)
+        inside = rng.random(n_pred) < 0.6
+        for move_px in (0.0, 0.3, 1.0):
+            pred = pred0 + rng.normal(0, move_px / 3, pred0.shape).clip(-move_px / 2, move_px / 2)
+            moved = pairs_moved(near, pred, det)
+            table = distance_table(pred, det)
+            for radius in (1.5, 4.5, 6.0):
+                assert radius <= moved.reach_px
+                want = match_in_table(table, radius)
+                got = match_in_pairs(moved, radius)
+                assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+                cand = inside.nonzero()[0]
+                want_a, want_b = match_in_table(table.take(cand, axis=0), radius)
+                got_a, got_b = match_in_pairs(moved, radius, inside)
+                assert np.array_equal(got_a, cand[want_a]) and np.array_equal(got_b, want_b)
+        assert pairs_moved(near, pred0 + 9.5, det) is None
 
 
 def test_two_by_two_solve_equals_numpys():

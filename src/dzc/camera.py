@@ -336,7 +336,8 @@ def level_pixels_many(xy_list: list[np.ndarray], tilts_rad: list[tuple[float, fl
     ry = r[:, 1, 0] * dx + r[:, 1, 1] * dy + r[:, 1, 2] * f
     rz = r[:, 2, 0] * dx + r[:, 2, 1] * dy + r[:, 2, 2] * f
     out = np.column_stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz])
-    return np.split(out, np.cumsum(counts)[:-1])
+    end = np.cumsum(counts).tolist()  # each frame's rows a view, as np.split gives them (slices: cheaper)
+    return [out[a:b] for a, b in zip([0] + end[:-1], end)]
 
 
 # --------------------------------------------------------------------------- distortion

@@ -354,19 +354,28 @@ def _detection_boxes(levels: dict, shape_px: tuple[int, int]) -> dict:
 
 
 def _totals(ordered: list[FrameResult], identify_ms: float) -> dict:
+    keys = ("triangles_built", "triangle_comparisons", "n_common", "n_new")
+    sums = dict.fromkeys(keys, 0)
+    stars = frames_identified = fallbacks = 0
+    focal = []
+    for r in ordered:  # one pass over the frames (np.count_nonzero: the count of (ids != 0).sum(), cheaper)
+        st = r.stats
+        for k in keys:
+            sums[k] += st.get(k, 0)
+        stars += np.count_nonzero(r.ids)
+        frames_identified += r.status == "identified"
+        fallbacks += "fallback_reason" in st
+        if "focal_length_px" in st:
+            focal.append(st["focal_length_px"])
     return {
         "identify_ms": identify_ms,
-        "triangles_built": int(sum(r.stats.get("triangles_built", 0) for r in ordered)),
-        "triangle_comparisons": int(sum(r.stats.get("triangle_comparisons", 0) for r in ordered)),
-        "n_common": int(sum(r.stats.get("n_common", 0) for r in ordered)),
-        "n_new": int(sum(r.stats.get("n_new", 0) for r in ordered)),
-        "n_identified_stars": int(sum(int((r.ids != 0).sum()) for r in ordered)),
-        "n_frames_identified": int(sum(r.status == "identified" for r in ordered)),
+        **{k: int(v) for k, v in sums.items()},
+        "n_identified_stars": int(stars),
+        "n_frames_identified": int(frames_identified),
         "n_frames": len(ordered),
-        "n_fallbacks": int(sum("fallback_reason" in r.stats for r in ordered)),
+        "n_fallbacks": int(fallbacks),
         # the cycle's fitted focal length: the median of its identified frames' (NaN: none)
-        "focal_length_px": float(np.median(focal)) if (focal := [r.stats["focal_length_px"] for r in ordered
-                                                                 if "focal_length_px" in r.stats]) else float("nan"),
+        "focal_length_px": float(np.median(focal)) if focal else float("nan"),
     }
 
 
@@ -412,6 +421,7 @@ class _CycleSolver:
         self.times_s = _elapsed_s(self.instants)
         self.narrow_rad = camera.half_diagonal_rad + np.deg2rad(NARROW_FIELD_MARGIN_DEG)
         self._fields: dict = {}
+        self._places: dict | None = None  # frame -> the patch's places at its instant (SkyPatch.places)
         self.results: dict[int, FrameResult] = {f.position: _empty_result(f, self.levels[f.position], f.failure)
                                                 for f in self.frames if f.failure is not None}
         self.frame_ms: dict[int, float] = {}
@@ -445,7 +455,10 @@ class _CycleSolver:
         todo = [p for p in positions if (p, narrow) not in self._fields]
         if not todo:
             return
-        fields = self.patch.fields([self.instants[p] for p in todo], self.camera, self._field_radius(narrow))
+        if self._places is None:  # every usable frame's catalog places at once, for this prefetch and the next
+            self._places = dict(zip(self.instants, self.patch.places(list(self.instants.values()))))
+        fields = self.patch.fields([self.instants[p] for p in todo], self.camera, self._field_radius(narrow),
+                                   np.stack([self._places[p] for p in todo]))
         self._fields.update({(p, narrow): fld for p, fld in zip(todo, fields)})
 
     def independent(self, frame: FrameInput, method: str, why: str | None = None) -> FrameResult:
@@ -595,7 +608,7 @@ class _CycleSolver:
         pos = [f.position for f in frames]
         anchors = [self.results[a] for a in self.anchors]
         src = [np.flatnonzero(r.ids) for r in anchors]
-        src_xy = [r.level_xy_px[i] for r, i in zip(anchors, src)]
+        src_xy = [r.level_xy_px.take(i, axis=0) for r, i in zip(anchors, src)]  # (take: rows, cheaper than [i])
         psi = np.array([psi_from_matrix(r.solution.transform.matrix, self.model.parity) for r in anchors])
         dt = np.array([self.times_s[p] for p in pos])[:, None] - np.array([self.times_s[a] for a in self.anchors])
         turn = np.array([f.rotation_deg for f in frames])[:, None] - np.array(
@@ -762,13 +775,14 @@ def _common_results(frames: list, dets: list, sols: list, starts: list) -> list[
     agree = ids[c_rows] == np.concatenate([p.src_ids for p in preds])[c_src]
     c_rows, c_src = c_rows[agree], c_src[agree]
     c_frame = np.repeat(np.arange(len(frames)), [len(pi) for pi in pis])[agree]
-    src_xy = np.concatenate([p.src_xy for p in preds]).reshape(-1, 2)[c_src]
-    pred_xy = np.concatenate([p.xy for p in preds]).reshape(-1, 2)[c_src]
+    # rows taken by ``take`` (on numpy 2.4 several times cheaper than fancy indexing of 2-D arrays)
+    src_xy = np.concatenate([p.src_xy for p in preds]).reshape(-1, 2).take(c_src, axis=0)
+    pred_xy = np.concatenate([p.xy for p in preds]).reshape(-1, 2).take(c_src, axis=0)
     methods[c_rows] = "common"
     row = np.full(len(ids), -1)
     row[rows] = np.arange(len(rows))
-    common_resid = res[row[c_rows]]  # measured minus the refitted frame transform
-    raw_resid = np.concatenate(dets).reshape(-1, 2)[c_rows] - pred_xy  # measured minus the reduction model
+    common_resid = res.take(row[c_rows], axis=0)  # measured minus the refitted frame transform
+    raw_resid = np.concatenate(dets).reshape(-1, 2).take(c_rows, axis=0) - pred_xy  # minus the reduction model
     c_local = c_rows - first[c_frame]
     n_c = np.bincount(c_frame, minlength=len(frames))
     c_end, d_end = np.cumsum(n_c).tolist(), np.cumsum(n_det).tolist()
@@ -842,8 +856,11 @@ def _common_star_fits(fields: list, dets: list, ids: list, det_index: list) -> t
     S = max(int(n_in.max()), 1)
     at = k * S + np.arange(len(k)) - np.repeat(np.cumsum(n_in) - n_in, n_in)  # each frame's pairs in their order
     XY, xy, mask = np.zeros((K, S, 2)), np.zeros((K, S, 2)), np.zeros((K, S), bool)
-    XY.reshape(-1, 2)[at] = np.concatenate([f.XY for f in fields])[rows]
-    xy.reshape(-1, 2)[at] = np.concatenate(dets)[det_rows]
+    # rows read by ``take`` and written coordinate by coordinate through flat views: 2-D fancy indexing
+    # costs ~10x more on numpy 2.4
+    src, dst = np.concatenate([f.XY for f in fields]).take(rows, axis=0), np.concatenate(dets).take(det_rows, axis=0)
+    flat_XY, flat_xy, at2 = XY.reshape(-1), xy.reshape(-1), 2 * at
+    flat_XY[at2], flat_XY[at2 + 1], flat_xy[at2], flat_xy[at2 + 1] = src[:, 0], src[:, 1], dst[:, 0], dst[:, 1]
     mask.reshape(-1)[at] = True
     return n_in.tolist(), fit_affine_many(XY, xy, mask)
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from .camera import rotation_about, rotations_about
 from .identification import fit_similarity, match_unique
-from .identification.batch import SortedDetections, slots
+from .identification.batch import SortedDetections, row_pick, slots
 from .identification.matching import _BRUTE_FORCE_PAIRS as BRUTE_FORCE_PAIRS
 from .identification.solve import detection_box
 from .units import DEG, EARTH_ROTATION_RAD_S
@@ -296,7 +296,7 @@ def common_stars_direct_many(preds: np.ndarray, dets: list[np.ndarray], boxes: l
     # match_unique's test (its brute-force path), predictions outside the box left out
     single, det_index = index.unique(px, py, frames[:, 0], tight, inside)
     half = 0.5 * common_radius_px
-    far = (np.abs(det_x[frames, det_index] - px) > half) | (np.abs(det_y[frames, det_index] - py) > half)
+    far = (np.abs(row_pick(det_x, det_index) - px) > half) | (np.abs(row_pick(det_y, det_index) - py) > half)
     n_far = np.count_nonzero(single & far, axis=1)
     enough = ((np.count_nonzero(single, axis=1) >= np.maximum(min_common, n_cand // 3)) & (n_cand >= min_common)
               & (n_det >= min_common) & (n_cand * n_det <= BRUTE_FORCE_PAIRS))  # larger: the k-d tree path decides
@@ -319,9 +319,8 @@ def _refit_many(where, preds, inside, single, det_index, common_radius_px: float
     det_y, frames, tight)``: the batch's sorted detections, these frames' detections (R, N each), their
     rows in the batch and eq. 25's radius. Coordinates one array each: every operation runs along rows."""
     index, det_x, det_y, frames, tight = where
-    rows = np.arange(len(frames))[:, None]
     X, Y = preds[..., 0], preds[..., 1]
-    x, y = det_x[rows, det_index], det_y[rows, det_index]
+    x, y = row_pick(det_x, det_index), row_pick(det_y, det_index)
     n = single.sum(axis=1)
     mX, mY = np.where(single, X, 0.0).sum(axis=1) / n, np.where(single, Y, 0.0).sum(axis=1) / n
     mx, my = np.where(single, x, 0.0).sum(axis=1) / n, np.where(single, y, 0.0).sum(axis=1) / n
@@ -335,8 +334,8 @@ def _refit_many(where, preds, inside, single, det_index, common_radius_px: float
     rx = X * a[:, None] - Y * b[:, None] + tx[:, None]
     ry = X * b[:, None] + Y * a[:, None] + ty[:, None]
     one, di = index.unique(rx, ry, frames, tight, inside)
-    ok = one & (np.abs(det_x[rows, di] - rx) <= common_radius_px) \
-        & (np.abs(det_y[rows, di] - ry) <= common_radius_px)
+    ok = one & (np.abs(row_pick(det_x, di) - rx) <= common_radius_px) \
+        & (np.abs(row_pick(det_y, di) - ry) <= common_radius_px)
     good = (ok.sum(axis=1) >= min_common) & (denom > 0)
     out: list = [None] * len(ok)
     for k, found in zip(np.flatnonzero(good).tolist(), _per_row(ok[good], di[good])):
@@ -347,7 +346,7 @@ def _refit_many(where, preds, inside, single, det_index, common_radius_px: float
 def _per_row(mask: np.ndarray, det_index: np.ndarray) -> list:
     """Per row of ``mask`` (R, P): ``(pred_index, det_index)`` of its True entries, all rows taken out at once."""
     rows, pi = np.nonzero(mask)
-    di = det_index[rows, pi]
+    di = det_index.reshape(-1).take(rows * mask.shape[1] + pi)  # (flat: cheaper than [rows, pi])
     end = np.cumsum(mask.sum(axis=1)).tolist()
     return [(pi[a:b], di[a:b]) for a, b in zip([0] + end[:-1], end)]
 

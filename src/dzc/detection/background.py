@@ -7,12 +7,16 @@ The statistics are computed on the 2x2-binned image (sum of four pixels, see
 :func:`bin2x2`): binned pixel ``(u, v)`` covers full-resolution pixels
 ``x = 2u, 2u+1`` and ``y = 2v, 2v+1``, so its centre is at full-resolution
 ``(2u + 0.5, 2v + 0.5)``.  The binned image is cut into boxes of about
-``box_px`` full-resolution pixels; in each box a subsample of ~1000 binned
-pixels is sorted once and the median and IQR-based sigma are iterated with
-3-sigma clipping (stars and hot pixels fall in the upper tail): the median is
-the background.  The noise is the clipped IQR sigma of ~1000 differences of
+``box_px`` full-resolution pixels; in each box a subsample of ~256 sums of 2x2
+binned pixels (a quarter of the box's pixels, as precise as ~1000 single ones;
+boxes of fewer than 64 x 64 binned pixels: every binned pixel, or every
+``step``-th) is sorted once and the median and IQR-based sigma are iterated
+with 3-sigma clipping (stars and hot pixels fall in the upper tail): the median
+is the background.  The noise is the IQR sigma of ~1000 differences of
 horizontally adjacent binned pixels divided by sqrt(2), so a sky gradient
-inside a box does not inflate it.  Empty or
+inside a box does not inflate it; the differences being symmetric about 0,
+half their IQR is taken as the median of their absolute values (one
+``np.partition``, as precise).  Empty or
 invalid boxes are filled from their nearest valid neighbour, the mesh is
 median-filtered over 3x3 boxes (so a bright star cannot bias a box; the
 border is padded by point reflection so a sloping sky stays unbiased) and
@@ -27,7 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BackgroundMesh", "FullResolutionGrid", "bilinear_map", "bin2x2", "bin2x2_checked", "estimate_background",
+from .scratch import scratch
+
+__all__ = ["BackgroundMesh", "BilinearRows", "FullResolutionGrid", "bilinear_map", "bin2x2", "bin2x2_checked", "estimate_background",
            "interpolation_matrix"]
 
 _IQR_TO_SIGMA = 1.0 / 1.3489795
@@ -111,12 +117,64 @@ def bilinear_map(mesh: np.ndarray, coord_v: np.ndarray, centres_v: np.ndarray, c
     For maps of the whole frame the products would be large enough for BLAS to spread them over
     threads, which costs more than it saves (and competes with the frames detected in parallel).
     """
-    iy, fy = _interpolation_weights(coord_v, centres_v)
-    ix, fx = _interpolation_weights(coord_u, centres_u)
-    m = np.asarray(mesh, dtype=float)
-    iy1, ix1 = np.minimum(iy + 1, m.shape[0] - 1), np.minimum(ix + 1, m.shape[1] - 1)
-    rows = m[iy] * (1.0 - fy)[:, None] + m[iy1] * fy[:, None]
-    return rows[:, ix] * (1.0 - fx) + rows[:, ix1] * fx
+    rows = BilinearRows.of(mesh, coord_v, centres_v, coord_u, centres_u)
+    return rows.slab(0, rows.rows.shape[0])
+
+
+@dataclass(frozen=True)
+class BilinearRows:
+    """:func:`bilinear_map` made by slabs of its rows (``slab(v0, v1)`` is ``bilinear_map(...)[v0:v1]``,
+    the same float64 operations): a map as large as the frame is never held (nor its page faults paid).
+
+    Attributes
+    ----------
+    rows : numpy.ndarray
+        (len(coord_v), nx) the mesh interpolated along the first axis.
+    ix, ix1, w0, w1 : numpy.ndarray
+        The two mesh columns of each ``coord_u`` and their weights.
+    """
+
+    rows: np.ndarray
+    ix: _Columns
+    ix1: _Columns
+    w0: np.ndarray
+    w1: np.ndarray
+
+    @classmethod
+    def of(cls, mesh, coord_v, centres_v, coord_u, centres_u) -> BilinearRows:
+        iy, fy = _interpolation_weights(coord_v, centres_v)
+        ix, fx = _interpolation_weights(coord_u, centres_u)
+        m = np.asarray(mesh, dtype=float)
+        iy1, ix1 = np.minimum(iy + 1, m.shape[0] - 1), np.minimum(ix + 1, m.shape[1] - 1)
+        rows = m[iy] * (1.0 - fy)[:, None] + m[iy1] * fy[:, None]
+        return cls(rows, _Columns.of(ix), _Columns.of(ix1), 1.0 - fx, fx)
+
+    def slab(self, v0: int, v1: int) -> np.ndarray:
+        """Rows ``v0:v1`` of the map (float64)."""
+        r = self.rows[v0:v1]
+        return self.ix.gather(r) * self.w0 + self.ix1.gather(r) * self.w1
+
+
+@dataclass(frozen=True)
+class _Columns:
+    """Column indices ``idx`` to gather (``r[:, idx]``); when they do not decrease (the columns of
+    increasing coordinates) as a ``np.repeat`` of the columns ``first:first + len(counts)``, ~2x
+    faster than the fancy gather."""
+
+    idx: np.ndarray
+    first: int
+    counts: np.ndarray | None
+
+    @classmethod
+    def of(cls, idx: np.ndarray) -> _Columns:
+        if idx.size == 0 or np.any(idx[1:] < idx[:-1]):
+            return cls(idx, 0, None)
+        return cls(idx, int(idx[0]), np.bincount(idx - idx[0]))
+
+    def gather(self, r: np.ndarray) -> np.ndarray:
+        if self.counts is None:
+            return r[:, self.idx]
+        return np.repeat(r[:, self.first : self.first + self.counts.size], self.counts, axis=1)
 
 
 @dataclass(frozen=True)
@@ -283,21 +341,28 @@ def _clipped_stats(samples: np.ndarray, n_iter: int = 5, clip_sigma: float = 3.0
     return med, sig
 
 
-def _diff_sigma(diffs: np.ndarray) -> np.ndarray:
+def _diff_sigma(diffs: np.ndarray, signed=None) -> np.ndarray:
     """Per-row noise from pixel differences: IQR sigma / sqrt(2) (no clipping needed:
-    the differences are centred on 0 and stars are a small tail on both sides)."""
+    the differences are centred on 0 and stars are a small tail on both sides).  ``signed``: where
+    given, ``diffs`` is the caller's to overwrite (no copy), and ``signed()`` makes them again for
+    the rare rows of zero IQR."""
     if not np.isfinite(diffs).all():
         _, sig = _clipped_stats(diffs)
         return sig / np.sqrt(2.0)
     n = diffs.shape[1]
     if n < _MIN_SAMPLES:
         return np.full(diffs.shape[0], np.nan)
-    k1, k3 = n // 4, (3 * n) // 4
-    srt = np.sort(diffs, axis=1)  # SIMD sort: faster than np.partition for this
-    sig = (srt[:, k3] - srt[:, k1]).astype(float) * _IQR_TO_SIGMA / np.sqrt(2.0)
+    # the differences are symmetric about 0: half their IQR is the median of |d|, which is as precise
+    # (the same asymptotic variance) and one quantile: a partition, ~4x faster than the sort of both
+    k = n // 2
+    a = np.abs(diffs, out=diffs) if signed is not None else np.abs(diffs)
+    a.partition(k, axis=1)  # in place: np.partition would copy the 4 MB of a 4096 x 4096 frame's
+    med_abs = a[:, k]
+    sig = med_abs.astype(float) * (2.0 * _IQR_TO_SIGMA / np.sqrt(2.0))
     zero = sig <= 0
     if zero.any():  # quantised, nearly noise-free data
-        sig[zero] = diffs[zero].astype(float).std(axis=1) / np.sqrt(2.0)
+        again = diffs if signed is None else signed()
+        sig[zero] = again[zero].astype(float).std(axis=1) / np.sqrt(2.0)
     return sig
 
 
@@ -349,6 +414,31 @@ def _fill_nearest(mesh: np.ndarray) -> np.ndarray:
     return mesh[tuple(idx)]
 
 
+def _level_samples(view: np.ndarray, step: int) -> tuple[np.ndarray, float]:
+    """(boxes, samples) of the level statistics of ``view`` (ny, bh, nx, bw) and the binned pixels'
+    share of a sample (1 or 0.25): every ``step``-th binned pixel of the box along each axis, or,
+    where ``step`` >= 2 (and the image is float32), the 2x2 sums of binned pixels starting every
+    ``2 * step``-th pixel.
+
+    The sums give a quarter of the samples (~256 a box: a quarter of the sort) with half the noise
+    each, so the median is as precise, and a star's light is clipped at half the noise.
+    """
+    ny, bh, nx, bw = view.shape
+    if step < 2 or view.dtype != np.float32:
+        return view[:, ::step, :, ::step].transpose(0, 2, 1, 3).reshape(ny * nx, -1), 1.0
+    s2 = 2 * step
+    kh, kw = (bh - 2) // s2 + 1, (bw - 2) // s2 + 1  # sums per box along each axis (each pair inside the box)
+    out = scratch("background_level", (ny, nx, kh, kw))  # summed straight into the (box, sample) layout
+
+    def part(r: int, c: int) -> np.ndarray:
+        return view[:, r : (kh - 1) * s2 + r + 1 : s2, :, c : (kw - 1) * s2 + c + 1 : s2].transpose(0, 2, 1, 3)
+
+    np.add(part(0, 0), part(0, 1), out=out)
+    out += part(1, 0)
+    out += part(1, 1)
+    return out.reshape(ny * nx, -1), 0.25
+
+
 def estimate_background(binned: np.ndarray, box_px: int = 128, filter_size: int = 3) -> BackgroundMesh:
     """Background and noise mesh of a 2x2-binned image.
 
@@ -379,16 +469,22 @@ def estimate_background(binned: np.ndarray, box_px: int = 128, filter_size: int 
     bh, bw = hb // ny, wb // nx
     step = max(1, int(np.sqrt(bh * bw / 1024.0)))
     view = binned[: ny * bh, : nx * bw].reshape(ny, bh, nx, bw)
-    samples = view[:, ::step, :, ::step].transpose(0, 2, 1, 3).reshape(ny * nx, -1)
+    samples, per_sample = _level_samples(view, step)
     med, _ = _clipped_stats(samples)
+    med = med * per_sample
     # noise from differences of horizontally adjacent pixels: blind to gradients
     if bw >= 2:
         last = bw - 1 - (bw - 1) % step if bw - 1 >= step else bw - 1
         left = view[:, ::step, :, 0:last:step].transpose(0, 2, 1, 3)
         right = view[:, ::step, :, 1 : last + 1 : step].transpose(0, 2, 1, 3)
         # subtracted straight into the (box, sample) layout: one pass, no intermediate array
-        diffs = np.subtract(left, right, out=np.empty(left.shape, dtype=np.result_type(left, right))).reshape(ny * nx, -1)
-        sig = _diff_sigma(diffs)
+        def signed():
+            dtype = np.result_type(left, right)
+            # a reused buffer: a fresh one of several MB costs more in page faults than the pass (.scratch)
+            buf = scratch("background_diffs", left.shape) if dtype == np.float32 else np.empty(left.shape, dtype)
+            return np.subtract(left, right, out=buf).reshape(ny * nx, -1)
+
+        sig = _diff_sigma(signed(), signed)
     else:
         _, sig = _clipped_stats(samples)
     if not np.isfinite(med).any():

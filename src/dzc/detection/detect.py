@@ -240,11 +240,12 @@ def _segment(img, binned_above, mesh, threshold_sigma, saturation_adu, psf_sigma
     regions = label_regions(binned, mesh, threshold_sigma, max_regions=_MAX_REGIONS, above=above)
     grid = mesh.full_resolution(*img.shape)
     # the brightest pixel of each region is enough to measure the PSF; peaks are searched once it is known
-    psf = measure_psf(img, grid, find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=1)),
-                      saturation_adu, psf_sigma_px)
+    brightest = find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=1))
+    psf = measure_psf(img, grid, brightest, saturation_adu, psf_sigma_px)
     max_peaks = _MAX_PEAKS_PER_REGION if deblend else 1
     if not psf.elongated:
-        return grid, psf, find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=max_peaks))
+        return grid, psf, find_candidates(img, regions, grid, threshold_sigma, PeakSearch(max_peaks_per_region=max_peaks),
+                                          brightest)
     # a trail: its matched filter starts from the smoothed frame (smoothed again: only the round
     # PSF's regions, the usual case, are found without keeping it)
     regions = trail_regions(smooth121(binned, normalise=False, work=scratch), mesh, psf, threshold_sigma,

@@ -215,7 +215,7 @@ class _Batch:
     init_f: np.ndarray  # (B, K)
     init_xy: np.ndarray  # (B, K, 2)
     noise: np.ndarray  # (B,) pixel noise
-    bkg_med: np.ndarray  # (B,) median background
+    bkg_med: np.ndarray  # (B,) median background (of the stamps holding a saturated peak; 0 elsewhere)
     mem: np.ndarray  # (B, K) candidate index of each star
 
 
@@ -264,7 +264,8 @@ def _cut_stamps(ctx: FitContext, seeds: _Seeds, shape: tuple[int, int, int], sta
         bt.badpix[b, : sh[0], : sh[1]] = ~good & ~(raw >= sat_level)
         bt.origin[b] = (x0, y0)
         bt.noise[b] = sig_pix
-        bt.bkg_med[b] = float(np.median(bk))
+        if seeds.sat_peak[members].any():  # read only for saturated cores (_store_saturated_cores)
+            bt.bkg_med[b] = float(np.median(bk))
         bt.mem[b] = members
         for j, i in enumerate(members):
             bt.init_xy[b, j], bt.init_f[b, j] = _initial_guess(ctx, seeds, i, (x0, y0), bk, d, good, sig_pix)

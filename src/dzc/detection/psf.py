@@ -126,10 +126,38 @@ class PsfModel:
 
 
 def _eig_clip(c: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Symmetric (..., 2, 2) matrices with eigenvalues clipped to [lo, hi]."""
-    w, v = np.linalg.eigh(c)
-    w = np.clip(np.nan_to_num(w, nan=lo), lo, hi)
-    return np.einsum("...ij,...j,...kj->...ik", v, w, v)
+    """Symmetric (..., 2, 2) matrices with eigenvalues clipped to [lo, hi] (a NaN eigenvalue as ``lo``).
+
+    In closed form (``np.linalg.eigh`` per batch of 2x2 matrices costs mostly its call): with the
+    eigenvalues ``w1 >= w2`` and their clipped ``v1, v2``, the result is ``k C + (v2 - k w2) I`` with
+    ``k = (v1 - v2) / (w1 - w2)``, the same projectors; ``k`` lies in [0, 1] (the clip is monotone and
+    shrinks differences), so near-equal eigenvalues are stable, and ``C = w I`` when they are equal.
+    The lower off-diagonal element is used, as ``eigh`` does.
+    """
+    a, b, d = c[..., 0, 0], c[..., 1, 0], c[..., 1, 1]
+    half_tr = 0.5 * (a + d)
+    disc = np.hypot(0.5 * (a - d), b)
+    w1, w2 = half_tr + disc, half_tr - disc
+    v1 = np.fmin(np.fmax(w1, lo), hi)  # fmax: a NaN eigenvalue becomes lo
+    v2 = np.fmin(np.fmax(w2, lo), hi)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(disc > 0, (v1 - v2) / (2.0 * disc), 1.0)
+    shift = v2 - k * w2
+    out = np.empty(np.broadcast_shapes(c.shape), dtype=np.result_type(c, float))
+    out[..., 0, 0] = k * a + shift
+    out[..., 1, 1] = k * d + shift
+    out[..., 0, 1] = out[..., 1, 0] = k * b
+    return out
+
+
+def _inv2(m: np.ndarray) -> np.ndarray:
+    """Inverse of (..., 2, 2) matrices in closed form (those of :func:`adaptive_moments` are clipped
+    positive definite)."""
+    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty(m.shape, dtype=np.result_type(m, float))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
 
 
 def adaptive_moments(
@@ -157,32 +185,82 @@ def adaptive_moments(
     dg = np.where(good, d, 0.0)
     lim = (0.25 * min(h, w)) ** 2
     for _ in range(n_iter):
-        wgt, wc, s0, xy = _windowed(dg, xs, ys, xy, m)
+        wc, s0, xy = _windowed_cropped(dg, xs, ys, xy, m)
         with np.errstate(invalid="ignore", divide="ignore"):
-            prec = np.linalg.inv(_eig_clip(wc, _MIN_EIG_PX2 * 0.5, lim)) - np.linalg.inv(m)
-            c = np.linalg.inv(_eig_clip(prec, 1.0 / lim, 1.0 / (_MIN_EIG_PX2 * 0.5)))
+            prec = _inv2(_eig_clip(wc, _MIN_EIG_PX2 * 0.5, lim)) - _inv2(m)
+            c = _inv2(_eig_clip(prec, 1.0 / lim, 1.0 / (_MIN_EIG_PX2 * 0.5)))
         c = _eig_clip(c, _MIN_EIG_PX2, lim)
         # a window narrower than ~1 px sees only the peak pixel: keep it at least that wide
         m = _eig_clip(c, MIN_WINDOW_PX2, lim)
     return xy, c, s0
 
 
+#: Window exponents are clipped at this (:func:`_windowed`): beyond it a pixel's weight is a constant 1e-11.
+_MAX_WINDOW_Q = 50.0
+
+
+def _window_boxes(xs, ys, xy, m) -> np.ndarray:
+    """(B, 4) rows y0, y1 and columns x0, x1 of each stamp (pixel coordinates ``xs`` (B, W), ``ys``
+    (B, H)) that hold its star's window out to the clip of the exponent (``sqrt(_MAX_WINDOW_Q)``
+    window sigmas along the major axis); the whole stamp where the window is not finite."""
+    h, w = ys.shape[1], xs.shape[1]
+    a, b, d = m[:, 0, 0], m[:, 1, 0], m[:, 1, 1]
+    with np.errstate(invalid="ignore"):
+        r = np.sqrt(_MAX_WINDOW_Q * (0.5 * (a + d) + np.hypot(0.5 * (a - d), b)))  # the major axis
+    fx, fy = xy[:, 0] - xs[:, 0], xy[:, 1] - ys[:, 0]  # the centres in stamp pixels
+    ok = np.isfinite(r) & np.isfinite(fx) & np.isfinite(fy)
+    r, fx, fy = np.where(ok, r, 0.0), np.where(ok, fx, 0.0), np.where(ok, fy, 0.0)
+    box = np.column_stack([np.floor(fy - r), np.ceil(fy + r) + 1, np.floor(fx - r), np.ceil(fx + r) + 1])
+    box = np.clip(box, 0, [[h - 1, h, w - 1, w]]).astype(np.int64)
+    box[~ok] = (0, h, 0, w)
+    return box
+
+
+def _windowed_cropped(dg, xs, ys, xy, m):
+    """:func:`_windowed`'s ``(wc, s0, new xy)`` on the part of the stamps that the windows reach
+    (:func:`_window_boxes`): the pixels beyond, weighted by exp(-25) ~ 1e-11, change the moments by
+    less than that fraction, and a stamp sized for a trail is ~3 times a round star's window.  The
+    stars go in two groups (the three quarters with the smallest windows, the rest) so that one
+    broad window does not widen the crop of all."""
+    box = _window_boxes(xs, ys, xy, m)
+    area = (box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2])
+    small = area <= np.sort(area)[(3 * (len(area) - 1)) // 4] if len(area) else np.zeros(0, dtype=bool)
+    wc, s0, new = np.empty_like(m), np.empty(len(xy)), np.empty_like(xy)
+    for group in (np.flatnonzero(small), np.flatnonzero(~small)):
+        if group.size == 0:
+            continue
+        b = box[group]
+        sy, sx = slice(b[:, 0].min(), b[:, 1].max()), slice(b[:, 2].min(), b[:, 3].max())
+        _, wc[group], s0[group], new[group] = _windowed(dg[group, sy, sx], xs[group, sx], ys[group, sy], xy[group],
+                                                        m[group])
+    return wc, s0, new
+
+
 def _windowed(dg, xs, ys, xy, m):
     """One windowed-moment step: window of covariance m at xy; returns new centroid and moments."""
-    inv = np.linalg.inv(m)
+    inv = _inv2(m)
     dx = xs - xy[:, 0:1]
     dy = ys - xy[:, 1:2]
-    q = inv[:, 0, 0, None, None] * dx[:, None, :] ** 2 + 2 * inv[:, 0, 1, None, None] * dx[:, None, :] * dy[:, :, None]
-    q = q + inv[:, 1, 1, None, None] * dy[:, :, None] ** 2
-    wgt = np.exp(-0.5 * np.minimum(q, 50.0)) * dg
+    # the exponent -q/2 from its (B, 1, W) and (B, H, 1) parts (the factor 1/2 is exact in binary), so
+    # only three operations run over the (B, H, W) stamps before the clip
+    qx = (-0.5 * inv[:, 0, 0, None] * dx**2)[:, None, :]
+    qxy = (-inv[:, 0, 1, None] * dx)[:, None, :]
+    qy = (-0.5 * inv[:, 1, 1, None] * dy**2)[:, :, None]
+    e = qxy * dy[:, :, None]
+    e += qx
+    e += qy
+    wgt = np.exp(np.maximum(e, -0.5 * _MAX_WINDOW_Q, out=e), out=e)
+    wgt *= dg
+    # the moments from the window's row and column sums (two passes over the stamps, not five)
+    col, row = wgt.sum(axis=1), wgt.sum(axis=2)
     with np.errstate(invalid="ignore", divide="ignore"):
-        s0 = wgt.sum(axis=(1, 2))
-        mx = np.einsum("bhw,bw->b", wgt, dx) / s0
-        my = np.einsum("bhw,bh->b", wgt, dy) / s0
+        s0 = col.sum(axis=1)
+        mx = (col * dx).sum(axis=1) / s0
+        my = (row * dy).sum(axis=1) / s0
         ex, ey = dx - mx[:, None], dy - my[:, None]
-        cxx = np.einsum("bhw,bw->b", wgt, ex * ex) / s0
-        cyy = np.einsum("bhw,bh->b", wgt, ey * ey) / s0
-        cxy = np.einsum("bhw,bh,bw->b", wgt, ey, ex) / s0
+        cxx = (col * ex * ex).sum(axis=1) / s0
+        cyy = (row * ey * ey).sum(axis=1) / s0
+        cxy = ((wgt @ ex[:, :, None])[:, :, 0] * ey).sum(axis=1) / s0
     wc = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
     new = xy + np.column_stack([mx, my])
     ok = np.isfinite(new).all(axis=1) & (s0 > 0)
@@ -252,6 +330,14 @@ def _agree(major, minor, theta, i) -> np.ndarray:
         round_i | (dtheta < MAX_ANGLE_OFF_RAD))
 
 
+def _agree_matrix(major, minor, theta) -> np.ndarray:
+    """``[_agree(major, minor, theta, i) for i in ...]`` as one (N, N) array (the same operations)."""
+    dtheta = np.abs(np.angle(np.exp(2j * (theta[None, :] - theta[:, None])))) / 2.0
+    round_i = (major / np.maximum(minor, 1e-6) < ELONGATED_RATIO)[:, None]
+    return ((np.abs(major[None, :] / major[:, None] - 1.0) < CONSENSUS_TOL)
+            & (np.abs(minor[None, :] / minor[:, None] - 1.0) < CONSENSUS_TOL) & (round_i | (dtheta < MAX_ANGLE_OFF_RAD)))
+
+
 def _consensus(cov: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     """Median PSF covariance of the largest group of agreeing star-like moments, and that group.
 
@@ -264,7 +350,7 @@ def _consensus(cov: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     keep = np.zeros(len(cov), dtype=bool)
     if star.size < MIN_PSF_STARS:
         return None, keep
-    votes = [int(_agree(major[star], minor[star], theta[star], k).sum()) for k in range(star.size)]
+    votes = _agree_matrix(major[star], minor[star], theta[star]).sum(axis=1)
     best = int(np.argmax(votes))  # first of the most agreed: the brightest (candidates come brightest first)
     keep[star[_agree(major[star], minor[star], theta[star], best)]] = True
     med = np.median(cov[keep], axis=0)

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .background import BackgroundMesh, FullResolutionGrid, bilinear_map
+from .background import BackgroundMesh, BilinearRows, FullResolutionGrid, bilinear_map
+from .scratch import scratch
 
 __all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "PeakSearch", "Region", "find_candidates", "label_regions", "smooth121", "trail_filter",
            "trail_noise_factor", "trail_regions"]
@@ -41,8 +42,10 @@ THRESHOLD_BLOCK = 4
 _SMALL_AREA = 9
 
 
-#: Rows smoothed per block in :func:`smooth121` (a block's pair sums stay in the CPU cache).
-_SMOOTH_BLOCK_ROWS = 32
+#: Rows smoothed per block in :func:`smooth121` (a block's pair sums stay near the CPU, in L2/L3; 64
+#: rows of a 2048-wide binned frame: ~11.4 ms against 13.5 ms for 32 rows and 12.9 ms for 96, the
+#: numpy calls per block weighing against the cache).
+_SMOOTH_BLOCK_ROWS = 64
 
 
 def smooth121(a: np.ndarray, normalise: bool = True, work=None, on_block=None) -> np.ndarray:
@@ -247,8 +250,9 @@ def smooth_and_threshold(binned: np.ndarray, mesh: BackgroundMesh, threshold_sig
                        on_block=lambda r0, r1, rows: parts.append(thr.above(r0, r1, rows)))
         return sm, np.concatenate(parts)
     n = min(_SMOOTH_BLOCK_ROWS, hb)
-    t_buf, u_buf = np.empty((n + 1, wb), dtype=np.float32), np.empty((n, wb + 1), dtype=np.float32)
-    rows = np.empty((n, wb), dtype=np.float32)
+    # reused buffers: at 64 rows each is above malloc's mmap threshold, and fresh ones page-fault every frame
+    t_buf, u_buf = scratch("smooth_pairs_v", (n + 1, wb)), scratch("smooth_pairs_u", (n, wb + 1))
+    rows = scratch("smooth_rows", (n, wb))
     for r0 in range(0, hb, n):
         r1 = min(r0 + n, hb)
         _smooth_block(binned, r0, r1, t_buf[: r1 - r0 + 1], u_buf[: r1 - r0], rows[: r1 - r0])
@@ -259,18 +263,19 @@ def smooth_and_threshold(binned: np.ndarray, mesh: BackgroundMesh, threshold_sig
 @dataclass(frozen=True)
 class _BorderThresholds:
     """The thresholds of :func:`_threshold_mask`: per block of ``THRESHOLD_BLOCK`` rows and columns
-    (``block`` (hb / b, wb / b)), and exact ones on the outer rows (``rows`` (2, wb)) and columns
+    (``block``: the (hb / b, wb / b) map, made by slabs of rows), and exact ones on the outer rows (``rows`` (2, wb)) and columns
     (``cols`` (hb, 2)), raised there (:func:`_border_extras`)."""
 
-    block: np.ndarray
+    block: BilinearRows
     rows: np.ndarray
     cols: np.ndarray
 
     @classmethod
     def of(cls, mesh: BackgroundMesh, thr_mesh: np.ndarray, k16: float, hb: int, wb: int) -> _BorderThresholds:
         b = THRESHOLD_BLOCK
-        block = bilinear_map(thr_mesh, np.arange(hb // b) * b + 0.5 * (b - 1), mesh.centres_v,
-                             np.arange(wb // b) * b + 0.5 * (b - 1), mesh.centres_u).astype(np.float32)
+        # made by slabs as the blocks of rows need them (the map of a 4096 x 4096 frame's blocks is 2 MB)
+        block = BilinearRows.of(thr_mesh, np.arange(hb // b) * b + 0.5 * (b - 1), mesh.centres_v,
+                                np.arange(wb // b) * b + 0.5 * (b - 1), mesh.centres_u)
         ends_y, ends_x = np.array([0, hb - 1]), np.array([0, wb - 1])
         rows = bilinear_map(thr_mesh, ends_y, mesh.centres_v, np.arange(wb), mesh.centres_u)  # (2, wb)
         cols = bilinear_map(thr_mesh, np.arange(hb), mesh.centres_v, ends_x, mesh.centres_u)  # (hb, 2)
@@ -282,7 +287,7 @@ class _BorderThresholds:
         block) above their threshold."""
         b = THRESHOLD_BLOCK
         hb, wb = self.cols.shape[0], sm_rows.shape[1]
-        rep = np.repeat(self.block[r0 // b : r1 // b], b, axis=1)[:, None, :]
+        rep = np.repeat(self.block.slab(r0 // b, r1 // b).astype(np.float32), b, axis=1)[:, None, :]
         mask = np.greater(sm_rows.reshape((r1 - r0) // b, b, wb), rep).reshape(r1 - r0, wb)
         lo, hi = max(r0, 1), min(r1, hb - 1)  # the outer columns of the inner rows, then the outer rows
         mask[lo - r0 : hi - r0, [0, -1]] = sm_rows[lo - r0 : hi - r0][:, [0, -1]] > self.cols[lo:hi]
@@ -525,6 +530,7 @@ def find_candidates(
     grid: FullResolutionGrid,
     threshold_sigma: float,
     search: PeakSearch = PeakSearch(),
+    brightest: Candidates | None = None,
 ) -> Candidates:
     """Peaks of each labelled region, found on full-resolution stamps.
 
@@ -541,11 +547,16 @@ def find_candidates(
         ``threshold_sigma`` noise of the smoothed full-resolution stamp.
     search : PeakSearch
         Area, peak count, dip, separation and streak limits.
+    brightest : Candidates, optional
+        This call's result with ``max_peaks_per_region=1`` (the same regions and limits otherwise):
+        the single peaks of the small regions are taken from it, not looked for again.
 
     Returns
     -------
     Candidates
     """
+    known = {} if brightest is None else dict(zip(brightest.region.tolist(), zip(brightest.x_px.tolist(),
+                                                                                 brightest.y_px.tolist())))
     xs_, ys_, rs_ = [], [], []
     n_streak = 0
     for idx, reg in enumerate(regions):
@@ -557,7 +568,10 @@ def find_candidates(
             continue
         if area <= _SMALL_AREA or search.max_peaks_per_region == 1:
             # one star (or artefact) at most: brightest raw pixel of the region
-            peaks = _brightest_pixel(image, reg)
+            if brightest is None:
+                peaks = _brightest_pixel(image, reg)
+            else:
+                peaks = [known[idx]] if idx in known else []
         else:
             peaks = _region_peaks(image, reg, grid, threshold_sigma, search)
         for x, y in peaks:
@@ -621,10 +635,9 @@ def _add_separate_peaks(ds, masked, thr, noise_s, kept: list[tuple[int, int]], s
     c = inner > thr
     if c.sum() <= 1:
         return
-    for dy in (0, 1, 2):
-        for dx in (0, 1, 2):
-            if dy != 1 or dx != 1:
-                c &= inner >= masked[dy : dy + inner.shape[0], dx : dx + inner.shape[1]]
+    # a local maximum is >= each of its 8 neighbours, i.e. >= the max of its 3x3 box (separable: 4 calls, not 16)
+    rows = np.maximum(np.maximum(masked[:, :-2], masked[:, 1:-1]), masked[:, 2:])
+    c &= inner >= np.maximum(np.maximum(rows[:-2], rows[1:-1]), rows[2:])
     py, px = np.nonzero(c)
     order = np.argsort(-inner[py, px], kind="stable")[:_MAX_LOCAL_MAXIMA]
     for y, x in zip(py[order] + 1, px[order] + 1):

@@ -57,6 +57,12 @@ def slots(lengths) -> tuple[np.ndarray, np.ndarray]:
     return row, np.arange(len(row)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
 
 
+def row_pick(a: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``a[np.arange(R)[:, None], index]``: in each row of ``a`` (R, N) the columns ``index`` (R, M), non-negative,
+    by one ``take`` on the flat array (fancy indexing with two index arrays costs several times more)."""
+    return a.reshape(-1).take(index + (np.arange(len(a)) * a.shape[1])[:, None])
+
+
 class SortedDetections:
     """Every frame's detections sorted by x, the frames one after another along one axis.
 
@@ -78,7 +84,7 @@ class SortedDetections:
         key = frame * self.band + (xs - self.x0)
         order = np.argsort(key, kind="stable")
         self.key, self.frame, self.index = key[order], frame[order], index[order]
-        self.x, self.y = xs[order], xy[order, 1]
+        self.x, self.y = xs.take(order), xy[:, 1].take(order)
 
     def _near(self, px: np.ndarray, py: np.ndarray, frames: np.ndarray, radius: np.ndarray, use):
         """:meth:`pairs` as ``(prediction (flat index into px), detection (its position in the sorted
@@ -156,7 +162,6 @@ class _Batch:
             b.err = _scattered(np.max(err, axis=1)[None], (K, N), (dk * N + dj,))
         b.starts, b.dets, b.fields, b.boxes = starts, dets, fields, boxes
         b.n_det = np.array(n_det)
-        b.rows = np.arange(K)[:, None]
         b.index = SortedDetections(det, dk, dj, N)
         return b
 
@@ -184,15 +189,18 @@ def _apply(matrix: np.ndarray, offset: np.ndarray, XY: np.ndarray) -> np.ndarray
     return matrix @ XY + offset[:, :, None]
 
 
-def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _masked_median(values: np.ndarray, mask: np.ndarray, n: np.ndarray | None = None) -> np.ndarray:
     """Per row, the median of ``values[mask]`` (the sorting :func:`dzc.identification.solve._median`; NaN
-    for an empty row)."""
+    for an empty row); ``n``: ``mask.sum(axis=1)`` when the caller has it."""
     s = np.sort(np.where(mask, values, np.inf), axis=1)
-    n = mask.sum(axis=1)
-    rows = np.arange(len(s))
+    n = mask.sum(axis=1) if n is None else n
+    width = s.shape[1]
     half = n // 2
-    hi = s[rows, np.minimum(half, s.shape[1] - 1)]
-    lo = s[rows, np.maximum(half - 1, 0)]
+    # the middle elements read from the flat array (``take``: cheaper than two-array fancy indexing)
+    row = np.arange(0, len(s) * width, width)
+    flat = s.reshape(-1)
+    hi = flat.take(row + np.minimum(half, width - 1))
+    lo = flat.take(row + np.maximum(half - 1, 0))
     return np.where(n == 0, np.nan, np.where(n % 2 == 1, hi, 0.5 * (lo + hi)))
 
 
@@ -200,8 +208,9 @@ def _robust_sigma(resid: np.ndarray, m: np.ndarray) -> np.ndarray:
     """1.4826 times the median absolute deviation over both axes of the matched residuals (K, 2, M), per
     frame (the medians of both axes in one call)."""
     K, _, M = resid.shape
-    med = _masked_median(resid.reshape(2 * K, M), np.repeat(m, 2, axis=0)).reshape(K, 2, 1)
-    return 1.4826 * _masked_median(np.abs(resid - med).reshape(K, 2 * M), np.concatenate([m, m], axis=1))
+    n = m.sum(axis=1)
+    med = _masked_median(resid.reshape(2 * K, M), np.repeat(m, 2, axis=0), np.repeat(n, 2)).reshape(K, 2, 1)
+    return 1.4826 * _masked_median(np.abs(resid - med).reshape(K, 2 * M), np.concatenate([m, m], axis=1), 2 * n)
 
 
 def _fit(XY: np.ndarray, xy: np.ndarray, m: np.ndarray):
@@ -264,10 +273,16 @@ def _passes(b: _Batch, config: IdentifyConfig):
     fit_rms, robust = np.full(K, np.nan), np.full(K, np.nan)
     idx = np.arange(K)  # the frames this pass matches: all, then those whose first match grew
     for step in range(2):
-        radius = _radius(sigma[idx], config)
-        XY = b.XY if step == 0 else b.XY[idx]
-        pred = _apply(matrix[idx], offset[idx], XY)
+        # the second pass's frames taken out by ``take`` (several times cheaper than fancy indexing)
+        radius = _radius(sigma if step == 0 else sigma.take(idx), config)
+        XY = b.XY if step == 0 else b.XY.take(idx, axis=0)
+        pred = _apply(matrix, offset, XY) if step == 0 else _apply(matrix.take(idx, axis=0),
+                                                                   offset.take(idx, axis=0), XY)
         mk, dk = b.index.unique(pred[:, 0], pred[:, 1], idx, radius)
+        if step == 1 and np.array_equal(mk, m.take(idx, axis=0)) and (dk == di.take(idx, axis=0))[mk].all():
+            # the usual second pass: the same matches as the first, so the first's fit, scatter and
+            # radius stand as they are (every step is per frame; only unmatched entries, used nowhere, differ)
+            break
         nk = mk.sum(axis=1)
         mat, off, rms_k, ok, res = _fit(XY, b.matched_xy(idx, dk), mk)
         for j in np.flatnonzero((nk < 4) | ~ok):
@@ -280,14 +295,17 @@ def _passes(b: _Batch, config: IdentifyConfig):
             matrix, offset, m, di, resid, fit_rms, up, n = mat, off, mk, dk, res, rms_k, idx, nk
             robust = _robust_sigma(res, mk)
         else:
-            up = idx[g]
-            matrix[up], offset[up], m[up], di[up], resid[up] = mat[g], off[g], mk[g], dk[g], res[g]
-            fit_rms[up], n = rms_k[g], nk[g]
-            robust[up] = _robust_sigma(res[g], mk[g])
+            if not g.all():
+                mat, off, mk, dk, res = (a.compress(g, axis=0) for a in (mat, off, mk, dk, res))
+                rms_k, nk = rms_k.compress(g), nk.compress(g)
+            up = idx.compress(g)
+            matrix[up], offset[up], m[up], di[up], resid[up] = mat, off, mk, dk, res
+            fit_rms[up], n = rms_k, nk
+            robust[up] = _robust_sigma(res, mk)
         dof = np.sqrt(n / np.maximum(n - AFFINE_PARAMS / 2, 1.0))
-        measured = np.where(n >= 6, robust[up] * dof, rms_k[g] / np.sqrt(2.0))
-        sigma[up] = np.where(np.isfinite(measured), measured, sigma[up])
-        idx = up[n >= EXTRA_PASS_GROWTH * np.maximum(n_start[up], 3)]
+        measured = np.where(n >= 6, robust.take(up) * dof, rms_k / np.sqrt(2.0))
+        sigma[up] = np.where(np.isfinite(measured), measured, sigma.take(up))
+        idx = up.compress(n >= EXTRA_PASS_GROWTH * np.maximum(n_start.take(up), 3))
         if len(idx) == 0:
             break
     return matrix, offset, fit_rms, m, di, sigma, resid, failures, robust
@@ -296,12 +314,12 @@ def _passes(b: _Batch, config: IdentifyConfig):
 def _screen(b: _Batch, resid, m, di, radius, sigma) -> np.ndarray:
     """:func:`dzc.identification.solve.screen_matches` of every frame: the matches kept (K, M); ``sigma`` is
     each frame's robust scatter of these matches (:func:`_robust_sigma`, kept from the last pass)."""
-    own = SCREEN_SIGMAS * b.err[b.rows, di]
+    own = SCREEN_SIGMAS * row_pick(b.err, di)
     limit = np.maximum(np.maximum(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma)[:, None],
                        np.where(np.isfinite(own), own, 0.0))
     limit = np.minimum(limit, radius[:, None])
     keep = m & ((resid * resid).sum(axis=1) <= limit * limit)
-    flux = b.flux[b.rows, di]
+    flux = row_pick(b.flux, di)
     good = m & (flux > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
         delta = b.mag + 2.5 * np.log10(np.where(good, flux, 1.0))
@@ -319,11 +337,13 @@ def _refine_batch(b: _Batch, config: IdentifyConfig) -> list:
     keep = _screen(b, resid, m, di, radius, robust)
     n_keep = keep.sum(axis=1)
     refit = (n_keep < m.sum(axis=1)) & (n_keep >= 4)
-    if refit.any():
-        mat, off, rms_k, ok, _res = _fit(b.XY, b.matched_xy(np.arange(len(m)), di), keep)
+    if refit.any():  # only the frames the screening thinned (a frame or two): every fit is the frame's own
+        r = np.flatnonzero(refit)
+        mat, off, rms_k, ok, _res = _fit(b.XY.take(r, axis=0), b.matched_xy(r, di.take(r, axis=0)),
+                                         keep.take(r, axis=0))
         m = np.where(refit[:, None], keep, m)
-        upd = refit & ok
-        matrix[upd], offset[upd], fit_rms[upd] = mat[upd], off[upd], rms_k[upd]
+        upd = r[ok]
+        matrix[upd], offset[upd], fit_rms[upd] = mat[ok], off[ok], rms_k[ok]
     return _verify_batch(b, config, (matrix, offset, fit_rms, m, di, sigma, radius), failures)
 
 
@@ -344,8 +364,8 @@ def _verify_batch(b: _Batch, config: IdentifyConfig, state, failures: list) -> l
     # far matches: every prediction on the sensor takes part, matched stars and detections excluded after
     fm, fd = b.index.unique(pred[:, 0], pred[:, 1], frames, OUTLIER_RADIUS_FACTOR * radius, inside)
     taken = np.zeros((K, N + 1), bool)  # the last column takes the unmatched
-    taken[b.rows, np.where(m, di, N)] = True
-    far = fm & ~m & ~taken[b.rows, fd]
+    taken.reshape(-1)[(np.where(m, di, N) + (frames * (N + 1))[:, None]).ravel()] = True
+    far = fm & ~m & ~row_pick(taken, fd)
     lfa = _log10_false_alarm_many(n, n_pred, b.n_det, radius, np.prod(np.maximum(hi - lo, 1.0), axis=1))
     numbers = np.column_stack([n, n_pred, rms, sigma_used, radius, fit_rms, lfa]).tolist()
     return _verdicts(b, config, (matrix.copy(), offset.copy(), m, di, resid, far, fd, pred), numbers, failures)
@@ -370,10 +390,12 @@ def _verdicts(b: _Batch, config: IdentifyConfig, arrays, numbers: list, failures
     """Every frame's verdict and solution (the tests of :func:`dzc.identification.solve._verify`): the
     matched and the far stars of all frames taken out at once, each frame's its slice."""
     matrix, offset, m, di, resid, far, fd, pred = arrays
+    M = m.shape[1]
     mk, pi = np.nonzero(m)
-    det_index, residual = di[mk, pi], resid[mk, :, pi]
+    at = mk * M + pi  # flat positions: ``take`` instead of fancy indexing with two index arrays
+    det_index, residual = di.reshape(-1).take(at), np.swapaxes(resid, 1, 2).reshape(-1, 2).take(at, axis=0)
     ok, oi = np.nonzero(far)
-    od = fd[ok, oi]
+    od = fd.reshape(-1).take(ok * M + oi)
     outlier_residual = b.det[ok, :, od] - pred[ok, :, oi]
     m_end, o_end = np.cumsum(m.sum(axis=1)).tolist(), np.cumsum(far.sum(axis=1)).tolist()
     o_start = [0] + o_end[:-1]

@@ -12,7 +12,7 @@ from ..astrometry import (CONE_MARGIN_RAD, Corrections, Instant, Site, astrom_fo
                           zenith_icrs)
 from ..camera import CameraModel, rotation_about, rotations_about
 from ..catalog import Catalog, rows_of_ids
-from ..units import DEG, EARTH_ROTATION_RAD_S
+from ..units import DEG, EARTH_ROTATION_RAD_S, MAS
 
 
 @dataclass(frozen=True)
@@ -119,7 +119,7 @@ class SkyPatch:
         enu = self.enu_mid @ rotation_about(axis, -turn).T
         radius = self.radius_rad if radius_rad is None else min(radius_rad, self.radius_rad)
         keep = np.flatnonzero(enu[:, 2] >= np.cos(radius))
-        enu = enu[keep]
+        enu = enu.take(keep, axis=0)  # (take: the rows, several times cheaper than enu[keep])
         f = camera.focal_length_px
         return FieldStars(
             catalog_index=self.catalog_index[keep],
@@ -131,25 +131,35 @@ class SkyPatch:
             focal_length_px=f,
         )
 
-    def fields(self, instants: list[Instant], camera: CameraModel, radius_rad: float | None = None) -> list[FieldStars]:
-        """:meth:`field` of many instants (a cycle's frames) at once: one ``erfa.aper13`` call and one
-        matrix product for all of them, the same stars and places."""
-        if not instants:
-            return []
+    def places(self, instants: list[Instant]) -> np.ndarray:
+        """The patch's observed places (ENU unit vectors) at each of ``instants``, ``(K, M, 3)``: :meth:`field`'s
+        turn about the Earth's axis, one ``erfa.aper13`` call and one matrix product for all of them."""
         utc1 = np.array([i.utc1 for i in instants])
         ut1 = np.array([i.utc2 + i.dut1_s / 86400.0 if self.corrections.dut1 else i.utc2 for i in instants])
         turn = erfa.aper13(utc1, ut1, self.astrom)["eral"] - self.astrom["eral"]
         axis = np.array([0.0, np.cos(self.site.lat_rad), np.sin(self.site.lat_rad)])
-        enu_all = self.enu_mid @ np.swapaxes(rotations_about(axis, -turn), 1, 2)
+        return self.enu_mid @ np.swapaxes(rotations_about(axis, -turn), 1, 2)
+
+    def fields(self, instants: list[Instant], camera: CameraModel, radius_rad: float | None = None,
+               places: np.ndarray | None = None) -> list[FieldStars]:
+        """:meth:`field` of many instants (a cycle's frames) at once, the same stars and places; ``places``:
+        :meth:`places` of these instants when the caller has them (a cycle computes its frames' once)."""
+        if not instants:
+            return []
+        enu_all = self.places(instants) if places is None else places
         radius = self.radius_rad if radius_rad is None else min(radius_rad, self.radius_rad)
-        cos_radius, f = np.cos(radius), camera.focal_length_px
-        out = []
-        for enu in enu_all:
-            keep = np.flatnonzero(enu[:, 2] >= cos_radius)
-            enu = enu[keep]
-            out.append(FieldStars(self.catalog_index[keep], self.ids[keep], self.mag[keep], enu,
-                                  np.array([0.0, 0.0, 1.0]), enu[:, :2] / enu[:, 2:3] * f, f))
-        return out
+        f = camera.focal_length_px
+        # every frame's stars taken out of the (frames, stars) places at once; each field is its slice
+        # (per frame, five fancy indexings and a division cost more than the rest of the call)
+        keep = enu_all[:, :, 2] >= np.cos(radius)
+        at = np.flatnonzero(keep)
+        star = at % max(len(self.ids), 1)
+        enu = enu_all.reshape(-1, 3).take(at, axis=0)
+        XY = enu[:, :2] / enu[:, 2:3] * f
+        rows, ids, mag = self.catalog_index.take(star), self.ids.take(star), self.mag.take(star)
+        end = np.cumsum(np.count_nonzero(keep, axis=1)).tolist()
+        return [FieldStars(rows[a:b], ids[a:b], mag[a:b], enu[a:b], np.array([0.0, 0.0, 1.0]), XY[a:b], f)
+                for a, b in zip([0] + end[:-1], end)]
 
 
 #: the written focal length may be this much too long (fraction): the patch is as wide as such a sensor sees
@@ -182,10 +192,28 @@ def sky_patch(
     idx = catalog.cone(mid, radius + spread, mag_limit=mag_limit)
     stars = catalog.stars[idx]
     jyear = float(np.mean([i.jyear for i in instants]))
-    ra, dec, px = propagate(stars, catalog.epoch_jyear, jyear)
+    ra, dec, px = _propagated(stars, catalog.epoch_jyear, jyear)
     enu_mid = observed_enu_propagated(ra, dec, px, middle, site, corrections, astrom)
     return SkyPatch(idx, np.asarray(stars["id"], np.int64), np.asarray(stars["mag"], float), ra, dec, px, site,
                     radius, corrections, astrom, enu_mid)
+
+
+def _propagated(stars: np.ndarray, epoch_jyear: float, to_jyear: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`dzc.astrometry.propagate`: the same ERFA call on the same numbers, with ``erfa.ufunc.pmsafe``'s
+    status read here. Its wrapper decodes the status and formats a warning for the patch's parallax-0
+    stars ("distance overridden"), which propagate then drops: a third of the call."""
+    dec = np.asarray(stars["dec_rad"], float)
+    pmr = np.asarray(stars["pm_ra_cosdec_mas_yr"], float) * MAS / np.cos(dec)
+    px_arcsec = np.clip(np.asarray(stars["parallax_mas"], float), 0.0, None) / 1000.0
+    ep1a, ep1b = erfa.epj2jd(epoch_jyear)
+    ep2a, ep2b = erfa.epj2jd(to_jyear)
+    with np.errstate(all="ignore"):
+        ra2, dec2, _pmr2, _pmd2, px2, _rv2, status = erfa.ufunc.pmsafe(
+            np.asarray(stars["ra_rad"], float), dec, pmr, np.asarray(stars["pm_dec_mas_yr"], float) * MAS, px_arcsec,
+            0.0, ep1a, ep1b, ep2a, ep2b)
+    if np.any(status < 0):  # what the wrapper raises; its warnings (status > 0) propagate ignores
+        return propagate(stars, epoch_jyear, to_jyear)
+    return ra2, dec2, px2
 
 
 def field_stars(

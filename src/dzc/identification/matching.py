@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -101,3 +104,91 @@ def _match_brute(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float):
     d2 = distance_table(pred_xy, det_xy)
     pred_index, det_index = _unique_in_table(d2 <= radius_px * radius_px)
     return pred_index, det_index, np.sqrt(d2[pred_index, det_index])
+
+
+class NearPairs(NamedTuple):
+    """The (prediction, detection) pairs of a :func:`distance_table` near enough to matter, row-major.
+
+    Attributes
+    ----------
+    rows, cols : prediction and detection index of each pair (ascending rows, then columns)
+    d2 : their squared distances, as :func:`distance_table` computes them (the same numbers)
+    shape : (predictions, detections) of the whole table
+    reach_px : every pair this close or closer is among them (a match at a radius up to it is the table's)
+    pred0_xy : the predictions the pairs were selected at (:func:`pairs_moved` measures from there)
+    select_px : the radius they were selected within at ``pred0_xy``
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    d2: np.ndarray
+    shape: tuple[int, int]
+    reach_px: float
+    pred0_xy: np.ndarray
+    select_px: float
+
+
+def near_pairs(table: np.ndarray, pred_xy: np.ndarray, radius_px: float) -> NearPairs:
+    """The pairs of a :func:`distance_table` of ``pred_xy`` within ``radius_px`` (inclusive): a match
+    at that radius or less is :func:`match_in_pairs`'."""
+    n_det = table.shape[1]
+    flat = (table <= radius_px * radius_px).ravel().nonzero()[0]
+    rows, cols = np.divmod(flat, n_det)
+    return NearPairs(rows, cols, table.ravel().take(flat), table.shape, radius_px, pred_xy, radius_px)
+
+
+#: room left for rounding between a distance and its bound by the predictions' movement (px)
+_MOVE_MARGIN_PX = 1e-6
+
+
+def pairs_moved(near: NearPairs, pred_xy: np.ndarray, det_xy: np.ndarray) -> NearPairs | None:
+    """``near``'s pairs with their distances at the predictions ``pred_xy`` of the same stars (moved a
+    little by a refit): a pair closer than ``select_px`` minus the largest movement now was within
+    ``select_px`` before (triangle inequality), so it is among them. None when the predictions moved
+    as far as the selection radius."""
+    move = pred_xy - near.pred0_xy
+    move *= move
+    reach = near.select_px - math.sqrt(float(np.maximum.reduce(move[:, 0] + move[:, 1]))) - _MOVE_MARGIN_PX
+    if not reach > 0:
+        return None
+    # the same operations per pair as distance_table: (px - dx)^2 + (py - dy)^2
+    diff = pred_xy.take(near.rows, axis=0) - det_xy.take(near.cols, axis=0)
+    diff *= diff
+    return NearPairs(near.rows, near.cols, diff[:, 0] + diff[:, 1], near.shape, reach, near.pred0_xy, near.select_px)
+
+
+def match_in_pairs(near: NearPairs, radius_px: float, rows: np.ndarray | None = None):
+    """:func:`match_in_table`'s pairs ``(pred_index, det_index)`` from :class:`NearPairs` (``radius_px``
+    up to their ``reach_px``): the same decision, on the few pairs instead of the table. ``rows``: a
+    boolean mask of the predictions taking part (:func:`match_in_table` of ``table[rows]``; the
+    indices returned are the table's)."""
+    n_pred, n_det = near.shape
+    r2 = radius_px * radius_px
+    if rows is None:
+        size, sel = n_pred * n_det, None
+    else:
+        size, sel = int(np.count_nonzero(rows)) * n_det, rows.take(near.rows)
+    if size <= _BRUTE_FORCE_PAIRS:
+        w = near.d2 <= r2
+        if sel is not None:
+            w &= sel
+        w = w.nonzero()[0]
+        pr, dc = near.rows.take(w), near.cols.take(w)
+        one = (np.bincount(pr, minlength=n_pred).take(pr) == 1) & (np.bincount(dc, minlength=n_det).take(dc) == 1)
+        return pr[one], dc[one]
+    w = near.d2 < r2  # the tree's distance_upper_bound is exclusive
+    if sel is not None:
+        w &= sel
+    w = w.nonzero()[0]
+    pr, dc = near.rows.take(w), near.cols.take(w)
+    per_pred = np.bincount(pr, minlength=n_pred)
+    one = per_pred.take(pr) == 1
+    pred_index, det_index = pr[one], dc[one]
+    claimed = np.bincount(det_index, minlength=n_det)
+    multi = (per_pred > 1).nonzero()[0]
+    if len(multi):  # each claims its nearest (within: the nearest of its row; the first of equals)
+        d2 = near.d2.take(w)
+        nearest = [int(dc[k][int(np.argmin(d2[k]))]) for k in (pr == m for m in multi.tolist())]
+        claimed += np.bincount(nearest, minlength=n_det)
+    single = claimed.take(det_index) == 1
+    return pred_index[single], det_index[single]

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .field import FieldStars, tangent_basis
-from .matching import TABLE_MAX_PAIRS, distance_table, match_in_table, match_unique
+from .matching import (TABLE_MAX_PAIRS, NearPairs, distance_table, match_in_pairs, match_in_table, match_unique,
+                       near_pairs, pairs_moved)
 from .transform import (AffineTransform, FitFailure, fit_affine, fit_affine_residuals, fit_similarity, rms_px,
-                        similarity_rows_params, similarity_rows_rms, similarity_rows_shared, solve_2x2)
+                        similarity_rows_params, similarity_rows_passing_bound, similarity_rows_rms,
+                        similarity_rows_shared, solve_2x2)
 from .triangles import TriangleIndex, triangle_sides
 from .verify import log10_false_alarm
 
@@ -300,15 +302,28 @@ def _scatter_px(residual_px: np.ndarray, n_params: int = 6) -> tuple[float, floa
     return rms_px(r, n_params) / np.sqrt(2.0), None
 
 
-def _match_pass(transform: AffineTransform, XY: np.ndarray, det_xy: np.ndarray, radius_px: float, det_tree):
+def _match_pass(transform: AffineTransform, XY: np.ndarray, det_xy: np.ndarray, radius_px: float, det_tree,
+                near: NearPairs | None = None):
     """One match of the predicted field: ``(pred_xy, table, pred_index, det_index)``, the pairs of
-    :func:`match_unique`; ``table`` its :func:`distance_table` (None beyond ``TABLE_MAX_PAIRS``: the tree)."""
+    :func:`match_unique`; ``table`` the :class:`NearPairs` of its :func:`distance_table` (None beyond
+    ``TABLE_MAX_PAIRS``: the tree). ``near``: those of an earlier match of the same stars at a wider
+    radius: when the predictions moved less than the difference, the pairs are among them (the same
+    decision, on a few pairs instead of the table)."""
     pred = transform.apply(XY)
     if len(pred) * len(det_xy) > TABLE_MAX_PAIRS:
         pi, di, _d = match_unique(pred, det_xy, radius_px, det_tree)
         return pred, None, pi, di
-    table = distance_table(pred, det_xy)
-    return (pred, table) + match_in_table(table, radius_px)
+    if near is not None:
+        moved = pairs_moved(near, pred, det_xy)
+        if moved is not None and radius_px <= moved.reach_px:
+            return (pred, moved) + match_in_pairs(moved, radius_px)
+    # the pairs kept reach beyond this radius: the later matches and the outliers' (three eq. 7 radii) use them
+    table = near_pairs(distance_table(pred, det_xy), pred, NEAR_SELECT_FACTOR * radius_px)
+    return (pred, table) + match_in_pairs(table, radius_px)
+
+
+#: :func:`_match_pass` keeps the pairs of its table within this many times its radius
+NEAR_SELECT_FACTOR = 1.5
 
 
 def _same_pairs(pairs, pi: np.ndarray, di: np.ndarray) -> bool:
@@ -327,7 +342,8 @@ def _match_and_refit(transform, det_xy, field, config: IdentifyConfig, options: 
     Returns ``(transform, field, pi, di, sigma_px, (residual_px, robust), prediction)`` or a failure
     (``robust``: :func:`_scatter_px`'s);
     ``prediction`` is ``(transform, pred_xy, table)`` of the last match when its transform is the
-    result (:func:`_match_pass`), for the verification to use, else None."""
+    result (:func:`_match_pass`), for the verification to use, else ``(None, None, table)`` with the
+    first match's table."""
     n_eq7 = 2 if options.recenter else 1
     # a start fitted elsewhere (common stars) carries its scatter; triangles' similarity does not
     sigma = float(transform.rms_px) / np.sqrt(2.0) if transform.n_points >= 6 else config.centroid_sigma_px
@@ -338,9 +354,12 @@ def _match_and_refit(transform, det_xy, field, config: IdentifyConfig, options: 
     current_field = field
     fitted = None  # the pairs whose fit on current_field is `transform`
     n_start = transform.n_points
+    first = None  # the pairs near the first match's predictions (the later ones move little from there)
     for step, r in enumerate(steps):
         r = config.radius_for_sigma(sigma) if r is None else r
-        pred, table, pi, di = _match_pass(transform, current_field.XY, det_xy, r, options.det_tree)
+        pred, table, pi, di = _match_pass(transform, current_field.XY, det_xy, r, options.det_tree, first)
+        if first is None:
+            first = table
         if len(pi) < 4:
             return IdentificationFailure(
                 f"only {len(pi)} stars match the predicted field within {r:.1f} px", stats,
@@ -363,7 +382,8 @@ def _match_and_refit(transform, det_xy, field, config: IdentifyConfig, options: 
             # a start from a few stars in one corner (common stars of a small field) extrapolates
             # poorly: the fit of the many stars it found predicts the rest once more
             steps.append(None)
-    prediction = None if refitted else (transform, pred, table)
+    # (refitted: the first match's pairs, which the verification's predictions move little from)
+    prediction = (None, None, first) if refitted else (transform, pred, table)
     return transform, current_field, pi, di, sigma, (resid, robust), prediction
 
 
@@ -400,6 +420,8 @@ def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, opti
         pred, table = prediction[1], prediction[2]
     else:
         pred, table = transform.apply(field.XY), None
+        if prediction is not None and isinstance(prediction[2], NearPairs):
+            table = pairs_moved(prediction[2], pred, det_xy)
     inside = _inside(pred, box)
     n_pred = int(np.count_nonzero(inside))
     residual = det_xy.take(di, axis=0) - pred.take(pi, axis=0)
@@ -430,23 +452,29 @@ def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.
     within ``radius_px`` of its prediction, that detection is near no other prediction, and it is
     not already matched, it is the star: reported (with its id) instead of dropped without a word,
     and kept out of the fits. ``table``: the :func:`distance_table` of ``pred_xy`` when the caller
-    has it. Returns ``(field_index, det_index, residual_px)``.
+    has it, or its :class:`~dzc.identification.matching.NearPairs`. Returns ``(field_index, det_index, residual_px)``.
     """
     empty = (np.empty(0, np.intp), np.empty(0, np.intp), np.empty((0, 2)))
     cand = inside.nonzero()[0]
     if len(cand) == 0 or len(det_xy) == 0:
         return empty
     # every prediction on the sensor takes part, so a detection near a matched star is ambiguous
-    if table is None:
-        a, b, _d = match_unique(pred_xy.take(cand, axis=0), det_xy, radius_px)
+    if isinstance(table, NearPairs) and radius_px <= table.reach_px:
+        fa, b = match_in_pairs(table, radius_px, inside)  # (the table's field indices)
     else:
-        a, b = match_in_table(table.take(cand, axis=0), radius_px)
+        if table is None:
+            a, b, _d = match_unique(pred_xy.take(cand, axis=0), det_xy, radius_px)
+        else:
+            if isinstance(table, NearPairs):  # (the pairs do not reach that far: the whole table)
+                table = distance_table(pred_xy, det_xy)
+            a, b = match_in_table(table.take(cand, axis=0), radius_px)
+        fa = cand[a]
     matched_field = np.zeros(len(pred_xy), bool)
     matched_field[pi] = True
     matched_det = np.zeros(len(det_xy), bool)
     matched_det[di] = True
-    ok = ~matched_field[cand[a]] & ~matched_det[b]
-    fi, dj = cand[a][ok], b[ok]
+    ok = ~matched_field[fa] & ~matched_det[b]
+    fi, dj = fa[ok], b[ok]
     return fi, dj, det_xy.take(dj, axis=0) - pred_xy.take(fi, axis=0)
 
 
@@ -555,29 +583,48 @@ def identify_frame(
     if len(field) < 3:
         return IdentificationFailure(f"{len(field)} catalog stars in the field are too few", stats)
     failure: IdentificationFailure | None = None
-    # the sensor's half-diagonal on the sky, for a focal length up to focal_tolerance shorter than written
-    half_diag_rad = float(np.arctan(0.5 * np.hypot(*shape_px) / field.focal_length_px * np.exp(config.log_scale_tolerance)))
     cos_off = np.dot(field.enu, field.center_enu)  # (np.dot: the same product as @, cheaper)
     sensor_sr = float(shape_px[0]) * float(shape_px[1]) / field.focal_length_px**2
     field_rad = None  # the whole field's radius, for the tiers that search it (taken when first needed)
+    refine = RefineOptions(det_err_px=det_err_px, principal_px=principal_px)  # (frozen: one for all tiers)
     for n_det, n_cat, margin_deg in config.triangle_tiers:
-        if margin_deg is None and field_rad is None:
-            field_rad = float(np.arccos(min(max(float(cos_off.min()), -1.0), 1.0)))
-        radius = field_rad if margin_deg is None else half_diag_rad + np.deg2rad(margin_deg)
-        n_cat = _density_scaled(n_cat, radius, sensor_sr)
         if margin_deg is None:
+            if field_rad is None:
+                field_rad = float(np.arccos(min(max(float(cos_off.min()), -1.0), 1.0)))
+            n_cat = _density_scaled(n_cat, field_rad, sensor_sr)
             candidates = np.arange(min(n_cat, len(field)))
         else:
-            near = (cos_off >= np.cos(radius)).nonzero()[0]
-            candidates = near[:n_cat]
-        result = _identify_with(det_xy, field, shape_px, config, (n_det, candidates), stats, det_flux,
-                                RefineOptions(det_err_px=det_err_px, principal_px=principal_px))
+            n_cat, cos_radius = _kept(_tier_search, (shape_px[0], shape_px[1]), field.focal_length_px, config,
+                                      n_cat, margin_deg)
+            candidates = (cos_off >= cos_radius).nonzero()[0][:n_cat]
+        result = _identify_with(det_xy, field, shape_px, config, (n_det, candidates), stats, det_flux, refine)
         if result:
             return result
         failure = result
         if n_det >= len(det_xy) and n_cat >= len(field) and margin_deg is None:
             break
     return failure
+
+
+def _kept(function, *args):
+    """``function(*args)`` of an :func:`functools.lru_cache` function of scalars and the config, from
+    its cache; computed afresh when an argument cannot be hashed (a config holding lists)."""
+    try:
+        return function(*args)
+    except TypeError:
+        return function.__wrapped__(*args)
+
+
+@lru_cache(maxsize=256)
+def _tier_search(shape_px: tuple, focal_length_px: float, config: IdentifyConfig, n_cat: int,
+                 margin_deg: float) -> tuple[int, float]:
+    """A tier's ``(catalog count, cos(search radius))`` around the prior pointing: the sensor's
+    half-diagonal on the sky (for a focal length up to ``focal_tolerance`` shorter than written) plus
+    ``margin_deg``. Scalars of the camera and the config only: kept (the same for every frame)."""
+    half_diag_rad = float(np.arctan(0.5 * np.hypot(*shape_px) / focal_length_px * np.exp(config.log_scale_tolerance)))
+    radius = half_diag_rad + np.deg2rad(margin_deg)
+    sensor_sr = float(shape_px[0]) * float(shape_px[1]) / focal_length_px**2
+    return _density_scaled(n_cat, radius, sensor_sr), np.cos(radius)
 
 
 #: the tiers' catalog counts are for a search area this many times the sensor's (a 3.5 deg DZC, prior
@@ -603,15 +650,12 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
     ``candidates`` field stars (``tier = (n_det, candidates)``), clustering of the similarity
     hypotheses, refinement (``refine`` gives its detection errors and principal point)."""
     n_det, candidates = tier
-    eps = 2.0 * config.match_radius_px
-    diag_px = float(np.hypot(*shape_px))
+    eps, diag_px, cat_sides, scale_tol = _kept(_triangle_limits, (shape_px[0], shape_px[1]), config)
     obs = triangle_sides(det_xy[:n_det], config.min_side_px, diag_px, logs=True)
     cat_xy = field.XY.take(candidates, axis=0)
-    # the catalog's triangles in the nominal scale: the image may be up to exp(+-log_tol) larger
-    log_tol = config.log_scale_tolerance
-    cat, index = _catalog_triangles(field, candidates, config.min_side_px * np.exp(-log_tol), diag_px * np.exp(log_tol))
+    cat, index = _catalog_triangles(field, candidates, *cat_sides)
     stats.triangles_built += len(obs) + len(cat)
-    oi, ci = index.candidates(obs, float(np.expm1(log_tol)), eps)
+    oi, ci = index.candidates(obs, scale_tol, eps)
     stats.triangle_comparisons += len(oi)
     if len(oi) == 0:
         return IdentificationFailure("no catalog triangle matches the observed ones", stats)
@@ -638,6 +682,18 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
                             recenter=refine.recenter, box=refine.box, det_tree=refine.det_tree,
                             det_err_px=refine.det_err_px, n_given=3, principal_px=refine.principal_px)
     return refine_solution(start, det_xy, field, shape_px, config, options, stats=stats, det_flux=det_flux)
+
+
+@lru_cache(maxsize=64)
+def _triangle_limits(shape_px: tuple, config: IdentifyConfig) -> tuple:
+    """``(eps, diag_px, (min_side, max_side), scale_tolerance)`` of :func:`_identify_with`: the side
+    error, the sensor's diagonal, the catalog triangles' side range in the nominal scale (the image
+    may be up to ``exp(+-log_scale_tolerance)`` larger) and the fractional scale tolerance. Scalars
+    of the camera and the config only: kept."""
+    diag_px = float(np.hypot(*shape_px))
+    log_tol = config.log_scale_tolerance
+    cat_sides = (config.min_side_px * np.exp(-log_tol), diag_px * np.exp(log_tol))
+    return 2.0 * config.match_radius_px, diag_px, cat_sides, float(np.expm1(log_tol))
 
 
 #: catalog triangle indexes kept on one field (the tiers and side ranges of a few cameras)
@@ -670,6 +726,8 @@ def _vote(shared: tuple, config: IdentifyConfig, shape_px: tuple[int, int]):
     for parity in (1, -1):
         if best is not None and n_pairs <= best[0]:
             break  # no more hypotheses than that (votes must exceed the best to win)
+        if best is not None and similarity_rows_passing_bound(shared, parity, np.sqrt(2.0) * eps) <= best[0]:
+            continue  # (the mirrored parity: fewer could pass the rms test below than the best has votes)
         a, b, rms = similarity_rows_rms(shared, parity)
         # sqrt(2) eps: the 3-point rms has 1 degree of freedom (residual_rms); the test is the one it
         # always was, sum of squared residuals <= 2 eps^2; the scale tested on those that pass it
@@ -709,6 +767,8 @@ def _voted_pairs(det_ids: np.ndarray, cat_ids: np.ndarray, n_cat: int) -> tuple[
     ends[-1:] = len(keys)
     det, cat = np.divmod(keys.take(starts), n_cat)
     order = (starts - ends).argsort(kind="stable")  # most votes first
+    if np.maximum.reduce(np.bincount(det)) == 1 and np.maximum.reduce(np.bincount(cat)) == 1:
+        return det.take(order), cat.take(order)  # one star per detection already (all hypotheses agree): all kept
     used_d, used_c, keep = set(), set(), []
     for k, d, c in zip(order.tolist(), det.take(order).tolist(), cat.take(order).tolist()):  # Python ints
         if d not in used_d and c not in used_c:

@@ -352,6 +352,20 @@ def similarity_rows_rms(shared: tuple, parity: int) -> tuple[np.ndarray, np.ndar
     return a, b, np.sqrt(np.add.reduce(ex * ex + ey * ey, axis=0) / dof)
 
 
+def similarity_rows_passing_bound(shared: tuple, parity: int, rms_max: float) -> int:
+    """At least as many sets as :func:`similarity_rows_rms` finds with an rms up to ``rms_max``, in
+    fewer operations: the least-squares residual in closed form, ``sum |p|^2 - (A^2 + B^2) / denom``
+    (``A``, ``B`` the sums that give ``a``, ``b``), with room for its rounding (the two differ by
+    ~1e-15 of ``sum |p|^2``; the room is 1e-9 of it). A caller skips the parity when even this is few."""
+    (px, py), denom, (xx, yy, xy_, yx) = shared[3], shared[4], shared[5]
+    dof = max(px.shape[0] - SIMILARITY_PARAMS / 2, 1.0)
+    p2 = np.add.reduce(px * px + py * py, axis=0)
+    A = np.add.reduce(xx + yy if parity == 1 else xx - yy, axis=0)
+    B = np.add.reduce(xy_ - yx if parity == 1 else xy_ + yx, axis=0)
+    ss = p2 - (A * A + B * B) / denom
+    return int(np.count_nonzero(ss <= rms_max * rms_max * dof * (1.0 + 1e-9) + 1e-9 * p2))
+
+
 def similarity_rows_params(shared: tuple, parity: int, a: np.ndarray, b: np.ndarray,
                            rows: np.ndarray | None = None) -> np.ndarray:
     """The ``(k, 4)`` params ``[a, b, tx, ty]`` of :func:`similarity_rows_fit` from

@@ -92,10 +92,19 @@ class TriangleSides:
         a, b, c = self.opposite if rows is None else self.opposite.take(rows, axis=1)
         t = self.triples if rows is None else self.triples.take(rows, axis=0)
         order = _STABLE_ORDER.take((a > b) * 4 + (b > c) * 2 + (a > c), axis=0)
-        return t.take(order + 3 * np.arange(len(t))[:, None])  # (take_along_axis, without its Python layers)
+        order += _row_offsets(len(t))  # (take_along_axis, without its Python layers)
+        return t.take(order)
 
     def triangles(self) -> Triangles:
         return Triangles(self.sides, self.vertices())
+
+
+@lru_cache(maxsize=64)
+def _row_offsets(n: int) -> np.ndarray:
+    """``3 * arange(n)[:, None]`` (read-only, kept): the flat offsets of the rows of an (n, 3) array."""
+    offsets = 3 * np.arange(n)[:, None]
+    offsets.flags.writeable = False
+    return offsets
 
 
 def _sorted3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -105,6 +114,11 @@ def _sorted3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, n
     shortest, longest = np.minimum(lo, c, out=out[:, 0]), np.maximum(hi, c, out=out[:, 2])
     np.maximum(lo, np.minimum(hi, c), out=out[:, 1])
     return out, (shortest, longest)
+
+
+#: up to this many points :func:`triangle_sides` takes the logarithms of the sides (3 C(n, 3) of them),
+#: beyond, of the n^2 distances (fewer)
+FEW_POINTS_FOR_SIDE_LOGS = 16
 
 
 def triangle_sides(xy: np.ndarray, min_side: float, max_side: float, logs: bool = False) -> TriangleSides:
@@ -131,6 +145,16 @@ def triangle_sides(xy: np.ndarray, min_side: float, max_side: float, logs: bool 
     inside = (shortest >= min_side) & (longest <= max_side)
     keep = None if inside.all() else inside.nonzero()[0]  # (often all: the takes cost more than the test)
     log_sides = None
+    if logs and len(xy) <= FEW_POINTS_FOR_SIDE_LOGS:
+        # few points (a frame's brightest detections): the logarithms of the sorted sides themselves,
+        # one call instead of a take and a sort (the same numbers: log is monotonic, so the sorted
+        # logarithms of the distances are the logarithms of the sorted sides)
+        if keep is not None:
+            sides, tri, opposite = sides.take(keep, axis=0), tri.take(keep, axis=0), opposite.take(keep, axis=1)
+        if not len(sides) or sides[:, 0].min() > 0:
+            return TriangleSides(sides, tri, opposite, np.log(sides))
+        with np.errstate(divide="ignore"):  # a zero side (coincident points): log -inf
+            return TriangleSides(sides, tri, opposite, np.log(sides))
     if logs:
         with np.errstate(divide="ignore"):  # the zero diagonal; a zero side (coincident points): log -inf
             log_dist = np.log(dist)
