@@ -140,3 +140,20 @@ def test_dask_batches_cover_every_cycle_once_in_order(n, workers):
     assert [i for b in batches for i in b] == list(range(n))
     assert all(batches) and len(batches) <= max(1, TASKS_PER_WORKER * workers)
     assert len(batches) >= min(n, TASKS_PER_WORKER * workers) // 2
+
+
+def test_campaign_workers_share_the_cores_for_detection(monkeypatch):
+    """A campaign worker detects its images on cores // jobs workers unless the user set the number."""
+    import os
+
+    from dzc.campaign import _share_cores
+    from dzc.io.load import WORKERS_ENV, detect_workers
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    monkeypatch.delenv(WORKERS_ENV, raising=False)
+    _share_cores(2)
+    assert os.environ[WORKERS_ENV] == str(max(1, cores // 2))
+    assert detect_workers(16) == max(1, cores // 2)
+    monkeypatch.setenv(WORKERS_ENV, "3")
+    _share_cores(2)
+    assert os.environ[WORKERS_ENV] == "3"

@@ -15,8 +15,8 @@ without ``--out`` (its extra time: files and report).
 
 Breakdown (one new process per run, as ``dzc solve`` pays it): dzc's modules, catalog, Earth orientation
 (:mod:`dzc.eop`), reading (manifest and star lists; for images the FITS reader and the detector, summed over
-the reading threads, and their wall time together), identification, positioning, outputs (the cycle's files,
-then its report). The floor for the images: reading their bytes (page cache) and one numpy pass over the
+the reading workers (forked processes), and their wall time together), identification, positioning,
+outputs (the cycle's files, then its report). The floor for the images: reading their bytes (page cache) and one numpy pass over the
 pixels; and sep's ``Background`` + ``extract`` on the same frames where sep is installed.  Where a frame's
 time goes: the CPU time per frame of the FITS reader (and of its header parse) and of each stage of the
 detector, in this process on one thread.
@@ -64,6 +64,19 @@ def _demo_cycle() -> Path:
 
 
 # --------------------------------------------------------------------------- the breakdown worker
+def _io_stats(load_module, totals: dict, key: str) -> None:
+    """Wrap ``load_cycle`` so that the reading and detection time its workers report (``detect_ms``,
+    summed over the images) is added to ``totals[key]``."""
+    inner = load_module.load_cycle
+
+    def wrapper(*args, **kwargs):
+        out = inner(*args, **kwargs)
+        totals[key] = totals.get(key, 0.0) + float(out[2].get("detect_ms", 0.0))
+        return out
+
+    load_module.load_cycle = wrapper
+
+
 def _timed(module, name: str, totals: dict, key: str) -> None:
     """Wrap ``module.name`` so that its calls add their wall time (ms) to ``totals[key]``."""
     import threading
@@ -102,7 +115,8 @@ def stages(manifest_path: str) -> dict:
     out = {"modules": (time.perf_counter() - t0) * 1000}
     if images:  # the FITS reader and the detector: imported when the images are read
         t0 = time.perf_counter()
-        fits, detection = importlib.import_module("dzc.io.fits"), importlib.import_module("dzc.detection")
+        importlib.import_module("dzc.io.fits")
+        detection = importlib.import_module("dzc.detection")
         detection.detect_stars  # noqa: B018  (loads the detector)
         out["modules: FITS reader, detector"] = (time.perf_counter() - t0) * 1000
     name = document.get("catalog", "hip2")
@@ -113,10 +127,9 @@ def stages(manifest_path: str) -> dict:
     earth_orientation()
     out["earth orientation"] = (time.perf_counter() - t0) * 1000
     totals: dict[str, float] = {}
+    if images:  # the workers are forked processes: their reading and detection time comes back in the stats
+        _io_stats(dzc.io.load, totals, "read: FITS reader + detector (summed over the workers)")
     _timed(dzc.io.load, "load_cycle", totals, "read (wall)")
-    if images:
-        _timed(fits, "read_fits_image", totals, "read: FITS reader (summed over threads)")
-        _timed(detection, "detect_stars", totals, "read: detector (summed over threads)")
     _timed(dzc.cycle, "solve_cycle", totals, "identify")
     _timed(dzc.positioning, "position_cycle", totals, "position")
     t0 = time.perf_counter()
@@ -333,7 +346,7 @@ def _images_part(n: int) -> None:
         frames = sorted(folder.glob("*.fits"))
         size_mb = sum(p.stat().st_size for p in frames) / 1e6
         print(f"    ({len(frames)} frames, {size_mb:.0f} MB; dzc reads them on up to "
-              f"{min(len(frames), os.cpu_count() or 1)} threads)")
+              f"{min(len(frames), os.cpu_count() or 1)} forked processes)")
         runs = _stage_runs(manifest, n)
         _print_stages(runs)
         walls = [_wall_s([sys.executable, "-c", _DZC, "solve", str(manifest), "--quiet"]) * 1000 for _ in range(n)]

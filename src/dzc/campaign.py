@@ -277,6 +277,16 @@ def warm(paths, catalogs=()) -> float:
     return time.perf_counter() - t0
 
 
+def _share_cores(n_jobs: int) -> None:
+    """In a campaign worker: its cycles' images are detected on its share of the cores (``jobs``
+    workers that each forked one detection worker per core would run jobs x cores processes), unless
+    ``$DZC_DETECT_WORKERS`` says otherwise."""
+    from .io.load import WORKERS_ENV
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    os.environ.setdefault(WORKERS_ENV, str(max(1, cores // max(1, n_jobs))))
+
+
 def _run_processes(paths: list[str], names: list[str], outputs: list, args: tuple, jobs: int,
                    progress: Progress | None) -> list[Outcome]:
     import multiprocessing as mp
@@ -287,7 +297,9 @@ def _run_processes(paths: list[str], names: list[str], outputs: list, args: tupl
     # fork: a worker starts with dzc (and numpy, astropy) already imported; spawn re-imports for ~1 s
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     out: list[Outcome | None] = [None] * len(paths)
-    with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=ctx) as pool:
+    n_workers = min(jobs, len(paths))
+    with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=_share_cores,
+                             initargs=(n_workers,)) as pool:
         futures = {pool.submit(solve_task, p, *args, n, o): i for i, (p, n, o) in enumerate(zip(paths, names, outputs))}
         for done, fut in enumerate(as_completed(futures), 1):
             i = futures[fut]
