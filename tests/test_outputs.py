@@ -257,6 +257,7 @@ def test_own_wcs_cards_read_by_astropy_as_astropys_own_header(ra0_deg, dec0_deg,
     ("CTYPE1", "RA---TAN-SIP", "TAN (gnomonic) projection + SIP distortions"), ("RADESYS", "ICRS", ""),
     ("DATE-AVG", "2025-11-15T13:00:00.000000", "UTC at mid-exposure"), ("OBJECT", "it's", "a quote"),
     ("LONG", "x" * 60, "a comment cut at the card's end")])
+@pytest.mark.filterwarnings("ignore:Card is too long, comment will be truncated")  # astropy cuts it too
 def test_fits_cards_are_those_astropy_writes(key, value, comment):
     from astropy.io import fits
 
