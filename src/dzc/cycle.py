@@ -29,6 +29,7 @@ from .identification.batch import fit_affine_many, refine_many
 from .identification.field import sky_patch
 from .reduction import (ReductionModel, common_stars_direct_many, match_common_stars, psi_from_matrix,
                         rotation_pixel_from_anchors)
+from .units import ARCSEC
 
 MODES = ("common", "independent")
 
@@ -335,6 +336,26 @@ NARROW_FIELD_MARGIN_DEG = 0.2
 REVERSE_SENSE_MIN_SIN = 0.05
 
 
+def _level_pixels(frames: list[FrameInput], camera: CameraModel) -> list[np.ndarray]:
+    """The level pixels of every frame (lens distortion first): :func:`level_pixels_many` of the frames'
+    :func:`undistort_pixels` at their :func:`frame_tilt`, the tilts of all frames in one pass (the same
+    arithmetic, element by element). Without distortion the pixels go in as they are:
+    :func:`undistort_pixels` would only copy them, and :func:`level_pixels_many` copies them anyway."""
+    tilt = np.zeros((len(frames), 2))
+    rows = [k for k, f in enumerate(frames) if f.tilt_arcsec is not None]
+    if rows:
+        m, n = np.array([frames[k].tilt_arcsec for k in rows], float).T
+        phi = np.deg2rad(camera.inclinometer_angle_deg)  # inclinometer_to_tilt (seed eq. 8)
+        tilt[rows, 0] = (m * np.cos(phi) + n * np.sin(phi)) * ARCSEC
+        tilt[rows, 1] = (m * np.sin(phi) - n * np.cos(phi)) * ARCSEC
+    if camera.distortion:
+        xy = [undistort_pixels(f.xy_px, camera.distortion, camera.focal_length_px, camera.principal_px)
+              for f in frames]
+    else:
+        xy = [np.asarray(f.xy_px, float).reshape(-1, 2) for f in frames]
+    return level_pixels_many(xy, tilt, camera.focal_length_px, camera.principal_px)
+
+
 def _detection_boxes(levels: dict, shape_px: tuple[int, int]) -> dict:
     """:func:`dzc.identification.solve.detection_box` of every frame (``levels``: position -> level pixels)
     at once: the sensor, or the detections' bounding box where they lie elsewhere."""
@@ -375,8 +396,18 @@ def _totals(ordered: list[FrameResult], identify_ms: float) -> dict:
         "n_frames": len(ordered),
         "n_fallbacks": int(fallbacks),
         # the cycle's fitted focal length: the median of its identified frames' (NaN: none)
-        "focal_length_px": float(np.median(focal)) if focal else float("nan"),
+        "focal_length_px": _median(focal),
     }
+
+
+def _median(values: list[float]) -> float:
+    """``float(np.median(values))`` of a short list of floats (NaN: empty, or any NaN), without numpy's
+    per-call cost: the middle value, or the two middle ones' sum halved, as np.median takes their mean."""
+    if not values or any(v != v for v in values):
+        return float("nan")
+    s = sorted(values)
+    h = len(s) // 2
+    return float(s[h]) if len(s) % 2 else float((s[h - 1] + s[h]) / 2)
 
 
 class _Prediction(NamedTuple):
@@ -412,10 +443,7 @@ class _CycleSolver:
         self.patch = sky_patch(catalog, camera, list(self.instants.values()), cycle.site,
                                prior_error_rad=np.deg2rad(config.prior_error_deg), mag_limit=cycle.mag_limit,
                                corrections=config.corrections) if self.usable else None
-        self.levels = dict(zip([f.position for f in self.frames], level_pixels_many(  # lens distortion first
-            [undistort_pixels(f.xy_px, camera.distortion, camera.focal_length_px, camera.principal_px)
-             for f in self.frames], [frame_tilt(f, camera) for f in self.frames], camera.focal_length_px,
-            camera.principal_px)))
+        self.levels = dict(zip([f.position for f in self.frames], _level_pixels(self.frames, camera)))
         # the area each frame's detections cover, computed once (every prediction and refit uses it)
         self.boxes = _detection_boxes(self.levels, self.shape)
         self.times_s = _elapsed_s(self.instants)
@@ -830,14 +858,24 @@ def _per_frame_max_rms(residuals: list, frame_of: np.ndarray, n_per_frame: np.nd
 def _rows_in_fields(fields: list, ids: np.ndarray, frame_of: np.ndarray) -> np.ndarray:
     """Where each of ``ids`` is in the catalog field of its frame (``fields[frame_of]``), as an index into
     the fields' stars concatenated; -1 where absent. :meth:`FieldStars.index_of_id` of every frame in one
-    lookup: a (frame, id) pair is one sortable key, the frame times the number of ids plus the id's rank."""
+    lookup: a (frame, id) pair is one sortable integer key, the frame times the ids' span plus the id
+    (no ranking of the ids first: one sort fewer)."""
     f_ids = np.concatenate([f.ids for f in fields])
-    uniq = np.unique(f_ids)
-    f_key = np.repeat(np.arange(len(fields)), [len(f) for f in fields]) * len(uniq) + np.searchsorted(uniq, f_ids)
+    if len(f_ids) == 0 or len(ids) == 0:
+        return np.full(len(ids), -1, dtype=np.intp)
+    lo = min(int(f_ids.min()), int(ids.min()))
+    width = max(int(f_ids.max()), int(ids.max())) - lo + 1
+    if width * len(fields) >= 2**62:  # ids too far apart for one int64 key: each frame's own lookup
+        first = np.cumsum([0] + [len(f) for f in fields[:-1]])
+        rows = np.full(len(ids), -1, dtype=np.intp)
+        for k in np.unique(frame_of).tolist():
+            at = np.flatnonzero(frame_of == k)
+            r = fields[k].index_of_id(ids[at])
+            rows[at] = np.where(r >= 0, r + first[k], -1)
+        return rows
+    f_key = np.repeat(np.arange(len(fields)) * width, [len(f) for f in fields]) + (f_ids - lo)
     order = np.argsort(f_key, kind="stable")
-    rank = np.minimum(np.searchsorted(uniq, ids), max(len(uniq) - 1, 0))
-    found = uniq[rank] == ids if len(uniq) else np.zeros(len(ids), bool)
-    return rows_of_ids(order, f_key[order], np.where(found, frame_of * len(uniq) + rank, -1))
+    return rows_of_ids(order, f_key.take(order), frame_of * width + (ids - lo))
 
 
 def _common_star_fits(fields: list, dets: list, ids: list, det_index: list) -> tuple[list, list]:
