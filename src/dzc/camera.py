@@ -239,31 +239,26 @@ def level_pixels(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_
 
 
 def _turn_rays(xy: np.ndarray, rotation: np.ndarray, f: float, principal_px) -> np.ndarray:
-    """Pixels of the rays of ``xy`` turned by ``rotation`` about the projection centre (unnormalised rays)."""
+    """Pixels of the rays of ``xy`` (..., 2) turned by ``rotation`` (..., 3, 3, broadcast against
+    ``xy``'s leading axes) about the projection centre (unnormalised rays)."""
     pp = np.asarray(principal_px, float)
-    dx, dy = pp[0] - xy[:, 0], pp[1] - xy[:, 1]  # ray = (-(x - x0), -(y - y0), f)
+    dx, dy = pp[0] - xy[..., 0], pp[1] - xy[..., 1]  # ray = (-(x - x0), -(y - y0), f)
     r = rotation
-    rx = r[0, 0] * dx + r[0, 1] * dy + r[0, 2] * f
-    ry = r[1, 0] * dx + r[1, 1] * dy + r[1, 2] * f
-    rz = r[2, 0] * dx + r[2, 1] * dy + r[2, 2] * f
-    return np.column_stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz])
-
-
-def level_pixels_frames(xy_px: np.ndarray, tilts_rad, focal_length_px: float, principal_px) -> np.ndarray:
-    """:func:`level_pixels` of the padded rows of several frames at once: ``xy_px`` (F, S, 2), ``tilts_rad``
-    (theta1, theta2) per frame; :func:`leveling_rotation` and :func:`_turn_rays`'s arithmetic element by element,
-    so the pixels are those of the frame-by-frame calls to the bit (:func:`level_pixels_many` is another
-    rotation formula, to 1e-9 px)."""
-    xy = np.asarray(xy_px, float)
-    rotations = np.stack([leveling_rotation(t1, t2) for t1, t2 in tilts_rad]) if len(xy) else np.zeros((0, 3, 3))
-    pp = np.asarray(principal_px, float)
-    f = focal_length_px
-    dx, dy = pp[0] - xy[..., 0], pp[1] - xy[..., 1]  # ray = (-(x - x0), -(y - y0), f), as _turn_rays
-    r = rotations[:, None]  # (F, 1, 3, 3): one rotation for the stars of a frame
     rx = r[..., 0, 0] * dx + r[..., 0, 1] * dy + r[..., 0, 2] * f
     ry = r[..., 1, 0] * dx + r[..., 1, 1] * dy + r[..., 1, 2] * f
     rz = r[..., 2, 0] * dx + r[..., 2, 1] * dy + r[..., 2, 2] * f
     return np.stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz], axis=-1)
+
+
+def level_pixels_frames(xy_px: np.ndarray, tilts_rad, focal_length_px: float, principal_px) -> np.ndarray:
+    """:func:`level_pixels` of the padded rows of several tilted frames at once (a zero tilt is level_pixels' exact
+    copy, not this): ``xy_px`` (F, S, 2), ``tilts_rad``
+    (theta1, theta2) per frame; :func:`leveling_rotation` and :func:`_turn_rays` broadcast over the frames,
+    so the pixels are those of the frame-by-frame calls to the bit (:func:`level_pixels_many` is another
+    rotation formula, to 1e-9 px)."""
+    xy = np.asarray(xy_px, float)
+    rotations = np.stack([leveling_rotation(t1, t2) for t1, t2 in tilts_rad]) if len(xy) else np.zeros((0, 3, 3))
+    return _turn_rays(xy, rotations[:, None], focal_length_px, principal_px)  # (F, 1, 3, 3): one per frame
 
 
 def unlevel_pixels(xy_px: np.ndarray, theta1_rad: float, theta2_rad: float, focal_length_px: float, principal_px) -> np.ndarray:
