@@ -99,7 +99,7 @@ def stage_table(files, repeats: int) -> dict:
         for _ in range(repeats):
             for f in files:
                 clock.ms = {s: 0.0 for s in STAGES}
-                det_mod.detect_stars(fits_mod.read_fits_image(f, out=_frame_buffer).data)
+                det_mod.detect_stars(fits_mod.read_fits_image(f, out=_frame_buffer, keep_integers=True).data)
                 for s in STAGES:
                     out[s].append(clock.ms[s])
     finally:

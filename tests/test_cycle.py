@@ -117,6 +117,32 @@ def test_rotation_pixel_found_from_opposite_anchors(hard_cycle):
     assert abs(common.model.focal_length_px / sim.true_focal_length_px - 1) < 1e-4
 
 
+def test_rotation_pixel_is_where_both_anchors_see_the_same_direction(hard_cycle):
+    """The rotation pixel (solved forwards, Gauss-Newton on the vertical's tangent coordinates) against an
+    independent inverse solution: the pixel whose two anchors' inverse affine + inverse gnomonic
+    projection give the same ENU direction, by scipy's least squares."""
+    from scipy.optimize import least_squares
+
+    from dzc.identification.field import tangent_basis
+    from dzc.reduction import rotation_pixel_from_anchors
+
+    sim, common, _ = hard_cycle
+    by_pos = {fr.position: fr for fr in common.frames}
+    a, b = (by_pos[k].solution for k in common.anchors)
+    f_px = sim.camera.focal_length_px
+
+    def direction(sol, z_px):
+        e, n, c = tangent_basis(sol.field.center_enu)
+        X, Y = np.linalg.solve(sol.transform.matrix, np.asarray(z_px) - sol.transform.offset) / f_px
+        d = X * e + Y * n + c
+        return d / np.linalg.norm(d)
+
+    z = rotation_pixel_from_anchors(a.transform, a.field.center_enu, b.transform, b.field.center_enu, f_px)
+    ref = least_squares(lambda zz: (direction(a, zz) - direction(b, zz)) * f_px, x0=np.array([2048.0, 2048.0]),
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+    assert np.hypot(*(z - ref)) < 1e-6 * PX
+
+
 def test_rotation_pixel_unknown_by_100_px_with_close_anchors():
     """Anchors 5 and 6 turn by 22.5 deg only: the rotation pixel cannot be solved, coarse voting copes."""
     sim = simulate_cycle(CycleSpec(seed=22, **{**HARD, "principal_offset_px": (70.0, 70.0)}))
@@ -393,6 +419,14 @@ def test_second_pass_with_the_first_pass_matches_keeps_its_fit(monkeypatch):
         assert got.sigma_px == pytest.approx(ref.sigma_px, rel=1e-9)
         assert np.allclose(got.transform.matrix, ref.transform.matrix, rtol=0, atol=1e-12)
         assert np.allclose(got.residual_px, ref.residual_px, rtol=0, atol=1e-9 * PX)
+    # the cycle hands over its FrameDetections (shared with the common-star test); plain arrays give the same
+    assert isinstance(dets, batch.FrameDetections)
+    plain = batch.refine_many(starts, [np.array(d) for d in dets], fields, shape, config, boxes, fluxes, errs)
+    for got, ref in zip(many, plain, strict=True):
+        assert bool(got) == bool(ref)
+        for name in ("det_index", "field_index", "outlier_det_index", "outlier_field_index", "residual_px"):
+            assert np.array_equal(getattr(got, name), getattr(ref, name)), name
+        assert np.array_equal(got.transform.matrix, ref.transform.matrix) and got.sigma_px == ref.sigma_px
 
 
 def test_fields_of_many_instants_equal_field_one_by_one():

@@ -161,7 +161,8 @@ def test_scaled_read_matches_astropy_and_reuses_a_buffer(tmp_path, bitpix_dtype)
         physical = np.asarray(hdul[0].data, dtype=float)
     buffers = []
 
-    def buffer(shape):
+    def buffer(shape, dtype):
+        assert dtype == np.float32
         buffers.append(np.full(shape, -1.0, dtype=np.float32))
         return buffers[-1]
 
@@ -186,3 +187,55 @@ def test_one_nonzero_pixel_off_the_probe_grid_is_not_empty(tmp_path):
     fits.PrimaryHDU(nan_but_one).writeto(tmp_path / "zero1.fits")
     with pytest.raises(FitsError, match="all pixels are zero"):
         read_fits_image(tmp_path / "zero1.fits")
+
+
+@pytest.mark.parametrize("case", ["uint16", "int16", "uint8", "uint16 cube plane", "int16 bzero 100", "uint16 bscale 2",
+                                  "int16 blank", "int32", "float32"])
+def test_keep_integers_gives_the_exact_values_or_float32(tmp_path, case):
+    """``keep_integers``: unsigned 16-bit, signed 16-bit and 8-bit images without scaling or BLANK come
+    back as native integers equal to the float32 read (and astropy's scaled values); every other layout
+    is the float32 read itself; a caller's buffer is asked for with the dtype and used."""
+    rng = np.random.default_rng(5)
+    shape = (3, 23, 41) if "cube" in case else (23, 41)
+    path = tmp_path / "frame.fits"
+    if case.startswith("uint16"):
+        data = rng.integers(0, 65536, size=shape).astype(np.uint16)
+        data.flat[:2] = (0, 65535)
+        hdu = fits.PrimaryHDU(data)  # astropy writes BITPIX 16 and BZERO 32768
+        if "bscale" in case:  # raw int16 values with the unsigned offset and a scale
+            hdu = fits.PrimaryHDU((data.astype(np.int32) - 32768).astype(np.int16))
+            hdu.header["BSCALE"], hdu.header["BZERO"] = 2.0, 32768.0
+    elif case.startswith("int16"):
+        hdu = fits.PrimaryHDU(rng.integers(-32768, 32768, size=shape).astype(np.int16))
+        if "bzero" in case:
+            hdu.header["BZERO"] = 100.0
+        if "blank" in case:
+            hdu.header["BLANK"] = int(hdu.data[3, 4])
+    elif case == "uint8":
+        hdu = fits.PrimaryHDU(rng.integers(0, 256, size=shape).astype(np.uint8))
+    elif case == "int32":
+        hdu = fits.PrimaryHDU(rng.integers(-(2**31), 2**31, size=shape).astype(np.int32))
+    else:
+        hdu = fits.PrimaryHDU(rng.normal(100, 5, size=shape).astype(np.float32))
+    hdu.writeto(path, output_verify="silentfix")
+    expected_dtype = {"uint16": np.uint16, "uint16 cube plane": np.uint16, "int16": np.int16, "uint8": np.uint8}.get(case)
+    asked = []
+
+    def buffer(shape, dtype):
+        asked.append(dtype)
+        return np.full(shape, 7, dtype=dtype)
+
+    plane = 1 if "cube" in case else None
+    as_float = read_fits_image(path, plane=plane).data
+    kept = read_fits_image(path, plane=plane, out=buffer, keep_integers=True).data
+    assert asked == [np.dtype(expected_dtype or np.float32)] and kept.dtype == asked[0]
+    assert kept.shape == as_float.shape == shape[-2:]
+    np.testing.assert_array_equal(np.isnan(as_float), False if expected_dtype else np.isnan(as_float))
+    if expected_dtype is None:
+        np.testing.assert_array_equal(kept, as_float, strict=True)  # float32, the usual conversion
+    else:
+        np.testing.assert_array_equal(kept.astype(np.float32), as_float, strict=True)
+        with fits.open(path) as hdul:
+            physical = np.asarray(hdul[0].data if plane is None else hdul[0].data[plane], dtype=float)
+        np.testing.assert_array_equal(kept.astype(float), physical)
+        assert read_fits_image(path, plane=plane, keep_integers=True).data.dtype == expected_dtype

@@ -245,3 +245,48 @@ def test_screen_matches_takes_each_detections_own_error():
     assert not plain[11] and not own[11]
     assert plain[np.r_[0:7, 8:11, 12:20]].all() and own[np.r_[0:7, 8:11, 12:20]].all()
     assert np.array_equal(screen_matches(r, 1.5, None, mag, np.full((20, 2), np.nan)), plain)  # unknown errors
+
+
+def test_quick_first_tier_gives_the_ids_of_the_tiers_after_it(monkeypatch):
+    """The first tier (10 detections, 16 catalog stars) identifies most frames with fewer triangles, and
+    every frame gets the ids the remaining tiers give without it (15 % false, 10 % missing detections);
+    a first-tier hypothesis that only one triangle pair supports is left to the next tier."""
+    from dataclasses import replace
+
+    import dzc.identification.solve as solve
+    from dzc.bench import _frames
+
+    config = IdentifyConfig()
+    without = replace(config, triangle_tiers=config.triangle_tiers[1:])
+    cat = load_catalog("hip2")
+    quick = 0
+    for sim, fr, inst in _frames(40, seed=11, first_seed=500):
+        fld = field_stars(cat, sim.camera, inst, sim.manifest_site, mag_limit=sim.spec.mag_limit)
+        shape = (sim.camera.width_px, sim.camera.height_px)
+        a = identify_frame(fr.xy_px, fld, shape, config, det_flux=fr.flux)
+        b = identify_frame(fr.xy_px, fld, shape, without, det_flux=fr.flux)
+        assert a and b
+        assert np.array_equal(a.det_index, b.det_index) and np.array_equal(a.ids, b.ids)
+        assert np.all(a.ids == fr.true_id[a.det_index])
+        quick += a.stats.triangles_built < b.stats.triangles_built
+    assert quick >= 34  # ~99 % of such frames are identified by the first tier
+    # a lone triangle's coincidence in the first tier is not refined: the next tier identifies the frame
+    sim, fr, inst = _frames(1, seed=11, first_seed=500)[0]
+    fld = field_stars(cat, sim.camera, inst, sim.manifest_site, mag_limit=sim.spec.mag_limit)
+    vote, seen = solve._vote, []
+
+    def one_vote_first(*args):
+        best = vote(*args)
+        if not seen:
+            best = (1,) + tuple(best[1:])
+        seen.append(best[0])
+        return best
+
+    attempts = []
+    with_ = solve._identify_with
+    monkeypatch.setattr(solve, "_vote", one_vote_first)
+    monkeypatch.setattr(solve, "_identify_with", lambda *a, **k: attempts.append(with_(*a, **k)) or attempts[-1])
+    sol = identify_frame(fr.xy_px, fld, (sim.camera.width_px, sim.camera.height_px), config, det_flux=fr.flux)
+    assert sol and len(attempts) == 2 and seen[0] == 1
+    assert not attempts[0] and "only 1 triangle pairs agree" in attempts[0].reason
+    assert np.all(sol.ids == fr.true_id[sol.det_index])

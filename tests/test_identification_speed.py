@@ -409,3 +409,78 @@ def test_triple_indices_are_itertools_combinations_in_order():
         got = triple_indices(n)
         assert got.dtype == np.intp and got.shape == ref.shape
         np.testing.assert_array_equal(got, ref)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("n_cat", [12, 24, 30])
+def test_catalog_triangles_left_in_place_give_the_same_candidates(seed, n_cat):
+    """An index of uncompacted catalog triangles (``compact=False``: those outside the side range stay
+    in the arrays, without a shape) finds the same candidate triangles, in the same order, as one of
+    the compacted triangles; the two passes of vertices at once give those of one pass each."""
+    from dzc.identification.triangles import paired_vertices
+
+    rng = np.random.default_rng(300 + seed)
+    cat_xy = rng.uniform(-2500, 2500, (n_cat, 2))
+    cat_xy[1] = cat_xy[0] + rng.normal(0, 30.0, 2)  # short sides: some triangles outside the range
+    theta = rng.uniform(0, 2 * np.pi)
+    rot = 1.03 * np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    obs_xy = np.vstack([cat_xy[:10] @ rot.T + 2048 + rng.normal(0, 0.4, (10, 2)), rng.uniform(0, 4096, (2, 2))])
+    compact = triangle_sides(cat_xy, 108.0, 6400.0, logs=True)
+    loose = triangle_sides(cat_xy, 108.0, 6400.0, logs=True, compact=False)
+    assert len(loose.excluded) > 0 and len(loose) == len(compact)
+    assert np.array_equal(loose.triangles().sides, compact.triangles().sides)
+    assert np.array_equal(loose.triangles().vertices, compact.triangles().vertices)
+    obs = triangle_sides(obs_xy, 120.0, 5800.0, logs=True)
+    oi, ci = TriangleIndex.build(compact).candidates(obs, 0.105, 3.0)
+    oj, cj = TriangleIndex.build(loose).candidates(obs, 0.105, 3.0)
+    assert len(oi) > 0
+    assert np.array_equal(oi, oj)
+    assert np.array_equal(compact.vertices(ci), loose.vertices(cj))
+    assert np.array_equal(compact.sides[ci], loose.sides[cj])
+    first, second = paired_vertices(obs, oj, loose, cj)
+    assert np.array_equal(first, obs.vertices(oj)) and np.array_equal(second, loose.vertices(cj))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_match_decided_as_the_one_before_is_its_match(seed):
+    """match_in_pairs_since gives match_in_pairs' pairs; a later match of the same pairs at moved
+    predictions takes the earlier result only when the same pairs lie within its radius, and that
+    result is what matching afresh gives."""
+    from dzc.identification.matching import match_in_pairs_since
+
+    rng = np.random.default_rng(400 + seed)
+    det = rng.uniform(0, 2000, (int(rng.integers(20, 60)), 2))
+    pred0 = np.vstack([det[: len(det) // 2] + rng.normal(0, 0.5, (len(det) // 2, 2)), rng.uniform(0, 2000, (30, 2))])
+    near = near_pairs(distance_table(pred0, det), pred0, 9.0)
+    pi, di, decision = match_in_pairs_since(near, 6.0)
+    ref = match_in_pairs(near, 6.0)
+    assert np.array_equal(pi, ref[0]) and np.array_equal(di, ref[1])
+    for shift_px, radius in [(0.01, 1.5), (0.01, 6.0), (2.0, 1.5), (0.3, 3.0)]:
+        moved = pairs_moved(near, pred0 + rng.normal(0, shift_px, pred0.shape), det)
+        pj, dj, again = match_in_pairs_since(moved, radius, decision)
+        fresh = match_in_pairs(moved, radius)
+        assert np.array_equal(pj, fresh[0]) and np.array_equal(dj, fresh[1])
+        assert (again is decision) == ((moved.d2 <= radius**2).tobytes() == (near.d2 <= 36.0).tobytes())
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sorted_keys_are_those_of_the_argsort(seed):
+    """The integer sort of the triangle index's keys orders the finite ones as argsort does (their
+    order is unique), the +inf ones last; equal or nearly equal keys fall back to the argsort."""
+    from dzc.identification.triangles import _sorted_keys
+
+    rng = np.random.default_rng(500 + seed)
+    n = int(rng.integers(3, 5000))
+    key = np.floor(rng.uniform(-40, 0, n) / 0.01) * 256.0 + rng.uniform(-40, 0, n)
+    key[rng.random(n) < 0.05] = np.inf
+    key[:2] = [0.0, 1e-300]  # zero and a tiny positive key among the negative ones
+    cases = [key, key.copy(), key.copy()]
+    cases[1][5] = cases[1][9]  # a tie: the argsort's own order
+    cases[2][7] = np.nextafter(cases[2][3], np.inf)  # neighbours no packed key resolves
+    for k in cases:
+        order, sorted_key = _sorted_keys(k)
+        ref = k.argsort()
+        assert np.array_equal(sorted_key, k[ref])
+        finite = np.isfinite(sorted_key)
+        assert np.array_equal(order[finite], ref[finite])
+        assert np.array_equal(np.sort(order), np.arange(n))

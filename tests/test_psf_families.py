@@ -110,6 +110,20 @@ def test_family_detected_as_well_as_sep_and_centroids_at_target(name):
 
 
 @pytest.mark.parametrize("name", [f.name for f in FAMILIES])
+def test_family_detected_the_same_from_uint16_and_float32(name):
+    """``dzc solve`` hands the detector the frames' native uint16 pixels (``keep_integers``): the
+    detections are those of the same frame as float32, bit for bit, on every PSF family."""
+    fam, _sim, fr, det = _case(name)
+    assert fr.data_adu.dtype == np.uint16
+    kw = {} if fam.saturation_adu == 65535.0 else {"saturation_adu": fam.saturation_adu}
+    as_float = detect_stars(fr.data_adu.astype(np.float32), **kw)
+    for field in ("xy_px", "flux", "snr", "flags", "xy_err_px", "sigma_px"):
+        np.testing.assert_array_equal(getattr(as_float, field), getattr(det, field), strict=True)
+    assert (as_float.n_rejected_sharp, as_float.n_rejected_streak, as_float.n_rejected_broad) == (
+        det.n_rejected_sharp, det.n_rejected_streak, det.n_rejected_broad)
+
+
+@pytest.mark.parametrize("name", [f.name for f in FAMILIES])
 def test_family_no_artefact_or_halo_light_is_a_star(name):
     fam, sim, fr, det = _case(name)
     d_star, _ = cKDTree(fr.true_xy_px).query(det.xy_px)

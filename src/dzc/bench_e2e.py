@@ -233,7 +233,7 @@ def _detector_stages(paths: list[Path], n: int) -> dict[str, list[float]]:
         return wrapper
 
     originals = {name: getattr(det, name) for name, _ in _DETECTOR_STAGES}
-    frames = [read_fits_image(p).data.copy() for p in paths]
+    frames = [read_fits_image(p, keep_integers=True).data.copy() for p in paths]  # as dzc solve reads them
     out: dict[str, list[float]] = {"detect_stars (all of it)": [], **{label: [] for _, label in _DETECTOR_STAGES}}
     try:
         for name, inner in originals.items():
@@ -266,24 +266,24 @@ def _reader_parts(paths: list[Path], n: int) -> dict[str, list[float]]:
 
     buf: list[np.ndarray] = []
 
-    def reuse(shape):
-        if not buf or buf[0].shape != tuple(shape):
-            buf[:] = [np.empty(shape, dtype=np.float32)]
+    def reuse(shape, dtype):
+        if not buf or buf[0].shape != tuple(shape) or buf[0].dtype != dtype:
+            buf[:] = [np.empty(shape, dtype=dtype)]
         return buf[0]
 
-    out: dict[str, list[float]] = {"read_fits_image (header, pixels to float32, time)": [],
+    out: dict[str, list[float]] = {"read_fits_image (header, pixels, time)": [],
                                    "of which the header (read_fits_header)": []}
     for _ in range(n):
         whole, header = [], []
         for p in paths:
             t0 = time.process_time()
-            fits.read_fits_image(p, out=reuse)
+            fits.read_fits_image(p, out=reuse, keep_integers=True)
             t1 = time.process_time()
             fits.read_fits_header(p)
             t2 = time.process_time()
             whole.append((t1 - t0) * 1000)
             header.append((t2 - t1) * 1000)
-        out["read_fits_image (header, pixels to float32, time)"].append(statistics.median(whole))
+        out["read_fits_image (header, pixels, time)"].append(statistics.median(whole))
         out["of which the header (read_fits_header)"].append(statistics.median(header))
     return out
 

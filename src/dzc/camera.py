@@ -16,6 +16,7 @@ in pixels (seed eq. 2, corrected).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import accumulate
 
 import numpy as np
 
@@ -303,7 +304,7 @@ def level_pixels_many(xy_list: list[np.ndarray], tilts_rad: list[tuple[float, fl
     t = np.asarray(tilts_rad, float).reshape(-1, 2)
     s1, s2 = np.sin(t[:, 0]), np.sin(t[:, 1])
     sin_theta = np.hypot(s1, s2)
-    if np.any(sin_theta >= 1.0):
+    if (sin_theta >= 1.0).any():
         raise CameraError(f"tilt of {np.rad2deg(np.arcsin(min(sin_theta.max(), 1)))} deg is impossible")
     level = sin_theta >= 1e-15
     # Rodrigues about the unit axis (s2, -s1, 0) / sin(theta) by theta (see leveling_rotation)
@@ -311,27 +312,30 @@ def level_pixels_many(xy_list: list[np.ndarray], tilts_rad: list[tuple[float, fl
     ay = np.where(level, -s1 / np.where(level, sin_theta, 1.0), 0.0)
     c = np.sqrt(1.0 - sin_theta**2)
     s, k = sin_theta, 1.0 - np.sqrt(1.0 - sin_theta**2)
-    rot = np.empty((len(t), 3, 3))
-    rot[:, 0, 0] = c + ax * ax * k
-    rot[:, 0, 1] = ax * ay * k
-    rot[:, 0, 2] = ay * s
-    rot[:, 1, 0] = ax * ay * k
-    rot[:, 1, 1] = c + ay * ay * k
-    rot[:, 1, 2] = -ax * s
-    rot[:, 2, 0] = -ay * s
-    rot[:, 2, 1] = ax * s
-    rot[:, 2, 2] = c
+    # the nine matrix elements one row each (row 3 i + j: element i, j), repeated for each frame's pixels:
+    # every product below then runs along a contiguous row
+    rot = np.empty((9, len(t)))
+    rot[0] = c + ax * ax * k
+    rot[1] = ax * ay * k
+    rot[2] = ay * s
+    rot[3] = ax * ay * k
+    rot[4] = c + ay * ay * k
+    rot[5] = -ax * s
+    rot[6] = -ay * s
+    rot[7] = ax * s
+    rot[8] = c
     counts = [len(x) for x in xy_list]
     xy = np.concatenate([np.asarray(x, float).reshape(-1, 2) for x in xy_list])
-    r = np.repeat(rot, counts, axis=0)
+    r = rot.repeat(counts, axis=1)
     pp = np.asarray(principal_px, float)
     f = focal_length_px
     dx, dy = pp[0] - xy[:, 0], pp[1] - xy[:, 1]
-    rx = r[:, 0, 0] * dx + r[:, 0, 1] * dy + r[:, 0, 2] * f
-    ry = r[:, 1, 0] * dx + r[:, 1, 1] * dy + r[:, 1, 2] * f
-    rz = r[:, 2, 0] * dx + r[:, 2, 1] * dy + r[:, 2, 2] * f
-    out = np.column_stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz])
-    end = np.cumsum(counts).tolist()  # each frame's rows a view, as np.split gives them (slices: cheaper)
+    rx = r[0] * dx + r[1] * dy + r[2] * f
+    ry = r[3] * dx + r[4] * dy + r[5] * f
+    rz = r[6] * dx + r[7] * dy + r[8] * f
+    out = np.empty((len(xy), 2))  # (column_stack's array, written column by column)
+    out[:, 0], out[:, 1] = pp[0] - f * rx / rz, pp[1] - f * ry / rz
+    end = list(accumulate(counts))  # each frame's rows a view, as np.split gives them (slices: cheaper)
     return [out[a:b] for a, b in zip([0] + end[:-1], end)]
 
 

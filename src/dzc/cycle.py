@@ -15,7 +15,7 @@ import numpy as np
 
 from .astrometry import Corrections, Site, instant_from_iso
 from .camera import CameraModel, inclinometer_to_tilt, level_pixels_many, undistort_pixels
-from .catalog import Catalog, load_catalog, rows_of_ids
+from .catalog import Catalog, load_catalog
 from .identification import (
     FrameSolution,
     IdentifyConfig,
@@ -25,7 +25,7 @@ from .identification import (
     identify_frame,
     refine_solution,
 )
-from .identification.batch import fit_affine_many, refine_many
+from .identification.batch import FrameDetections, fit_affine_many, refine_many
 from .identification.field import sky_patch
 from .reduction import (ReductionModel, common_stars_direct_many, match_common_stars, psi_from_matrix,
                         rotation_pixel_from_anchors)
@@ -177,21 +177,29 @@ def frame_tilt(frame: FrameInput, camera: CameraModel) -> tuple[float, float]:
 
 def _empty_result(frame: FrameInput, level_xy: np.ndarray, reason: str, stats: dict | None = None) -> FrameResult:
     n = len(frame.xy_px)
-    return FrameResult(frame.position, "failed", reason, np.zeros(n, np.int64), np.full(n, "", dtype=object),
-                       np.full(n, np.nan), level_xy, None, stats or {})
+    return FrameResult(frame.position, "failed", reason, np.zeros(n, np.int64), _filled(n, "", object),
+                       _filled(n, np.nan), level_xy, None, stats or {})
+
+
+def _filled(n: int, value, dtype=float) -> np.ndarray:
+    """``np.full(n, value, dtype)``: the same array, without np.full's Python layer (several times its
+    cost for an object array)."""
+    out = np.empty(n, dtype)
+    out.fill(value)
+    return out
 
 
 def _result_from_solution(frame, level_xy, sol: FrameSolution, method: str, stats: dict) -> FrameResult:
     n = len(frame.xy_px)
     ids = np.zeros(n, np.int64)
-    methods = np.full(n, "", dtype=object)
-    resid = np.full(n, np.nan)
+    methods = _filled(n, "", object)
+    resid = _filled(n, np.nan)
     ids[sol.det_index] = sol.ids
     methods[sol.det_index] = method
     resid[sol.det_index] = np.hypot(*sol.residual_px.T)
     # stars that match their catalog star unambiguously but sit far off the fit: reported, not used
     out_ids = np.zeros(n, np.int64)
-    out_res = np.full(n, np.nan)
+    out_res = _filled(n, np.nan)
     out_ids[sol.outlier_det_index] = sol.outlier_ids
     out_res[sol.outlier_det_index] = np.hypot(*sol.outlier_residual_px.T) if len(sol.outlier_det_index) else []
     stats = {**stats, "n_outlier_stars": int(len(sol.outlier_det_index)),
@@ -362,15 +370,17 @@ def _detection_boxes(levels: dict, shape_px: tuple[int, int]) -> dict:
     keys = list(levels)
     n = np.array([len(levels[k]) for k in keys], int)
     hi = np.array([shape_px[0] - 1.0, shape_px[1] - 1.0])
-    lo_k, hi_k = np.zeros((len(keys), 2)), np.tile(hi, (len(keys), 1))
+    lo_k, hi_k = np.zeros((len(keys), 2)), np.empty((len(keys), 2))
+    hi_k[:] = hi
     some = n > 0
     if some.any():
         xy = np.concatenate([levels[k] for k in keys]).reshape(-1, 2)
-        start = (np.cumsum(n) - n)[some]  # empty frames left out: each segment ends where the next begins
+        start = (n.cumsum() - n)[some]  # empty frames left out: each segment ends where the next begins
         mins, maxs = np.minimum.reduceat(xy, start, axis=0), np.maximum.reduceat(xy, start, axis=0)
-        off = np.any(mins < -0.5, axis=1) | np.any(maxs > hi + 0.5, axis=1)
-        rows = np.flatnonzero(some)[off]
-        lo_k[rows], hi_k[rows] = mins[off], maxs[off]
+        off = (mins < -0.5).any(axis=1) | (maxs > hi + 0.5).any(axis=1)
+        if off.any():
+            rows = np.flatnonzero(some)[off]
+            lo_k[rows], hi_k[rows] = mins[off], maxs[off]
     return {k: (lo_k[i], hi_k[i]) for i, k in enumerate(keys)}
 
 
@@ -449,7 +459,7 @@ class _CycleSolver:
         self.times_s = _elapsed_s(self.instants)
         self.narrow_rad = camera.half_diagonal_rad + np.deg2rad(NARROW_FIELD_MARGIN_DEG)
         self._fields: dict = {}
-        self._places: dict | None = None  # frame -> the patch's places at its instant (SkyPatch.places)
+        self._places: tuple | None = None  # (SkyPatch.places of every frame, frame -> its row there)
         self.results: dict[int, FrameResult] = {f.position: _empty_result(f, self.levels[f.position], f.failure)
                                                 for f in self.frames if f.failure is not None}
         self.frame_ms: dict[int, float] = {}
@@ -459,6 +469,7 @@ class _CycleSolver:
         self._predictions: dict = {}  # (frame, anchor) -> _Prediction, made from _predict_all's arrays
         self._pred_row: dict = {}  # frame -> its row in _predict_all's arrays
         self._pred_arrays: tuple = ()
+        self._pred_dets: tuple = ([], ())  # (frames, FrameDetections) of _predict_all
         self._first_anchor: dict = {}  # frame -> the anchor its common stars are tried with first
         self._direct: dict = {}  # (frame, anchor) -> common stars where the prediction passes eq. 25 as it stands
 
@@ -484,9 +495,11 @@ class _CycleSolver:
         if not todo:
             return
         if self._places is None:  # every usable frame's catalog places at once, for this prefetch and the next
-            self._places = dict(zip(self.instants, self.patch.places(list(self.instants.values()))))
+            self._places = (self.patch.places(list(self.instants.values())),
+                            dict(zip(self.instants, range(len(self.instants)))))
+        places, row = self._places
         fields = self.patch.fields([self.instants[p] for p in todo], self.camera, self._field_radius(narrow),
-                                   np.stack([self._places[p] for p in todo]))
+                                   places.take([row[p] for p in todo], axis=0))
         self._fields.update({(p, narrow): fld for p, fld in zip(todo, fields)})
 
     def independent(self, frame: FrameInput, method: str, why: str | None = None) -> FrameResult:
@@ -504,6 +517,8 @@ class _CycleSolver:
 
     # ------------------------------------------------------------------ the two modes
     def solve_independent(self) -> None:
+        # every frame's catalog field at once (SkyPatch.fields: field's stars and places, bit for bit)
+        self._prefetch_fields([f.position for f in self.usable], narrow=False)
         for f in self.usable:
             self.results[f.position] = self.independent(f, "independent")
 
@@ -544,7 +559,10 @@ class _CycleSolver:
                 self.results[f.position] = starts[f.position]
             else:
                 todo.append(f)
-        sols = refine_many([starts[f.position][5] for f in todo], [self.levels[f.position] for f in todo],
+        pos, dets = self._pred_dets
+        if [f.position for f in todo] != pos:
+            dets = [self.levels[f.position] for f in todo]
+        sols = refine_many([starts[f.position][5] for f in todo], dets,
                            [starts[f.position][4] for f in todo], self.shape, self.config.identify,
                            [self.boxes[f.position] for f in todo], [f.flux for f in todo],
                            [f.xy_err_px for f in todo])
@@ -648,10 +666,13 @@ class _CycleSolver:
         n_on = on.sum(axis=2)  # NaN padding is off the sensor
         # _anchor_order's sort: the most stars on the sensor first, then the nearer in time (stable)
         first = np.lexsort((np.abs(dt), -n_on), axis=1)[:, 0]
-        self._pred_arrays = ([r.ids[i] for r, i in zip(anchors, src)], src_xy, xy, turn, psi, dt, n_on)
+        self._pred_arrays = ([r.ids[i] for r, i in zip(anchors, src)], src_xy, xy, turn.tolist(), psi.tolist(),
+                             dt.tolist(), n_on.tolist())
         self._pred_row = dict(zip(pos, range(len(pos))))
         self._first_anchor = {p: self.anchors[a] for p, a in zip(pos, first.tolist())}
-        direct = common_stars_direct_many(xy[np.arange(len(pos)), first], [self.levels[p] for p in pos],
+        # the frames' detections laid out once: the refinement of the same frames reuses them
+        self._pred_dets = (pos, FrameDetections([self.levels[p] for p in pos]))
+        direct = common_stars_direct_many(xy[np.arange(len(pos)), first], self._pred_dets[1],
                                           [self.boxes[p] for p in pos], common_radius_px=self.config.common_radius_px,
                                           min_common=self.config.min_common, refit=True)
         self._direct.update({(p, self._first_anchor[p]): d for p, d in zip(pos, direct)})
@@ -663,10 +684,9 @@ class _CycleSolver:
             return self._predictions[key]
         if turn_deg is None and frame.position in self._pred_row:  # from _predict_all's arrays
             k, a = self._pred_row[frame.position], self.anchors.index(anchor)
-            ids, src_xy, xy, turn, psi, dt, n_on = self._pred_arrays
+            ids, src_xy, xy, turn, psi, dt, n_on = self._pred_arrays  # (the scalars as nested lists)
             self._predictions[key] = pred = _Prediction(anchor, src_xy[a], ids[a], xy[k, a, :len(ids[a])],
-                                                        float(turn[k, a]), float(psi[a]), float(dt[k, a]),
-                                                        int(n_on[k, a]))
+                                                        turn[k][a], psi[a], dt[k][a], n_on[k][a])
             return pred
         ares = self.results[anchor]
         src = np.nonzero(ares.ids)[0]
@@ -754,34 +774,34 @@ class _CycleSolver:
 def _global_rows(parts: list, first: np.ndarray) -> np.ndarray:
     """Indices local to each frame (``parts``) made indices into the frames' arrays concatenated
     (frame ``k``'s first row at ``first[k]``)."""
-    return np.concatenate(parts).astype(np.intp, copy=False) + np.repeat(first, [len(p) for p in parts])
+    return np.concatenate(parts).astype(np.intp, copy=False) + first.repeat([len(p) for p in parts])
 
 
 def _solutions_per_detection(sols: list, n_det: list):
     """What :func:`_result_from_solution` fills per detection, for many frames at once over their
     detections concatenated: ``(rows, residual, ids, methods, residual_px, outlier_ids,
     outlier_residual_px)``, ``rows`` the matched detections and ``residual`` (n, 2) their residuals."""
-    first = np.cumsum(n_det) - n_det
-    total = int(np.sum(n_det))
-    n_fld = [len(s.field) for s in sols]
+    n_det = np.asarray(n_det)
+    first = n_det.cumsum() - n_det
+    total = int(n_det.sum())
+    n_fld = np.array([len(s.field) for s in sols])
     f_ids = np.concatenate([s.field.ids for s in sols])
     # each frame's first detection and first field star, repeated for its matches and its outliers
-    starts = np.stack([first, np.cumsum(n_fld) - n_fld])
-    at = np.repeat(starts, [len(s.det_index) for s in sols], axis=1)
-    at_out = np.repeat(starts, [len(s.outlier_det_index) for s in sols], axis=1)
+    starts = np.array([first, n_fld.cumsum() - n_fld])  # (np.array of two rows: np.stack's array, cheaper)
+    at = starts.repeat([len(s.det_index) for s in sols], axis=1)
+    at_out = starts.repeat([len(s.outlier_det_index) for s in sols], axis=1)
     rows = np.concatenate([s.det_index for s in sols]) + at[0]
     res = np.concatenate([s.residual_px for s in sols]).reshape(-1, 2)
     ids = np.zeros(total, np.int64)
-    ids[rows] = f_ids[np.concatenate([s.field_index for s in sols]) + at[1]]
-    methods = np.full(total, "", dtype=object)
+    ids[rows] = f_ids.take(np.concatenate([s.field_index for s in sols]) + at[1])
+    methods = _filled(total, "", object)
     methods[rows] = "new"
-    resid = np.full(total, np.nan)
+    resid, out_resid = _filled(total, np.nan), _filled(total, np.nan)
     resid[rows] = np.hypot(res[:, 0], res[:, 1])
     out_rows = np.concatenate([s.outlier_det_index for s in sols]).astype(np.intp) + at_out[0]
     out_res = np.concatenate([s.outlier_residual_px for s in sols]).reshape(-1, 2)
     out_ids = np.zeros(total, np.int64)
-    out_ids[out_rows] = f_ids[np.concatenate([s.outlier_field_index for s in sols]).astype(np.intp) + at_out[1]]
-    out_resid = np.full(total, np.nan)
+    out_ids[out_rows] = f_ids.take(np.concatenate([s.outlier_field_index for s in sols]).astype(np.intp) + at_out[1])
     out_resid[out_rows] = np.hypot(out_res[:, 0], out_res[:, 1])
     return rows, res, ids, methods, resid, out_ids, out_resid
 
@@ -793,35 +813,35 @@ def _common_results(frames: list, dets: list, sols: list, starts: list) -> list[
     :func:`_result_from_solution` and the common stars of every frame at once, over the frames'
     detections concatenated; each frame's arrays are then its slice.
     """
-    n_det = [len(d) for d in dets]
-    first = np.cumsum(n_det) - n_det
+    n_det = np.array([len(d) for d in dets])
+    first = n_det.cumsum() - n_det
     rows, res, ids, methods, resid, out_ids, out_resid = _solutions_per_detection(sols, n_det)
     preds, pis = [s[0] for s in starts], [s[1] for s in starts]
     c_rows = _global_rows([s[2] for s in starts], first)
-    n_src = [len(p.src_ids) for p in preds]
-    c_src = _global_rows(pis, np.cumsum(n_src) - n_src)  # the common stars among the predictions concatenated
-    agree = ids[c_rows] == np.concatenate([p.src_ids for p in preds])[c_src]
-    c_rows, c_src = c_rows[agree], c_src[agree]
-    c_frame = np.repeat(np.arange(len(frames)), [len(pi) for pi in pis])[agree]
+    n_src = np.array([len(p.src_ids) for p in preds])
+    c_src = _global_rows(pis, n_src.cumsum() - n_src)  # the common stars among the predictions concatenated
+    agree = ids.take(c_rows) == np.concatenate([p.src_ids for p in preds]).take(c_src)
+    c_rows, c_src = c_rows.compress(agree), c_src.compress(agree)
+    c_frame = np.arange(len(frames)).repeat([len(pi) for pi in pis]).compress(agree)
     # rows taken by ``take`` (on numpy 2.4 several times cheaper than fancy indexing of 2-D arrays)
     src_xy = np.concatenate([p.src_xy for p in preds]).reshape(-1, 2).take(c_src, axis=0)
     pred_xy = np.concatenate([p.xy for p in preds]).reshape(-1, 2).take(c_src, axis=0)
     methods[c_rows] = "common"
-    row = np.full(len(ids), -1)
+    row = _filled(len(ids), -1, np.intp)
     row[rows] = np.arange(len(rows))
-    common_resid = res.take(row[c_rows], axis=0)  # measured minus the refitted frame transform
+    common_resid = res.take(row.take(c_rows), axis=0)  # measured minus the refitted frame transform
     raw_resid = np.concatenate(dets).reshape(-1, 2).take(c_rows, axis=0) - pred_xy  # minus the reduction model
-    c_local = c_rows - first[c_frame]
+    c_local = c_rows - first.take(c_frame)
     n_c = np.bincount(c_frame, minlength=len(frames))
-    c_end, d_end = np.cumsum(n_c).tolist(), np.cumsum(n_det).tolist()
+    c_end, d_end, n_c_k, n_det_k = n_c.cumsum().tolist(), n_det.cumsum().tolist(), n_c.tolist(), n_det.tolist()
     worst, rms = _per_frame_max_rms([common_resid, raw_resid], c_frame, n_c)
     # FrameSolution.focal_length_px of every frame: sqrt |det| of the transform times the field's focal length
     (a1, b1), (a2, b2) = np.array([s.transform.matrix for s in sols]).transpose(1, 2, 0)
     focal = (np.sqrt(np.abs(a1 * b2 - b1 * a2)) * np.array([s.field.focal_length_px for s in sols])).tolist()
     out = []
     for k, (frame, sol, (pred, _pi, _di, stats)) in enumerate(zip(frames, sols, starts)):
-        a, b = d_end[k] - n_det[k], d_end[k]
-        c, d = c_end[k] - int(n_c[k]), c_end[k]
+        a, b = d_end[k] - n_det_k[k], d_end[k]
+        c, d = c_end[k] - n_c_k[k], c_end[k]
         st = {**stats, "n_outlier_stars": int(len(sol.outlier_det_index)),
               "focal_length_px": focal[k], "sigma_px": float(sol.sigma_px),
               "match_radius_px": float(sol.match_radius_px), "anchor": pred.anchor, "n_common": d - c,
@@ -842,7 +862,7 @@ def _per_frame_max_rms(residuals: list, frame_of: np.ndarray, n_per_frame: np.nd
     lists of Python floats."""
     K = len(n_per_frame)
     some = n_per_frame > 0
-    start = (np.cumsum(n_per_frame) - n_per_frame)[some]
+    start = (n_per_frame.cumsum() - n_per_frame)[some]
     worst, rms = [], []
     for r in residuals:
         x, y = r[:, 0], r[:, 1]
@@ -873,9 +893,12 @@ def _rows_in_fields(fields: list, ids: np.ndarray, frame_of: np.ndarray) -> np.n
             r = fields[k].index_of_id(ids[at])
             rows[at] = np.where(r >= 0, r + first[k], -1)
         return rows
-    f_key = np.repeat(np.arange(len(fields)) * width, [len(f) for f in fields]) + (f_ids - lo)
-    order = np.argsort(f_key, kind="stable")
-    return rows_of_ids(order, f_key.take(order), frame_of * width + (ids - lo))
+    f_key = (np.arange(len(fields)) * width).repeat([len(f) for f in fields]) + (f_ids - lo)
+    order = f_key.argsort(kind="stable")
+    # rows_of_ids's lookup, step for step (searchsorted never returns below 0: the clip is its upper bound)
+    sorted_key, query = f_key.take(order), frame_of * width + (ids - lo)
+    pos = np.minimum(sorted_key.searchsorted(query), len(order) - 1)
+    return np.where(sorted_key.take(pos) == query, order.take(pos), -1)
 
 
 def _common_star_fits(fields: list, dets: list, ids: list, det_index: list) -> tuple[list, list]:
@@ -884,15 +907,16 @@ def _common_star_fits(fields: list, dets: list, ids: list, det_index: list) -> t
     ``(n_in_field, fits)``, a fit None where :func:`fit_affine_many` finds it degenerate."""
     K = len(fields)
     n_q = [len(i) for i in ids]
-    frame_of = np.repeat(np.arange(K), n_q)
+    frame_of = np.arange(K).repeat(n_q)
     rows = _rows_in_fields(fields, np.concatenate(ids), frame_of)
     ok = rows >= 0
-    n_in = np.bincount(frame_of[ok], minlength=K)
+    k = frame_of.compress(ok)
+    n_in = np.bincount(k, minlength=K)
     det_start = np.cumsum([0] + [len(d) for d in dets[:-1]])
-    det_rows = np.concatenate(det_index) + np.repeat(det_start, n_q)
-    k, rows, det_rows = frame_of[ok], rows[ok], det_rows[ok]
+    det_rows = (np.concatenate(det_index) + det_start.repeat(n_q)).compress(ok)
+    rows = rows.compress(ok)
     S = max(int(n_in.max()), 1)
-    at = k * S + np.arange(len(k)) - np.repeat(np.cumsum(n_in) - n_in, n_in)  # each frame's pairs in their order
+    at = k * S + np.arange(len(k)) - (n_in.cumsum() - n_in).repeat(n_in)  # each frame's pairs in their order
     XY, xy, mask = np.zeros((K, S, 2)), np.zeros((K, S, 2)), np.zeros((K, S), bool)
     # rows read by ``take`` and written coordinate by coordinate through flat views: 2-D fancy indexing
     # costs ~10x more on numpy 2.4

@@ -18,13 +18,14 @@ turned right-handed by flipping y). Then
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .camera import rotation_about, rotations_about
 from .identification import fit_similarity, match_unique
-from .identification.batch import SortedDetections, row_pick, slots
+from .identification.batch import FrameDetections
 from .identification.matching import _BRUTE_FORCE_PAIRS as BRUTE_FORCE_PAIRS
 from .identification.solve import detection_box
 from .units import DEG, EARTH_ROTATION_RAD_S
@@ -87,7 +88,8 @@ class ReductionModel:
         one pass.
         """
         n_src, n_max = len(xy_px), max((len(x) for x in xy_px), default=0)
-        src = np.full((n_src, n_max, 2), np.nan)
+        src = np.empty((n_src, n_max, 2))
+        src.fill(np.nan)  # (np.full's array, without its Python layer)
         for a, xy in enumerate(xy_px):
             src[a, :len(xy)] = xy
         flip = np.array([1.0, float(self.parity)])
@@ -99,9 +101,9 @@ class ReductionModel:
         psi_target = psi_source - self.parity * turn * DEG
         axis = np.array([0.0, np.cos(self.lat_rad), np.sin(self.lat_rad)])
         earth = rotations_about(axis, -EARTH_ROTATION_RAD_S * dt_s.ravel()).reshape(dt_s.shape + (3, 3))
-        total = np.swapaxes(_rz_many(psi_target.ravel()).reshape(dt_s.shape + (3, 3)), -1, -2) @ earth \
+        total = _rz_many(psi_target.ravel()).reshape(dt_s.shape + (3, 3)).swapaxes(-1, -2) @ earth \
             @ _rz_many(psi_source)
-        rp = r @ np.swapaxes(total, -1, -2)
+        rp = r @ total.swapaxes(-1, -2)
         out = -self.focal_length_px * rp[..., :2] / rp[..., 2:3]
         return out * flip + self.rotation_pixel_px
 
@@ -121,8 +123,8 @@ def _rz_many(angle_rad: np.ndarray) -> np.ndarray:
 
 def psi_from_matrix(matrix: np.ndarray, parity: int) -> float:
     """Angle of the CCD +x axis from east toward north, from an affine (east, north) -> pixel matrix."""
-    m = np.diag([1.0, float(parity)]) @ np.asarray(matrix, float)
-    a1, b1 = m[0]
+    # the first row of diag(1, parity) @ matrix is the matrix's own first row
+    a1, b1 = np.asarray(matrix, float)[0].tolist()
     return float(np.arctan2(-b1, -a1))
 
 
@@ -164,31 +166,40 @@ def rotation_pixel_from_anchors(
     the pixel to be determined (|rotation difference| < 30 deg).
     """
     from .identification.field import tangent_basis
+    from .identification.transform import solve_2x2
 
     ang = abs(transform_a.rotation_rad - transform_b.rotation_rad)
     ang = min(ang, 2 * np.pi - ang)
     if ang < 30 * DEG:
         return None
-    bases_t = np.stack([tangent_basis(center_a).T, tangent_basis(center_b).T])
-    matrices_t = np.stack([transform_a.matrix.T, transform_b.matrix.T])
-    offsets = np.stack([transform_a.offset, transform_b.offset])[:, None, :]
+    # Python floats throughout: two frames and three points are a few hundred operations, where numpy's
+    # per-call cost is several times the arithmetic (the same formulas; sums in another order)
+    frames = [(tangent_basis(c).tolist(), tr.matrix.tolist(), tr.offset.tolist())
+              for c, tr in ((center_a, transform_a), (center_b, transform_b))]
+    f = float(focal_length_px)
 
-    def pixels(v_tan):  # frame a's and frame b's pixels of tangent points (P, 2) about the zenith, at once
-        v = np.column_stack([v_tan, np.ones(len(v_tan))])
-        v /= np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
-        local = v @ bases_t  # (2, P, 3): the points in each frame's tangent basis
-        return (local[..., :2] / local[..., 2:3] * focal_length_px) @ matrices_t + offsets
+    def pixels(t0, t1):  # frame a's and frame b's pixels of the tangent point (t0, t1) about the zenith
+        n = math.sqrt(t0 * t0 + t1 * t1 + 1.0)
+        v0, v1, v2 = t0 / n, t1 / n, 1.0 / n
+        out = []
+        for (e, nn, c), ((a1, b1), (a2, b2)), (o1, o2) in frames:
+            w = v0 * c[0] + v1 * c[1] + v2 * c[2]
+            X = (v0 * e[0] + v1 * e[1] + v2 * e[2]) / w * f
+            Y = (v0 * nn[0] + v1 * nn[1] + v2 * nn[2]) / w * f
+            out.append((a1 * X + b1 * Y + o1, a2 * X + b2 * Y + o2))
+        return out
 
-    t = np.zeros(2)
+    t0 = t1 = 0.0
     h = 1e-6
-    steps = np.array([[0.0, 0.0], [h, 0.0], [0.0, h]])  # the point and its two finite-difference neighbours
     for _ in range(2):  # nearly linear: the second step is below 1e-6 px
-        pa, pb = pixels(t + steps)
-        d = pa - pb
-        jac = ((d[1:] - d[0]) / h).T
-        t = t - np.linalg.solve(jac, d[0])
-    pa, pb = pixels(t[None])
-    return 0.5 * (pa[0] + pb[0])
+        # the point and its two finite-difference neighbours: d = a's pixel minus b's
+        (d0x, d0y), (dxx, dxy), (dyx, dyy) = [(pa[0] - pb[0], pa[1] - pb[1]) for pa, pb in
+                                              (pixels(t0, t1), pixels(t0 + h, t1), pixels(t0, t1 + h))]
+        jac = np.array([[(dxx - d0x) / h, (dyx - d0x) / h], [(dxy - d0y) / h, (dyy - d0y) / h]])
+        s0, s1 = solve_2x2(jac, (d0x, d0y))  # np.linalg.solve's steps
+        t0, t1 = t0 - s0, t1 - s1
+    pa, pb = pixels(t0, t1)
+    return np.array([0.5 * (pa[0] + pb[0]), 0.5 * (pa[1] + pb[1])])
 
 
 @dataclass(frozen=True)
@@ -267,8 +278,9 @@ def common_stars_direct_many(preds: np.ndarray, dets: list[np.ndarray], boxes: l
 
     ``preds`` ``(K, N, 2)`` are one anchor's stars predicted into ``K`` frames
     (:meth:`ReductionModel.predict_many`; NaN rows: no star), ``dets`` and ``boxes`` those frames' level
-    detections and detection boxes. The pairs within the radius are found for all frames at once
-    (:class:`dzc.identification.batch.SortedDetections`). Returns per frame
+    detections (a :class:`dzc.identification.batch.FrameDetections` is used as it is, its sorted
+    detections then shared with the caller's later batches) and detection boxes. The pairs within the
+    radius are found for all frames at once (:class:`dzc.identification.batch.SortedDetections`). Returns per frame
     ``(pred_index, det_index)`` where step 1 accepts the prediction (exactly what
     :func:`match_common_stars` returns then), else None: :func:`match_common_stars` decides.
     With ``refit``, frames whose eq. 25 match has enough stars but not all at the noise level take
@@ -276,40 +288,51 @@ def common_stars_direct_many(preds: np.ndarray, dets: list[np.ndarray], boxes: l
     :func:`_refit_many`): the common stars where they pass, else None.
     """
     out = [None] * len(dets)
-    n_det = np.array([len(d) for d in dets], int)
-    if len(dets) == 0 or preds.shape[1] == 0 or n_det.max() == 0:
+    if len(dets) == 0 or preds.shape[1] == 0:
         return out
-    K, N = preds.shape[0], int(n_det.max())
-    rows, cols = slots(n_det)
-    flat = np.concatenate(dets).reshape(-1, 2)
-    det_x, det_y = np.full(K * N, np.nan), np.full(K * N, np.nan)  # padding: NaN is near nothing
-    det_x[rows * N + cols], det_y[rows * N + cols] = flat[:, 0], flat[:, 1]
-    det_x, det_y = det_x.reshape(K, N), det_y.reshape(K, N)
+    dets = FrameDetections.of(dets)
+    n_det, rows, cols, flat = dets.n_det, dets.rows, dets.cols, dets.flat
+    if n_det.max() == 0:
+        return out
+    K, N = preds.shape[0], dets.width
+    det_xy = np.empty(2 * K * N)
+    det_xy.fill(np.nan)  # padding: NaN is near nothing
+    at = rows * N + cols
+    det_xy[at], det_xy[at + K * N] = flat[:, 0], flat[:, 1]
+    det_x, det_y = det_xy[:K * N].reshape(K, N), det_xy[K * N:].reshape(K, N)
     px, py = preds[..., 0], preds[..., 1]
     lo = np.array([b[0] for b in boxes], float) - PREDICTION_MARGIN_PX
     hi = np.array([b[1] for b in boxes], float) + PREDICTION_MARGIN_PX
     inside = (px > lo[:, :1]) & (px < hi[:, :1]) & (py > lo[:, 1:]) & (py < hi[:, 1:])
-    n_cand = np.count_nonzero(inside, axis=1)
-    index = SortedDetections(flat, rows, cols, N)
-    frames = np.arange(K)[:, None]
+    n_cand = inside.sum(axis=1)  # (sum: count_nonzero's counts, without its Python layer)
+    index = dets.sorted()
     tight = np.full(K, common_radius_px * np.sqrt(2.0))
     # match_unique's test (its brute-force path), predictions outside the box left out
-    single, det_index = index.unique(px, py, frames[:, 0], tight, inside)
+    single, det_index = index.unique(px, py, np.arange(K), tight, inside)
     half = 0.5 * common_radius_px
-    far = (np.abs(row_pick(det_x, det_index) - px) > half) | (np.abs(row_pick(det_y, det_index) - py) > half)
-    n_far = np.count_nonzero(single & far, axis=1)
-    enough = ((np.count_nonzero(single, axis=1) >= np.maximum(min_common, n_cand // 3)) & (n_cand >= min_common)
+    x, y = _row_pick_xy(det_x, det_y, det_index)
+    n_far = (single & ((np.abs(x - px) > half) | (np.abs(y - py) > half))).sum(axis=1)
+    enough = ((single.sum(axis=1) >= np.maximum(min_common, n_cand // 3)) & (n_cand >= min_common)
               & (n_det >= min_common) & (n_cand * n_det <= BRUTE_FORCE_PAIRS))  # larger: the k-d tree path decides
     accept = enough & (n_far == 0)
-    for k, found in zip(np.flatnonzero(accept).tolist(), _per_row(single[accept], det_index[accept])):
+    for k, found in zip(np.flatnonzero(accept).tolist(),
+                        _per_row(single.compress(accept, axis=0), det_index.compress(accept, axis=0))):
         out[k] = found
     enough &= ~accept
     if refit and enough.any():
         k = np.flatnonzero(enough)
-        for j, found in zip(k, _refit_many((index, det_x[k], det_y[k], k, tight[k]), preds[k], inside[k], single[k],
-                                           det_index[k], common_radius_px, min_common)):
+        # the frames' rows taken out by ``take`` (several times cheaper than fancy indexing of 2-D arrays)
+        rows_of = [a.take(k, axis=0) for a in (det_x, det_y, preds, inside, single, det_index)]
+        for j, found in zip(k.tolist(), _refit_many((index, rows_of[0], rows_of[1], k, tight.take(k)), *rows_of[2:],
+                                                    common_radius_px, min_common)):
             out[j] = found
     return out
+
+
+def _row_pick_xy(det_x: np.ndarray, det_y: np.ndarray, det_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`dzc.identification.batch.row_pick` of both coordinates, the flat positions computed once."""
+    at = det_index + (np.arange(len(det_x)) * det_x.shape[1])[:, None]
+    return det_x.reshape(-1).take(at), det_y.reshape(-1).take(at)
 
 
 def _refit_many(where, preds, inside, single, det_index, common_radius_px: float, min_common: int) -> list:
@@ -320,12 +343,13 @@ def _refit_many(where, preds, inside, single, det_index, common_radius_px: float
     rows in the batch and eq. 25's radius. Coordinates one array each: every operation runs along rows."""
     index, det_x, det_y, frames, tight = where
     X, Y = preds[..., 0], preds[..., 1]
-    x, y = row_pick(det_x, det_index), row_pick(det_y, det_index)
+    x, y = _row_pick_xy(det_x, det_y, det_index)
     n = single.sum(axis=1)
-    mX, mY = np.where(single, X, 0.0).sum(axis=1) / n, np.where(single, Y, 0.0).sum(axis=1) / n
-    mx, my = np.where(single, x, 0.0).sum(axis=1) / n, np.where(single, y, 0.0).sum(axis=1) / n
-    PX, PY = np.where(single, X - mX[:, None], 0.0), np.where(single, Y - mY[:, None], 0.0)
-    qx, qy = np.where(single, x - mx[:, None], 0.0), np.where(single, y - my[:, None], 0.0)
+    # the four coordinates as one array: each step below is one call for all of them (every sum still
+    # runs along one row of one coordinate)
+    both = np.stack([X, Y, x, y])
+    mX, mY, mx, my = means = np.where(single, both, 0.0).sum(axis=2) / n
+    PX, PY, qx, qy = np.where(single, both - means[:, :, None], 0.0)
     denom = (PX * PX + PY * PY).sum(axis=1)
     a = ((PX * qx).sum(axis=1) + (PY * qy).sum(axis=1)) / denom
     b = ((PX * qy).sum(axis=1) - (PY * qx).sum(axis=1)) / denom
@@ -334,20 +358,20 @@ def _refit_many(where, preds, inside, single, det_index, common_radius_px: float
     rx = X * a[:, None] - Y * b[:, None] + tx[:, None]
     ry = X * b[:, None] + Y * a[:, None] + ty[:, None]
     one, di = index.unique(rx, ry, frames, tight, inside)
-    ok = one & (np.abs(row_pick(det_x, di) - rx) <= common_radius_px) \
-        & (np.abs(row_pick(det_y, di) - ry) <= common_radius_px)
+    x, y = _row_pick_xy(det_x, det_y, di)
+    ok = one & (np.abs(x - rx) <= common_radius_px) & (np.abs(y - ry) <= common_radius_px)
     good = (ok.sum(axis=1) >= min_common) & (denom > 0)
     out: list = [None] * len(ok)
-    for k, found in zip(np.flatnonzero(good).tolist(), _per_row(ok[good], di[good])):
+    for k, found in zip(np.flatnonzero(good).tolist(), _per_row(ok.compress(good, axis=0), di.compress(good, axis=0))):
         out[k] = found
     return out
 
 
 def _per_row(mask: np.ndarray, det_index: np.ndarray) -> list:
     """Per row of ``mask`` (R, P): ``(pred_index, det_index)`` of its True entries, all rows taken out at once."""
-    rows, pi = np.nonzero(mask)
+    rows, pi = mask.nonzero()
     di = det_index.reshape(-1).take(rows * mask.shape[1] + pi)  # (flat: cheaper than [rows, pi])
-    end = np.cumsum(mask.sum(axis=1)).tolist()
+    end = mask.sum(axis=1).cumsum().tolist()
     return [(pi[a:b], di[a:b]) for a, b in zip([0] + end[:-1], end)]
 
 

@@ -65,12 +65,13 @@ def bin2x2_checked(image: np.ndarray, out: np.ndarray | None = None) -> tuple[np
         out = np.empty((h2, w2), dtype=np.float32)
     rows = np.empty((min(_BIN_BLOCK_ROWS, h2), image.shape[1]), dtype=np.float32)
     finite = True
+    integer = np.issubdtype(image.dtype, np.integer)  # their sums are finite: no test
     for v0 in range(0, h2, _BIN_BLOCK_ROWS):
         v1 = min(v0 + _BIN_BLOCK_ROWS, h2)
         r = rows[: v1 - v0]
         np.add(image[2 * v0 : 2 * v1 : 2], image[2 * v0 + 1 : 2 * v1 : 2], out=r, dtype=np.float32)
         np.add(r[:, 0 : 2 * w2 : 2], r[:, 1 : 2 * w2 : 2], out=out[v0:v1])
-        finite = finite and bool(np.isfinite(out[v0:v1]).all())
+        finite = finite and (integer or bool(np.isfinite(out[v0:v1]).all()))
     return out, finite
 
 
@@ -96,8 +97,10 @@ def interpolation_matrix(coord: np.ndarray, centres: np.ndarray) -> np.ndarray:
 def _interpolation_weights(coord: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The two non-zero weights of each row of :func:`interpolation_matrix`: ``1 - f`` at ``i0``
     and ``f`` at ``i0 + 1`` (for a single centre: ``i0 = 0``, ``f = 0``, and ``i0 + 1`` is clipped)."""
-    coord = np.asarray(coord, dtype=float)
-    centres = np.asarray(centres, dtype=float)
+    return _weights_of(np.asarray(coord, dtype=float), np.asarray(centres, dtype=float))
+
+
+def _weights_of(coord: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     n = len(centres)
     if n == 1:
         return np.zeros(coord.size, dtype=int), np.zeros(coord.size)
@@ -142,17 +145,54 @@ class BilinearRows:
 
     @classmethod
     def of(cls, mesh, coord_v, centres_v, coord_u, centres_u) -> BilinearRows:
-        iy, fy = _interpolation_weights(coord_v, centres_v)
-        ix, fx = _interpolation_weights(coord_u, centres_u)
         m = np.asarray(mesh, dtype=float)
-        iy1, ix1 = np.minimum(iy + 1, m.shape[0] - 1), np.minimum(ix + 1, m.shape[1] - 1)
-        rows = m[iy] * (1.0 - fy)[:, None] + m[iy1] * fy[:, None]
-        return cls(rows, _Columns.of(ix), _Columns.of(ix1), 1.0 - fx, fx)
+        iy, iy1, wy0, wy1, used, ix, ix1, w0, w1 = _bilinear_geometry(coord_v, centres_v, coord_u, centres_u, m.shape)
+        if used is not None:
+            m = m[:, used]
+        return cls(m[iy] * wy0 + m[iy1] * wy1, ix, ix1, w0, w1)
 
     def slab(self, v0: int, v1: int) -> np.ndarray:
         """Rows ``v0:v1`` of the map (float64)."""
         r = self.rows[v0:v1]
-        return self.ix.gather(r) * self.w0 + self.ix1.gather(r) * self.w1
+        out = self.ix.gather(r)  # fresh arrays (the gathers): the products and the sum made in place
+        out *= self.w0
+        right = self.ix1.gather(r)
+        right *= self.w1
+        out += right
+        return out
+
+
+#: :func:`_bilinear_geometry` of the coordinates, centres and mesh shapes seen last.
+_GEOMETRY: dict[bytes, tuple] = {}
+
+
+def _bilinear_geometry(coord_v, centres_v, coord_u, centres_u, shape: tuple[int, int]) -> tuple:
+    """What :meth:`BilinearRows.of` needs besides the mesh values, kept for the next frame (the same for
+    every frame of a size; ~50 small numpy calls a frame): the mesh rows ``iy``, ``iy1`` of each
+    ``coord_v`` and their weights ``wy0``, ``wy1`` (columns), the mesh columns ``used`` (None: all;
+    where few coordinates need few, the map of the frame's outer columns), and the two columns
+    (:class:`_Columns`, indices into the used ones) of each ``coord_u`` and their weights."""
+    arrays = [np.asarray(a, dtype=float) for a in (coord_v, centres_v, coord_u, centres_u)]
+    key = b"|".join([b"%d %d" % tuple(shape)] + [b"%d:" % a.size + a.tobytes() for a in arrays])
+    got = _GEOMETRY.get(key)
+    if got is not None:
+        return got
+    iy, fy = _interpolation_weights(arrays[0], arrays[1])
+    ix, fx = _interpolation_weights(arrays[2], arrays[3])
+    iy1, ix1 = np.minimum(iy + 1, shape[0] - 1), np.minimum(ix + 1, shape[1] - 1)
+    used = None
+    if ix.size < shape[1]:  # a few columns (the frame's outer ones): only the mesh columns they use
+        used = np.unique(np.concatenate([ix, ix1]))
+        ix, ix1 = np.searchsorted(used, ix), np.searchsorted(used, ix1)
+    got = (iy, iy1, (1.0 - fy)[:, None], fy[:, None], used, _Columns.of(ix), _Columns.of(ix1), 1.0 - fx, fx)
+    for a in got:
+        for arr in (a.idx, a.counts) if isinstance(a, _Columns) else (a,):
+            if isinstance(arr, np.ndarray):
+                arr.flags.writeable = False
+    if len(_GEOMETRY) >= 32:
+        _GEOMETRY.clear()
+    _GEOMETRY[key] = got
+    return got
 
 
 @dataclass(frozen=True)
@@ -228,8 +268,8 @@ class BackgroundMesh:
 
     def full_resolution(self, height_px: int, width_px: int) -> "FullResolutionGrid":
         """Precomputed interpolation onto the full-resolution pixel grid."""
-        wx = interpolation_matrix((np.arange(width_px) - 0.5) / 2.0, self.centres_u)
-        wy = interpolation_matrix((np.arange(height_px) - 0.5) / 2.0, self.centres_v)
+        wx = _full_resolution_weights(int(width_px), self.centres_u)
+        wy = _full_resolution_weights(int(height_px), self.centres_v)
         return FullResolutionGrid(self.level_binned * 0.25, self.sigma_binned * 0.5, wx, wy)
 
     @property
@@ -241,6 +281,25 @@ class BackgroundMesh:
     def noise_adu(self) -> float:
         """Median per-pixel noise over the mesh, ADU rms."""
         return float(np.median(self.sigma_binned) * 0.5)
+
+
+#: :func:`_full_resolution_weights` of the frame sizes seen last.
+_FULL_WEIGHTS: dict[bytes, np.ndarray] = {}
+
+
+def _full_resolution_weights(n_px: int, centres: np.ndarray) -> np.ndarray:
+    """``interpolation_matrix`` of the ``n_px`` full-resolution pixel centres on the mesh ``centres``
+    (binned coordinates), read-only and kept: the same for every frame of a size, and two fresh
+    (4096, 32) matrices cost ~2 ms a frame, most of it page faults."""
+    centres = np.asarray(centres, dtype=float)
+    key = b"%d|" % n_px + centres.tobytes()
+    w = _FULL_WEIGHTS.get(key)
+    if w is None:
+        if len(_FULL_WEIGHTS) >= 8:
+            _FULL_WEIGHTS.clear()
+        w = _FULL_WEIGHTS[key] = interpolation_matrix((np.arange(n_px) - 0.5) / 2.0, centres)
+        w.flags.writeable = False
+    return w
 
 
 @dataclass(frozen=True)
@@ -276,21 +335,25 @@ class FullResolutionGrid:
         return np.einsum("ij,jk,ik->i", self.wy[y_px], self.sigma_px, self.wx[x_px])
 
 
-def _row_search(s: np.ndarray, n_valid: np.ndarray, values: np.ndarray, right: bool) -> np.ndarray:
-    """Vectorised per-row ``searchsorted`` on the first ``n_valid`` entries of sorted rows.
+def _row_search(s: np.ndarray, n_valid: np.ndarray, values: np.ndarray, right: bool,
+                rows: np.ndarray | None = None) -> np.ndarray:
+    """Vectorised per-row ``searchsorted`` on the first ``n_valid`` entries of sorted rows (``rows``:
+    of these rows of ``s`` only, ``n_valid`` and ``values`` being theirs).
 
     Binary lifting: each row's count grows by the powers of two, largest first, while the entry
     below the new count still passes the comparison; a handful of numpy calls per step on one
     value per row (the gathers from the flat sorted array).
     """
     nrow, ncol = s.shape
+    if rows is None:
+        rows = np.arange(nrow, dtype=np.int64)
     if ncol == 0:
-        return np.zeros(nrow, dtype=np.int64)
+        return np.zeros(rows.size, dtype=np.int64)
     flat = s.reshape(-1)
-    last = np.arange(nrow, dtype=np.int64) * ncol - 1  # + count: the row's entry count - 1
+    last = rows.astype(np.int64) * ncol - 1  # + count: the row's entry count - 1
     n = np.asarray(n_valid).astype(np.int64)
     t = np.asarray(values)
-    pos = np.zeros(nrow, dtype=np.int64)
+    pos = np.zeros(rows.size, dtype=np.int64)
     step = 1 << max(ncol.bit_length() - 1, 0)
     while step:
         cand = pos + step
@@ -315,20 +378,28 @@ def _clipped_stats(samples: np.ndarray, n_iter: int = 5, clip_sigma: float = 3.0
     lo = np.zeros(nrow, dtype=np.int64)
     hi = n_fin.copy()
 
-    def stats(lo, hi):
+    def stats(lo, hi, rows=rows):
         n = np.maximum(hi - lo, 1)
         med = s[rows, np.minimum(lo + n // 2, ncol - 1)].astype(float)
         q1 = s[rows, np.minimum(lo + n // 4, ncol - 1)]
         q3 = s[rows, np.minimum(lo + (3 * n) // 4, ncol - 1)]
         return med, ((q3 - q1) * _IQR_TO_SIGMA).astype(float)
 
+    # a row whose clipped range did not move keeps it (its next statistics are the same): only the
+    # rows still moving are iterated (after two rounds, ~1 % of a frame's boxes)
+    # both ends in one search: ``v <= t`` is ``v < nextafter(t, inf)`` (no float64 lies between; the
+    # searched entries are finite or -inf)
+    act = rows
     for _ in range(n_iter):
-        med, sig = stats(lo, hi)
-        new_lo = _row_search(s, n_fin, med - clip_sigma * sig, right=False)
-        new_hi = _row_search(s, n_fin, med + clip_sigma * sig, right=True)
-        if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
+        med, sig = stats(lo[act], hi[act], act)
+        ends = np.concatenate([med - clip_sigma * sig, np.nextafter(med + clip_sigma * sig, np.inf)])
+        both = _row_search(s, np.tile(n_fin[act], 2), ends, right=False, rows=np.tile(act, 2))
+        new_lo, new_hi = both[: act.size], both[act.size :]
+        moved = (new_lo != lo[act]) | (new_hi != hi[act])
+        if not moved.any():
             break
-        lo, hi = new_lo, new_hi
+        lo[act], hi[act] = new_lo, new_hi
+        act = act[moved]
     med, sig = stats(lo, hi)
     n = hi - lo
     # quantised, almost noise-free data: IQR can be 0; fall back to the clipped rms
@@ -345,18 +416,19 @@ def _diff_sigma(diffs: np.ndarray, signed=None) -> np.ndarray:
     """Per-row noise from pixel differences: IQR sigma / sqrt(2) (no clipping needed:
     the differences are centred on 0 and stars are a small tail on both sides).  ``signed``: where
     given, ``diffs`` is the caller's to overwrite (no copy), and ``signed()`` makes them again for
-    the rare rows of zero IQR."""
-    if not np.isfinite(diffs).all():
-        _, sig = _clipped_stats(diffs)
-        return sig / np.sqrt(2.0)
+    the rare rows of zero IQR (and for non-finite differences)."""
     n = diffs.shape[1]
-    if n < _MIN_SAMPLES:
+    if n < _MIN_SAMPLES or diffs.size == 0:  # (every row NaN, as the clipped statistics would give)
         return np.full(diffs.shape[0], np.nan)
     # the differences are symmetric about 0: half their IQR is the median of |d|, which is as precise
     # (the same asymptotic variance) and one quantile: a partition, ~4x faster than the sort of both
     k = n // 2
     a = np.abs(diffs, out=diffs) if signed is not None else np.abs(diffs)
     a.partition(k, axis=1)  # in place: np.partition would copy the 4 MB of a 4096 x 4096 frame's
+    # a NaN or infinity is partitioned above the k-th: the upper part's maximum tells (not a pass over all)
+    if not np.isfinite(a[:, k:].max()):
+        _, sig = _clipped_stats(diffs if signed is None else signed())
+        return sig / np.sqrt(2.0)
     med_abs = a[:, k]
     sig = med_abs.astype(float) * (2.0 * _IQR_TO_SIGMA / np.sqrt(2.0))
     zero = sig <= 0
@@ -400,8 +472,24 @@ def _median_window(p: np.ndarray, size: int) -> np.ndarray:
     r = size // 2
     q = np.pad(p, r, mode="edge")
     h, w = p.shape
-    stack = np.stack([q[dy : dy + h, dx : dx + w] for dy in range(size) for dx in range(size)])
-    return np.median(stack, axis=0)
+    shifted = [q[dy : dy + h, dx : dx + w] for dy in range(size) for dx in range(size)]
+    if size == 3:
+        return _median9(shifted)
+    return np.median(np.stack(shifted), axis=0)
+
+
+#: The exchanges of a median-of-9 network (Paeth; Devillard's ``opt_med9``): element 4 ends as the median.
+_MEDIAN9 = ((1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8), (0, 3), (5, 8), (4, 7),
+            (3, 6), (1, 4), (2, 5), (4, 7), (4, 2), (6, 4), (4, 2))
+
+
+def _median9(values: list[np.ndarray]) -> np.ndarray:
+    """Element-wise median of 9 finite arrays: min / max exchanges (one of the values, as the
+    partition of ``np.median`` gives; ~3x faster on a 32 x 32 mesh: 56 against 170 us)."""
+    p = list(values)
+    for i, j in _MEDIAN9:
+        p[i], p[j] = np.minimum(p[i], p[j]), np.maximum(p[i], p[j])
+    return p[4]
 
 
 def _fill_nearest(mesh: np.ndarray) -> np.ndarray:

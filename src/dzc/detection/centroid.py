@@ -27,6 +27,8 @@ from scipy.special import erf
 __all__ = ["GaussFitOptions", "PsfFit", "fit_gaussians"]
 
 _SQRT2 = np.sqrt(2.0)
+#: The pixel edges relative to its centre, upper then lower, along a leading axis (:func:`_profiles`).
+_EDGES = np.array([0.5, -0.5])[:, None, None, None]
 _INV_SQRT2PI = 1.0 / np.sqrt(2.0 * np.pi)
 
 
@@ -65,37 +67,44 @@ class PsfFit:
 NPAR_STAR = 4
 
 
-def _profiles(coord: np.ndarray, centre: np.ndarray, sigma: np.ndarray):
-    """Pixel-integrated 1-D profile and its derivatives; shapes (B, K, n); sigma (B, K)."""
-    s = sigma[:, :, None]
-    u = coord[:, None, :] - centre[:, :, None]
-    a_hi = u + 0.5
-    a_lo = u - 0.5
-    inv = 1.0 / (_SQRT2 * s)
-    p = 0.5 * (erf(a_hi * inv) - erf(a_lo * inv))
-    g_hi = np.exp(-0.5 * (a_hi / s) ** 2) * (_INV_SQRT2PI / s)
-    g_lo = np.exp(-0.5 * (a_lo / s) ** 2) * (_INV_SQRT2PI / s)
-    dp_dc = g_lo - g_hi
-    dp_ds = -(a_hi * g_hi - a_lo * g_lo) / s
-    return p, dp_dc, dp_ds
+def _profiles(xs: np.ndarray, ys: np.ndarray, params: np.ndarray):
+    """Pixel-integrated 1-D profiles and their derivatives along x and along y, shapes (B, K, W) and
+    (B, K, H): ``((px, dpx_dc, dpx_ds), (py, dpy_dc, dpy_ds))``.
+
+    Both axes and both pixel edges go through each operation together (columns then rows along
+    the last axis, upper edges then lower edges along a leading one): the values of one profile at
+    a time, in a quarter of the numpy calls."""
+    w = xs.shape[1]
+    s = params[:, :, 3, None]
+    u = np.empty(params.shape[:2] + (w + ys.shape[1],))
+    np.subtract(xs[:, None, :], params[:, :, 1, None], out=u[..., :w])
+    np.subtract(ys[:, None, :], params[:, :, 2, None], out=u[..., w:])
+    a = u + _EDGES  # (2, B, K, W + H): u + 0.5 and u - 0.5 (adding -0.5 is subtracting 0.5)
+    e = erf(a * (1.0 / (_SQRT2 * s)))
+    p = 0.5 * (e[0] - e[1])
+    g = np.exp(-0.5 * (a / s) ** 2) * (_INV_SQRT2PI / s)
+    dp_dc = g[1] - g[0]
+    ag = a * g
+    dp_ds = -(ag[0] - ag[1]) / s
+    return (p[..., :w], dp_dc[..., :w], dp_ds[..., :w]), (p[..., w:], dp_dc[..., w:], dp_ds[..., w:])
 
 
 def _jacobian(params, bkg, xs, ys):
     """Jacobian (B, P, H, W), total model (B, H, W) and unit profiles (B, K, H, W)."""
     b, k, _ = params.shape
     h, w = ys.shape[1], xs.shape[1]
-    amp, sig = params[:, :, 0], params[:, :, 3]
-    px, dpx, dpxs = _profiles(xs, params[:, :, 1], sig)
-    py, dpy, dpys = _profiles(ys, params[:, :, 2], sig)
-    pxy = py[:, :, :, None] * px[:, :, None, :]  # (B, K, H, W)
+    amp = params[:, :, 0]
+    (px, dpx, dpxs), (py, dpy, dpys) = _profiles(xs, ys, params)
+    px4, py4 = px[:, :, None, :], py[:, :, :, None]
     a4 = amp[:, :, None, None]
     jac = np.empty((b, NPAR_STAR * k + 1, h, w))
-    jac[:, 0 : NPAR_STAR * k : NPAR_STAR] = pxy
-    jac[:, 1 : NPAR_STAR * k : NPAR_STAR] = a4 * py[:, :, :, None] * dpx[:, :, None, :]
-    jac[:, 2 : NPAR_STAR * k : NPAR_STAR] = a4 * dpy[:, :, :, None] * px[:, :, None, :]
-    jac[:, 3 : NPAR_STAR * k : NPAR_STAR] = a4 * (dpys[:, :, :, None] * px[:, :, None, :] + py[:, :, :, None] * dpxs[:, :, None, :])
+    pxy = np.multiply(py4, px4, out=jac[:, 0 : NPAR_STAR * k : NPAR_STAR])  # (B, K, H, W)
+    np.multiply(a4 * py4, dpx[:, :, None, :], out=jac[:, 1 : NPAR_STAR * k : NPAR_STAR])
+    np.multiply(a4 * dpy[:, :, :, None], px4, out=jac[:, 2 : NPAR_STAR * k : NPAR_STAR])
+    np.multiply(a4, dpys[:, :, :, None] * px4 + py4 * dpxs[:, :, None, :], out=jac[:, 3 : NPAR_STAR * k : NPAR_STAR])
     jac[:, NPAR_STAR * k] = 1.0
-    model = (a4 * pxy).sum(axis=1) + bkg[:, None, None]
+    # one star: the sum over stars is that star's model (the reduction's first element, as it is)
+    model = ((a4 * pxy)[:, 0] if k == 1 else (a4 * pxy).sum(axis=1)) + bkg[:, None, None]
     return jac, model, pxy
 
 
@@ -141,10 +150,29 @@ class _LmState:
     params: np.ndarray  # (B, K, NPAR_STAR)
     bkg: np.ndarray  # (B,)
     lam: np.ndarray  # (B,)
-    jac: np.ndarray  # (B, P, H, W)
-    resid: np.ndarray  # (B, H, W)
+    jac: np.ndarray  # (B, P, H, W), at params (so the final covariance reuses it)
+    resid: np.ndarray  # (B, H, W) data - model at params
     chi2: np.ndarray  # (B,)
     done: np.ndarray  # (B,) bool
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """What every step of one :func:`fit_gaussians` call shares (computed once per call)."""
+
+    data: np.ndarray  # (B, H, W)
+    weight: np.ndarray  # (B, H, W)
+    xs: np.ndarray  # (B, W) pixel columns
+    ys: np.ndarray  # (B, H) pixel rows
+    lo: np.ndarray  # (B, 1, 3) lowest centre x, y and sigma allowed
+    hi: np.ndarray  # (B, 1, 3) highest centre x, y and sigma allowed
+    frozen: np.ndarray  # (P,) bool, parameters kept fixed
+    eye: np.ndarray  # (P, P)
+    any_frozen: bool
+
+    @property
+    def frozen_eye(self) -> np.ndarray:
+        return self.frozen * self.eye
 
 
 def fit_gaussians(
@@ -193,6 +221,10 @@ def fit_gaussians(
     frozen = np.zeros(npar, dtype=bool)
     if not options.fit_sigma:
         frozen[3 : NPAR_STAR * k : NPAR_STAR] = True
+    s_lo, s_hi = options.sigma_bounds_px
+    lo = np.stack([xs[:, 0] - _CENTRE_MARGIN_PX, ys[:, 0] - _CENTRE_MARGIN_PX, np.full(nb, float(s_lo))], axis=1)
+    hi = np.stack([xs[:, -1] + _CENTRE_MARGIN_PX, ys[:, -1] + _CENTRE_MARGIN_PX, np.full(nb, float(s_hi))], axis=1)
+    prob = _Problem(data, weight, xs, ys, lo[:, None, :], hi[:, None, :], frozen, np.eye(npar), bool(frozen.any()))
     jac, model, _ = _jacobian(params, bkg, xs, ys)
     resid = data - model
     chi2 = np.einsum("bhw,bhw->b", weight * resid, resid)
@@ -200,53 +232,67 @@ def fit_gaussians(
     for _ in range(options.max_iter):
         if st.done.all():
             break
-        _lm_step(st, data, weight, xs, ys, frozen, options)
-    return _finish(st.params, st.bkg, data, weight, xs, ys, frozen)
+        _lm_step(st, prob, options)
+    return _finish(st, prob)
 
 
-def _lm_step(st: _LmState, data, weight, xs, ys, frozen, options: GaussFitOptions) -> None:
+def _normal_equations(jac, resid, weight, frozen):
+    """``J W J^T`` and ``J W r`` of (B, P, H, W) Jacobians, with the frozen parameters' rows and
+    columns zeroed (``frozen``: (P,) bool, or None when there are none)."""
+    nb, npar = jac.shape[:2]
+    jf = jac.reshape(nb, npar, -1)
+    jw = jf * weight.reshape(nb, 1, -1)
+    hess = jw @ jf.transpose(0, 2, 1)
+    grad = None if resid is None else jw @ resid.reshape(nb, -1, 1)
+    if frozen is not None:
+        hess[:, frozen, :] = 0.0
+        hess[:, :, frozen] = 0.0
+        if grad is not None:
+            grad[:, frozen] = 0.0
+    return hess, grad
+
+
+def _lm_step(st: _LmState, prob: _Problem, options: GaussFitOptions) -> None:
     """One damped Gauss-Newton step of every stamp not yet converged; updates ``st`` in place."""
-    nb, h, w = data.shape
+    nb = prob.data.shape[0]
     k = st.params.shape[1]
-    npar = NPAR_STAR * k + 1
-    eye = np.eye(npar)
-    ix = slice(1, NPAR_STAR * k, NPAR_STAR)
-    iy = slice(2, NPAR_STAR * k, NPAR_STAR)
-    lo_xy = np.stack([xs[:, 0] - _CENTRE_MARGIN_PX, ys[:, 0] - _CENTRE_MARGIN_PX], axis=1)[:, None, :]
-    hi_xy = np.stack([xs[:, -1] + _CENTRE_MARGIN_PX, ys[:, -1] + _CENTRE_MARGIN_PX], axis=1)[:, None, :]
-    wflat = weight.reshape(nb, 1, h * w)
     act = np.flatnonzero(~st.done)
     na = act.size
     # while every stamp is still active, its arrays are used as they are (no gathered copies)
     sel = slice(None) if na == nb else act
-    jf = st.jac[sel].reshape(na, npar, h * w)
-    jw = jf * wflat[sel]
-    hess = jw @ jf.transpose(0, 2, 1)
-    grad = jw @ st.resid[sel].reshape(na, h * w, 1)
-    hess[:, frozen, :] = 0.0
-    hess[:, :, frozen] = 0.0
-    grad[:, frozen] = 0.0
-    dg = np.diagonal(hess, axis1=1, axis2=2).copy()
-    dg = np.where(dg > 0, dg, 1.0)
-    a = hess + (st.lam[act, None] * dg)[:, :, None] * eye + frozen * eye
-    step = _solve_steps(a, grad)
-    p_new = st.params[act] + step[:, : NPAR_STAR * k].reshape(na, k, NPAR_STAR)
-    p_new[:, :, 1:3] = np.clip(p_new[:, :, 1:3], lo_xy[act], hi_xy[act])
-    p_new[:, :, 3] = np.clip(p_new[:, :, 3], *options.sigma_bounds_px)
-    b_new = st.bkg[act] + step[:, NPAR_STAR * k]
-    jac_n, m_new, _ = _jacobian(p_new, b_new, xs[sel], ys[sel])
-    r_new = data[sel] - m_new
-    chi2_new = np.einsum("bhw,bhw->b", weight[sel] * r_new, r_new)
-    better = (chi2_new <= st.chi2[act]) & np.isfinite(chi2_new)
-    move = np.maximum(np.abs(step[:, ix]).max(axis=1), np.abs(step[:, iy]).max(axis=1))
-    acc = act[better]
-    st.params[acc] = p_new[better]
-    st.bkg[acc] = b_new[better]
-    st.jac[acc] = jac_n[better]
-    st.resid[acc] = r_new[better]
-    st.chi2[acc] = chi2_new[better]
-    st.lam[act] = np.where(better, st.lam[act] * _LM_DOWN, st.lam[act] * _LM_UP)
-    st.done[act] = (better & (move < options.tol_px)) | (st.lam[act] > _LM_GIVE_UP)
+    weight = prob.weight[sel]
+    hess, grad = _normal_equations(st.jac[sel], st.resid[sel], weight, prob.frozen if prob.any_frozen else None)
+    lam = st.lam[sel]
+    # the damped system: lam * diag added to the diagonal in place (a writable view of it), the
+    # off-diagonal elements as they are (the former ``hess + lam dg I + frozen I`` added zeros there)
+    diag = hess.reshape(na, -1)[:, :: hess.shape[1] + 1]
+    diag += lam[:, None] * np.where(diag > 0, diag, 1.0)
+    if prob.any_frozen:
+        hess += prob.frozen_eye
+    step = _solve_steps(hess, grad)
+    step_star = step[:, : NPAR_STAR * k].reshape(na, k, NPAR_STAR)
+    p_new = st.params[sel] + step_star
+    # the centres kept on their stamps and the sigmas in their bounds: np.clip's values, in one
+    # pair of calls without its wrapper's cost
+    p_new[:, :, 1:4] = np.minimum(np.maximum(p_new[:, :, 1:4], prob.lo[sel]), prob.hi[sel])
+    b_new = st.bkg[sel] + step[:, NPAR_STAR * k]
+    jac_n, m_new, _ = _jacobian(p_new, b_new, prob.xs[sel], prob.ys[sel])
+    r_new = prob.data[sel] - m_new
+    chi2_new = np.einsum("bhw,bhw->b", weight * r_new, r_new)
+    better = (chi2_new <= st.chi2[sel]) & np.isfinite(chi2_new)
+    move = np.abs(step_star[:, :, 1:3]).max(axis=(1, 2))  # the largest step of a centre coordinate
+    if na == nb and better.all():  # every stamp accepted: the new arrays are the state
+        st.params, st.bkg, st.jac, st.resid, st.chi2 = p_new, b_new, jac_n, r_new, chi2_new
+    else:
+        acc = act[better]
+        st.params[acc] = p_new[better]
+        st.bkg[acc] = b_new[better]
+        st.jac[acc] = jac_n[better]
+        st.resid[acc] = r_new[better]
+        st.chi2[acc] = chi2_new[better]
+    lam = np.where(better, lam * _LM_DOWN, lam * _LM_UP)
+    st.lam[act] = lam
+    st.done[act] = (better & (move < options.tol_px)) | (lam > _LM_GIVE_UP)
 
 
 def _solve_steps(a: np.ndarray, grad: np.ndarray) -> np.ndarray:
@@ -264,21 +310,18 @@ def _solve_steps(a: np.ndarray, grad: np.ndarray) -> np.ndarray:
         return step
 
 
-def _finish(params, bkg, data, weight, xs, ys, frozen) -> PsfFit:
-    """Covariance, models and residuals at the final parameters."""
-    nb, h, w = data.shape
-    k = params.shape[1]
+def _finish(st: _LmState, prob: _Problem) -> PsfFit:
+    """Covariance, models and residuals at the final parameters (the state's Jacobian and residual
+    are those at its parameters)."""
+    params, bkg, weight = st.params, st.bkg, prob.weight
+    nb, k = params.shape[:2]
     npar = NPAR_STAR * k + 1
-    eye = np.eye(npar)
+    eye = prob.eye
     ix = slice(1, NPAR_STAR * k, NPAR_STAR)
     iy = slice(2, NPAR_STAR * k, NPAR_STAR)
-    jac, model, pxy = _jacobian(params, bkg, xs, ys)
-    jf = jac.reshape(nb, npar, h * w)
-    jw = jf * weight.reshape(nb, 1, h * w)
-    hess = jw @ jf.transpose(0, 2, 1)
-    hess[:, frozen, :] = 0.0
-    hess[:, :, frozen] = 0.0
-    hess = hess + frozen * eye
+    pxy = st.jac[:, 0 : NPAR_STAR * k : NPAR_STAR]
+    hess, _ = _normal_equations(st.jac, None, weight, prob.frozen if prob.any_frozen else None)
+    hess = hess + prob.frozen_eye
     ok = np.all(np.isfinite(params.reshape(nb, -1)), axis=1) & np.isfinite(bkg)
     var_unit = np.full((nb, npar), np.nan)
     # condition of the scale-free (correlation) form: fluxes ~1e7 and positions ~1 mix
@@ -302,6 +345,6 @@ def _finish(params, bkg, data, weight, xs, ys, frozen) -> PsfFit:
         var_unit=var_unit,
         sum_p2=sum_p2,
         model=comps,
-        residual=weight * (data - model),
+        residual=weight * st.resid,
         ok=ok,
     )

@@ -28,7 +28,7 @@ from .background import FullResolutionGrid
 from .centroid import NPAR_STAR, fit_gaussians
 from .fitted import CandidateFits, SplitPairs
 from .segment import Candidates, connected_labels
-from .shapes import saturated_core, saturated_core_shape, windowed_moments
+from .shapes import saturated_core, saturated_core_shape, stamps_at, windowed_moments
 
 __all__ = ["DEFAULT_SIGMA_PX", "FitContext", "measure_candidates", "psf_sigma_from_fits", "split_blends"]
 
@@ -152,17 +152,7 @@ def measure_candidates(
     res.saturated[:] = np.asarray(sat_peak, dtype=bool)
     res.max_shift = max(_MAX_SHIFT_PX, _MAX_SHIFT_SIGMAS * sigma0_px) + core_r
 
-    order = np.argsort(group, kind="stable")
-    members_list = np.split(order, np.flatnonzero(np.diff(group[order])) + 1)
-    batches: dict[tuple[int, int, int], list] = {}
-    for members in members_list:
-        hm = half_i[members]
-        x0 = max(int(np.min(cands.x_px[members] - hm)), 0)
-        x1 = min(int(np.max(cands.x_px[members] + hm)) + 1, w_img)
-        y0 = max(int(np.min(cands.y_px[members] - hm)), 0)
-        y1 = min(int(np.max(cands.y_px[members] + hm)) + 1, h_img)
-        key = (len(members), -(-(y1 - y0) // 8) * 8, -(-(x1 - x0) // 8) * 8)
-        batches.setdefault(key, []).append((members, x0, x1, y0, y1))
+    batches = _batches(cands, group, half_i, (h_img, w_img))
 
     seeds = _Seeds(cands, np.asarray(sat_peak), core_r, core_xy, sigma0_px, _peak_fraction(sigma0_px))
     for shape, stamps in batches.items():
@@ -178,6 +168,32 @@ def measure_candidates(
             )
             res.set_rows(failed, again)
     return res
+
+
+def _batches(cands: Candidates, group: np.ndarray, half_i: np.ndarray, shape: tuple[int, int]) -> dict:
+    """The groups' stamps, by batch shape: ``{(K stars, H, W): [(members, x0, x1, y0, y1), ...]}``
+    with H and W rounded up to multiples of 8; a group's stamp holds each member's ``half_i``
+    box, cut at the frame's border.  Groups in the order of their labels, members in candidate
+    order."""
+    h_img, w_img = shape
+    if group.size == 0:
+        return {}
+    order = np.argsort(group, kind="stable")
+    starts = np.r_[0, np.flatnonzero(np.diff(group[order])) + 1]
+    hm = half_i[order]
+    xo, yo = cands.x_px[order], cands.y_px[order]
+    # each group's extent at once (the former per-group min / max)
+    x0 = np.maximum(np.minimum.reduceat(xo - hm, starts), 0)
+    x1 = np.minimum(np.maximum.reduceat(xo + hm, starts) + 1, w_img)
+    y0 = np.maximum(np.minimum.reduceat(yo - hm, starts), 0)
+    y1 = np.minimum(np.maximum.reduceat(yo + hm, starts) + 1, h_img)
+    sizes = np.diff(np.r_[starts, order.size])
+    batches: dict[tuple[int, int, int], list] = {}
+    for members, n, bx0, bx1, by0, by1 in zip(np.split(order, starts[1:]), sizes.tolist(), x0.tolist(), x1.tolist(),
+                                              y0.tolist(), y1.tolist()):
+        key = (n, -(-(by1 - by0) // 8) * 8, -(-(bx1 - bx0) // 8) * 8)
+        batches.setdefault(key, []).append((members, bx0, bx1, by0, by1))
+    return batches
 
 
 @dataclass(frozen=True)
@@ -239,37 +255,85 @@ def _measure_batch(ctx, seeds: _Seeds, shape: tuple[int, int, int], stamps, res,
 
 
 def _cut_stamps(ctx: FitContext, seeds: _Seeds, shape: tuple[int, int, int], stamps) -> _Batch:
-    """Stamps, weights and starting values of one batch (zero-padded to the batch shape)."""
+    """Stamps, weights and starting values of one batch (zero-padded to the batch shape).
+
+    The pixels of all stamps are gathered at once (rows and columns beyond a stamp's own size are
+    padding: NaN raw values, weight 0), so the values are those of a stamp cut by itself.
+    """
     k, hh, ww = shape
     img, sat_level = ctx.image, ctx.saturation_adu
     nb = len(stamps)
+    box = np.array([s[1:] for s in stamps], dtype=np.int64).reshape(nb, 4)  # x0, x1, y0, y1
+    x0, x1, y0, y1 = box.T
+    rows, cols = y0[:, None] + np.arange(hh), x0[:, None] + np.arange(ww)
+    inside = (rows < y1[:, None])[:, :, None] & (cols < x1[:, None])[:, None, :]
+    rows, cols = np.minimum(rows, img.shape[0] - 1), np.minimum(cols, img.shape[1] - 1)
+    raw = stamps_at(img, x0, y0, (hh, ww)).astype(float)
+    raw[~inside] = np.nan
+    # each stamp's background from the grid's row and column weights, in one stacked product (the
+    # products FullResolutionGrid.level makes per stamp; the padding rows and columns are ignored)
+    bk = (ctx.grid.wy[rows] @ ctx.grid.level_px) @ ctx.grid.wx[cols].transpose(0, 2, 1)
+    bks = [bk[b, : b_y1 - b_y0, : b_x1 - b_x0] for b, (b_x0, b_x1, b_y0, b_y1) in enumerate(box.tolist())]
+    sig_pix = _sigma_at_pixels(ctx.grid, 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
+    d = raw - bk
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(raw) & (raw < sat_level) & (d > (-_DEAD_SIGMA * sig_pix)[:, None, None])
+    good &= ~stamps_at(ctx.artefact_mask, x0, y0, (hh, ww))
+    good &= inside
+    mem = np.array([s[0] for s in stamps], dtype=np.int64).reshape(nb, k)
     bt = _Batch(
-        data=np.zeros((nb, hh, ww)), weight=np.zeros((nb, hh, ww)), raw=np.full((nb, hh, ww), np.nan),
-        badpix=np.zeros((nb, hh, ww), dtype=bool), origin=np.zeros((nb, 2), dtype=np.int64),
-        init_f=np.zeros((nb, k)), init_xy=np.zeros((nb, k, 2)), noise=np.zeros(nb), bkg_med=np.zeros(nb),
-        mem=np.zeros((nb, k), dtype=np.int64),
+        data=np.where(good, d, 0.0), weight=good.astype(float), raw=raw, badpix=~good & ~(raw >= sat_level) & inside,
+        origin=box[:, [0, 2]].copy(), init_f=np.zeros((nb, k)), init_xy=np.zeros((nb, k, 2)), noise=sig_pix,
+        bkg_med=np.zeros(nb), mem=mem,
     )
-    for b, (members, x0, x1, y0, y1) in enumerate(stamps):
-        raw = img[y0:y1, x0:x1].astype(float)
-        bk = ctx.grid.level(y0, y1, x0, x1)
-        sig_pix = ctx.grid.sigma_point(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
-        d = raw - bk
-        with np.errstate(invalid="ignore"):
-            good = np.isfinite(raw) & (raw < sat_level) & (d > -_DEAD_SIGMA * sig_pix)
-        good &= ~ctx.artefact_mask[y0:y1, x0:x1]
-        sh = (y1 - y0, x1 - x0)
-        bt.data[b, : sh[0], : sh[1]] = np.where(good, d, 0.0)
-        bt.weight[b, : sh[0], : sh[1]] = good
-        bt.raw[b, : sh[0], : sh[1]] = raw
-        bt.badpix[b, : sh[0], : sh[1]] = ~good & ~(raw >= sat_level)
-        bt.origin[b] = (x0, y0)
-        bt.noise[b] = sig_pix
-        if seeds.sat_peak[members].any():  # read only for saturated cores (_store_saturated_cores)
-            bt.bkg_med[b] = float(np.median(bk))
-        bt.mem[b] = members
-        for j, i in enumerate(members):
-            bt.init_xy[b, j], bt.init_f[b, j] = _initial_guess(ctx, seeds, i, (x0, y0), bk, d, good, sig_pix)
+    for b in np.flatnonzero(seeds.sat_peak[mem].any(axis=1)):  # read only for saturated cores (_store_saturated_cores)
+        bt.bkg_med[b] = float(np.median(bks[b]))
+    _initial_guesses(ctx, seeds, bt, (bks, d, good))
     return bt
+
+
+def _sigma_at_pixels(grid: FullResolutionGrid, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+    """:meth:`FullResolutionGrid.sigma_point` of every (x, y) (>= 0) at once: each is the same
+    vector-matrix then vector-vector product, stacked."""
+    iy = np.minimum((np.asarray(y_px) + 0.5).astype(np.int64), grid.wy.shape[0] - 1)
+    ix = np.minimum((np.asarray(x_px) + 0.5).astype(np.int64), grid.wx.shape[0] - 1)
+    return ((grid.wy[iy][:, None, :] @ grid.sigma_px) @ grid.wx[ix][:, :, None])[:, 0, 0]
+
+
+def _initial_guesses(ctx, seeds: _Seeds, bt: _Batch, cut) -> None:
+    """:func:`_initial_guess` of every star of the batch into ``bt.init_xy`` / ``bt.init_f``; ``cut``
+    is (per-stamp backgrounds, padded background-subtracted stamps, usable-pixel masks).
+
+    An unsaturated star whose 3x3 box lies inside its stamp (nearly all) is done for all at once: the
+    (n, 3, 3) sums over the last two axes add the 9 values in the order one box's ``sum()`` does."""
+    bks, d, good = cut
+    cands = seeds.cands
+    nb, k = bt.mem.shape
+    cx = cands.x_px[bt.mem] - bt.origin[:, 0:1]  # (B, K) in stamp pixels
+    cy = cands.y_px[bt.mem] - bt.origin[:, 1:2]
+    hs = np.array([lvl.shape[0] for lvl in bks])[:, None]
+    ws = np.array([lvl.shape[1] for lvl in bks])[:, None]
+    fast = ~seeds.sat_peak[bt.mem] & (cx >= 1) & (cy >= 1) & (cx + 2 <= ws) & (cy + 2 <= hs)
+    bb, jj = np.nonzero(fast)
+    if bb.size:
+        off = np.arange(-1, 2)
+        yy = (cy[bb, jj][:, None] + off)[:, :, None]
+        xx = (cx[bb, jj][:, None] + off)[:, None, :]
+        sel = bb[:, None, None]
+        box = np.where(good[sel, yy, xx], np.clip(d[sel, yy, xx], 0.0, None), 0.0)
+        tot = box.sum(axis=(1, 2))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            gx = (box * xx).sum(axis=(1, 2)) / tot + bt.origin[bb, 0]
+            gy = (box * yy).sum(axis=(1, 2)) / tot + bt.origin[bb, 1]
+        lit = tot > 0
+        i = bt.mem[bb, jj]
+        bt.init_xy[bb, jj, 0] = np.where(lit, gx, cands.x_px[i])
+        bt.init_xy[bb, jj, 1] = np.where(lit, gy, cands.y_px[i])
+        bt.init_f[bb, jj] = np.maximum(cands.height_adu[i].astype(float), bt.noise[bb]) / seeds.peak_fraction
+    for b, j in zip(*np.nonzero(~fast)):
+        sh = bks[b].shape
+        bt.init_xy[b, j], bt.init_f[b, j] = _initial_guess(ctx, seeds, bt.mem[b, j], bt.origin[b], bks[b],
+                                                           d[b, : sh[0], : sh[1]], good[b, : sh[0], : sh[1]], bt.noise[b])
 
 
 def _initial_guess(ctx, seeds: _Seeds, i, origin, bk, d, good, sig_pix):
@@ -298,7 +362,7 @@ def _clip_and_refit(ctx: FitContext, bt: _Batch, fit):
     comps = fit.model.sum(axis=1)
     var = bt.noise[:, None, None] ** 2 + np.maximum(comps, 0.0) / ctx.gain_eff
     r = fit.residual
-    rp = np.pad(r, ((0, 0), (1, 1), (1, 1)))
+    rp = _pad1(r)
     orth = np.minimum(0.5 * (rp[:, :-2, 1:-1] + rp[:, 2:, 1:-1]), 0.5 * (rp[:, 1:-1, :-2] + rp[:, 1:-1, 2:]))
     diag = np.minimum(0.5 * (rp[:, :-2, :-2] + rp[:, 2:, 2:]), 0.5 * (rp[:, :-2, 2:] + rp[:, 2:, :-2]))
     outlier = (r > _CLIP_SIGMA * np.sqrt(var)) & (r > _CLIP_MODEL_FRACTION * comps) & (bt.weight > 0)
@@ -361,9 +425,16 @@ def _store_saturated_cores(ctx: FitContext, seeds: _Seeds, bt: _Batch, res) -> N
         res.sat_npix[i], res.sat_ring[i], res.sat_elong[i] = n_sat, ring, elong
 
 
+def _pad1(a: np.ndarray) -> np.ndarray:
+    """(B, H, W) stamps with a border of one zero pixel (``np.pad``'s result, without its overhead)."""
+    p = np.zeros((a.shape[0], a.shape[1] + 2, a.shape[2] + 2), dtype=a.dtype)
+    p[:, 1:-1, 1:-1] = a
+    return p
+
+
 def _smooth_batch(a: np.ndarray) -> np.ndarray:
     """[1,2,1] x [1,2,1] / 16 smoothing of (B, H, W) stamps (zero outside)."""
-    p = np.pad(a, ((0, 0), (1, 1), (1, 1)))
+    p = _pad1(a)
     v = p[:, :-2] + 2.0 * p[:, 1:-1] + p[:, 2:]
     return (v[:, :, :-2] + 2.0 * v[:, :, 1:-1] + v[:, :, 2:]) / 16.0
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .shapes import pair_neighbour_level, ring_sum
+from .shapes import pair_neighbour_level, ring_sum, stamps_at
 
 __all__ = ["DEFAULT_SIGMA_PX", "PsfModel", "adaptive_moments", "measure_psf"]
 
@@ -125,6 +125,19 @@ class PsfModel:
         return np.linalg.inv(self.cov_px2)
 
 
+def _sym(c: np.ndarray) -> np.ndarray:
+    """(3, ...) rows a, b, d of symmetric (..., 2, 2) matrices [[a, b], [b, d]] (b: the lower element)."""
+    return np.stack([c[..., 0, 0], c[..., 1, 0], c[..., 1, 1]])
+
+
+def _mat(s: np.ndarray) -> np.ndarray:
+    """The (..., 2, 2) matrices of :func:`_sym` rows."""
+    out = np.empty(s.shape[1:] + (2, 2), dtype=s.dtype)
+    out[..., 0, 0], out[..., 1, 1] = s[0], s[2]
+    out[..., 0, 1] = out[..., 1, 0] = s[1]
+    return out
+
+
 def _eig_clip(c: np.ndarray, lo: float, hi: float) -> np.ndarray:
     """Symmetric (..., 2, 2) matrices with eigenvalues clipped to [lo, hi] (a NaN eigenvalue as ``lo``).
 
@@ -132,21 +145,29 @@ def _eig_clip(c: np.ndarray, lo: float, hi: float) -> np.ndarray:
     eigenvalues ``w1 >= w2`` and their clipped ``v1, v2``, the result is ``k C + (v2 - k w2) I`` with
     ``k = (v1 - v2) / (w1 - w2)``, the same projectors; ``k`` lies in [0, 1] (the clip is monotone and
     shrinks differences), so near-equal eigenvalues are stable, and ``C = w I`` when they are equal.
-    The lower off-diagonal element is used, as ``eigh`` does.
+    The lower off-diagonal element is used, as ``eigh`` does.  (:func:`_eig_clip_sym` on the rows.)
     """
-    a, b, d = c[..., 0, 0], c[..., 1, 0], c[..., 1, 1]
+    return _mat(_eig_clip_sym(_sym(np.asarray(c, dtype=np.result_type(c, float))), lo, hi))
+
+
+_PLUS_MINUS = np.array([1.0, -1.0])
+
+
+def _eig_clip_sym(s: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """:func:`_eig_clip` of matrices given as :func:`_sym` rows (the form the moment loop keeps: each
+    step is one numpy call for all three elements)."""
+    a, b, d = s
     half_tr = 0.5 * (a + d)
     disc = np.hypot(0.5 * (a - d), b)
-    w1, w2 = half_tr + disc, half_tr - disc
-    v1 = np.fmin(np.fmax(w1, lo), hi)  # fmax: a NaN eigenvalue becomes lo
-    v2 = np.fmin(np.fmax(w2, lo), hi)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where(disc > 0, (v1 - v2) / (2.0 * disc), 1.0)
-    shift = v2 - k * w2
-    out = np.empty(np.broadcast_shapes(c.shape), dtype=np.result_type(c, float))
-    out[..., 0, 0] = k * a + shift
-    out[..., 1, 1] = k * d + shift
-    out[..., 0, 1] = out[..., 1, 0] = k * b
+    # both eigenvalues in one array (half_tr + (-disc) is half_tr - disc), clipped at once
+    w = half_tr + np.multiply.outer(_PLUS_MINUS, disc)
+    v = np.fmin(np.fmax(w, lo), hi)  # fmax: a NaN eigenvalue becomes lo
+    # k = (v1 - v2) / (2 disc) where disc > 0, else 1 (dividing only there: no warning to silence)
+    k = np.divide(v[0] - v[1], 2.0 * disc, out=np.ones(np.shape(disc)), where=disc > 0)
+    shift = v[1] - k * w[1]
+    out = k * s
+    out[0] += shift
+    out[2] += shift
     return out
 
 
@@ -157,6 +178,14 @@ def _inv2(m: np.ndarray) -> np.ndarray:
     det = a * d - b * c
     out = np.empty(m.shape, dtype=np.result_type(m, float))
     out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
+
+
+def _inv_sym(s: np.ndarray) -> np.ndarray:
+    """:func:`_inv2` of symmetric matrices given as :func:`_sym` rows (``-b / det`` is ``-(b / det)``
+    exactly)."""
+    out = s[::-1] / (s[0] * s[2] - s[1] * s[1])
+    np.negative(out[1], out=out[1])
     return out
 
 
@@ -180,19 +209,30 @@ def adaptive_moments(
     xs = origin[:, 0:1] + np.arange(w)[None, :]
     ys = origin[:, 1:2] + np.arange(h)[None, :]
     xy = np.asarray(xy0, float).copy()
-    m = _eig_clip(np.broadcast_to(np.asarray(cov0, float), (b, 2, 2)).copy(), MIN_WINDOW_PX2, (0.25 * min(h, w)) ** 2)
+    lim = (0.25 * min(h, w)) ** 2
+    # the symmetric matrices as (3, B) rows a, b, d throughout (see _sym)
+    m = _eig_clip_sym(_sym(np.broadcast_to(np.asarray(cov0, float), (b, 2, 2))), MIN_WINDOW_PX2, lim)
     c = m
     dg = np.where(good, d, 0.0)
-    lim = (0.25 * min(h, w)) ** 2
-    for _ in range(n_iter):
-        wc, s0, xy = _windowed_cropped(dg, xs, ys, xy, m)
+    order = None  # the stars' order in the loop, when changed
+    for it in range(n_iter):
+        inv_m = _inv_sym(m)  # the window's inverse, shared by the windowed step and the deconvolution
+        wc, s0, xy, small = _windowed_cropped(dg, xs, ys, xy, m, inv_m)
         with np.errstate(invalid="ignore", divide="ignore"):
-            prec = _inv2(_eig_clip(wc, _MIN_EIG_PX2 * 0.5, lim)) - _inv2(m)
-            c = _inv2(_eig_clip(prec, 1.0 / lim, 1.0 / (_MIN_EIG_PX2 * 0.5)))
-        c = _eig_clip(c, _MIN_EIG_PX2, lim)
+            prec = _inv_sym(_eig_clip_sym(wc, _MIN_EIG_PX2 * 0.5, lim)) - inv_m
+            c = _inv_sym(_eig_clip_sym(prec, 1.0 / lim, 1.0 / (_MIN_EIG_PX2 * 0.5)))
+        c = _eig_clip_sym(c, _MIN_EIG_PX2, lim)
         # a window narrower than ~1 px sees only the peak pixel: keep it at least that wide
-        m = _eig_clip(c, MIN_WINDOW_PX2, lim)
-    return xy, c, s0
+        m = _eig_clip_sym(c, MIN_WINDOW_PX2, lim)
+        if it == 0 and it + 1 < n_iter and not small[: int(small.sum())].all():
+            # the stars of the smaller windows first, as the groups usually stay: every star's values
+            # are its own, and the groups' crops are then slices of the stamps, not gathered copies
+            order = np.argsort(~small, kind="stable")
+            dg, xs, ys, xy, m, c, s0 = dg[order], xs[order], ys[order], xy[order], m[:, order], c[:, order], s0[order]
+    if order is not None:
+        back = np.argsort(order)
+        xy, c, s0 = xy[back], c[:, back], s0[back]
+    return xy, _mat(c), s0
 
 
 #: Window exponents are clipped at this (:func:`_windowed`): beyond it a pixel's weight is a constant 1e-11.
@@ -201,51 +241,78 @@ _MAX_WINDOW_Q = 50.0
 
 def _window_boxes(xs, ys, xy, m) -> np.ndarray:
     """(B, 4) rows y0, y1 and columns x0, x1 of each stamp (pixel coordinates ``xs`` (B, W), ``ys``
-    (B, H)) that hold its star's window out to the clip of the exponent (``sqrt(_MAX_WINDOW_Q)``
-    window sigmas along the major axis); the whole stamp where the window is not finite."""
+    (B, H)) that hold its star's window (:func:`_sym` rows ``m``) out to the clip of the exponent
+    (``sqrt(_MAX_WINDOW_Q)`` window sigmas along the major axis); the whole stamp where the window
+    is not finite."""
     h, w = ys.shape[1], xs.shape[1]
-    a, b, d = m[:, 0, 0], m[:, 1, 0], m[:, 1, 1]
+    a, b, d = m
     with np.errstate(invalid="ignore"):
         r = np.sqrt(_MAX_WINDOW_Q * (0.5 * (a + d) + np.hypot(0.5 * (a - d), b)))  # the major axis
     fx, fy = xy[:, 0] - xs[:, 0], xy[:, 1] - ys[:, 0]  # the centres in stamp pixels
     ok = np.isfinite(r) & np.isfinite(fx) & np.isfinite(fy)
-    r, fx, fy = np.where(ok, r, 0.0), np.where(ok, fx, 0.0), np.where(ok, fy, 0.0)
-    box = np.column_stack([np.floor(fy - r), np.ceil(fy + r) + 1, np.floor(fx - r), np.ceil(fx + r) + 1])
-    box = np.clip(box, 0, [[h - 1, h, w - 1, w]]).astype(np.int64)
-    box[~ok] = (0, h, 0, w)
+    if not ok.all():
+        r, fx, fy = np.where(ok, r, 0.0), np.where(ok, fx, 0.0), np.where(ok, fy, 0.0)
+    box = np.empty((r.size, 4))
+    np.floor(fy - r, out=box[:, 0])
+    np.ceil(fy + r, out=box[:, 1])
+    box[:, 1] += 1
+    np.floor(fx - r, out=box[:, 2])
+    np.ceil(fx + r, out=box[:, 3])
+    box[:, 3] += 1
+    # np.clip's values (all finite here), without its wrapper's cost
+    box = np.minimum(np.maximum(box, 0.0), np.array([h - 1.0, h, w - 1.0, w])).astype(np.int64)
+    if not ok.all():
+        box[~ok] = (0, h, 0, w)
     return box
 
 
-def _windowed_cropped(dg, xs, ys, xy, m):
+def _windowed_cropped(dg, xs, ys, xy, m, inv_m):
     """:func:`_windowed`'s ``(wc, s0, new xy)`` on the part of the stamps that the windows reach
-    (:func:`_window_boxes`): the pixels beyond, weighted by exp(-25) ~ 1e-11, change the moments by
-    less than that fraction, and a stamp sized for a trail is ~3 times a round star's window.  The
-    stars go in two groups (the three quarters with the smallest windows, the rest) so that one
-    broad window does not widen the crop of all."""
+    (:func:`_window_boxes`), and the group of each star (True: the smaller windows).
+
+    The pixels beyond the crop, weighted by exp(-25) ~ 1e-11, change the moments by less than that
+    fraction, and a stamp sized for a trail is ~3 times a round star's window.  The stars go in two
+    groups (the three quarters with the smallest windows, the rest) so that one broad window does
+    not widen the crop of all; a group of consecutive stars is a slice (no gathered copy).  Windows
+    ``m``, their inverses ``inv_m`` and the moments ``wc`` as :func:`_sym` rows."""
+    if len(xy) == 0:
+        return np.empty_like(m), np.empty(0), np.empty_like(xy), np.zeros(0, dtype=bool)
     box = _window_boxes(xs, ys, xy, m)
     area = (box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2])
-    small = area <= np.sort(area)[(3 * (len(area) - 1)) // 4] if len(area) else np.zeros(0, dtype=bool)
+    small = area <= np.sort(area)[(3 * (len(area) - 1)) // 4]
+    n_small = int(small.sum())
+    if n_small == small.size:  # one group
+        lo, hi = box.min(axis=0), box.max(axis=0)
+        sy, sx = slice(lo[0], hi[1]), slice(lo[2], hi[3])
+        return (*_windowed_sym(dg[:, sy, sx], xs[:, sx], ys[:, sy], xy, m, inv_m)[1:], small)
     wc, s0, new = np.empty_like(m), np.empty(len(xy)), np.empty_like(xy)
-    for group in (np.flatnonzero(small), np.flatnonzero(~small)):
-        if group.size == 0:
-            continue
-        b = box[group]
-        sy, sx = slice(b[:, 0].min(), b[:, 1].max()), slice(b[:, 2].min(), b[:, 3].max())
-        _, wc[group], s0[group], new[group] = _windowed(dg[group, sy, sx], xs[group, sx], ys[group, sy], xy[group],
-                                                        m[group])
-    return wc, s0, new
+    groups = (slice(0, n_small), slice(n_small, None)) if small[:n_small].all() else (
+        np.flatnonzero(small), np.flatnonzero(~small))
+    for group in groups:
+        lo, hi = box[group].min(axis=0), box[group].max(axis=0)
+        sy, sx = slice(lo[0], hi[1]), slice(lo[2], hi[3])
+        _, wc[:, group], s0[group], new[group] = _windowed_sym(dg[group, sy, sx], xs[group, sx], ys[group, sy],
+                                                               xy[group], m[:, group], inv_m[:, group])
+    return wc, s0, new, small
 
 
 def _windowed(dg, xs, ys, xy, m):
-    """One windowed-moment step: window of covariance m at xy; returns new centroid and moments."""
-    inv = _inv2(m)
+    """One windowed-moment step: window of covariance m (B, 2, 2) at xy; returns the weighted
+    stamps, the moments (B, 2, 2), the windowed sums and the new centroids (:func:`_windowed_sym`)."""
+    s = _sym(np.asarray(m, float))
+    wgt, wc, s0, new = _windowed_sym(dg, xs, ys, xy, s, _inv_sym(s))
+    return wgt, _mat(wc), s0, new
+
+
+def _windowed_sym(dg, xs, ys, xy, m, inv):
+    """:func:`_windowed` with the window ``m``, its inverse ``inv`` and the moments as :func:`_sym` rows."""
     dx = xs - xy[:, 0:1]
     dy = ys - xy[:, 1:2]
     # the exponent -q/2 from its (B, 1, W) and (B, H, 1) parts (the factor 1/2 is exact in binary), so
     # only three operations run over the (B, H, W) stamps before the clip
-    qx = (-0.5 * inv[:, 0, 0, None] * dx**2)[:, None, :]
-    qxy = (-inv[:, 0, 1, None] * dx)[:, None, :]
-    qy = (-0.5 * inv[:, 1, 1, None] * dy**2)[:, :, None]
+    qx = (-0.5 * inv[0, :, None] * dx**2)[:, None, :]
+    qxy = (-inv[1, :, None] * dx)[:, None, :]
+    qy = (-0.5 * inv[2, :, None] * dy**2)[:, :, None]
     e = qxy * dy[:, :, None]
     e += qx
     e += qy
@@ -253,34 +320,38 @@ def _windowed(dg, xs, ys, xy, m):
     wgt *= dg
     # the moments from the window's row and column sums (two passes over the stamps, not five)
     col, row = wgt.sum(axis=1), wgt.sum(axis=2)
+    wc = np.empty((3, len(xy)))
+    new = np.empty_like(xy)
     with np.errstate(invalid="ignore", divide="ignore"):
         s0 = col.sum(axis=1)
         mx = (col * dx).sum(axis=1) / s0
         my = (row * dy).sum(axis=1) / s0
         ex, ey = dx - mx[:, None], dy - my[:, None]
-        cxx = (col * ex * ex).sum(axis=1) / s0
-        cyy = (row * ey * ey).sum(axis=1) / s0
-        cxy = ((wgt @ ex[:, :, None])[:, :, 0] * ey).sum(axis=1) / s0
-    wc = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
-    new = xy + np.column_stack([mx, my])
+        wc[0] = (col * ex * ex).sum(axis=1) / s0
+        wc[1] = ((wgt @ ex[:, :, None])[:, :, 0] * ey).sum(axis=1) / s0
+        wc[2] = (row * ey * ey).sum(axis=1) / s0
+    new[:, 0] = xy[:, 0] + mx
+    new[:, 1] = xy[:, 1] + my
     ok = np.isfinite(new).all(axis=1) & (s0 > 0)
-    new[~ok] = xy[~ok]
-    wc[~ok] = m[~ok]
+    if not ok.all():
+        new[~ok] = xy[~ok]
+        wc[:, ~ok] = m[:, ~ok]
     return wgt, wc, s0, new
 
 
 def _stamps(img, grid, xs, ys, half, saturation_adu):
-    """(B, S, S) background-subtracted stamps around integer (xs, ys), usable-pixel masks and origins."""
-    n, size = len(xs), 2 * half + 1
-    d = np.zeros((n, size, size))
-    good = np.zeros((n, size, size), dtype=bool)
+    """(B, S, S) background-subtracted stamps around integer (xs, ys), usable-pixel masks and origins.
+
+    All stamps in one gather; the background of all of them as one stacked product of the grid's
+    row and column weights, the same products :meth:`FullResolutionGrid.level` makes per stamp."""
+    size = 2 * half + 1
     origin = np.column_stack([xs - half, ys - half])
-    for i, (x, y) in enumerate(zip(xs, ys)):
-        y0, x0 = y - half, x - half
-        raw = img[y0 : y0 + size, x0 : x0 + size].astype(float)
-        d[i] = raw - grid.level(y0, y0 + size, x0, x0 + size)
-        with np.errstate(invalid="ignore"):
-            good[i] = np.isfinite(raw) & (raw < saturation_adu)
+    rows = (ys - half)[:, None] + np.arange(size)
+    cols = (xs - half)[:, None] + np.arange(size)
+    raw = stamps_at(img, xs - half, ys - half, (size, size)).astype(float)
+    d = raw - (grid.wy[rows] @ grid.level_px) @ grid.wx[cols].transpose(0, 2, 1)
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(raw) & (raw < saturation_adu)
     return d, good, origin
 
 
@@ -302,11 +373,14 @@ def _select(img, grid, cands, saturation_adu, half):
 
 def _brightest_near(img, xs, ys):
     """Brightest pixel of the 3x3 box around each (xs, ys) (all inside the frame)."""
-    offs = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-    vals = np.stack([img[ys + dy, xs + dx] for dy, dx in offs], axis=1)
+    off = _BOX_OFFSETS
+    vals = img[ys[:, None] + off[:, 0], xs[:, None] + off[:, 1]]  # (N, 9) in one gather
     best = np.argmax(np.nan_to_num(vals, nan=-np.inf), axis=1)
-    off = np.asarray(offs)[best]
-    return xs + off[:, 1], ys + off[:, 0]
+    return xs + off[best, 1], ys + off[best, 0]
+
+
+#: The 3x3 box's (dy, dx), row by row (:func:`_brightest_near` takes the first brightest).
+_BOX_OFFSETS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
 
 
 def _axes(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -362,6 +436,17 @@ def _consensus(cov: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     return _from_axes(a, b, t), keep
 
 
+def _first_of_each(keys: np.ndarray) -> np.ndarray:
+    """Sorted indices of the first of each distinct row of (N, 2) integer ``keys``: the indices
+    ``np.unique(keys, axis=0, return_index=True)`` gives, sorted (a stable sort by both columns, the
+    first of each run of equal rows)."""
+    order = np.lexsort((keys[:, 1], keys[:, 0]))
+    k = keys[order]
+    new = np.ones(len(k), dtype=bool)
+    new[1:] = (k[1:] != k[:-1]).any(axis=1)
+    return np.sort(order[new])
+
+
 def measure_psf(img, grid, cands, saturation_adu: float, hint_sigma_px: float | None) -> PsfModel:
     """The frame's PSF from its brightest clean candidates (see the module docstring).
 
@@ -369,20 +454,18 @@ def measure_psf(img, grid, cands, saturation_adu: float, hint_sigma_px: float | 
     :data:`DEFAULT_SIGMA_PX`) when fewer than ``MIN_PSF_STARS`` stars qualify.
     """
     sigma0 = DEFAULT_SIGMA_PX if hint_sigma_px is None else float(hint_sigma_px)
-    fallback = PsfModel.circular(sigma0)
     half = max(PSF_STAMP_HALF_PX, int(np.ceil(5 * sigma0)))
     idx = _select(img, grid, cands, saturation_adu, half)
     if idx.size < MIN_PSF_STARS:
-        return fallback
+        return PsfModel.circular(sigma0)
     xs, ys = cands.x_px[idx], cands.y_px[idx]
     d, good, origin = _stamps(img, grid, xs, ys, half, saturation_adu)
     xy, cov, _ = adaptive_moments(d, good, origin, np.column_stack([xs, ys]).astype(float), np.eye(2) * (sigma0**2 + 1 / 12))
     # the peaks of one trail converge to one centroid: keep one of each
-    _, first = np.unique(np.round(xy / 2.0).astype(np.int64), axis=0, return_index=True)
-    first = np.sort(first)
+    first = _first_of_each(np.round(xy / 2.0).astype(np.int64))
     med, keep = _consensus(cov[first])
     if med is None or keep.sum() < MIN_PSF_STARS:
-        return fallback
+        return PsfModel.circular(sigma0)
     sel = first[keep]
     xp, yp = _brightest_near(img, xs[sel], ys[sel])
     lvl = grid.level_points(xp, yp)

@@ -9,7 +9,8 @@ Detection runs on the 2x2-binned image smoothed with the 3x3 binomial kernel
 sigma ~1.5-2 px), against a threshold of ``threshold_sigma`` times the noise of
 that smoothed image, which is ``0.375 * sigma_binned`` for white noise (the
 smoothing and the comparison in one pass by blocks of rows, the smoothed image
-not kept: :func:`smooth_and_threshold`).  Each connected region (8-connectivity:
+not kept, and for a frame its last sums made only beside the pixels that can
+pass: :func:`smooth_and_threshold`).  Each connected region (8-connectivity:
 :func:`connected_labels` on the sparse graph of the pixels above threshold,
 ``scipy.ndimage.label`` for crowded frames) is then examined at
 full resolution on a small stamp: local maxima of the lightly smoothed
@@ -80,6 +81,12 @@ def smooth121(a: np.ndarray, normalise: bool = True, work=None, on_block=None) -
 def _smooth_block(a: np.ndarray, r0: int, r1: int, t: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
     """Rows ``r0:r1`` of the unnormalised [1,2,1] x [1,2,1] smoothing of ``a`` into ``out``; ``t``
     (r1 - r0 + 1, w) and ``u`` (r1 - r0, w + 1) are the vertical and horizontal pair sums."""
+    _smooth_vertical(a, r0, r1, t, out)
+    _smooth_horizontal(out, u)
+
+
+def _smooth_vertical(a: np.ndarray, r0: int, r1: int, t: np.ndarray, out: np.ndarray) -> None:
+    """Rows ``r0:r1`` of the vertical [1,2,1] pass of :func:`_smooth_block` into ``out`` (``t``: its pair sums)."""
     h = a.shape[0]
     # t[k - r0] = a[k - 1] + a[k], the edge rows doubled (t[0] = 2 a[0], t[h] = 2 a[h - 1])
     k0, k1 = max(r0, 1), min(r1, h - 1)
@@ -89,10 +96,42 @@ def _smooth_block(a: np.ndarray, r0: int, r1: int, t: np.ndarray, u: np.ndarray,
     if r1 == h:
         np.multiply(a[h - 1], 2.0, out=t[h - r0])
     np.add(t[:-1], t[1:], out=out)
-    np.add(out[:, :-1], out[:, 1:], out=u[:, 1:-1])
-    np.multiply(out[:, 0], 2.0, out=u[:, 0])
-    np.multiply(out[:, -1], 2.0, out=u[:, -1])
-    np.add(u[:, :-1], u[:, 1:], out=out)
+
+
+def _smooth_horizontal(out: np.ndarray, u: np.ndarray) -> None:
+    """The horizontal [1,2,1] pass of :func:`_smooth_block`, in place on ``out`` (``u``: its pair sums)."""
+    if not (out.flags.c_contiguous and u.flags.c_contiguous):
+        np.add(out[:, :-1], out[:, 1:], out=u[:, 1:-1])
+        np.multiply(out[:, 0], 2.0, out=u[:, 0])
+        np.multiply(out[:, -1], 2.0, out=u[:, -1])
+        np.add(u[:, :-1], u[:, 1:], out=out)
+        return
+    _finish_horizontal(out, *_horizontal_pairs(out, u))
+
+
+def _horizontal_pairs(out: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The horizontal pair sums of the rows ``out`` (C-contiguous), in the storage of ``u``
+    (C-contiguous, one column wider): ``(pairs, last)``, ``pairs[:, x] = out[:, x - 1] + out[:, x]``
+    (``2 out[:, 0]`` at ``x = 0``) and ``last = 2 out[:, -1]`` (the pair past the last column).
+
+    Shifted sums over the flattened rows (the row ends fixed after): numpy adds a 2-D slice such as
+    ``out[:, 1:]`` ~3x slower than a 1-D one.
+    """
+    rows, w = out.shape
+    store = u.reshape(-1)
+    pairs, last = store[: rows * w].reshape(rows, w), store[rows * w : rows * w + rows]
+    flat = out.reshape(-1)
+    np.add(flat[:-1], flat[1:], out=pairs.reshape(-1)[1:])
+    np.multiply(out[:, 0], 2.0, out=pairs[:, 0])
+    np.multiply(out[:, -1], 2.0, out=last)
+    return pairs, last
+
+
+def _finish_horizontal(out: np.ndarray, pairs: np.ndarray, last: np.ndarray) -> None:
+    """``out[:, x] = pairs[:, x] + pairs[:, x + 1]`` (``+ last`` for the last column), in place."""
+    flat = pairs.reshape(-1)
+    np.add(flat[:-1], flat[1:], out=out.reshape(-1)[:-1])
+    np.add(pairs[:, -1], last, out=out[:, -1])
 
 
 @dataclass(frozen=True)
@@ -231,9 +270,10 @@ def smooth_and_threshold(binned: np.ndarray, mesh: BackgroundMesh, threshold_sig
     pixels above the threshold of :func:`label_regions` (its ``above``), the comparison made block by
     block as the smoothing produces them (the same comparisons as :func:`_threshold_mask`).
 
-    ``keep=False``: the smoothed image is not kept (None is returned for it; its blocks pass through
-    one small buffer): a frame's regions need only the indices, and the 16 MB of a 4096 x 4096 frame's
-    smoothed image are written and read again for nothing.
+    ``keep=False``: the smoothed image is not made (None is returned for it): a frame's regions need
+    only the indices, and the 16 MB of a 4096 x 4096 frame's smoothed image are written and read
+    again for nothing; the vertical pass and the horizontal pair sums are made by blocks of rows, the
+    last sums only beside the pixels that could pass (:func:`_above_by_blocks`: the same indices).
     """
     binned = np.asarray(binned, dtype=np.float32)
     hb, wb = binned.shape
@@ -249,15 +289,7 @@ def smooth_and_threshold(binned: np.ndarray, mesh: BackgroundMesh, threshold_sig
         sm = smooth121(binned, normalise=False, work=work,
                        on_block=lambda r0, r1, rows: parts.append(thr.above(r0, r1, rows)))
         return sm, np.concatenate(parts)
-    n = min(_SMOOTH_BLOCK_ROWS, hb)
-    # reused buffers: at 64 rows each is above malloc's mmap threshold, and fresh ones page-fault every frame
-    t_buf, u_buf = scratch("smooth_pairs_v", (n + 1, wb)), scratch("smooth_pairs_u", (n, wb + 1))
-    rows = scratch("smooth_rows", (n, wb))
-    for r0 in range(0, hb, n):
-        r1 = min(r0 + n, hb)
-        _smooth_block(binned, r0, r1, t_buf[: r1 - r0 + 1], u_buf[: r1 - r0], rows[: r1 - r0])
-        parts.append(thr.above(r0, r1, rows[: r1 - r0]))
-    return None, np.concatenate(parts)
+    return None, _above_by_blocks(binned, thr)
 
 
 @dataclass(frozen=True)
@@ -282,12 +314,14 @@ class _BorderThresholds:
         extra_rows, extra_cols = _border_extras(mesh, hb, wb, k16)
         return cls(block, rows + extra_rows, cols + extra_cols)
 
-    def above(self, r0: int, r1: int, sm_rows: np.ndarray) -> np.ndarray:
+    def above(self, r0: int, r1: int, sm_rows: np.ndarray, block32: np.ndarray | None = None) -> np.ndarray:
         """Flat indices of the pixels of rows ``r0:r1`` (``sm_rows``, ``r0`` and ``r1`` multiples of the
-        block) above their threshold."""
+        block) above their threshold (``block32``: the float32 block thresholds of these rows, if made)."""
         b = THRESHOLD_BLOCK
         hb, wb = self.cols.shape[0], sm_rows.shape[1]
-        rep = np.repeat(self.block.slab(r0 // b, r1 // b).astype(np.float32), b, axis=1)[:, None, :]
+        if block32 is None:
+            block32 = self.block.slab(r0 // b, r1 // b).astype(np.float32)
+        rep = np.repeat(block32, b, axis=1)[:, None, :]
         mask = np.greater(sm_rows.reshape((r1 - r0) // b, b, wb), rep).reshape(r1 - r0, wb)
         lo, hi = max(r0, 1), min(r1, hb - 1)  # the outer columns of the inner rows, then the outer rows
         mask[lo - r0 : hi - r0, [0, -1]] = sm_rows[lo - r0 : hi - r0][:, [0, -1]] > self.cols[lo:hi]
@@ -296,6 +330,122 @@ class _BorderThresholds:
         if r1 == hb:
             mask[-1] = sm_rows[-1] > self.rows[1]
         return np.flatnonzero(mask) + r0 * wb
+
+    def block_map(self, hb: int, wb: int) -> np.ndarray:
+        """The float32 thresholds of every block, (hb / b, wb / b), made by slabs of rows into a reused
+        buffer (:meth:`above` casts the same float64 values); slabs of 32 rows: the float64
+        temporaries of a 2048-wide binned frame stay below malloc's mmap threshold (larger ones
+        page-fault: ~4 ms for the map at once, against ~0.8 ms)."""
+        b = THRESHOLD_BLOCK
+        out = scratch("threshold_blocks", (hb // b, wb // b))
+        for i in range(0, hb // b, 32):
+            out[i : i + 32] = self.block.slab(i, min(i + 32, hb // b))
+        return out
+
+    def lower_bounds(self, block32: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per block of ``n`` rows (``n`` a multiple of the block) and block of columns, a float32 ``c``
+        (nslab, wb / b) such that 2 ``c`` is at most the threshold of every pixel of these rows in
+        the block of columns and the two beside it, and whether it is usable (finite, far from overflow)."""
+        b = THRESHOLD_BLOCK
+        hb, nbx = self.cols.shape[0], block32.shape[1]
+        if hb % n:
+            low = np.minimum.reduceat(block32, np.arange(0, hb // b, n // b), axis=0).astype(float)
+            cols = np.minimum.reduceat(self.cols, np.arange(0, hb, n), axis=0)
+        else:  # the same minima, faster
+            low = block32.reshape(hb // n, n // b, nbx).min(axis=1).astype(float)
+            cols = self.cols.reshape(hb // n, n, 2).min(axis=1)
+        low[:, [0, -1]] = np.minimum(low[:, [0, -1]], cols)
+        low[0] = np.minimum(low[0], self.rows[0].reshape(nbx, b).min(axis=1))
+        low[-1] = np.minimum(low[-1], self.rows[1].reshape(nbx, b).min(axis=1))
+        low[:, 1:] = np.minimum(low[:, 1:], low[:, :-1].copy())  # the pixel's own threshold or a neighbour's
+        low[:, :-1] = np.minimum(low[:, :-1], low[:, 1:].copy())
+        half = 0.5 * low  # exact (a power of two)
+        ok = np.isfinite(half).all(axis=1) & (np.abs(half).max(axis=1) < 1e37)
+        half[~ok] = 0.0
+        c = half.astype(np.float32)
+        up = c.astype(float) > half  # rounded up: one float32 lower, so that 2 c stays at or below
+        c[up] = np.nextafter(c[up], np.float32(-np.inf))
+        return c, ok
+
+    def at(self, idx: np.ndarray, block32: np.ndarray) -> np.ndarray:
+        """The thresholds (float64) :meth:`above` compares the pixels of flat indices ``idx`` with."""
+        b = THRESHOLD_BLOCK
+        hb, wb = self.cols.shape[0], block32.shape[1] * b
+        y, x = np.divmod(idx, wb)
+        t = block32[y // b, x // b].astype(float)
+        edge = ((x == 0) | (x == wb - 1)) & (y >= 1) & (y < hb - 1)
+        t[edge] = self.cols[y[edge], (x[edge] > 0).astype(np.int64)]
+        for row, k in ((0, 0), (hb - 1, 1)):
+            at = y == row
+            t[at] = self.rows[k][x[at]]
+        return t
+
+
+def _above_by_blocks(binned: np.ndarray, thr: _BorderThresholds) -> np.ndarray:
+    """The sorted flat indices of :func:`smooth_and_threshold` without its smoothed image.
+
+    A smoothed pixel is ``u[x] + u[x+1]`` of the horizontal pair sums ``u`` of the vertical pass
+    (:func:`_smooth_vertical`, :func:`_horizontal_pairs`), at most twice the larger of the two in
+    float32 too (rounding is monotonic, doubling exact).  So only the pixels beside a ``u`` above
+    half the lowest threshold around (:meth:`_BorderThresholds.lower_bounds`; a pair sum has ~3.5x
+    the noise, and a 5-sigma threshold is ~4.3 of them above its mean: stars' pixels and a handful
+    of noise ones, ~0.03 % of a sky frame) can pass: they alone are summed (the same float32 sum) and compared with the same
+    thresholds as :meth:`_BorderThresholds.above`.  Blocks of rows with too many such pixels
+    (crowded, or without finite thresholds) are smoothed whole, as before.
+    """
+    hb, wb = binned.shape
+    b = THRESHOLD_BLOCK
+    n = min(_SMOOTH_BLOCK_ROWS, hb)
+    # reused buffers: at 64 rows each is above malloc's mmap threshold, and fresh ones page-fault every frame
+    t_buf, u_buf = scratch("smooth_pairs_v", (n + 1, wb)), scratch("smooth_pairs_u", (n, wb + 1))
+    rows = scratch("smooth_rows", (n, wb))
+    over, cp = np.empty((n, wb), dtype=bool), np.empty(wb, dtype=np.float32)
+    block32 = thr.block_map(hb, wb)
+    low, ok = thr.lower_bounds(block32, n)
+    parts, hots, around, lasts = [], [], [], []
+    near = np.arange(-1, 2)
+    for k, r0 in enumerate(range(0, hb, n)):
+        r1 = min(r0 + n, hb)
+        v = rows[: r1 - r0]
+        _smooth_vertical(binned, r0, r1, t_buf[: r1 - r0 + 1], v)
+        pairs, last = _horizontal_pairs(v, u_buf[: r1 - r0])
+        hot = None
+        if ok[k]:
+            cp.reshape(-1, b)[:] = low[k][:, None]  # each block's bound on its columns
+            hot = np.flatnonzero(np.greater(pairs, cp, out=over[: r1 - r0]))
+            past = np.flatnonzero(last > low[k][-1])  # the pair past the last column: its pixel is the last
+            if past.size:
+                hot = np.concatenate([hot, past * wb + wb - 1])
+        if hot is None or hot.size > v.size // 16:
+            _finish_horizontal(v, pairs, last)
+            parts.append(thr.above(r0, r1, v, block32[r0 // b : r1 // b]))
+            continue
+        three = hot[:, None] + near
+        np.minimum(np.maximum(three, 0, out=three), v.size - 1, out=three)  # (np.clip: ~10 us more a call)
+        around.append(pairs.reshape(-1)[three])
+        lasts.append(last[hot // wb])
+        hots.append(hot + r0 * wb)
+    if hots:
+        cand, sm = _smoothed_beside(np.concatenate(hots), np.concatenate(around), np.concatenate(lasts), wb)
+        parts.append(cand[sm > thr.at(cand, block32)])
+    return np.sort(np.concatenate(parts)) if len(parts) > 1 else (parts[0] if parts else np.zeros(0, np.int64))
+
+
+def _smoothed_beside(hot: np.ndarray, around: np.ndarray, last: np.ndarray, wb: int) -> tuple[np.ndarray, np.ndarray]:
+    """The sorted flat indices of the pixels ``x - 1`` and ``x`` of the high pair sums ``u[x]`` (``hot``:
+    their flat indices, ``wb`` columns) and their smoothed values ``u[x] + u[x+1]``, from ``around``
+    (len(hot), 3): ``u`` at ``x - 1 .. x + 1`` (the pairs of :func:`_horizontal_pairs`), and ``last``:
+    the rows' pair past the last column."""
+    y, j = np.divmod(hot, wb)
+    left = j >= 1  # pixel j - 1: u[j - 1] + u[j]; pixel j: u[j] + u[j + 1] (past the last column: last)
+    right = np.where(j < wb - 1, around[:, 2], last)
+    cand = np.concatenate([y[left] * wb + j[left] - 1, y * wb + j])
+    sm = np.concatenate([around[left, 0] + around[left, 1], around[:, 1] + right])
+    order = np.argsort(cand, kind="stable")
+    cand, sm = cand[order], sm[order]
+    first = np.ones(cand.size, dtype=bool)
+    first[1:] = cand[1:] != cand[:-1]
+    return cand[first], sm[first]
 
 
 def _threshold_mask(sm: np.ndarray, mesh: BackgroundMesh, thr_mesh: np.ndarray, k16: float) -> np.ndarray:
@@ -429,13 +579,17 @@ def _sparse_regions(idx: np.ndarray, hb: int, wb: int) -> list[Region]:
     y_max = np.maximum.reduceat(ys_o, starts)
     x_min = np.minimum.reduceat(xs_o, starts)
     x_max = np.maximum.reduceat(xs_o, starts)
-    regions = []
-    for k in range(ncomp):
-        a, b = bounds[k], bounds[k + 1]
-        m = np.zeros((y_max[k] - y_min[k] + 1, x_max[k] - x_min[k] + 1), dtype=bool)
-        m[ys_o[a:b] - y_min[k], xs_o[a:b] - x_min[k]] = True
-        regions.append(Region((slice(int(y_min[k]), int(y_max[k]) + 1), slice(int(x_min[k]), int(x_max[k]) + 1)), m))
-    return regions
+    # every region's mask in one buffer, set by one assignment (each mask a view of its part)
+    hk, wk = y_max - y_min + 1, x_max - x_min + 1
+    ends = np.cumsum(hk * wk)
+    starts_m = ends - hk * wk
+    k_of = np.repeat(np.arange(ncomp), np.diff(bounds))
+    buf = np.zeros(int(ends[-1]) if ncomp else 0, dtype=bool)
+    buf[starts_m[k_of] + (ys_o - y_min[k_of]) * wk[k_of] + (xs_o - x_min[k_of])] = True
+    y0s, y1s, x0s, x1s = y_min.tolist(), (y_max + 1).tolist(), x_min.tolist(), (x_max + 1).tolist()
+    hs, ws, s0s, e0s = hk.tolist(), wk.tolist(), starts_m.tolist(), ends.tolist()
+    return [Region((slice(y0s[k], y1s[k]), slice(x0s[k], x1s[k])), buf[s0s[k] : e0s[k]].reshape(hs[k], ws[k]))
+            for k in range(ncomp)]
 
 
 @dataclass(frozen=True)
@@ -555,25 +709,20 @@ def find_candidates(
     -------
     Candidates
     """
-    known = {} if brightest is None else dict(zip(brightest.region.tolist(), zip(brightest.x_px.tolist(),
-                                                                                 brightest.y_px.tolist())))
+    kinds = [_region_kind(reg, search) for reg in regions]
+    n_streak = kinds.count("streak")
+    if brightest is None:  # one star (or artefact) at most: brightest raw pixel of the region
+        known = _brightest_pixels(image, [(i, r) for i, (r, k) in enumerate(zip(regions, kinds)) if k == "one"])
+    else:
+        known = dict(zip(brightest.region.tolist(), zip(brightest.x_px.tolist(), brightest.y_px.tolist())))
     xs_, ys_, rs_ = [], [], []
-    n_streak = 0
-    for idx, reg in enumerate(regions):
-        area = int(np.count_nonzero(reg.mask))
-        if area < search.min_area_binned:
-            continue
-        if area >= _MIN_STREAK_AREA and _region_is_streak(reg.mask, search.streak_length_binned, search.streak_elongation):
-            n_streak += 1
-            continue
-        if area <= _SMALL_AREA or search.max_peaks_per_region == 1:
-            # one star (or artefact) at most: brightest raw pixel of the region
-            if brightest is None:
-                peaks = _brightest_pixel(image, reg)
-            else:
-                peaks = [known[idx]] if idx in known else []
-        else:
+    for idx, (reg, kind) in enumerate(zip(regions, kinds)):
+        if kind == "one":
+            peaks = [known[idx]] if idx in known else []
+        elif kind == "search":
             peaks = _region_peaks(image, reg, grid, threshold_sigma, search)
+        else:
+            continue
         for x, y in peaks:
             xs_.append(x)
             ys_.append(y)
@@ -590,8 +739,53 @@ def find_candidates(
     )
 
 
+def _region_kind(reg: Region, search: PeakSearch) -> str:
+    """How :func:`find_candidates` treats a region: "small" (ignored), "streak" (counted), "one" (its
+    brightest raw pixel) or "search" (its separate peaks)."""
+    area = int(np.count_nonzero(reg.mask))
+    if area < search.min_area_binned:
+        return "small"
+    if area >= _MIN_STREAK_AREA and _region_is_streak(reg.mask, search.streak_length_binned, search.streak_elongation):
+        return "streak"
+    return "one" if area <= _SMALL_AREA or search.max_peaks_per_region == 1 else "search"
+
+
+def _brightest_pixels(image: np.ndarray, regions: list[tuple[int, Region]]) -> dict[int, tuple[int, int]]:
+    """``{index: (x, y)}`` of :func:`_brightest_pixel` for the (index, region) pairs, all at once (a
+    frame's few hundred regions cost ~20 numpy calls, not ~20 each): the first (in raster order) of
+    the highest finite raw pixels under each region's mask; regions without one are left out."""
+    if not regions:
+        return {}
+    height, width = image.shape
+    # the masks laid end to end: one nonzero, each pixel's region found from the offsets
+    sizes = np.array([r.mask.size for _, r in regions])
+    ends = np.cumsum(sizes)
+    pos = np.flatnonzero(np.concatenate([r.mask.reshape(-1) for _, r in regions]))
+    k = np.searchsorted(ends, pos, side="right")
+    mask_w = np.array([r.mask.shape[1] for _, r in regions])
+    yy, xx = np.divmod(pos - (ends - sizes)[k], mask_w[k])
+    ids = np.array([i for i, _ in regions])[k]
+    ys = 2 * (yy + np.array([r.slices[0].start for _, r in regions])[k])
+    xs = 2 * (xx + np.array([r.slices[1].start for _, r in regions])[k])
+    # the 2x2 full-resolution pixels of each binned one (inside the frame, as the stamp is cut)
+    ids = np.repeat(ids, 4)
+    ys = (ys[:, None] + np.array([0, 0, 1, 1])).reshape(-1)
+    xs = (xs[:, None] + np.array([0, 1, 0, 1])).reshape(-1)
+    inside = (ys < height) & (xs < width)
+    ids, ys, xs = ids[inside], ys[inside], xs[inside]
+    flat = ys * width + xs
+    vals = image[ys, xs].astype(float)
+    vals[~np.isfinite(vals)] = -np.inf
+    order = np.lexsort((flat, -vals, ids))  # per region: highest first, then the first in raster order
+    ids, flat, vals = ids[order], flat[order], vals[order]
+    first = np.isfinite(vals)
+    first[1:] &= ids[1:] != ids[:-1]
+    return {int(i): (int(f % width), int(f // width)) for i, f in zip(ids[first], flat[first])}
+
+
 def _brightest_pixel(image: np.ndarray, reg: Region) -> list[tuple[int, int]]:
-    """[(x, y)] of the region's brightest finite raw pixel (empty if none)."""
+    """[(x, y)] of the region's brightest finite raw pixel (empty if none); one region at a time, the
+    reference of :func:`_brightest_pixels` (tests)."""
     height, width = image.shape
     sl, sub_mask = reg.slices, reg.mask
     y0, x0 = 2 * sl[0].start, 2 * sl[1].start

@@ -35,6 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from .segment import connected_component
 
@@ -54,6 +55,12 @@ __all__ = [
 ]
 
 
+def _clip_index(a, lo, hi):
+    """``np.clip`` of integer pixel indices (the same values; ``np.clip``'s wrapper costs several
+    times the two ufuncs on the small arrays here)."""
+    return np.minimum(np.maximum(a, lo), hi)
+
+
 #: A peak is sharper than the PSF when a neighbour level is below this fraction of the PSF's.
 PSF_SHORTFALL = 0.5
 #: ... and below it by more than this many noise sigmas of a neighbour-pair mean.
@@ -61,6 +68,29 @@ SHORTFALL_NOISE = 3.0
 #: The 8-neighbour sum (4x less noisy than a pair): a real star falls below the limit
 #: only ~3 sigma below its expected ring, at the PSF's sharpest phase.
 RING_SHORTFALL_NOISE = 1.0
+
+
+def stamps_at(image: np.ndarray, x0_px: np.ndarray, y0_px: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(B, H, W) copies of ``image[y0 : y0 + H, x0 : x0 + W]``, rows and columns outside the frame
+    repeating its nearest edge (padding the caller masks).
+
+    Stamps inside the frame come from a sliding-window view (a block copy each, several times
+    faster than a gather by index arrays); the others by clipped indices.
+    """
+    hh, ww = shape
+    h, w = image.shape
+    x0, y0 = np.asarray(x0_px, dtype=np.int64), np.asarray(y0_px, dtype=np.int64)
+    within = (y0 >= 0) & (x0 >= 0) & (y0 + hh <= h) & (x0 + ww <= w)
+    if within.all():
+        return sliding_window_view(image, (hh, ww))[y0, x0]
+    out = np.empty((x0.size, hh, ww), dtype=image.dtype)
+    if within.any():
+        out[within] = sliding_window_view(image, (hh, ww))[y0[within], x0[within]]
+    rest = ~within
+    rows = np.minimum(np.maximum(y0[rest, None] + np.arange(hh), 0), h - 1)
+    cols = np.minimum(np.maximum(x0[rest, None] + np.arange(ww), 0), w - 1)
+    out[rest] = image[rows[:, :, None], cols[:, None, :]]
+    return out
 
 
 def windowed_moments(
@@ -257,10 +287,10 @@ def sharp_peaks(
     """
     h, w = image.shape
     offs = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
-    yy = np.clip(y_px[:, None] + offs[None, :, 0], 0, h - 1)
-    xx = np.clip(x_px[:, None] + offs[None, :, 1], 0, w - 1)
-    vals = np.where(np.isfinite(image[yy, xx]), image[yy, xx], -np.inf)
-    best = np.argmax(vals, axis=1)
+    yy = _clip_index(y_px[:, None] + offs[None, :, 0], 0, h - 1)
+    xx = _clip_index(x_px[:, None] + offs[None, :, 1], 0, w - 1)
+    vals = image[yy, xx]
+    best = np.argmax(np.where(np.isfinite(vals), vals, -np.inf), axis=1)
     yp = yy[np.arange(len(best)), best]
     xp = xx[np.arange(len(best)), best]
     peak = image[yp, xp] - level_adu
@@ -278,11 +308,22 @@ def sharp_peaks(
     return sharp, xp, yp
 
 
+#: The 8 neighbours (dy, dx) of a pixel, row by row: the order :func:`ring_sum` adds them in.
+_RING_OFFSETS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
+#: The neighbour pairs of :func:`pair_neighbour_level` as rows of ``_PAIR_OFFSETS``: (left, right),
+#: (up, down), (up-left, down-right), (up-right, down-left).
+_PAIR_OFFSETS = np.array([(0, -1), (0, 1), (-1, 0), (1, 0), (-1, -1), (1, 1), (-1, 1), (1, -1)])
+
+
 def ring_sum(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, level_adu) -> np.ndarray:
     """Sum of the 8 neighbours of each pixel minus 8 times ``level_adu`` (pixels 1 px inside the frame)."""
     h, w = image.shape
-    xc, yc = np.clip(x_px, 1, w - 2), np.clip(y_px, 1, h - 2)
-    tot = sum(image[yc + dy, xc + dx].astype(float) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
+    xc, yc = _clip_index(x_px, 1, w - 2), _clip_index(y_px, 1, h - 2)
+    # one gather of all 8 neighbours, then added one after the other from 0 in the ring's order
+    vals = image[np.add.outer(_RING_OFFSETS[:, 0], yc), np.add.outer(_RING_OFFSETS[:, 1], xc)].astype(float)
+    tot = vals[0] + 0.0
+    for v in vals[1:]:
+        tot += v
     return tot - 8.0 * np.asarray(level_adu, float)
 
 
@@ -298,26 +339,19 @@ def pair_neighbour_level(image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, 
     """
     h, w = image.shape
     lvl = np.asarray(level_adu, dtype=float)
-    out = []
-    for pairs in (
-        (((0, -1), (0, 1)), ((-1, 0), (1, 0))),
-        (((-1, -1), (1, 1)), ((-1, 1), (1, -1))),
-    ):
-        means = []
-        for pair in pairs:
-            tot = np.zeros(np.shape(x_px))
-            cnt = np.zeros(np.shape(x_px))
-            for dy, dx in pair:
-                y2, x2 = y_px + dy, x_px + dx
-                ok = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
-                v = image[np.clip(y2, 0, h - 1), np.clip(x2, 0, w - 1)] - lvl
-                ok &= np.isfinite(v)
-                tot += np.where(ok, v, 0.0)
-                cnt += ok
-            with np.errstate(invalid="ignore", divide="ignore"):
-                means.append(np.where(cnt > 0, tot / cnt, np.nan))
-        out.append(np.fmin(means[0], means[1]))
-    return out[0], out[1]
+    # the 8 neighbours in one gather (leading axis: _PAIR_OFFSETS' rows); each pair's sum is
+    # 0 + first + second, its count the usable ones of the two
+    y2 = np.add.outer(_PAIR_OFFSETS[:, 0], y_px)
+    x2 = np.add.outer(_PAIR_OFFSETS[:, 1], x_px)
+    ok = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
+    v = image[_clip_index(y2, 0, h - 1), _clip_index(x2, 0, w - 1)] - lvl
+    ok &= np.isfinite(v)
+    v = np.where(ok, v, 0.0)
+    tot = (v[0::2] + 0.0) + v[1::2]
+    cnt = ok[0::2].astype(float) + ok[1::2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = np.where(cnt > 0, tot / cnt, np.nan)
+    return np.fmin(means[0], means[1]), np.fmin(means[2], means[3])
 
 
 @dataclass(frozen=True)
@@ -366,7 +400,7 @@ def artefact_mask(
     yy = y_px[:, None] + dy.ravel()[None, :]
     xx = x_px[:, None] + dx.ravel()[None, :]
     inside = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
-    yy, xx = np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)
+    yy, xx = _clip_index(yy, 0, h - 1), _clip_index(xx, 0, w - 1)
     lvl = level_adu[:, None]
     v = image[yy, xx] - lvl
     orth, diag = pair_neighbour_level(image, xx, yy, np.broadcast_to(lvl, v.shape))
@@ -401,8 +435,8 @@ def light_beside_artefacts(
     h, w = image.shape
     r = np.arange(-radius_px, radius_px + 1)
     dy, dx = np.meshgrid(r, r, indexing="ij")
-    yy = np.clip(y_px[:, None] + dy.ravel()[None, :], 0, h - 1)
-    xx = np.clip(x_px[:, None] + dx.ravel()[None, :], 0, w - 1)
+    yy = _clip_index(y_px[:, None] + dy.ravel()[None, :], 0, h - 1)
+    xx = _clip_index(x_px[:, None] + dx.ravel()[None, :], 0, w - 1)
     v = image[yy, xx] - level_adu[:, None]
     v = np.where(artefact[yy, xx] | ~np.isfinite(v), -np.inf, v)
     best = np.argmax(v, axis=1)
@@ -411,11 +445,10 @@ def light_beside_artefacts(
     found = v[rows, best] > k_sigma * sigma_adu
     # and a local maximum of the unmasked image (not the wing of a star further away)
     vb = image[yb, xb]
-    for oy in (-1, 0, 1):
-        for ox in (-1, 0, 1):
-            if oy == 0 and ox == 0:
-                continue
-            y2, x2 = np.clip(yb + oy, 0, h - 1), np.clip(xb + ox, 0, w - 1)
-            u = np.where(artefact[y2, x2] | ~np.isfinite(image[y2, x2]), -np.inf, image[y2, x2])
-            found &= vb >= u
+    # the 8 neighbours at once (leading axis), in one gather each of the mask and the image
+    y2 = _clip_index(np.add.outer(_RING_OFFSETS[:, 0], yb), 0, h - 1)
+    x2 = _clip_index(np.add.outer(_RING_OFFSETS[:, 1], xb), 0, w - 1)
+    near = image[y2, x2]
+    u = np.where(artefact[y2, x2] | ~np.isfinite(near), -np.inf, near)
+    found &= (vb >= u).all(axis=0)
     return found, xb, yb

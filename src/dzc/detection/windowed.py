@@ -26,7 +26,7 @@ import numpy as np
 from .fitted import CandidateFits
 from .psf import MIN_WINDOW_PX2, PsfModel, adaptive_moments
 from .segment import Candidates
-from .shapes import saturated_core
+from .shapes import saturated_core, stamps_at
 from .trail import LENGTH_STARS, fit_trails, trail_model_for
 
 __all__ = ["in_saturated_wings", "measure_windowed", "shape_tests_windowed"]
@@ -64,30 +64,31 @@ SHAPE_MIN_SNR = 10.0
 
 
 def _stamps(ctx, cands: Candidates, half: int):
-    """(B, S, S) background-subtracted stamps, 0/1 weights, saturated masks, origins, noise."""
-    img = ctx.image
+    """(B, S, S) background-subtracted stamps, 0/1 weights, saturated masks, origins, noise.
+
+    All stamps in one gather (:func:`.shapes.stamps_at`), their background in one stacked product
+    of the grid's row and column weights and their noise at once (the products
+    :meth:`FullResolutionGrid.level` and ``sigma_point`` make per stamp); pixels outside the frame
+    are 0, unusable and unsaturated."""
+    img, grid = ctx.image, ctx.grid
     h_img, w_img = img.shape
-    n, size = cands.x_px.size, 2 * half + 1
-    d = np.zeros((n, size, size))
-    good = np.zeros((n, size, size), dtype=bool)
-    sat = np.zeros((n, size, size), dtype=bool)
+    size = 2 * half + 1
     origin = np.column_stack([cands.x_px - half, cands.y_px - half]).astype(np.int64)
-    noise = np.zeros(n)
-    for i in range(n):
-        x0, y0 = int(origin[i, 0]), int(origin[i, 1])
-        xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + size, w_img), min(y0 + size, h_img)
-        raw = img[ya:yb, xa:xb].astype(float)
-        dd = raw - ctx.grid.level(ya, yb, xa, xb)
-        noise[i] = ctx.grid.sigma_point(float(cands.x_px[i]), float(cands.y_px[i]))
-        with np.errstate(invalid="ignore"):
-            g = np.isfinite(raw) & (raw < ctx.saturation_adu) & (dd > -_DEAD_SIGMA * noise[i])
-            s = raw >= ctx.saturation_adu
-        g &= ~ctx.artefact_mask[ya:yb, xa:xb]
-        sl = (i, slice(ya - y0, yb - y0), slice(xa - x0, xb - x0))
-        d[sl] = np.where(g, dd, 0.0)
-        good[sl] = g
-        sat[sl] = s
-    return d, good, sat, origin, noise
+    rows = origin[:, 1:2] + np.arange(size)
+    cols = origin[:, 0:1] + np.arange(size)
+    inside = ((rows >= 0) & (rows < h_img))[:, :, None] & ((cols >= 0) & (cols < w_img))[:, None, :]
+    rows, cols = np.clip(rows, 0, h_img - 1), np.clip(cols, 0, w_img - 1)
+    raw = stamps_at(img, origin[:, 0], origin[:, 1], (size, size)).astype(float)
+    dd = raw - (grid.wy[rows] @ grid.level_px) @ grid.wx[cols].transpose(0, 2, 1)
+    iy = np.minimum((cands.y_px.astype(float) + 0.5).astype(np.int64), grid.wy.shape[0] - 1)
+    ix = np.minimum((cands.x_px.astype(float) + 0.5).astype(np.int64), grid.wx.shape[0] - 1)
+    noise = ((grid.wy[iy][:, None, :] @ grid.sigma_px) @ grid.wx[ix][:, :, None])[:, 0, 0]
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(raw) & (raw < ctx.saturation_adu) & (dd > (-_DEAD_SIGMA * noise)[:, None, None])
+        sat = (raw >= ctx.saturation_adu) & inside
+    good &= ~stamps_at(ctx.artefact_mask, origin[:, 0], origin[:, 1], (size, size))
+    good &= inside
+    return np.where(good, dd, 0.0), good, sat, origin, noise
 
 
 def _iterate(d, good, origin, xy0, inv_w, inv_psf, max_shift):

@@ -6,12 +6,15 @@ frames are a few dozen stars each, so per-call overhead, not arithmetic, sets th
 step runs once for all frames, on arrays padded to the largest frame (NaN padding is near nothing),
 with masks for the matches. Points are held coordinate-major, ``(frames, 2, points)``: every
 operation then runs along contiguous rows. The matches come from the detections sorted once per
-batch (:class:`SortedDetections`), not from a table of every prediction-detection distance. The
-decisions are those of :func:`refine_solution`, step by step; frames it would match by a k-d tree
-(large ones) are refined by it.
+batch (:class:`SortedDetections`; a cycle's batched common-star test and the refinement of the same
+frames share them through :class:`FrameDetections`), not from a table of every prediction-detection
+distance. The decisions are those of :func:`refine_solution`, step by step; frames it would match by
+a k-d tree (large ones) are refined by it.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.special import betainc
@@ -30,6 +33,9 @@ def refine_many(starts: list[AffineTransform], dets: list[np.ndarray], fields: l
     """``refine_solution(start, det, field, shape_px, config, RefineOptions(n_trials=1, recenter=False,
     box=box, det_err_px=err), stats=IdentifyStats(), det_flux=flux)`` of every frame, in one batch.
 
+    ``dets`` may be :class:`FrameDetections` (a cycle's, from its batched common-star test): their
+    layout and sorted detections then serve as they are when every frame is batched.
+
     Returns one :class:`FrameSolution` or falsy :class:`IdentificationFailure` per frame.
     """
     out: list = [None] * len(starts)
@@ -42,7 +48,9 @@ def refine_many(starts: list[AffineTransform], dets: list[np.ndarray], fields: l
         else:
             batch.append(k)
     if batch:
-        for k, res in zip(batch, _refine_batch(_Batch.of([starts[k] for k in batch], [dets[k] for k in batch],
+        # every frame batched: the caller's FrameDetections (and their sorted detections) serve as they are
+        frames = dets if len(batch) == len(dets) else [dets[k] for k in batch]
+        for k, res in zip(batch, _refine_batch(_Batch.of([starts[k] for k in batch], frames,
                                                          [fields[k] for k in batch], [boxes[k] for k in batch],
                                                          [fluxes[k] for k in batch], [errs[k] for k in batch]),
                                                config)):
@@ -53,14 +61,41 @@ def refine_many(starts: list[AffineTransform], dets: list[np.ndarray], fields: l
 def slots(lengths) -> tuple[np.ndarray, np.ndarray]:
     """``(row, column)`` of every element of lists of these lengths laid out as the rows of a padded array."""
     lengths = np.asarray(lengths, np.intp)
-    row = np.repeat(np.arange(len(lengths)), lengths)
-    return row, np.arange(len(row)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    row = np.arange(len(lengths)).repeat(lengths)
+    return row, np.arange(len(row)) - (lengths.cumsum() - lengths).repeat(lengths)
 
 
 def row_pick(a: np.ndarray, index: np.ndarray) -> np.ndarray:
     """``a[np.arange(R)[:, None], index]``: in each row of ``a`` (R, N) the columns ``index`` (R, M), non-negative,
     by one ``take`` on the flat array (fancy indexing with two index arrays costs several times more)."""
     return a.reshape(-1).take(index + (np.arange(len(a)) * a.shape[1])[:, None])
+
+
+class FrameDetections(tuple):
+    """Frames' detections (a tuple of (n, 2) arrays, one per frame) with what the batched matches need of
+    them made once: the concatenated rows, each row's frame and place in it (:func:`slots`), and the
+    :class:`SortedDetections`, built on first use. :func:`dzc.reduction.common_stars_direct_many` and
+    :func:`refine_many` of the same frames then share them."""
+
+    def __new__(cls, dets):
+        self = super().__new__(cls, dets)
+        self.n_det = np.array([len(d) for d in self], int)
+        self.rows, self.cols = slots(self.n_det)
+        self.flat = np.concatenate(self).reshape(-1, 2) if len(self) else np.empty((0, 2))
+        self.width = int(self.n_det.max()) if len(self) else 0
+        self._sorted = None
+        return self
+
+    @classmethod
+    def of(cls, dets) -> "FrameDetections":
+        """``dets`` as they are when already :class:`FrameDetections`, else made so."""
+        return dets if isinstance(dets, cls) else cls(dets)
+
+    def sorted(self) -> "SortedDetections":
+        """The frames' detections sorted for matching (built once)."""
+        if self._sorted is None:
+            self._sorted = SortedDetections(self.flat, self.rows, self.cols, self.width)
+        return self._sorted
 
 
 class SortedDetections:
@@ -82,8 +117,8 @@ class SortedDetections:
         self.span = (float(finite.max()) - self.x0 if len(finite) else 0.0) + 1.0
         self.band = 3.0 * self.span  # a frame's keys: its band of this width
         key = frame * self.band + (xs - self.x0)
-        order = np.argsort(key, kind="stable")
-        self.key, self.frame, self.index = key[order], frame[order], index[order]
+        order = key.argsort(kind="stable")
+        self.key, self.frame, self.index = key.take(order), frame.take(order), index.take(order)
         self.x, self.y = xs.take(order), xy[:, 1].take(order)
 
     def _near(self, px: np.ndarray, py: np.ndarray, frames: np.ndarray, radius: np.ndarray, use):
@@ -91,22 +126,30 @@ class SortedDetections:
         lists), row)``."""
         R, M = px.shape
         # clipped into the frame's band: the candidates stay a superset (no detection lies beyond the clip)
-        key = frames[:, None] * self.band + np.clip(px - self.x0, -self.span, 2.0 * self.span)
-        if use is not None:
-            key = np.where(use, key, np.nan)  # NaN: no candidates
-        # dx * dx <= r * r implies |dx| <= r (1 + u); the keys' own rounding on top
-        reach = (radius * (1.0 + 1e-9) + 8.0 * np.spacing((len(radius) + 1) * self.band))[:, None]
-        lo = np.searchsorted(self.key, (key - reach).ravel(), "left")
-        count = np.searchsorted(self.key, (key + reach).ravel(), "right") - lo
-        cand = np.repeat(np.arange(R * M), count)
-        at = np.arange(len(cand)) + np.repeat(lo - (np.cumsum(count) - count), count)
+        # (np.maximum/np.minimum: np.clip's numbers, without its Python layers)
+        key = frames[:, None] * self.band + np.minimum(np.maximum(px - self.x0, -self.span), 2.0 * self.span)
+        key = key.reshape(-1)
+        # dx * dx <= r * r implies |dx| <= r (1 + u); the keys' own rounding on top (math.ulp: np.spacing's number)
+        reach = (radius * (1.0 + 1e-9) + 8.0 * math.ulp((len(radius) + 1) * self.band)).repeat(M)
+        # the predictions searched: all, or only those ``use`` keeps (the others have no candidates)
+        if use is None:
+            sel = np.arange(R * M)
+        else:
+            sel = np.flatnonzero(use)
+            key, reach = key.take(sel), reach.take(sel)
+        # ndarray methods, not the np.* functions: the same calls without their dispatch (a few microseconds
+        # each, on arrays of a few hundred elements)
+        lo = self.key.searchsorted(key - reach, "left")
+        count = self.key.searchsorted(key + reach, "right") - lo
+        cand = sel.repeat(count)
+        at = np.arange(len(cand)) + (lo - (count.cumsum() - count)).repeat(count)
         row = cand // M
         if len(reach) and reach.max() >= self.span:  # a window may reach a neighbouring frame's band
-            keep = self.frame[at] == frames[row]
-            cand, at, row = cand[keep], at[keep], row[keep]
-        dx, dy = px.reshape(-1)[cand] - self.x[at], py.reshape(-1)[cand] - self.y[at]
-        ok = dx * dx + dy * dy <= (radius * radius)[row]
-        return cand[ok], at[ok], row[ok]
+            keep = self.frame.take(at) == frames.take(row)
+            cand, at, row = cand.compress(keep), at.compress(keep), row.compress(keep)
+        dx, dy = px.reshape(-1).take(cand) - self.x.take(at), py.reshape(-1).take(cand) - self.y.take(at)
+        ok = dx * dx + dy * dy <= (radius * radius).take(row)
+        return cand.compress(ok), at.compress(ok), row.compress(ok)
 
     def pairs(self, px: np.ndarray, py: np.ndarray, frames: np.ndarray, radius: np.ndarray,
               use: np.ndarray | None = None):
@@ -125,14 +168,14 @@ class SortedDetections:
         matched detection where ``matched``, meaningless elsewhere (every use is masked)."""
         R, M = px.shape
         flat, at, row = self._near(px, py, frames, radius, use)
-        j = self.index[at]
+        j = self.index.take(at)
         det = row * self.n_det + j
-        one = ((np.bincount(flat, minlength=R * M)[flat] == 1)
-               & (np.bincount(det, minlength=R * self.n_det)[det] == 1))
+        one = ((np.bincount(flat, minlength=R * M).take(flat) == 1)
+               & (np.bincount(det, minlength=R * self.n_det).take(det) == 1))
         det_index = np.zeros(R * M, np.intp)
         det_index[flat] = j
         matched = np.zeros(R * M, bool)
-        matched[flat[one]] = True
+        matched[flat.compress(one)] = True
         return matched.reshape(R, M), det_index.reshape(R, M)
 
 
@@ -143,26 +186,31 @@ class _Batch:
     @classmethod
     def of(cls, starts, dets, fields, boxes, fluxes, errs) -> "_Batch":
         b = cls()
-        n_fld, n_det = [len(f) for f in fields], [len(d) for d in dets]
-        K, M, N = len(dets), max(n_fld), max(n_det)
+        dets = FrameDetections.of(dets)
+        n_fld, n_det = [len(f) for f in fields], dets.n_det.tolist()
+        K, M, N = len(dets), max(n_fld), dets.width
         fk, fj = slots(n_fld)
-        dk, dj = slots(n_det)
+        dk, dj = dets.rows, dets.cols
         f_at, d_at = fk * (2 * M) + fj, dk * (2 * N) + dj  # x's flat positions; y's are a row further
         b.XY = _scattered(np.concatenate([f.XY for f in fields]).T, (K, 2, M), (f_at, f_at + M))
         b.mag = _scattered(np.concatenate([f.mag for f in fields])[None], (K, M), (fk * M + fj,))
-        det = np.concatenate(dets).reshape(-1, 2)
+        det = dets.flat
         b.det = _scattered(det.T, (K, 2, N), (d_at, d_at + N))
-        b.flux, b.err = np.full((K, N), np.nan), np.full((K, N), np.nan)
+        d_flat = dk * N + dj
         if any(f is not None for f in fluxes):
             flux = np.concatenate([np.full(n, np.nan) if f is None else f for f, n in zip(fluxes, n_det)])
-            b.flux = _scattered(flux[None], (K, N), (dk * N + dj,))
+            b.flux = _scattered(flux[None], (K, N), (d_flat,))
+        else:
+            b.flux = _scattered((), (K, N), ())
         if any(e is not None for e in errs):  # a match's own error: the larger of its two axes'
             err = np.concatenate([np.full((n, 2), np.nan) if e is None else np.asarray(e, float).reshape(-1, 2)
                                   for e, n in zip(errs, n_det)])
-            b.err = _scattered(np.max(err, axis=1)[None], (K, N), (dk * N + dj,))
+            b.err = _scattered(err.max(axis=1)[None], (K, N), (d_flat,))
+        else:
+            b.err = _scattered((), (K, N), ())
         b.starts, b.dets, b.fields, b.boxes = starts, dets, fields, boxes
         b.n_det = np.array(n_det)
-        b.index = SortedDetections(det, dk, dj, N)
+        b.index = dets.sorted()
         return b
 
     def matched_xy(self, frames: np.ndarray, det_index: np.ndarray) -> np.ndarray:
@@ -173,8 +221,9 @@ class _Batch:
 
 def _scattered(values: np.ndarray, shape: tuple, flat_positions: tuple) -> np.ndarray:
     """A NaN array of ``shape`` holding each row of ``values`` at its flat positions (padding: NaN)."""
-    out = np.full(shape, np.nan)
+    out = np.empty(shape)
     flat = out.reshape(-1)
+    flat.fill(np.nan)  # (np.full's numbers, without its Python layer)
     for v, at in zip(values, flat_positions):
         flat[at] = v
     return out
@@ -192,7 +241,8 @@ def _apply(matrix: np.ndarray, offset: np.ndarray, XY: np.ndarray) -> np.ndarray
 def _masked_median(values: np.ndarray, mask: np.ndarray, n: np.ndarray | None = None) -> np.ndarray:
     """Per row, the median of ``values[mask]`` (the sorting :func:`dzc.identification.solve._median`; NaN
     for an empty row); ``n``: ``mask.sum(axis=1)`` when the caller has it."""
-    s = np.sort(np.where(mask, values, np.inf), axis=1)
+    s = np.where(mask, values, np.inf)
+    s.sort(axis=1)  # (in place: np.sort's numbers without its copy)
     n = mask.sum(axis=1) if n is None else n
     width = s.shape[1]
     half = n // 2
@@ -209,7 +259,7 @@ def _robust_sigma(resid: np.ndarray, m: np.ndarray) -> np.ndarray:
     frame (the medians of both axes in one call)."""
     K, _, M = resid.shape
     n = m.sum(axis=1)
-    med = _masked_median(resid.reshape(2 * K, M), np.repeat(m, 2, axis=0), np.repeat(n, 2)).reshape(K, 2, 1)
+    med = _masked_median(resid.reshape(2 * K, M), m.repeat(2, axis=0), n.repeat(2)).reshape(K, 2, 1)
     return 1.4826 * _masked_median(np.abs(resid - med).reshape(K, 2 * M), np.concatenate([m, m], axis=1), 2 * n)
 
 
@@ -222,14 +272,14 @@ def _fit(XY: np.ndarray, xy: np.ndarray, m: np.ndarray):
     center = np.where(w, XY, 0.0).sum(axis=2) / nf
     P = np.where(w, XY - center[:, :, None], 0.0)
     q = np.where(w, xy, 0.0)
-    PT = np.swapaxes(P, 1, 2)
+    PT = P.swapaxes(1, 2)
     S = P @ PT  # [[sxx, sxy], [sxy, syy]]
     sxx, sxy, syy = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
     spread = sxx * syy - sxy * sxy
     ok = (n >= 3) & (spread > COLLINEAR_TOLERANCE * (sxx + syy) ** 2)
     # the normal equations' solution by the adjugate: [[syy, -sxy], [-sxy, sxx]] (P^T q) / spread
-    Pq = P @ np.swapaxes(q, 1, 2)  # [[Px.x, Px.y], [Py.x, Py.y]]
-    matrix = np.swapaxes((S[:, ::-1, ::-1] * _ADJUGATE_SIGN) @ Pq, 1, 2)
+    Pq = P @ q.swapaxes(1, 2)  # [[Px.x, Px.y], [Py.x, Py.y]]
+    matrix = ((S[:, ::-1, ::-1] * _ADJUGATE_SIGN) @ Pq).swapaxes(1, 2)
     matrix /= np.where(ok, spread, 1.0)[:, None, None]
     offset = q.sum(axis=2) / nf - (matrix @ center[:, :, None])[:, :, 0]
     resid = xy - _apply(matrix, offset, XY)
@@ -245,7 +295,7 @@ def fit_affine_many(XY: np.ndarray, xy: np.ndarray, mask: np.ndarray) -> list:
     :class:`AffineTransform`, or None where the fit is degenerate (fewer than 3 points, collinear):
     :func:`fit_affine` of that set says why.
     """
-    matrix, offset, rms, ok, _resid = _fit(np.swapaxes(XY, 1, 2), np.swapaxes(xy, 1, 2), mask)
+    matrix, offset, rms, ok, _resid = _fit(XY.swapaxes(1, 2), xy.swapaxes(1, 2), mask)
     n = mask.sum(axis=1).tolist()
     return [AffineTransform(matrix[k], offset[k], r, n[k]) if good else None
             for k, (good, r) in enumerate(zip(ok.tolist(), rms.tolist()))]
@@ -253,7 +303,13 @@ def fit_affine_many(XY: np.ndarray, xy: np.ndarray, mask: np.ndarray) -> list:
 
 def _radius(sigma: np.ndarray, config: IdentifyConfig) -> np.ndarray:
     """:meth:`IdentifyConfig.radius_for_sigma` of every frame."""
-    return np.maximum(1.0, 5.0 * np.clip(sigma, config.centroid_sigma_px, config.max_centroid_sigma_px))
+    return np.maximum(1.0, 5.0 * _clipped_sigma(sigma, config))
+
+
+def _clipped_sigma(sigma: np.ndarray, config: IdentifyConfig) -> np.ndarray:
+    """``np.clip(sigma, config.centroid_sigma_px, config.max_centroid_sigma_px)`` (the same numbers, without
+    np.clip's Python layers)."""
+    return np.minimum(np.maximum(sigma, config.centroid_sigma_px), config.max_centroid_sigma_px)
 
 
 def _passes(b: _Batch, config: IdentifyConfig):
@@ -264,7 +320,7 @@ def _passes(b: _Batch, config: IdentifyConfig):
     matrix = np.array([s.matrix for s in b.starts])
     offset = np.array([s.offset for s in b.starts])
     n_start = np.array([s.n_points for s in b.starts])
-    rms0 = np.array([s.rms_px for s in b.starts], float) / np.sqrt(2.0)
+    rms0 = np.array([s.rms_px for s in b.starts], float) / math.sqrt(2.0)
     sigma = np.where((n_start >= 6) & np.isfinite(rms0), rms0, config.centroid_sigma_px)
     failures: list = [None] * K
     m = np.zeros(b.mag.shape, bool)
@@ -279,7 +335,7 @@ def _passes(b: _Batch, config: IdentifyConfig):
         pred = _apply(matrix, offset, XY) if step == 0 else _apply(matrix.take(idx, axis=0),
                                                                    offset.take(idx, axis=0), XY)
         mk, dk = b.index.unique(pred[:, 0], pred[:, 1], idx, radius)
-        if step == 1 and np.array_equal(mk, m.take(idx, axis=0)) and (dk == di.take(idx, axis=0))[mk].all():
+        if step == 1 and (mk == m.take(idx, axis=0)).all() and (dk == di.take(idx, axis=0))[mk].all():
             # the usual second pass: the same matches as the first, so the first's fit, scatter and
             # radius stand as they are (every step is per frame; only unmatched entries, used nowhere, differ)
             break
@@ -303,7 +359,7 @@ def _passes(b: _Batch, config: IdentifyConfig):
             fit_rms[up], n = rms_k, nk
             robust[up] = _robust_sigma(res, mk)
         dof = np.sqrt(n / np.maximum(n - AFFINE_PARAMS / 2, 1.0))
-        measured = np.where(n >= 6, robust.take(up) * dof, rms_k / np.sqrt(2.0))
+        measured = np.where(n >= 6, robust.take(up) * dof, rms_k / math.sqrt(2.0))
         sigma[up] = np.where(np.isfinite(measured), measured, sigma.take(up))
         idx = up.compress(n >= EXTRA_PASS_GROWTH * np.maximum(n_start.take(up), 3))
         if len(idx) == 0:
@@ -355,19 +411,19 @@ def _verify_batch(b: _Batch, config: IdentifyConfig, state, failures: list) -> l
     pred = _apply(matrix, offset, b.XY)
     lo = np.array([bx[0] for bx in b.boxes], float)
     hi = np.array([bx[1] for bx in b.boxes], float)
-    inside = np.all((pred >= lo[:, :, None]) & (pred <= hi[:, :, None]), axis=1)
+    inside = ((pred >= lo[:, :, None]) & (pred <= hi[:, :, None])).all(axis=1)
     n_pred = inside.sum(axis=1)
     resid = b.matched_xy(frames, di) - pred
     n = m.sum(axis=1)
     rms = np.sqrt(np.where(m, (resid * resid).sum(axis=1), 0.0).sum(axis=1) / np.maximum(n, 1.0))
-    sigma_used = np.clip(sigma, config.centroid_sigma_px, config.max_centroid_sigma_px)
+    sigma_used = _clipped_sigma(sigma, config)
     # far matches: every prediction on the sensor takes part, matched stars and detections excluded after
     fm, fd = b.index.unique(pred[:, 0], pred[:, 1], frames, OUTLIER_RADIUS_FACTOR * radius, inside)
     taken = np.zeros((K, N + 1), bool)  # the last column takes the unmatched
     taken.reshape(-1)[(np.where(m, di, N) + (frames * (N + 1))[:, None]).ravel()] = True
     far = fm & ~m & ~row_pick(taken, fd)
-    lfa = _log10_false_alarm_many(n, n_pred, b.n_det, radius, np.prod(np.maximum(hi - lo, 1.0), axis=1))
-    numbers = np.column_stack([n, n_pred, rms, sigma_used, radius, fit_rms, lfa]).tolist()
+    lfa = _log10_false_alarm_many(n, n_pred, b.n_det, radius, np.maximum(hi - lo, 1.0).prod(axis=1))
+    numbers = np.array([n, n_pred, rms, sigma_used, radius, fit_rms, lfa], float).T.tolist()  # (column_stack's rows)
     return _verdicts(b, config, (matrix.copy(), offset.copy(), m, di, resid, far, fd, pred), numbers, failures)
 
 
@@ -391,13 +447,13 @@ def _verdicts(b: _Batch, config: IdentifyConfig, arrays, numbers: list, failures
     matched and the far stars of all frames taken out at once, each frame's its slice."""
     matrix, offset, m, di, resid, far, fd, pred = arrays
     M = m.shape[1]
-    mk, pi = np.nonzero(m)
+    mk, pi = m.nonzero()
     at = mk * M + pi  # flat positions: ``take`` instead of fancy indexing with two index arrays
-    det_index, residual = di.reshape(-1).take(at), np.swapaxes(resid, 1, 2).reshape(-1, 2).take(at, axis=0)
-    ok, oi = np.nonzero(far)
+    det_index, residual = di.reshape(-1).take(at), resid.swapaxes(1, 2).reshape(-1, 2).take(at, axis=0)
+    ok, oi = far.nonzero()
     od = fd.reshape(-1).take(ok * M + oi)
     outlier_residual = b.det[ok, :, od] - pred[ok, :, oi]
-    m_end, o_end = np.cumsum(m.sum(axis=1)).tolist(), np.cumsum(far.sum(axis=1)).tolist()
+    m_end, o_end = m.sum(axis=1).cumsum().tolist(), far.sum(axis=1).cumsum().tolist()
     o_start = [0] + o_end[:-1]
     out = []
     for k, (n, n_pred, rms, sigma_used, radius, fit_rms, lfa) in enumerate(numbers):

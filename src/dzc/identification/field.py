@@ -157,10 +157,13 @@ class SkyPatch:
         enu = enu_all.reshape(-1, 3).take(at, axis=0)
         XY = enu[:, :2] / enu[:, 2:3] * f
         rows, ids, mag = self.catalog_index.take(star), self.ids.take(star), self.mag.take(star)
-        end = np.cumsum(np.count_nonzero(keep, axis=1)).tolist()
-        return [FieldStars(rows[a:b], ids[a:b], mag[a:b], enu[a:b], np.array([0.0, 0.0, 1.0]), XY[a:b], f)
+        end = keep.sum(axis=1).cumsum().tolist()  # (sum, cumsum: count_nonzero's counts, without its Python layer)
+        return [FieldStars(rows[a:b], ids[a:b], mag[a:b], enu[a:b], _ZENITH_ENU.copy(), XY[a:b], f)  # (each its own)
                 for a, b in zip([0] + end[:-1], end)]
 
+
+#: the tangent point of a field about the zenith (copied into each field: ``copy`` is cheaper than ``np.array``)
+_ZENITH_ENU = np.array([0.0, 0.0, 1.0])
 
 #: the written focal length may be this much too long (fraction): the patch is as wide as such a sensor sees
 FOCAL_MARGIN = 0.1
@@ -191,7 +194,8 @@ def sky_patch(
     spread = EARTH_ROTATION_RAD_S * 1.0028 * span_s * abs(np.cos(site.lat_rad)) + 1e-5
     idx = catalog.cone(mid, radius + spread, mag_limit=mag_limit)
     stars = catalog.stars[idx]
-    jyear = float(np.mean([i.jyear for i in instants]))
+    # np.mean's numbers (its sum, then divided by the count) without its Python layers
+    jyear = float(np.add.reduce(np.array([i.jyear for i in instants], float)) / len(instants))
     ra, dec, px = _propagated(stars, catalog.epoch_jyear, jyear)
     enu_mid = observed_enu_propagated(ra, dec, px, middle, site, corrections, astrom)
     return SkyPatch(idx, np.asarray(stars["id"], np.int64), np.asarray(stars["mag"], float), ra, dec, px, site,
@@ -204,14 +208,14 @@ def _propagated(stars: np.ndarray, epoch_jyear: float, to_jyear: float) -> tuple
     stars ("distance overridden"), which propagate then drops: a third of the call."""
     dec = np.asarray(stars["dec_rad"], float)
     pmr = np.asarray(stars["pm_ra_cosdec_mas_yr"], float) * MAS / np.cos(dec)
-    px_arcsec = np.clip(np.asarray(stars["parallax_mas"], float), 0.0, None) / 1000.0
+    px_arcsec = np.maximum(np.asarray(stars["parallax_mas"], float), 0.0) / 1000.0  # (np.clip's numbers)
     ep1a, ep1b = erfa.epj2jd(epoch_jyear)
     ep2a, ep2b = erfa.epj2jd(to_jyear)
     with np.errstate(all="ignore"):
         ra2, dec2, _pmr2, _pmd2, px2, _rv2, status = erfa.ufunc.pmsafe(
             np.asarray(stars["ra_rad"], float), dec, pmr, np.asarray(stars["pm_dec_mas_yr"], float) * MAS, px_arcsec,
             0.0, ep1a, ep1b, ep2a, ep2b)
-    if np.any(status < 0):  # what the wrapper raises; its warnings (status > 0) propagate ignores
+    if (status < 0).any():  # what the wrapper raises; its warnings (status > 0) propagate ignores
         return propagate(stars, epoch_jyear, to_jyear)
     return ra2, dec2, px2
 

@@ -157,6 +157,33 @@ def pairs_moved(near: NearPairs, pred_xy: np.ndarray, det_xy: np.ndarray) -> Nea
     return NearPairs(near.rows, near.cols, diff[:, 0] + diff[:, 1], near.shape, reach, near.pred0_xy, near.select_px)
 
 
+def _unique_of_pairs(near: NearPairs, within: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The unambiguous pairs among those of ``near`` marked ``within`` (:func:`_unique_in_table`'s rule)."""
+    n_pred, n_det = near.shape
+    w = within.nonzero()[0]
+    pr, dc = near.rows.take(w), near.cols.take(w)
+    one = (np.bincount(pr, minlength=n_pred).take(pr) == 1) & (np.bincount(dc, minlength=n_det).take(dc) == 1)
+    return pr[one], dc[one]
+
+
+def match_in_pairs_since(near: NearPairs, radius_px: float, previous: tuple | None = None):
+    """:func:`match_in_pairs` of all predictions, and what decided it, for the next match of the same
+    pairs (:func:`pairs_moved` of one selection, the predictions moved by a refit). Returns
+    ``(pred_index, det_index, decision)``. Up to the brute-force size the pairs follow from which of
+    them lie within the radius alone: when those are the ones of ``previous`` (a decision of the same
+    pairs, the same shape), so is the result, taken from it without the selection. Beyond, the
+    tree's rule compares distances too: ``decision`` None."""
+    n_pred, n_det = near.shape
+    if n_pred * n_det > _BRUTE_FORCE_PAIRS:
+        return match_in_pairs(near, radius_px) + (None,)
+    within = near.d2 <= radius_px * radius_px
+    key = within.tobytes()  # (a bytes comparison: cheaper than array_equal's layers)
+    if previous is not None and previous[0] is near.rows and previous[1] == key:
+        return previous[2], previous[3], previous
+    pred_index, det_index = _unique_of_pairs(near, within)
+    return pred_index, det_index, (near.rows, key, pred_index, det_index)
+
+
 def match_in_pairs(near: NearPairs, radius_px: float, rows: np.ndarray | None = None):
     """:func:`match_in_table`'s pairs ``(pred_index, det_index)`` from :class:`NearPairs` (``radius_px``
     up to their ``reach_px``): the same decision, on the few pairs instead of the table. ``rows``: a
@@ -172,10 +199,7 @@ def match_in_pairs(near: NearPairs, radius_px: float, rows: np.ndarray | None = 
         w = near.d2 <= r2
         if sel is not None:
             w &= sel
-        w = w.nonzero()[0]
-        pr, dc = near.rows.take(w), near.cols.take(w)
-        one = (np.bincount(pr, minlength=n_pred).take(pr) == 1) & (np.bincount(dc, minlength=n_det).take(dc) == 1)
-        return pr[one], dc[one]
+        return _unique_of_pairs(near, w)
     w = near.d2 < r2  # the tree's distance_upper_bound is exclusive
     if sel is not None:
         w &= sel

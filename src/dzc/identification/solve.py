@@ -10,12 +10,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .field import FieldStars, tangent_basis
-from .matching import (TABLE_MAX_PAIRS, NearPairs, distance_table, match_in_pairs, match_in_table, match_unique,
-                       near_pairs, pairs_moved)
+from .matching import (TABLE_MAX_PAIRS, NearPairs, distance_table, match_in_pairs, match_in_pairs_since,
+                       match_in_table, match_unique, near_pairs, pairs_moved)
 from .transform import (AffineTransform, FitFailure, fit_affine, fit_affine_residuals, fit_similarity, rms_px,
-                        similarity_rows_params, similarity_rows_passing_bound, similarity_rows_rms,
-                        similarity_rows_shared, solve_2x2)
-from .triangles import TriangleIndex, triangle_sides
+                        similarity_rows_passing_bound, similarity_rows_rms, similarity_rows_shared,
+                        similarity_rows_shifts, solve_2x2)
+from .triangles import TriangleIndex, paired_vertices, triangle_sides
 from .verify import log10_false_alarm
 
 
@@ -27,13 +27,20 @@ class IdentifyConfig:
     ----------
     triangle_tiers : (detections, catalog stars, pointing margin in deg or None)
         used for triangles, brightest first; a frame that fails with one tier
-        is tried with the next. The first tier trusts the prior pointing to
-        0.1 deg and so needs few catalog stars, the second takes twice the
-        detections there (a deep field: false detections among the brightest);
+        is tried with the next. The first two tiers trust the prior pointing to
+        0.1 deg and so need few catalog stars: the first, the fewest (10
+        detections, 16 stars: 120 and 560 triangles, against 220 and 2024 for
+        the second; ~99 % of the stress frames are identified there, the rest
+        by the next tiers; see ``first_tier_min_votes``), the second more of both
+        (12 and 24), the third twice the detections there (a deep field: false detections among the brightest);
         the later ones search the whole field of ``field`` (prior off by up to
         0.5 deg) and reach deeper (false detections can be bright). The catalog
         counts grow where the search area is larger than the reference
         camera's relative to the sensor (:func:`_density_scaled`: small fields)
+    first_tier_min_votes : the first of several tiers refines its best hypothesis only when at least
+        this many triangle pairs agree on it (4: four stars); a lone triangle's coincidence is left to
+        the next tier, which builds more triangles to confirm or reject it (refining a chance
+        coincidence against hundreds of detections costs more than the first tier saves: deep fields)
     focal_tolerance : fractional error of the written focal length accepted (10 % + margin): the
         triangles are compared by their shapes (side ratios) within this scale range, and the
         fitted scale gives the focal length (:attr:`FrameSolution.focal_length_px`)
@@ -49,7 +56,8 @@ class IdentifyConfig:
     """
 
     triangle_tiers: tuple[tuple[int, int, float | None], ...] = (
-        (12, 24, 0.1), (24, 36, 0.1), (12, 36, None), (20, 48, None), (32, 64, None))
+        (10, 16, 0.1), (12, 24, 0.1), (24, 36, 0.1), (12, 36, None), (20, 48, None), (32, 64, None))
+    first_tier_min_votes: int = 4
     focal_tolerance: float = 0.105
     centroid_sigma_px: float = 0.3
     max_centroid_sigma_px: float = 1.5
@@ -230,6 +238,8 @@ MIN_COARSE_RADIUS_PX = 6.0
 EXTRA_PASS_GROWTH = 2.0
 #: the residual rms of a verified frame may be this many times the 2-D centroid noise
 MAX_RMS_OVER_NOISE = 2.5
+#: sqrt(2) as a Python float (np.sqrt(2.0)'s value, without a numpy call where it only scales a bound)
+_SQRT2 = math.sqrt(2.0)
 
 
 def verdict(n: int, rms: float, sigma_px: float, lfa: float, config: "IdentifyConfig", stats, diag: dict):
@@ -237,7 +247,7 @@ def verdict(n: int, rms: float, sigma_px: float, lfa: float, config: "IdentifyCo
     consistent with the centroid noise, a chance-match probability low enough; the failure, or None."""
     if n < config.min_matches:
         return IdentificationFailure(f"only {n} stars identified (need {config.min_matches})", stats, diag)
-    if rms > MAX_RMS_OVER_NOISE * sigma_px * np.sqrt(2.0):
+    if rms > MAX_RMS_OVER_NOISE * sigma_px * _SQRT2:
         return IdentificationFailure(f"residual rms {rms:.2f} px is inconsistent with centroid noise "
                                      f"{sigma_px:.2f} px", stats, diag)
     if lfa > config.max_log10_false_alarm:
@@ -303,23 +313,24 @@ def _scatter_px(residual_px: np.ndarray, n_params: int = 6) -> tuple[float, floa
 
 
 def _match_pass(transform: AffineTransform, XY: np.ndarray, det_xy: np.ndarray, radius_px: float, det_tree,
-                near: NearPairs | None = None):
-    """One match of the predicted field: ``(pred_xy, table, pred_index, det_index)``, the pairs of
-    :func:`match_unique`; ``table`` the :class:`NearPairs` of its :func:`distance_table` (None beyond
-    ``TABLE_MAX_PAIRS``: the tree). ``near``: those of an earlier match of the same stars at a wider
-    radius: when the predictions moved less than the difference, the pairs are among them (the same
-    decision, on a few pairs instead of the table)."""
+                near: NearPairs | None = None, last: tuple | None = None):
+    """One match of the predicted field: ``(pred_xy, table, pred_index, det_index, decision)``, the
+    pairs of :func:`match_unique`; ``table`` the :class:`NearPairs` of its :func:`distance_table` (None
+    beyond ``TABLE_MAX_PAIRS``: the tree). ``near``: those of an earlier match of the same stars at a
+    wider radius: when the predictions moved less than the difference, the pairs are among them (the
+    same decision, on a few pairs instead of the table). ``last``: the previous pass's ``decision``
+    (:func:`match_in_pairs_since`: the same pairs within the radius give its pairs unchanged)."""
     pred = transform.apply(XY)
     if len(pred) * len(det_xy) > TABLE_MAX_PAIRS:
         pi, di, _d = match_unique(pred, det_xy, radius_px, det_tree)
-        return pred, None, pi, di
+        return pred, None, pi, di, None
     if near is not None:
         moved = pairs_moved(near, pred, det_xy)
         if moved is not None and radius_px <= moved.reach_px:
-            return (pred, moved) + match_in_pairs(moved, radius_px)
+            return (pred, moved) + match_in_pairs_since(moved, radius_px, last)
     # the pairs kept reach beyond this radius: the later matches and the outliers' (three eq. 7 radii) use them
     table = near_pairs(distance_table(pred, det_xy), pred, NEAR_SELECT_FACTOR * radius_px)
-    return (pred, table) + match_in_pairs(table, radius_px)
+    return (pred, table) + match_in_pairs_since(table, radius_px)
 
 
 #: :func:`_match_pass` keeps the pairs of its table within this many times its radius
@@ -328,7 +339,10 @@ NEAR_SELECT_FACTOR = 1.5
 
 def _same_pairs(pairs, pi: np.ndarray, di: np.ndarray) -> bool:
     """``pairs == (pi, di)`` (np.array_equal's test, without its conversions): their bytes, for index
-    arrays of one dtype (another dtype reads as different: a refit of the same pairs, the same numbers)."""
+    arrays of one dtype (another dtype reads as different: a refit of the same pairs, the same numbers).
+    The very arrays (a match decided as the one before, :func:`match_in_pairs_since`) need no bytes."""
+    if pairs is not None and pairs[0] is pi and pairs[1] is di:
+        return True
     return (pairs is not None and pairs[0].shape == pi.shape and pairs[1].shape == di.shape
             and pairs[0].dtype == pi.dtype and pairs[1].dtype == di.dtype
             and pairs[0].tobytes() == pi.tobytes() and pairs[1].tobytes() == di.tobytes())
@@ -355,9 +369,11 @@ def _match_and_refit(transform, det_xy, field, config: IdentifyConfig, options: 
     fitted = None  # the pairs whose fit on current_field is `transform`
     n_start = transform.n_points
     first = None  # the pairs near the first match's predictions (the later ones move little from there)
+    decided = None  # what decided the last match's pairs (_match_pass)
     for step, r in enumerate(steps):
         r = config.radius_for_sigma(sigma) if r is None else r
-        pred, table, pi, di = _match_pass(transform, current_field.XY, det_xy, r, options.det_tree, first)
+        pred, table, pi, di, decided = _match_pass(transform, current_field.XY, det_xy, r, options.det_tree, first,
+                                                   decided)
         if first is None:
             first = table
         if len(pi) < 4:
@@ -397,9 +413,10 @@ def _recentre(transform, field, det_xy, pairs, principal_px):
     det_m = det_xy.take(di, axis=0)
     centre_xy = np.add.reduce(det_m, axis=0) / len(det_m) if principal_px is None \
         else np.asarray(principal_px, float)  # (the mean, without np.mean's Python layers)
-    # transform.inverse_apply of one point: the same numbers (solve_2x2)
-    c_tan = np.array(solve_2x2(transform.matrix, centre_xy - transform.offset)) / field.focal_length_px
-    new_center = np.dot(tangent_basis(field.center_enu).T, np.array([c_tan[0], c_tan[1], 1.0]))  # (np.dot: cheaper @)
+    # transform.inverse_apply of one point: the same numbers (solve_2x2), in Python floats
+    (cx, cy), (ox, oy), f = centre_xy.tolist(), transform.offset.tolist(), field.focal_length_px
+    u, v = solve_2x2(transform.matrix, (cx - ox, cy - oy))
+    new_center = np.dot(tangent_basis(field.center_enu).T, np.array([u / f, v / f, 1.0]))  # (np.dot: cheaper @)
     field = field.about(new_center)
     XY_m = field.XY.take(pi, axis=0)
     refit, refit_resid = fit_affine_residuals(XY_m, det_m)
@@ -426,8 +443,8 @@ def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, opti
     n_pred = int(np.count_nonzero(inside))
     residual = det_xy.take(di, axis=0) - pred.take(pi, axis=0)
     n = len(pi)
-    (w, h) = np.maximum(box[1] - box[0], 1.0).tolist()
-    area = w * h
+    (x0, y0), (x1, y1) = box[0].tolist(), box[1].tolist()
+    area = max(x1 - x0, 1.0) * max(y1 - y0, 1.0)  # (np.maximum's numbers in Python floats; NaN stays NaN)
     lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, options.n_trials, options.n_given)
     rms = rms_px(residual)
     diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa,
@@ -454,10 +471,9 @@ def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.
     and kept out of the fits. ``table``: the :func:`distance_table` of ``pred_xy`` when the caller
     has it, or its :class:`~dzc.identification.matching.NearPairs`. Returns ``(field_index, det_index, residual_px)``.
     """
-    empty = (np.empty(0, np.intp), np.empty(0, np.intp), np.empty((0, 2)))
     cand = inside.nonzero()[0]
     if len(cand) == 0 or len(det_xy) == 0:
-        return empty
+        return np.empty(0, np.intp), np.empty(0, np.intp), np.empty((0, 2))
     # every prediction on the sensor takes part, so a detection near a matched star is ambiguous
     if isinstance(table, NearPairs) and radius_px <= table.reach_px:
         fa, b = match_in_pairs(table, radius_px, inside)  # (the table's field indices)
@@ -473,7 +489,7 @@ def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.
     matched_field[pi] = True
     matched_det = np.zeros(len(det_xy), bool)
     matched_det[di] = True
-    ok = ~matched_field[fa] & ~matched_det[b]
+    ok = ~(matched_field.take(fa) | matched_det.take(b))  # (De Morgan: one call fewer)
     fi, dj = fa[ok], b[ok]
     return fi, dj, det_xy.take(dj, axis=0) - pred_xy.take(fi, axis=0)
 
@@ -486,10 +502,10 @@ SCREEN_FLOOR_PX = 0.3
 SCREEN_MAG_FLOOR = 2.5
 
 
-def _median(x: np.ndarray) -> np.ndarray:
+def _median(x: np.ndarray, overwrite: bool = False) -> np.ndarray:
     """Median along the first axis by sorting: for the few dozen values here, several times
-    faster than ``np.median``'s general machinery."""
-    s = x.copy()
+    faster than ``np.median``'s general machinery. ``overwrite``: ``x`` is a temporary, sorted in place."""
+    s = x if overwrite else x.copy()
     s.sort(axis=0)  # (np.sort's copy and sort without its Python wrapper)
     n = len(s)
     return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
@@ -521,8 +537,9 @@ def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray |
     limit = max(SCREEN_FLOOR_PX, SCREEN_SIGMAS * sigma)
     if err_px is not None:
         own = SCREEN_SIGMAS * np.max(np.asarray(err_px, float).reshape(-1, 2), axis=1)
-        limit = np.maximum(limit, np.where(np.isfinite(own), own, 0.0))
-    limit = np.minimum(limit, radius_px)
+        limit = np.minimum(np.maximum(limit, np.where(np.isfinite(own), own, 0.0)), radius_px)
+    else:
+        limit = min(limit, radius_px)  # (Python floats: both finite, np.minimum's number)
     r0, r1 = r[:, 0], r[:, 1]
     keep = r0 * r0 + r1 * r1 <= limit * limit
     if flux is not None:
@@ -536,14 +553,16 @@ def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray |
 
 def _magnitude_agrees(delta: np.ndarray) -> np.ndarray:
     """Catalog minus instrumental magnitudes within ``max(SCREEN_MAG_FLOOR, 6 sigma)`` of their median."""
-    offset = delta - _median(delta)
-    spread = 1.4826 * _median(np.abs(offset))
-    return np.abs(offset) <= max(SCREEN_MAG_FLOOR, 6.0 * spread)
+    dev = np.abs(delta - _median(delta))  # (|offset| once: its median and the test)
+    spread = 1.4826 * _median(dev)
+    return dev <= max(SCREEN_MAG_FLOOR, 6.0 * spread)
 
 
 def _robust_sigma_px(r: np.ndarray) -> float:
     """1.4826 times the median absolute deviation of (n, 2) residuals over both axes."""
-    return 1.4826 * float(_median(np.abs(r - _median(r)).ravel()))
+    dev = r - _median(r)
+    np.abs(dev, out=dev)
+    return 1.4826 * float(_median(dev.ravel(), overwrite=True))  # (a temporary: sorted where it is)
 
 
 def identify_frame(
@@ -587,7 +606,7 @@ def identify_frame(
     sensor_sr = float(shape_px[0]) * float(shape_px[1]) / field.focal_length_px**2
     field_rad = None  # the whole field's radius, for the tiers that search it (taken when first needed)
     refine = RefineOptions(det_err_px=det_err_px, principal_px=principal_px)  # (frozen: one for all tiers)
-    for n_det, n_cat, margin_deg in config.triangle_tiers:
+    for k, (n_det, n_cat, margin_deg) in enumerate(config.triangle_tiers):
         if margin_deg is None:
             if field_rad is None:
                 field_rad = float(np.arccos(min(max(float(cos_off.min()), -1.0), 1.0)))
@@ -597,7 +616,9 @@ def identify_frame(
             n_cat, cos_radius = _kept(_tier_search, (shape_px[0], shape_px[1]), field.focal_length_px, config,
                                       n_cat, margin_deg)
             candidates = (cos_off >= cos_radius).nonzero()[0][:n_cat]
-        result = _identify_with(det_xy, field, shape_px, config, (n_det, candidates), stats, det_flux, refine)
+        min_votes = config.first_tier_min_votes if k == 0 and len(config.triangle_tiers) > 1 else 1
+        result = _identify_with(det_xy, field, shape_px, config, (n_det, candidates, min_votes), stats, det_flux,
+                                refine)
         if result:
             return result
         failure = result
@@ -647,13 +668,14 @@ def _density_scaled(n_cat: int, radius_rad: float, sensor_sr: float) -> int:
 
 def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, refine=RefineOptions()):
     """One attempt: triangles of the ``n_det`` brightest detections against those of the
-    ``candidates`` field stars (``tier = (n_det, candidates)``), clustering of the similarity
-    hypotheses, refinement (``refine`` gives its detection errors and principal point)."""
-    n_det, candidates = tier
+    ``candidates`` field stars (``tier = (n_det, candidates, min_votes)``), clustering of the similarity
+    hypotheses, refinement of the best one when at least ``min_votes`` triangle pairs agree on it
+    (``refine`` gives its detection errors and principal point)."""
+    n_det, candidates, min_votes = tier
     eps, diag_px, cat_sides, scale_tol = _kept(_triangle_limits, (shape_px[0], shape_px[1]), config)
     obs = triangle_sides(det_xy[:n_det], config.min_side_px, diag_px, logs=True)
     cat_xy = field.XY.take(candidates, axis=0)
-    cat, index = _catalog_triangles(field, candidates, *cat_sides)
+    cat, index = _catalog_triangles(field, candidates, *cat_sides, cat_xy)
     stats.triangles_built += len(obs) + len(cat)
     oi, ci = index.candidates(obs, scale_tol, eps)
     stats.triangle_comparisons += len(oi)
@@ -661,7 +683,7 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
         return IdentificationFailure("no catalog triangle matches the observed ones", stats)
 
     # the vertices in side order, of the candidates only
-    obs_vertices, cat_vertices = obs.vertices(oi), cat.vertices(ci)
+    obs_vertices, cat_vertices = paired_vertices(obs, oi, cat, ci)
     # laid out (coordinate, vertex, pair): the fits run on rows of all pairs
     det_pts = det_xy.T.take(obs_vertices.T, axis=1)
     cat_pts = cat_xy.T.take(cat_vertices.T, axis=1)
@@ -669,11 +691,14 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
     if best is None:
         return IdentificationFailure("no triangle pair is consistent with a similarity transform", stats)
     votes, parity, members = best
+    if votes < min_votes:
+        return IdentificationFailure(f"only {votes} triangle pairs agree (this tier needs {min_votes})", stats)
     stats.hypotheses += votes
     det_ids = obs_vertices.take(members, axis=0).ravel()
     cat_ids = cat_vertices.take(members, axis=0).ravel()
     pair_det, pair_cat = _voted_pairs(det_ids, cat_ids, len(cat_xy))
-    start = fit_similarity(cat_xy.take(pair_cat, axis=0), det_xy.take(pair_det, axis=0), parity)
+    # (its rms unused: the coarse match's refit measures the scatter)
+    start = fit_similarity(cat_xy.take(pair_cat, axis=0), det_xy.take(pair_det, axis=0), parity, with_rms=False)
     if not start:
         return IdentificationFailure(start.reason, stats)
     coarse = max(COARSE_RADIUS_FACTOR * config.match_radius_px, MIN_COARSE_RADIUS_PX)
@@ -700,15 +725,18 @@ def _triangle_limits(shape_px: tuple, config: IdentifyConfig) -> tuple:
 CATALOG_CACHE_SIZE = 8
 
 
-def _catalog_triangles(field: FieldStars, candidates: np.ndarray, min_side: float, max_side: float):
+def _catalog_triangles(field: FieldStars, candidates: np.ndarray, min_side: float, max_side: float,
+                       cat_xy: np.ndarray | None = None):
     """The triangles of the ``candidates`` field stars and their :class:`TriangleIndex`, kept on the
     field: a field identified again (another star list of the same pointing) does not rebuild them.
-    The field is frozen (its stars never change), so the key is what selects: stars and side range."""
+    The field is frozen (its stars never change), so the key is what selects: stars and side range.
+    ``cat_xy``: ``field.XY[candidates]`` when the caller has it."""
     cache = field.__dict__.setdefault("_triangle_cache", {})  # (a frozen dataclass: no setattr)
     key = (candidates.tobytes(), float(min_side), float(max_side))
     found = cache.get(key)
     if found is None:
-        cat = triangle_sides(field.XY.take(candidates, axis=0), min_side, max_side, logs=True)
+        cat = triangle_sides(field.XY.take(candidates, axis=0) if cat_xy is None else cat_xy, min_side, max_side,
+                             logs=True, compact=False)  # (indexed at once: the excluded ones get no shape)
         found = (cat, TriangleIndex.build(cat))
         if len(cache) >= CATALOG_CACHE_SIZE:
             cache.pop(next(iter(cache)))
@@ -726,13 +754,13 @@ def _vote(shared: tuple, config: IdentifyConfig, shape_px: tuple[int, int]):
     for parity in (1, -1):
         if best is not None and n_pairs <= best[0]:
             break  # no more hypotheses than that (votes must exceed the best to win)
-        if best is not None and similarity_rows_passing_bound(shared, parity, np.sqrt(2.0) * eps) <= best[0]:
+        if best is not None and similarity_rows_passing_bound(shared, parity, _SQRT2 * eps) <= best[0]:
             continue  # (the mirrored parity: fewer could pass the rms test below than the best has votes)
         a, b, rms = similarity_rows_rms(shared, parity)
         # sqrt(2) eps: the 3-point rms has 1 degree of freedom (residual_rms); the test is the one it
         # always was, sum of squared residuals <= 2 eps^2; the scale tested on those that pass it
         # (the mirrored parity: few), the shifts computed for the survivors only
-        idx = (rms <= np.sqrt(2.0) * eps).nonzero()[0]
+        idx = (rms <= _SQRT2 * eps).nonzero()[0]
         if len(idx) == 0 or (best is not None and len(idx) <= best[0]):
             continue
         a, b = a.take(idx), b.take(idx)
@@ -744,7 +772,10 @@ def _vote(shared: tuple, config: IdentifyConfig, shape_px: tuple[int, int]):
         if len(idx) > config.max_hypotheses:
             keep = np.argsort(rms.take(idx))[: config.max_hypotheses]
             idx, a, b = idx.take(keep), a.take(keep), b.take(keep)
-        votes, members = _cluster(similarity_rows_params(shared, parity, a, b, idx), parity, shape_px)
+        # the hypotheses' shifts written straight into the clustering's table (rows 0 and 3)
+        feats = np.empty((6, len(idx)))
+        similarity_rows_shifts(shared, parity, a, b, idx, feats[::3])
+        votes, members = _cluster_table(a, b, feats, parity, shape_px)
         if best is None or votes > best[0]:
             best = (votes, parity, idx[members])
     return best
@@ -784,14 +815,22 @@ def _cluster(params: np.ndarray, parity: int, shape_px: tuple[int, int]) -> tupl
     Each hypothesis is represented by where it sends three reference points
     spread over the field; two agree when those land within 15 px.
     """
+    a, b, tx, ty = params.T
+    feats = np.empty((6, len(a)))  # (written row by row: np.stack's Python layers cost more than the arithmetic)
+    feats[0], feats[3] = tx, ty
+    return _cluster_table(a, b, feats, parity, shape_px)
+
+
+def _cluster_table(a: np.ndarray, b: np.ndarray, feats: np.ndarray, parity: int,
+                   shape_px: tuple[int, int]) -> tuple[int, np.ndarray]:
+    """:func:`_cluster` of the hypotheses ``a, b`` whose shifts ``tx, ty`` are rows 0 and 3 of the
+    (6, n) ``feats``: its other rows are filled in here."""
     w, h = shape_px
     # the images of (0, 0), (w / 2, 0) and (0, h / 2), x then y, one row each (the terms that vanish
     # at a zero coordinate left out: the same numbers)
     x1, y2 = 0.5 * w, parity * (0.5 * h)
-    a, b, tx, ty = params.T
+    tx, ty = feats[0], feats[3]
     n = len(a)
-    feats = np.empty((6, n))  # (written row by row: np.stack's Python layers cost more than the arithmetic)
-    feats[0], feats[3] = tx, ty
     np.add(a * x1, tx, out=feats[1])
     np.subtract(tx, b * y2, out=feats[2])
     np.add(b * x1, ty, out=feats[4])
@@ -832,9 +871,10 @@ def _cluster_about_core(feats: np.ndarray) -> tuple[int, np.ndarray] | None:
     # in one (feature, outside, all) table (a loop over the features costs five calls each)
     close = np.abs(feats.take(out, axis=1)[:, :, None] - feats[:, None, :]) <= CLUSTER_RADIUS_PX
     within = np.logical_and.reduce(close, axis=0)
-    counts = np.empty(n, np.intp)
+    # a core hypothesis agrees with the whole core and with the outside ones whose row says so; an
+    # outside one with those of its row (integers: the same counts, without selecting the core's columns)
+    counts = np.add.reduce(within, axis=0) + (n - len(out))
     counts[out] = np.add.reduce(within, axis=1)
-    counts[core] = int(core.sum()) + np.add.reduce(within[:, core], axis=0)
     best = int(counts.argmax())
     if core[best]:
         members = core.copy()

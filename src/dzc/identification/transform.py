@@ -231,10 +231,11 @@ def fit_affine_residuals(XY: np.ndarray, xy: np.ndarray) -> tuple[AffineTransfor
     return AffineTransform(matrix, offset, rms, n), resid
 
 
-def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int) -> AffineTransform | FitFailure:
+def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int, with_rms: bool = True) -> AffineTransform | FitFailure:
     """Least-squares similarity (rotation, scale, shift) with the given parity (+1 or -1).
 
-    One point set of :func:`similarity_batch`; ``rms_px`` is :func:`residual_rms` with the 4 parameters.
+    One point set of :func:`similarity_batch`; ``rms_px`` is :func:`residual_rms` with the 4 parameters
+    (NaN without ``with_rms``: a caller that refits at once skips the residuals).
     """
     XY = np.asarray(XY, float)
     xy = np.asarray(xy, float)
@@ -252,10 +253,12 @@ def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int) -> AffineTransfo
     (pp_xx, pp_xy), (pp_yx, pp_yy) = np.dot(P.T, p).tolist()  # sums of P_i p_j
     a, b = (pp_xx + pp_yy) / denom, (pp_xy - pp_yx) / denom
     rot = np.array([[a, -b], [b, a]])
-    resid = np.dot(P, rot.T) - p  # (np.dot: the same product as @, cheaper here)
-    # residual_rms in Python floats (the same IEEE operations)
-    rms = math.sqrt(float(np.add.reduce(resid * resid, axis=None)) / max(n - SIMILARITY_PARAMS / 2, 1.0)) if n > 2 \
-        else 0.0
+    rms = float("nan")
+    if with_rms:
+        resid = np.dot(P, rot.T) - p  # (np.dot: the same product as @, cheaper here)
+        # residual_rms in Python floats (the same IEEE operations)
+        rms = math.sqrt(float(np.add.reduce(resid * resid, axis=None)) / max(n - SIMILARITY_PARAMS / 2, 1.0)) \
+            if n > 2 else 0.0
     tx, ty = (mx - np.dot(rot, mX)).tolist()
     matrix = rot if parity == 1 else rot * np.array([1.0, float(parity)])
     return AffineTransform(matrix, np.array([tx, ty]), rms, n)
@@ -380,6 +383,17 @@ def similarity_rows_params(shared: tuple, parity: int, a: np.ndarray, b: np.ndar
     params[:, 2] = mx[0] - (a * mX[0] - b * mY)
     params[:, 3] = mx[1] - (b * mX[0] + a * mY)
     return params
+
+
+def similarity_rows_shifts(shared: tuple, parity: int, a: np.ndarray, b: np.ndarray, rows: np.ndarray,
+                           out: np.ndarray) -> np.ndarray:
+    """The shifts ``tx, ty`` of :func:`similarity_rows_params` (the same numbers) of the sets ``rows``,
+    written into the two rows of ``out`` (a caller laying out its own table: no (k, 4) params)."""
+    mX, mx = shared[0].take(rows, axis=1), shared[1].take(rows, axis=1)
+    mY = mX[1] if parity == 1 else -mX[1]
+    np.subtract(mx[0], a * mX[0] - b * mY, out=out[0])
+    np.subtract(mx[1], b * mX[0] + a * mY, out=out[1])
+    return out
 
 
 def similarity_from_params(params: np.ndarray, parity: int) -> AffineTransform:

@@ -76,15 +76,19 @@ class TriangleSides:
     opposite : (3, T) the sides opposite i, j and k
     log_sides : (T, 3) ``log(sides)`` (the logarithms of the point distances, sorted the same way:
         a twentieth of the logarithms), or None when not asked for
+    excluded : rows of the triangles outside the side range, left in the arrays (:func:`triangle_sides`
+        with ``compact=False``: no copies of the others), or None; not counted by ``len``, and never
+        a candidate of a :class:`TriangleIndex` (which gives them no shape)
     """
 
     sides: np.ndarray
     triples: np.ndarray
     opposite: np.ndarray
     log_sides: np.ndarray | None = None
+    excluded: np.ndarray | None = None
 
     def __len__(self) -> int:
-        return len(self.sides)
+        return len(self.sides) - (0 if self.excluded is None else len(self.excluded))
 
     def vertices(self, rows: np.ndarray | None = None) -> np.ndarray:
         """(len(rows), 3) point indices of triangles ``rows`` (all by default), vertex k opposite
@@ -96,7 +100,26 @@ class TriangleSides:
         return t.take(order)
 
     def triangles(self) -> Triangles:
+        if self.excluded is not None and len(self.excluded):
+            keep = np.ones(len(self.sides), bool)
+            keep[self.excluded] = False
+            keep = keep.nonzero()[0]
+            return Triangles(self.sides.take(keep, axis=0), self.vertices(keep))
         return Triangles(self.sides, self.vertices())
+
+
+def paired_vertices(first: TriangleSides, first_rows: np.ndarray, second: TriangleSides,
+                    second_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(first.vertices(first_rows), second.vertices(second_rows))`` in one pass over both (the
+    observed and catalog triangles of the candidate pairs): the same numbers, in half the calls."""
+    k = len(first_rows)
+    a, b, c = np.concatenate((first.opposite.take(first_rows, axis=1), second.opposite.take(second_rows, axis=1)),
+                             axis=1)
+    t = np.concatenate((first.triples.take(first_rows, axis=0), second.triples.take(second_rows, axis=0)))
+    order = _STABLE_ORDER.take((a > b) * 4 + (b > c) * 2 + (a > c), axis=0)
+    order += _row_offsets(len(t))
+    vertices = t.take(order)
+    return vertices[:k], vertices[k:]
 
 
 @lru_cache(maxsize=64)
@@ -108,12 +131,22 @@ def _row_offsets(n: int) -> np.ndarray:
 
 
 def _sorted3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(sides, (shortest, longest))``: the three values of each column sorted, (T, 3)."""
+    """``(sides, (shortest, longest))``: the three values of each column sorted, (T, 3).
+
+    ``sides`` is the transpose of a C-ordered (3, T) array: each sorted side is written as one
+    contiguous row (writing the strided columns of a C-ordered (T, 3) array costs half as much
+    again); :func:`_side_rows` reads rows of triangles back along that layout."""
     lo, hi = np.minimum(a, b), np.maximum(a, b)
-    out = np.empty((len(a), 3))
-    shortest, longest = np.minimum(lo, c, out=out[:, 0]), np.maximum(hi, c, out=out[:, 2])
-    np.maximum(lo, np.minimum(hi, c), out=out[:, 1])
-    return out, (shortest, longest)
+    out = np.empty((3, len(a)))
+    shortest, longest = np.minimum(lo, c, out=out[0]), np.maximum(hi, c, out=out[2])
+    np.maximum(lo, np.minimum(hi, c), out=out[1])
+    return out.T, (shortest, longest)
+
+
+def _side_rows(sides: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``sides[rows].T``, (3, len(rows)), of a (T, 3) array of sides: one take along the contiguous
+    axis of :func:`_sorted3`'s layout (a row take of that transposed array costs several times more)."""
+    return sides.T.take(rows, axis=1)
 
 
 #: up to this many points :func:`triangle_sides` takes the logarithms of the sides (3 C(n, 3) of them),
@@ -121,9 +154,12 @@ def _sorted3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, n
 FEW_POINTS_FOR_SIDE_LOGS = 16
 
 
-def triangle_sides(xy: np.ndarray, min_side: float, max_side: float, logs: bool = False) -> TriangleSides:
+def triangle_sides(xy: np.ndarray, min_side: float, max_side: float, logs: bool = False,
+                   compact: bool = True) -> TriangleSides:
     """All triangles of the points whose sides lie within [min_side, max_side] (:func:`build_triangles`
-    with the vertex order deferred); ``logs``: with :attr:`TriangleSides.log_sides`."""
+    with the vertex order deferred); ``logs``: with :attr:`TriangleSides.log_sides`. Without
+    ``compact`` the others stay in the arrays, listed in :attr:`TriangleSides.excluded` (an index's
+    catalog triangles: four takes of every triangle saved, the same candidates)."""
     xy = np.asarray(xy, float)
     tri = triple_indices(len(xy))
     if len(tri) == 0:
@@ -144,26 +180,29 @@ def triangle_sides(xy: np.ndarray, min_side: float, max_side: float, logs: bool 
     sides, (shortest, longest) = _sorted3(*opposite)
     inside = (shortest >= min_side) & (longest <= max_side)
     keep = None if inside.all() else inside.nonzero()[0]  # (often all: the takes cost more than the test)
+    excluded = None
+    if keep is not None and not compact:
+        keep, excluded = None, (~inside).nonzero()[0]
     log_sides = None
     if logs and len(xy) <= FEW_POINTS_FOR_SIDE_LOGS:
         # few points (a frame's brightest detections): the logarithms of the sorted sides themselves,
         # one call instead of a take and a sort (the same numbers: log is monotonic, so the sorted
         # logarithms of the distances are the logarithms of the sorted sides)
         if keep is not None:
-            sides, tri, opposite = sides.take(keep, axis=0), tri.take(keep, axis=0), opposite.take(keep, axis=1)
+            sides, tri, opposite = _side_rows(sides, keep).T, tri.take(keep, axis=0), opposite.take(keep, axis=1)
         if not len(sides) or sides[:, 0].min() > 0:
-            return TriangleSides(sides, tri, opposite, np.log(sides))
+            return TriangleSides(sides, tri, opposite, np.log(sides), excluded)
         with np.errstate(divide="ignore"):  # a zero side (coincident points): log -inf
-            return TriangleSides(sides, tri, opposite, np.log(sides))
+            return TriangleSides(sides, tri, opposite, np.log(sides), excluded)
     if logs:
         with np.errstate(divide="ignore"):  # the zero diagonal; a zero side (coincident points): log -inf
             log_dist = np.log(dist)
         # log is monotonic: the sorted logarithms of the distances are those of the sorted sides
         log_sides = _sorted3(*log_dist.take(index))[0]
     if keep is None:
-        return TriangleSides(sides, tri, opposite, log_sides)
-    return TriangleSides(sides.take(keep, axis=0), tri.take(keep, axis=0), opposite.take(keep, axis=1),
-                         None if log_sides is None else log_sides.take(keep, axis=0))
+        return TriangleSides(sides, tri, opposite, log_sides, excluded)
+    return TriangleSides(_side_rows(sides, keep).T, tri.take(keep, axis=0), opposite.take(keep, axis=1),
+                         None if log_sides is None else _side_rows(log_sides, keep).T)
 
 
 def build_triangles(xy: np.ndarray, min_side: float, max_side: float) -> Triangles:
@@ -183,7 +222,7 @@ class TriangleIndex:
     """Catalog triangles and the logarithms of their sides (the search space of eq. 5).
 
     ``shape`` holds each triangle's shape coordinates ``(log s0 - log s2, log s1 - log s2)``, +inf
-    for a degenerate one (a zero side: never in a search range).
+    for a degenerate one (a zero side) or one :attr:`TriangleSides.excluded` (never in a search range).
     """
 
     triangles: Triangles | TriangleSides
@@ -203,10 +242,13 @@ class TriangleIndex:
             longest = log_sides[:, 2]
             np.subtract(log_sides[:, 0], longest, out=shape[0])
             np.subtract(log_sides[:, 1], longest, out=shape[1])
-            return cls(triangles, log_sides, shape)
-        with np.errstate(invalid="ignore"):  # -inf - -inf
-            shape = np.stack([log_sides[:, 0] - log_sides[:, 2], log_sides[:, 1] - log_sides[:, 2]])
-        shape[:, ~(np.isfinite(shape[0]) & np.isfinite(shape[1]))] = np.inf
+        else:
+            with np.errstate(invalid="ignore"):  # -inf - -inf
+                shape = np.stack([log_sides[:, 0] - log_sides[:, 2], log_sides[:, 1] - log_sides[:, 2]])
+            shape[:, ~(np.isfinite(shape[0]) & np.isfinite(shape[1]))] = np.inf
+        excluded = getattr(triangles, "excluded", None)
+        if excluded is not None and len(excluded):
+            shape[:, excluded] = np.inf  # (left in place: beyond every search range, like a degenerate one)
         return cls(triangles, log_sides, shape)
 
     def candidates(self, observed: Triangles | TriangleSides, scale_tolerance: float,
@@ -237,12 +279,11 @@ class TriangleIndex:
             return empty
         # every log side within the ball (eq. 5's scale range) and, the common scale taken out,
         # the three side ratios agreeing: both tests on the pairs in the shape boxes
-        # (``take`` and column-wise maxima: fancy row indexing and reductions along a short axis cost several
-        # times more)
-        diff = np.abs(log_obs.take(obs_idx, axis=0) - self.log_sides.take(cat_idx, axis=0))
-        near = np.maximum(np.maximum(diff[:, 0], diff[:, 1]), diff[:, 2]) <= radius.take(obs_idx)
-        ratio = sides.take(obs_idx, axis=0) / self.triangles.sides.take(cat_idx, axis=0)
-        r0, r1, r2 = ratio[:, 0], ratio[:, 1], ratio[:, 2]
+        # (``take`` and side-wise maxima: fancy row indexing and reductions along a short axis cost several
+        # times more; the pairs' sides as (3, pairs) rows, :func:`_side_rows`)
+        diff = np.abs(_side_rows(log_obs, obs_idx) - _side_rows(self.log_sides, cat_idx))
+        near = np.maximum(np.maximum(diff[0], diff[1]), diff[2]) <= radius.take(obs_idx)
+        r0, r1, r2 = _side_rows(sides, obs_idx) / _side_rows(self.triangles.sides, cat_idx)
         spread = np.maximum(np.maximum(r0, r1), r2) - np.minimum(np.minimum(r0, r1), r2)
         ok = (near & (spread <= spread_max.take(obs_idx))).nonzero()[0]
         obs_idx = obs_idx.take(ok)
@@ -264,12 +305,12 @@ class TriangleIndex:
         g = np.log1p(spread_max * np.exp(radius)) + _KEY_SLACK
         width = 2.0 * _median(g) + 4.0 * _KEY_SLACK
         key = np.floor(cu / width) * _KEY_STRIDE + cv  # degenerate triangles: +inf, beyond every range
-        order = key.argsort()
-        key = key.take(order)
+        order, key = _sorted_keys(key)
         first = np.floor((ou - g) / width)
         n_bins = (np.floor((ou + g) / width) - first).astype(np.intp) + 1
         row = np.arange(len(log_obs)).repeat(n_bins)  # one (observed triangle, bin) per row
-        bins = first.take(row) + (np.arange(len(row)) - (n_bins.cumsum() - n_bins).repeat(n_bins))
+        # first bin + k for the k-th row of a triangle: integers in floats, the same numbers in one call fewer
+        bins = np.arange(len(row)) - ((n_bins.cumsum() - n_bins) - first).repeat(n_bins)
         mid = ov.take(row) + bins * _KEY_STRIDE
         g_row = g.take(row)
         lo = key.searchsorted(mid - g_row, "left")
@@ -280,6 +321,36 @@ class TriangleIndex:
         obs_idx = row.repeat(counts)
         cat_idx = order.take(np.arange(total) + (lo - (counts.cumsum() - counts)).repeat(counts))
         return obs_idx, cat_idx
+
+
+#: the 63 value bits of a float64 seen as an int64: flipped for a negative number, its order as an integer
+_VALUE_BITS = np.int64(0x7FFFFFFFFFFFFFFF)
+
+
+def _sorted_keys(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(order, key[order])`` with ``order = key.argsort()``: the same numbers where the finite keys
+    differ (their sorting order is unique; the +inf ones, last in any order, lie beyond every search
+    range), by a sort of integers instead of an index sort (several times cheaper: vectorised).
+
+    Each key's order-preserving int64 image carries its index in its lowest ``bits``; the keys in
+    that order are checked to rise strictly up to the +inf ones, and where two finite keys are equal
+    or closer than the dropped bits resolve (a few 1e-12 relative), the argsort itself is taken.
+    """
+    n = len(key)
+    bits = max(1, (n - 1).bit_length())
+    packed = key.view(np.int64)
+    packed = packed ^ ((packed >> 63) & _VALUE_BITS)  # (IEEE order read as integers: negatives mirrored)
+    packed >>= bits
+    packed <<= bits
+    packed |= np.arange(n)
+    packed.sort()
+    order = packed & ((1 << bits) - 1)
+    sorted_key = key.take(order)
+    flat = (sorted_key[1:] <= sorted_key[:-1]).nonzero()[0]
+    if len(flat) and not (sorted_key.take(flat) == np.inf).all():
+        order = key.argsort()
+        sorted_key = key.take(order)
+    return order, sorted_key
 
 
 def _median(x: np.ndarray) -> float:

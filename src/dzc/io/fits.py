@@ -8,7 +8,9 @@ pixel (1, 1) (``NAXIS1`` counts x) is our (0, 0); WCS keywords in the header
 
 Data are read memory-mapped with the raw values and scaled here
 (``value = BZERO + BSCALE * raw``, integer ``BLANK`` -> NaN), so only the
-selected image (or cube plane) is read and converted, once, to float32.
+selected image (or cube plane) is read and converted, once, to float32; with ``keep_integers``
+unsigned 16-bit, signed 16-bit and 8-bit frames without scaling or BLANK stay integers (native
+byte order, exact values, half the memory of float32).
 
 Time: ``time_utc`` is ISO 8601 UTC at mid-exposure (``YYYY-MM-DDThh:mm:ss.ssssss``).
 Priority: ``DATE-MID`` (ISO), then ``MJD-MID``, then ``DATE-OBS`` (or
@@ -113,7 +115,8 @@ class FitsFrame:
     Attributes
     ----------
     data : numpy.ndarray
-        2-D float32 array in physical units (BZERO/BSCALE applied), ``data[y, x]``.
+        2-D float32 array in physical units (BZERO/BSCALE applied), ``data[y, x]``; an integer array of
+        the exact values where :func:`read_fits_image` was asked to ``keep_integers``.
     header : FitsHeader or astropy.io.fits.Header
         Header of the HDU the image came from: a :class:`FitsHeader` for a plain file (read without
         astropy), astropy's header otherwise; both are mappings keyword -> value.
@@ -158,7 +161,8 @@ def _naxis(h) -> int:
 
 
 def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane: int | None = None,
-                    out: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> FitsFrame:
+                    out: Callable[[tuple[int, ...], np.dtype], np.ndarray] | None = None,
+                    keep_integers: bool = False) -> FitsFrame:
     """Read one 2-D image (or one plane of a cube) from a FITS file.
 
     Parameters
@@ -171,14 +175,20 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
         Plane index for a 3-D cube (``data[plane]``, i.e. FITS NAXIS3 = plane + 1);
         required for cubes.  ``0`` is accepted for 2-D images.
     out : callable, optional
-        Given the image's shape, returns a C-contiguous float32 array of that shape to convert the
-        pixels into (a buffer reused from frame to frame saves the page faults of a fresh one); the
-        returned ``data`` is then that array.  Default: a new array.
+        Given the image's shape and the dtype of ``data``, returns a C-contiguous array of that shape
+        and dtype to convert the pixels into (a buffer reused from frame to frame saves the page faults
+        of a fresh one); the returned ``data`` is then that array.  Default: a new array.
+    keep_integers : bool
+        Unsigned 16-bit (BITPIX 16, BZERO 32768), signed 16-bit (BZERO 0) and 8-bit (BZERO 0) images
+        with BSCALE 1 and no BLANK come back as native uint16, int16 and uint8, their exact values
+        (the detector takes them as they are: half the bytes of float32 to write and read again);
+        any other image is float32 as without it.
 
     Returns
     -------
     FitsFrame
-        ``data`` float32 ``[y, x]`` with 0-based pixel indices, header, time.
+        ``data`` float32 (or an integer dtype, see ``keep_integers``) ``[y, x]`` with 0-based pixel
+        indices, header, time.
 
     Raises
     ------
@@ -190,8 +200,7 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
     plain = _plain_image(name, hdu)
     if plain is not None:
         header, raw = plain
-        data = _plane(raw, plane, name)
-        data = _scale(data, header, None if out is None else out(data.shape))
+        data = _convert(_plane(raw, plane, name), header, out, keep_integers)
         del raw  # the memory map closes with its last reference
         _check_not_empty(data, name)
         time_utc, note = frame_time_utc(header)
@@ -203,8 +212,7 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
         raw = chosen.data
         if raw is None:
             raise FitsError(f"{name}: selected HDU has no data")
-        data = _plane(np.asarray(raw), plane, name)
-        data = _scale(data, header, None if out is None else out(data.shape))
+        data = _convert(_plane(np.asarray(raw), plane, name), header, out, keep_integers)
     _check_not_empty(data, name)
     time_utc, note = frame_time_utc(header)
     return FitsFrame(data=data, header=header, time_utc=time_utc, time_note=note)
@@ -632,6 +640,36 @@ _U16_BLOCK_PIXELS = 1 << 18
 #: when those rows are): whole rows are contiguous, a strided subsample of columns touches a cache line
 #: per value.
 _PROBE_ROW_STEP = 97
+
+
+def _integer_dtype(raw: np.ndarray, header: Mapping[str, Any]) -> np.dtype | None:
+    """The native integer dtype that holds ``raw``'s physical values exactly (unsigned 16-bit: BZERO
+    32768; signed 16-bit and 8-bit: BZERO 0; BSCALE 1 and no BLANK for all), else None."""
+    if header.get("BLANK") is not None or float(header.get("BSCALE", 1.0)) != 1.0:
+        return None
+    bzero = float(header.get("BZERO", 0.0))
+    if raw.dtype == np.dtype(">i2"):
+        return np.dtype(np.uint16) if bzero == 32768.0 else np.dtype(np.int16) if bzero == 0.0 else None
+    if raw.dtype == np.dtype(np.uint8) and bzero == 0.0:
+        return np.dtype(np.uint8)
+    return None
+
+
+def _convert(raw: np.ndarray, header: Mapping[str, Any], out, keep_integers: bool) -> np.ndarray:
+    """The physical pixel values of ``raw`` (memory-mapped, FITS byte order) in ``out(shape, dtype)``
+    (or a new array): float32 (:func:`_scale`), or the exact native integers of :func:`_integer_dtype`
+    with ``keep_integers``."""
+    dtype = _integer_dtype(raw, header) if keep_integers and raw.ndim == 2 else None
+    if dtype is None:
+        return _scale(raw, header, None if out is None else out(raw.shape, np.dtype(np.float32)))
+    data = None if out is None else out(raw.shape, dtype)
+    if data is None or data.shape != raw.shape or data.dtype != dtype or not data.flags.c_contiguous:
+        data = np.empty(raw.shape, dtype=dtype)
+    if dtype == np.uint16:  # the sign bit flipped: 32768 + raw, with the byte swap in the same pass
+        np.bitwise_xor(raw.view(">u2"), np.uint16(0x8000), out=data)
+    else:
+        np.copyto(data, raw)
+    return data
 
 
 def _scale(raw: np.ndarray, header: Mapping[str, Any], data: np.ndarray | None = None) -> np.ndarray:

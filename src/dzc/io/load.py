@@ -25,12 +25,13 @@ THREADS_ENV = "DZC_DETECT_THREADS"
 _buffers = threading.local()
 
 
-def _frame_buffer(shape: tuple[int, ...]) -> np.ndarray:
-    """This thread's float32 frame buffer of ``shape``, reused from frame to frame: a fresh array of
-    64 MB costs more in page faults than reading and converting the frame into it."""
+def _frame_buffer(shape: tuple[int, ...], dtype=np.float32) -> np.ndarray:
+    """This thread's frame buffer of ``shape`` and ``dtype``, reused from frame to frame: a fresh array
+    of 32-64 MB costs more in page faults than reading and converting the frame into it."""
     buf = getattr(_buffers, "frame", None)
-    if buf is None or buf.shape != tuple(shape):
-        buf = _buffers.frame = np.empty(shape, dtype=np.float32)
+    if buf is None or buf.shape != tuple(shape) or buf.dtype != dtype:
+        buf = _buffers.frame = None  # the old buffer goes before the new one is allocated
+        buf = _buffers.frame = np.empty(shape, dtype=dtype)
     return buf
 
 
@@ -87,7 +88,9 @@ def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, flo
 
     t0 = time.perf_counter()
     try:
-        img = read_fits_image(entry.image_path, hdu=entry.image_hdu, plane=entry.image_plane, out=_frame_buffer)
+        # integer frames stay integers (the detector's results are the same; half the bytes of float32)
+        img = read_fits_image(entry.image_path, hdu=entry.image_hdu, plane=entry.image_plane, out=_frame_buffer,
+                              keep_integers=True)
     except FitsHeaderError as exc:  # a corrupt header is bad input (exit 2), not a cloudy frame
         raise InputError(exc.path, exc.problem) from None
     except FitsError as exc:
