@@ -279,3 +279,76 @@ def test_threshold_of_a_frame_with_nothing_near_it():
         _, above = segment.smooth_and_threshold(binned, mesh, threshold_sigma, keep=False)
         np.testing.assert_array_equal(above, _whole_image_above(binned, mesh, threshold_sigma))
     assert segment.smooth_and_threshold(binned, mesh, 50.0, keep=False)[1].size == 0
+
+
+def _crowded_frame(rng, shape, integer):
+    """A sky of blended pairs and groups of stars (some on the borders, some saturated flat tops, a
+    few wide bright ones), NaN pixels when not an integer frame."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = 300.0 + rng.normal(0.0, 5.0, shape)
+    for _ in range(max(2, h * w // 2500)):
+        y, x = rng.uniform(-3, h + 3), rng.uniform(-3, w + 3)
+        for _ in range(rng.integers(1, 4)):  # a group: each star a few pixels from the first
+            dy, dx = rng.uniform(-7, 7, 2)
+            s = rng.uniform(0.8, 2.5) if rng.random() < 0.9 else rng.uniform(8.0, 14.0)
+            img += rng.uniform(30, 6000) * np.exp(-((yy - y - dy) ** 2 + (xx - x - dx) ** 2) / (2 * s * s))
+    img = np.minimum(img, 4000.0)  # flat tops: ties among the maxima
+    if integer:
+        return np.round(img).astype(np.uint16)
+    img = np.round(img).astype(np.float32)
+    img[rng.random(shape) < 0.002] = np.nan
+    return img
+
+
+@pytest.mark.parametrize("integer", [True, False])
+def test_peaks_of_regions_together_are_each_regions_own(integer):
+    """The stacked search (the stamps smoothed and their local maxima found on one canvas) gives each
+    region's peaks as :func:`segment._region_peaks` does, in its order, stacked or not (wide stamps)."""
+    rng = np.random.default_rng(17 + integer)
+    searches = [segment.PeakSearch(), segment.PeakSearch(max_peaks_per_region=3, min_separation_px=1.0),
+                segment.PeakSearch(max_peaks_per_region=0), segment.PeakSearch(dip_sigma=0.0, dip_fraction=0.0),
+                segment.PeakSearch(max_peaks_per_region=20, dip_sigma=0.5, min_separation_px=6.0)]
+    n_multi = n_stacked = n_wide = 0
+    for shape in ((384, 384), (301, 257), (130, 410)):
+        img = _crowded_frame(rng, shape, integer)
+        binned = background.bin2x2(np.where(np.isfinite(img), img, 300.0))
+        mesh = background.estimate_background(binned, box_px=32)
+        grid = mesh.full_resolution(*img.shape)
+        for threshold_sigma in (1.0, 3.0, 8.0):
+            regions = segment.label_regions(segment.smooth121(binned, normalise=False), mesh, threshold_sigma)
+            pairs = [(i, r) for i, r in enumerate(regions) if r.area > 9]
+            assert pairs
+            for search in searches:
+                ours = segment._search_peaks(img, pairs, grid, threshold_sigma, search)
+                expected = {i: segment._region_peaks(img, r, grid, threshold_sigma, search) for i, r in pairs}
+                assert ours == expected
+                n_multi += sum(len(p) > 1 for p in expected.values())
+            widths = [min(2 * r.slices[1].stop + 2, shape[1]) - max(2 * r.slices[1].start - 2, 0) for _, r in pairs]
+            n_wide += sum(w > segment._STACK_WIDTH_PX for w in widths)
+            n_stacked += sum(w <= segment._STACK_WIDTH_PX for w in widths)
+    assert n_multi > 20 and n_stacked > 50 and n_wide > 0  # deblended regions, both paths
+
+
+def test_peaks_of_regions_together_with_overflowing_sums():
+    """Stamps whose smoothing overflows float32 (infinities, NaN where they meet): the same first
+    peaks (np.argmax's NaN first) and maxima as one region at a time."""
+    rng = np.random.default_rng(19)
+    img = _crowded_frame(rng, (256, 256), integer=False)
+    binned = background.bin2x2(np.where(np.isfinite(img), img, 300.0))
+    mesh = background.estimate_background(binned, box_px=32)
+    grid = mesh.full_resolution(*img.shape)
+    regions = segment.label_regions(segment.smooth121(binned, normalise=False), mesh, 3.0)
+    pairs = [(i, r) for i, r in enumerate(regions) if r.area > 9]
+    for n, (_, reg) in enumerate(pairs[:6]):  # huge values of both signs under some of the regions
+        y, x = 2 * reg.slices[0].start + 2, 2 * reg.slices[1].start + 2
+        img[y : y + 2, x] = 3e38  # sums of +inf, and of -inf beside them when n is odd (NaN where they meet)
+        img[y : y + 2, x + 1] = -3e38 if n % 2 else 1e3
+    for search in (segment.PeakSearch(), segment.PeakSearch(min_separation_px=0.0, dip_sigma=0.0)):
+        with np.errstate(over="ignore", invalid="ignore"):
+            ours = segment._search_peaks(img, pairs, grid, 3.0, search)
+            assert ours == {i: segment._region_peaks(img, r, grid, 3.0, search) for i, r in pairs}
+    with np.errstate(over="ignore", invalid="ignore"):  # the case is reached: NaN and infinities on the stamps
+        st = segment._StampStack.of([r for _, r in pairs], *img.shape)
+        ds = segment._smooth_stack(segment._stacked_stamps(img, grid, st))
+    assert np.isnan(ds).any() and np.isinf(ds).any()

@@ -484,3 +484,113 @@ def test_sorted_keys_are_those_of_the_argsort(seed):
         finite = np.isfinite(sorted_key)
         assert np.array_equal(order[finite], ref[finite])
         assert np.array_equal(np.sort(order), np.arange(n))
+
+
+def test_frozen_instance_is_the_dataclass_constructor():
+    """The hot paths' construction of frozen dataclasses (one dict update) gives what ``__init__`` gives:
+    equal instances with the same fields, still frozen, for every class built that way."""
+    import dataclasses
+
+    from dzc.identification.field import FieldStars
+    from dzc.identification.solve import FrameSolution, IdentifyStats, RefineOptions
+    from dzc.identification.transform import AffineTransform, frozen_instance
+    from dzc.identification.triangles import TriangleIndex, TriangleSides
+
+    rng = np.random.default_rng(600)
+    fit = AffineTransform(rng.normal(size=(2, 2)), rng.normal(size=2), 0.25, 7)
+    fld = FieldStars(np.arange(4), np.arange(4) + 10, rng.uniform(2, 6, 4), rng.normal(size=(4, 3)),
+                     np.array([0.0, 0.0, 1.0]), rng.normal(size=(4, 2)), 5000.0)
+    sides = triangle_sides(rng.uniform(0, 1000, (6, 2)), 1.0, 2000.0, logs=True)
+    values = {
+        AffineTransform: dataclasses.asdict(fit),
+        RefineOptions: dict(coarse_radius_px=6.0, n_trials=12, recenter=False, box=None, det_tree=None,
+                            det_err_px=None, n_given=3, principal_px=np.array([1.0, 2.0])),
+        FrameSolution: dict(transform=fit, field=fld, det_index=np.arange(3), field_index=np.arange(3) + 1,
+                            residual_px=np.zeros((3, 2)), n_predicted=4, log10_false_alarm=-9.5,
+                            stats=IdentifyStats(1, 2, 3), outlier_det_index=np.empty(0, np.intp),
+                            outlier_field_index=np.empty(0, np.intp), outlier_residual_px=np.empty((0, 2)),
+                            sigma_px=0.3, match_radius_px=1.5),
+        FieldStars: {f.name: getattr(fld, f.name) for f in dataclasses.fields(FieldStars)},
+        TriangleSides: {f.name: getattr(sides, f.name) for f in dataclasses.fields(TriangleSides)},
+        TriangleIndex: {f.name: getattr(TriangleIndex.build(sides), f.name) for f in dataclasses.fields(TriangleIndex)},
+    }
+    for cls, kw in values.items():
+        assert set(kw) == {f.name for f in dataclasses.fields(cls)}
+        made, ref = frozen_instance(cls, **kw), cls(**kw)
+        assert type(made) is cls and made.__dict__.keys() == ref.__dict__.keys()
+        assert all(getattr(made, k) is getattr(ref, k) for k in kw)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            made.__setattr__(next(iter(kw)), None)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_recentring_about_the_zenith_is_the_general_rotation(seed):
+    """A field about the zenith is re-centred without its (identity) tangent basis: the same new centre,
+    theoretical coordinates and refit, to the bit, as the general rotation gives."""
+    from dzc.identification.field import FieldStars, tangent_basis
+    from dzc.identification.solve import _recentre
+
+    rng = np.random.default_rng(700 + seed)
+    enu = rng.normal([0, 0, 1], 0.03, (40, 3))
+    enu /= np.linalg.norm(enu, axis=1)[:, None]
+    f = 4000.0
+    zen = FieldStars(np.arange(40), np.arange(40), np.zeros(40), enu, np.array([0.0, 0.0, 1.0]),
+                     enu[:, :2] / enu[:, 2:3] * f, f)
+    # the same field with a centre whose bytes differ (-0.0): the general path, the same rotation
+    other = FieldStars(zen.catalog_index, zen.ids, zen.mag, enu, np.array([-0.0, 0.0, 1.0]), zen.XY, f)
+    assert np.array_equal(tangent_basis(other.center_enu), np.eye(3))
+    start = fit_similarity(zen.XY[:6], zen.XY[:6] * 0.98 + [2048.0, 2048.0], 1)
+    det = zen.XY * 0.98 + [2048.0, 2048.0] + rng.normal(0, 0.2, zen.XY.shape)
+    pairs = (np.arange(5, 35), np.arange(5, 35))
+    for principal in (None, np.array([2000.0, 2100.0])):
+        a = _recentre(start, zen, det, pairs, principal)
+        b = _recentre(start, other, det, pairs, principal)
+        assert a[0].center_enu.tobytes() == b[0].center_enu.tobytes() and a[0].XY.tobytes() == b[0].XY.tobytes()
+        assert a[1].matrix.tobytes() == b[1].matrix.tobytes() and a[2].tobytes() == b[2].tobytes()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_triangle_sides_know_whether_every_side_is_positive(seed):
+    """``TriangleSides.positive`` is the test the index and its search would make (a zero side among
+    coincident points), and the candidates found with it are those found without."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(800 + seed)
+    xy = rng.uniform(0, 1000, (12, 2))
+    if seed:
+        xy[3] = xy[7]  # coincident points: zero sides
+    obs = triangle_sides(xy, 0.0 if seed else 50.0, 2000.0, logs=True)
+    assert obs.positive == bool(obs.sides[:, 0].min() > 0)
+    cat = triangle_sides(xy * 1.01, 0.0, 3000.0, logs=True, compact=False)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        index = TriangleIndex.build(cat)
+        unknown = TriangleIndex.build(replace(cat, positive=None))
+    assert index.shape.tobytes() == unknown.shape.tobytes()
+    got = index.candidates(obs, 0.105, 0.6)
+    ref = unknown.candidates(replace(obs, positive=None), 0.105, 0.6)
+    assert all(np.array_equal(g, r) for g, r in zip(got, ref)) and len(got[0]) > 0
+
+
+def test_the_median_of_the_triangle_search_is_numpys():
+    from dzc.identification.triangles import _median
+
+    rng = np.random.default_rng(900)
+    for n in (1, 2, 3, 10, 11, 120, 121, 600, 601, 1140, 1141):
+        x = rng.normal(size=n)
+        assert _median(x) == float(np.median(x))
+
+
+@pytest.mark.parametrize("n", [3, 560, 1500, 1501, 2024])
+def test_sorted_keys_either_way_are_the_argsorts(n):
+    """Both ways of :func:`_sorted_keys` (the argsort up to ``ARGSORT_MAX_KEYS``, the integer sort beyond)
+    give the argsort's sorted keys and its order of the finite ones."""
+    from dzc.identification.triangles import ARGSORT_MAX_KEYS, _sorted_keys
+
+    rng = np.random.default_rng(1000 + n)
+    key = np.floor(rng.uniform(-3, 0, n) / 0.02) * 256.0 + rng.uniform(-3, 0, n)
+    key[rng.random(n) < 0.05] = np.inf
+    order, sorted_key = _sorted_keys(key)
+    ref = key.argsort()
+    finite = np.isfinite(sorted_key)
+    assert np.array_equal(sorted_key, key[ref]) and np.array_equal(order[finite], ref[finite])
+    assert (n <= ARGSORT_MAX_KEYS) == (n in (3, 560, 1500))

@@ -715,12 +715,14 @@ def find_candidates(
         known = _brightest_pixels(image, [(i, r) for i, (r, k) in enumerate(zip(regions, kinds)) if k == "one"])
     else:
         known = dict(zip(brightest.region.tolist(), zip(brightest.x_px.tolist(), brightest.y_px.tolist())))
+    found = _search_peaks(image, [(i, r) for i, (r, k) in enumerate(zip(regions, kinds)) if k == "search"], grid,
+                          threshold_sigma, search)
     xs_, ys_, rs_ = [], [], []
-    for idx, (reg, kind) in enumerate(zip(regions, kinds)):
+    for idx, kind in enumerate(kinds):
         if kind == "one":
             peaks = [known[idx]] if idx in known else []
         elif kind == "search":
-            peaks = _region_peaks(image, reg, grid, threshold_sigma, search)
+            peaks = found[idx]
         else:
             continue
         for x, y in peaks:
@@ -753,7 +755,8 @@ def _region_kind(reg: Region, search: PeakSearch) -> str:
 def _brightest_pixels(image: np.ndarray, regions: list[tuple[int, Region]]) -> dict[int, tuple[int, int]]:
     """``{index: (x, y)}`` of :func:`_brightest_pixel` for the (index, region) pairs, all at once (a
     frame's few hundred regions cost ~20 numpy calls, not ~20 each): the first (in raster order) of
-    the highest finite raw pixels under each region's mask; regions without one are left out."""
+    the highest finite raw pixels under each region's mask; regions without one are left out.  The
+    indices are distinct."""
     if not regions:
         return {}
     height, width = image.shape
@@ -764,23 +767,28 @@ def _brightest_pixels(image: np.ndarray, regions: list[tuple[int, Region]]) -> d
     k = np.searchsorted(ends, pos, side="right")
     mask_w = np.array([r.mask.shape[1] for _, r in regions])
     yy, xx = np.divmod(pos - (ends - sizes)[k], mask_w[k])
-    ids = np.array([i for i, _ in regions])[k]
+    ids = np.array([i for i, _ in regions])
     ys = 2 * (yy + np.array([r.slices[0].start for _, r in regions])[k])
     xs = 2 * (xx + np.array([r.slices[1].start for _, r in regions])[k])
     # the 2x2 full-resolution pixels of each binned one (inside the frame, as the stamp is cut)
-    ids = np.repeat(ids, 4)
+    k = np.repeat(k, 4)
     ys = (ys[:, None] + np.array([0, 0, 1, 1])).reshape(-1)
     xs = (xs[:, None] + np.array([0, 1, 0, 1])).reshape(-1)
     inside = (ys < height) & (xs < width)
-    ids, ys, xs = ids[inside], ys[inside], xs[inside]
+    k, ys, xs = k[inside], ys[inside], xs[inside]
     flat = ys * width + xs
     vals = image[ys, xs].astype(float)
     vals[~np.isfinite(vals)] = -np.inf
-    order = np.lexsort((flat, -vals, ids))  # per region: highest first, then the first in raster order
-    ids, flat, vals = ids[order], flat[order], vals[order]
-    first = np.isfinite(vals)
-    first[1:] &= ids[1:] != ids[:-1]
-    return {int(i): (int(f % width), int(f // width)) for i, f in zip(ids[first], flat[first])}
+    if k.size == 0:
+        return {}
+    # each region's pixels are one run (k ascending): its highest, then the first of them in raster order
+    # (reductions over the runs: a sort of all the pixels costs ~0.4 ms a frame more)
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    best = np.maximum.reduceat(vals, starts)
+    first = np.minimum.reduceat(np.where(vals == np.repeat(best, np.diff(np.r_[starts, k.size])), flat, flat.max() + 1),
+                                starts)
+    found = np.isfinite(best)
+    return {int(i): (int(f % width), int(f // width)) for i, f in zip(ids[k[starts]][found], first[found])}
 
 
 def _brightest_pixel(image: np.ndarray, reg: Region) -> list[tuple[int, int]]:
@@ -834,8 +842,13 @@ def _add_separate_peaks(ds, masked, thr, noise_s, kept: list[tuple[int, int]], s
     c &= inner >= np.maximum(np.maximum(rows[:-2], rows[1:-1]), rows[2:])
     py, px = np.nonzero(c)
     order = np.argsort(-inner[py, px], kind="stable")[:_MAX_LOCAL_MAXIMA]
-    for y, x in zip(py[order] + 1, px[order] + 1):
-        p = (int(y), int(x))
+    _keep_separate(ds, list(zip((py[order] + 1).tolist(), (px[order] + 1).tolist())), noise_s, kept, search)
+
+
+def _keep_separate(ds, maxima: list[tuple[int, int]], noise_s, kept: list[tuple[int, int]], search: PeakSearch) -> None:
+    """Append to ``kept`` those of the local maxima (``maxima``: (y, x) on the stamp ``ds``, highest
+    first) that are far enough from, and separated by a dip from, every kept peak."""
+    for p in maxima:
         if len(kept) >= search.max_peaks_per_region:
             break
         need = max(search.dip_sigma * noise_s, search.dip_fraction * ds[p])
@@ -844,3 +857,179 @@ def _add_separate_peaks(ds, masked, thr, noise_s, kept: list[tuple[int, int]], s
             for q in kept
         ):
             kept.append(p)
+
+
+#: Stamps at most this wide (px) have their peaks looked for together, one under another on one canvas
+#: as wide as the widest of them (:func:`_stacked_peaks`); a wider one (a bright star's) on its own.
+_STACK_WIDTH_PX = 64
+
+
+def _search_peaks(image, regions: list[tuple[int, Region]], grid, threshold_sigma: float,
+                  search: PeakSearch) -> dict[int, list[tuple[int, int]]]:
+    """``{index: peaks}`` of :func:`_region_peaks` for the (index, region) pairs, the stamps of most
+    regions searched together (a frame's ~30 regions cost ~30 numpy calls together, not ~30 each)."""
+    height, width = image.shape
+    out: dict[int, list[tuple[int, int]]] = {}
+    stacked = []
+    for i, reg in regions:
+        sy, sx = reg.slices
+        h = min(2 * sy.stop + _STAMP_PAD_PX, height) - max(2 * sy.start - _STAMP_PAD_PX, 0)
+        w = min(2 * sx.stop + _STAMP_PAD_PX, width) - max(2 * sx.start - _STAMP_PAD_PX, 0)
+        # stacked: the binned mask, upsampled, lies in the stamp whole (a region of the frame's binned image)
+        if (h >= 2 and 2 <= w <= _STACK_WIDTH_PX and 2 * sy.stop <= height and 2 * sx.stop <= width
+                and reg.mask.shape == (sy.stop - sy.start, sx.stop - sx.start)):
+            stacked.append((i, reg))
+        else:
+            out[i] = _region_peaks(image, reg, grid, threshold_sigma, search)
+    if stacked:
+        peaks = _stacked_peaks(image, [r for _, r in stacked], grid, threshold_sigma, search)
+        out.update(zip([i for i, _ in stacked], peaks))
+    return out
+
+
+@dataclass(frozen=True)
+class _StampStack:
+    """The full-resolution stamps of :func:`_region_peaks` laid one under another on a canvas: stamp
+    ``k`` is ``image[y0[k]:y1[k], x0[k]:x1[k]]``, on canvas rows ``row0[k] : row0[k] + h[k]`` and columns
+    ``2 : 2 + w[k]``, framed by one row or column on each side (its edges repeated there, so that one
+    smoothing of the canvas gives each stamp's own: :func:`_stacked_stamps`).  Stamps start on even
+    rows and columns (``y0``, ``x0`` are even): the binned masks are upsampled on the canvas at once."""
+
+    y0: np.ndarray
+    y1: np.ndarray
+    x0: np.ndarray
+    x1: np.ndarray
+    row0: np.ndarray
+    shape: tuple[int, int]
+
+    @classmethod
+    def of(cls, regions: list[Region], height: int, width: int) -> _StampStack:
+        v0, v1 = np.array([[r.slices[0].start, r.slices[0].stop] for r in regions], dtype=np.int64).T
+        u0, u1 = np.array([[r.slices[1].start, r.slices[1].stop] for r in regions], dtype=np.int64).T
+        y0, y1 = np.maximum(2 * v0 - _STAMP_PAD_PX, 0), np.minimum(2 * v1 + _STAMP_PAD_PX, height)
+        x0, x1 = np.maximum(2 * u0 - _STAMP_PAD_PX, 0), np.minimum(2 * u1 + _STAMP_PAD_PX, width)
+        h, w = y1 - y0, int((x1 - x0).max())
+        ends = np.cumsum(h + 4 - h % 2)  # a blank row, the frame's row, the stamp, its row (and one: even)
+        return cls(y0, y1, x0, x1, ends - (h + 4 - h % 2) + 2, (int(ends[-1]), w + 4 - w % 2))
+
+    @property
+    def h(self) -> np.ndarray:
+        return self.y1 - self.y0
+
+    @property
+    def w(self) -> np.ndarray:
+        return self.x1 - self.x0
+
+
+def _stacked_stamps(image, grid, st: _StampStack) -> np.ndarray:
+    """The canvas (float32) of the background-subtracted stamps (non-finite values as 0), each framed
+    by its edges repeated: the input of :func:`_region_peaks`' smoothing, stamp by stamp."""
+    d = np.zeros(st.shape, dtype=np.float64)
+    for y0, y1, x0, x1, r0 in zip(st.y0.tolist(), st.y1.tolist(), st.x0.tolist(), st.x1.tolist(), st.row0.tolist()):
+        np.subtract(image[y0:y1, x0:x1], grid.level(y0, y1, x0, x1), out=d[r0 : r0 + y1 - y0, 2 : 2 + x1 - x0])
+    a = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
+    # the frame: the first and last column of each stamp's rows, then its first and last row (with the corners)
+    h, w = st.h, st.w
+    rows = np.repeat(st.row0, h) + (np.arange(int(h.sum())) - np.repeat(np.cumsum(h) - h, h))
+    a[:, 1] = a[:, 2]
+    right = np.repeat(w, h) + 2
+    a[rows, right] = a[rows, right - 1]
+    a[st.row0 - 1] = a[st.row0]
+    a[st.row0 + h] = a[st.row0 + h - 1]
+    return a
+
+
+def _stacked_own(regions: list[Region], st: _StampStack) -> np.ndarray:
+    """Boolean canvas of :class:`_StampStack`: the full-resolution pixels of each region's binned mask
+    (the ``own`` of :func:`_region_peaks`; the masks placed on the binned canvas, upsampled at once)."""
+    b = np.zeros((st.shape[0] // 2, st.shape[1] // 2), dtype=bool)
+    for reg, r0, y0, x0 in zip(regions, st.row0.tolist(), st.y0.tolist(), st.x0.tolist()):
+        r, c = (r0 + 2 * reg.slices[0].start - y0) // 2, (2 + 2 * reg.slices[1].start - x0) // 2
+        b[r : r + reg.mask.shape[0], c : c + reg.mask.shape[1]] = reg.mask
+    return b.repeat(2, axis=0).repeat(2, axis=1)
+
+
+def _smooth_stack(a: np.ndarray) -> np.ndarray:
+    """:func:`smooth121` of the canvas ``a`` away from its outer rows and columns (left 0 there): the same
+    float32 sums, ``(a[k - 1] + a[k]) + (a[k] + a[k + 1])`` along each axis, in one pass over a canvas of
+    a few thousand pixels (not by blocks of rows)."""
+    t = a[:-1] + a[1:]
+    v = t[:-1] + t[1:]
+    u = v[:, :-1] + v[:, 1:]
+    out = np.zeros(a.shape, dtype=np.float32)
+    np.add(u[:, :-1], u[:, 1:], out=out[1:-1, 1:-1])
+    out *= np.float32(1.0 / 16.0)
+    return out
+
+
+def _stacked_argmax(masked: np.ndarray, st: _StampStack) -> tuple[np.ndarray, np.ndarray]:
+    """(y, x) on each stamp of its ``np.argmax`` (the first highest, or the first NaN, in raster order).
+
+    Each stamp's rows are one stretch of the flattened canvas, the pixels beside the stamp there -inf."""
+    n, width = st.row0.size, st.shape[1]
+    base = int(st.row0[0]) * width
+    flat = masked.reshape(-1)[base:]
+    starts = st.row0 * width - base
+    best = np.maximum.reduceat(flat, starts)
+    seg = np.repeat(np.arange(n), np.diff(np.r_[starts, flat.size]))
+    hit = flat == best[seg]
+    if np.isnan(best).any():
+        hit |= np.isnan(flat) & np.isnan(best)[seg]
+    first = np.flatnonzero(hit)
+    first = first[np.searchsorted(seg[first], np.arange(n))] + base
+    y, x = first // width - st.row0, first % width - 2
+    for k in np.flatnonzero(best == -np.inf).tolist():  # no pixel above -inf: the stamp's first
+        y[k], x[k] = 0, 0
+    return y, x
+
+
+def _stacked_maxima(masked: np.ndarray, st: _StampStack, thr: list[float], p0: tuple[np.ndarray, np.ndarray],
+                    min_separation_px: float) -> dict[int, list[tuple[int, int]]]:
+    """``{k: [(y, x), ...]}``: the local maxima that :func:`_add_separate_peaks` examines on stamp ``k``
+    of the canvas ``masked`` (:func:`_region_peaks`' ``masked``, stamp by stamp), highest first, at most
+    ``_MAX_LOCAL_MAXIMA``, for the stamps with more than one inner pixel above their ``thr``; less
+    those closer than ``min_separation_px`` to, or at, the stamp's highest pixel ``p0`` (never kept)."""
+    # each stamp's threshold on its inner pixels (cast to float32, as its comparison with the stamp does), +inf elsewhere
+    t = np.full(st.shape, np.inf, dtype=np.float32)
+    for tk, h, w, r0 in zip(thr, st.h.tolist(), st.w.tolist(), st.row0.tolist()):
+        t[r0 + 1 : r0 + h - 1, 3 : w + 1] = tk
+    cy, cx = np.nonzero(masked > t)
+    k = np.repeat(np.arange(st.row0.size), np.diff(np.r_[st.row0 - 2, st.shape[0]]))[cy]
+    many = np.bincount(k, minlength=st.row0.size)[k] > 1
+    cy, cx, k = cy[many], cx[many], k[many]
+    # a local maximum is >= each of its 8 neighbours, all in its stamp (inner pixels only)
+    rows = np.maximum(np.maximum(masked[:, :-2], masked[:, 1:-1]), masked[:, 2:])
+    box = np.maximum(np.maximum(rows[:-2], rows[1:-1]), rows[2:])
+    v = masked[cy, cx]
+    top = v >= box[cy - 1, cx - 1]
+    cy, cx, k, v = cy[top], cx[top], k[top], v[top]
+    # per stamp: highest first, ties in raster order (nonzero's, kept by the stable sort), the first few
+    order = np.lexsort((-v, k))
+    y, x, k = (cy - st.row0[k])[order], (cx - 2)[order], k[order]
+    sel = np.arange(k.size) - np.searchsorted(k, k) < _MAX_LOCAL_MAXIMA
+    dy, dx = y - p0[0][k], x - p0[1][k]
+    sel &= (dy * dy + dx * dx >= min_separation_px**2) & ((dy != 0) | (dx != 0))
+    out: dict[int, list[tuple[int, int]]] = {}
+    for kk, yy, xx in zip(k[sel].tolist(), y[sel].tolist(), x[sel].tolist()):
+        out.setdefault(kk, []).append((yy, xx))
+    return out
+
+
+def _stacked_peaks(image, regions: list[Region], grid, threshold_sigma: float,
+                   search: PeakSearch) -> list[list[tuple[int, int]]]:
+    """:func:`_region_peaks` of each region, the stamps smoothed and their local maxima found together
+    on one canvas (:class:`_StampStack`): the same sums and comparisons, pixel by pixel."""
+    st = _StampStack.of(regions, *image.shape)
+    ds = _smooth_stack(_stacked_stamps(image, grid, st))
+    masked = np.where(_stacked_own(regions, st), ds, -np.inf)
+    p0 = _stacked_argmax(masked, st)
+    kept = [[yx] for yx in zip(p0[0].tolist(), p0[1].tolist())]
+    y0s, y1s, x0s, x1s, row0s = st.y0.tolist(), st.y1.tolist(), st.x0.tolist(), st.x1.tolist(), st.row0.tolist()
+    if search.max_peaks_per_region > 1:
+        noise = [SMOOTH_NOISE_FACTOR * grid.sigma_point(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
+                 for y0, y1, x0, x1 in zip(y0s, y1s, x0s, x1s)]
+        maxima = _stacked_maxima(masked, st, [threshold_sigma * n for n in noise], p0, search.min_separation_px)
+        for k, mk in maxima.items():
+            r0 = row0s[k]
+            _keep_separate(ds[r0 : r0 + y1s[k] - y0s[k], 2 : 2 + x1s[k] - x0s[k]], mk, noise[k], kept[k], search)
+    return [[(x + x0, y + y0) for y, x in kp] for kp, x0, y0 in zip(kept, x0s, y0s)]

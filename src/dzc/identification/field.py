@@ -13,6 +13,7 @@ from ..astrometry import (CONE_MARGIN_RAD, Corrections, Instant, Site, astrom_fo
 from ..camera import CameraModel, rotation_about, rotations_about
 from ..catalog import Catalog, rows_of_ids
 from ..units import DEG, EARTH_ROTATION_RAD_S, MAS
+from .transform import frozen_instance
 
 
 @dataclass(frozen=True)
@@ -56,8 +57,10 @@ class FieldStars:
         """The same stars with their theoretical coordinates about another tangent point."""
         c = np.asarray(center_enu, float)
         c = c / math.sqrt(c.dot(c))  # np.linalg.norm's arithmetic, without its checks
-        return type(self)(self.catalog_index, self.ids, self.mag, self.enu, c,
-                          tangent_about(self.enu, c) * self.focal_length_px, self.focal_length_px)
+        # (frozen_instance: a refinement re-centres once per frame; the triangles kept here are not carried)
+        return frozen_instance(type(self), catalog_index=self.catalog_index, ids=self.ids, mag=self.mag, enu=self.enu,
+                               center_enu=c, XY=tangent_about(self.enu, c) * self.focal_length_px,
+                               focal_length_px=self.focal_length_px)
 
 
 def tangent_basis(center_enu: np.ndarray) -> np.ndarray:

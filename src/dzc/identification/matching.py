@@ -148,7 +148,9 @@ def pairs_moved(near: NearPairs, pred_xy: np.ndarray, det_xy: np.ndarray) -> Nea
     as far as the selection radius."""
     move = pred_xy - near.pred0_xy
     move *= move
-    reach = near.select_px - math.sqrt(float(np.maximum.reduce(move[:, 0] + move[:, 1]))) - _MOVE_MARGIN_PX
+    moved2 = move[:, 0] + move[:, 1]
+    # (the largest by argmax: the reduction's value for a third of its cost)
+    reach = near.select_px - math.sqrt(float(moved2[moved2.argmax()])) - _MOVE_MARGIN_PX
     if not reach > 0:
         return None
     # the same operations per pair as distance_table: (px - dx)^2 + (py - dy)^2

@@ -12,9 +12,9 @@ from scipy.spatial import cKDTree
 from .field import FieldStars, tangent_basis
 from .matching import (TABLE_MAX_PAIRS, NearPairs, distance_table, match_in_pairs, match_in_pairs_since,
                        match_in_table, match_unique, near_pairs, pairs_moved)
-from .transform import (AffineTransform, FitFailure, fit_affine, fit_affine_residuals, fit_similarity, rms_px,
-                        similarity_rows_passing_bound, similarity_rows_rms, similarity_rows_shared,
-                        similarity_rows_shifts, solve_2x2)
+from .transform import (AffineTransform, FitFailure, _einsum, fit_affine, fit_affine_residuals, fit_similarity,
+                        frozen_instance, rms_px, similarity_rows_passing_bound, similarity_rows_rms,
+                        similarity_rows_shared, similarity_rows_shifts, solve_2x2)
 from .triangles import TriangleIndex, paired_vertices, triangle_sides
 from .verify import log10_false_alarm
 
@@ -175,9 +175,10 @@ def detection_box(det_xy: np.ndarray, shape_px: tuple[int, int]) -> tuple[np.nda
     (a star list measured from another origin)."""
     w1, h1 = shape_px[0] - 1.0, shape_px[1] - 1.0
     if len(det_xy):
-        # per column in Python floats (a reduction along the short axis costs several times more)
+        # per column (a reduction along the short axis costs several times more), each extreme the element
+        # its argmin / argmax points at (the reduction's value, NaN included, for a third of the cost)
         x, y = det_xy[:, 0], det_xy[:, 1]
-        (x0, x1), (y0, y1) = (np.minimum.reduce(x), np.maximum.reduce(x)), (np.minimum.reduce(y), np.maximum.reduce(y))
+        (x0, x1), (y0, y1) = (x[x.argmin()], x[x.argmax()]), (y[y.argmin()], y[y.argmax()])
         if x0 < -0.5 or y0 < -0.5 or x1 > w1 + 0.5 or y1 > h1 + 0.5:
             return np.array([x0, y0]), np.array([x1, y1])
     return np.zeros(2), np.array([w1, h1])
@@ -229,6 +230,10 @@ class RefineOptions:
     principal_px: np.ndarray | None = None
 
 
+#: the options of a refinement given nothing (:func:`identify_frame` without errors or principal point)
+_NO_OPTIONS = RefineOptions()
+
+
 #: the first match after the triangles: this many eq. 7 radii, at least MIN_COARSE_RADIUS_PX (a similarity
 #: from three stars leaves the rest of the field a few pixels off)
 COARSE_RADIUS_FACTOR = 4.0
@@ -238,6 +243,8 @@ MIN_COARSE_RADIUS_PX = 6.0
 EXTRA_PASS_GROWTH = 2.0
 #: the residual rms of a verified frame may be this many times the 2-D centroid noise
 MAX_RMS_OVER_NOISE = 2.5
+#: a field's tangent point before any re-centring (:func:`dzc.identification.field.sky_patch`'s fields)
+_ZENITH_BYTES = np.array([0.0, 0.0, 1.0]).tobytes()  # (bytes: a -0.0 there gives the basis other zeros)
 #: sqrt(2) as a Python float (np.sqrt(2.0)'s value, without a numpy call where it only scales a bound)
 _SQRT2 = math.sqrt(2.0)
 
@@ -280,7 +287,8 @@ def refine_solution(transform: AffineTransform, det_xy: np.ndarray, field: Field
     flux = None if det_flux is None else np.asarray(det_flux, float).take(di)
     err = None if options.det_err_px is None else np.asarray(options.det_err_px, float).take(di, axis=0)
     keep = screen_matches(resid, radius, flux, current_field.mag.take(pi), err, robust)
-    if not keep.all() and keep.sum() >= 4:
+    n_kept = np.count_nonzero(keep)  # (all() and sum() in one count, without their Python layers)
+    if n_kept < len(keep) and n_kept >= 4:
         pi, di = pi[keep], di[keep]
         transform = fit_affine(current_field.XY.take(pi, axis=0), det_xy.take(di, axis=0)) or transform
     box = detection_box(det_xy, shape_px) if options.box is None else options.box
@@ -416,7 +424,12 @@ def _recentre(transform, field, det_xy, pairs, principal_px):
     # transform.inverse_apply of one point: the same numbers (solve_2x2), in Python floats
     (cx, cy), (ox, oy), f = centre_xy.tolist(), transform.offset.tolist(), field.focal_length_px
     u, v = solve_2x2(transform.matrix, (cx - ox, cy - oy))
-    new_center = np.dot(tangent_basis(field.center_enu).T, np.array([u / f, v / f, 1.0]))  # (np.dot: cheaper @)
+    if field.center_enu.tobytes() == _ZENITH_BYTES:
+        # about the zenith the basis is the identity: its product adds +0.0 terms to (u / f, v / f, 1), the
+        # same numbers (+ 0.0: a -0.0 turns +0.0 there too) without the basis and the product
+        new_center = np.array([u / f + 0.0, v / f + 0.0, 1.0])
+    else:
+        new_center = np.dot(tangent_basis(field.center_enu).T, np.array([u / f, v / f, 1.0]))  # (np.dot: cheaper @)
     field = field.about(new_center)
     XY_m = field.XY.take(pi, axis=0)
     refit, refit_resid = fit_affine_residuals(XY_m, det_m)
@@ -446,14 +459,18 @@ def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, opti
     (x0, y0), (x1, y1) = box[0].tolist(), box[1].tolist()
     area = max(x1 - x0, 1.0) * max(y1 - y0, 1.0)  # (np.maximum's numbers in Python floats; NaN stays NaN)
     lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, options.n_trials, options.n_given)
-    rms = rms_px(residual)
+    # rms_px of the (n, 2) residuals, in Python floats (NaN for none)
+    rms = math.sqrt(float(_einsum("ij,ij->", residual, residual)) / max(n, 1.0)) if n else float("nan")
     diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa,
             "sigma_px": sigma_used, "match_radius_px": radius}
     failure = verdict(n, rms, sigma_used, lfa, config, stats, diag)
     if failure is not None:
         return failure
     oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius, table)
-    return FrameSolution(transform, field, di, pi, residual, n_pred, lfa, stats, od, oi, ores, sigma_used, radius)
+    return frozen_instance(FrameSolution, transform=transform, field=field, det_index=di, field_index=pi,
+                           residual_px=residual, n_predicted=n_pred, log10_false_alarm=lfa, stats=stats,
+                           outlier_det_index=od, outlier_field_index=oi, outlier_residual_px=ores,
+                           sigma_px=sigma_used, match_radius_px=radius)
 
 
 #: An outlier star may lie this many eq. 7 radii from its prediction (4.5 px at the default 0.3 px noise).
@@ -544,7 +561,7 @@ def screen_matches(residual_px: np.ndarray, radius_px: float, flux: np.ndarray |
     keep = r0 * r0 + r1 * r1 <= limit * limit
     if flux is not None:
         good = flux > 0
-        if good.all():  # (the usual case: no indexing)
+        if np.count_nonzero(good) == len(good):  # (the usual case: no indexing; all() without its layer)
             keep &= _magnitude_agrees(np.asarray(catalog_mag, float) + 2.5 * np.log10(flux))
         elif good.sum() >= 6:
             keep[good] &= _magnitude_agrees(np.asarray(catalog_mag, float)[good] + 2.5 * np.log10(flux[good]))
@@ -605,7 +622,8 @@ def identify_frame(
     cos_off = np.dot(field.enu, field.center_enu)  # (np.dot: the same product as @, cheaper)
     sensor_sr = float(shape_px[0]) * float(shape_px[1]) / field.focal_length_px**2
     field_rad = None  # the whole field's radius, for the tiers that search it (taken when first needed)
-    refine = RefineOptions(det_err_px=det_err_px, principal_px=principal_px)  # (frozen: one for all tiers)
+    refine = _NO_OPTIONS if det_err_px is None and principal_px is None \
+        else RefineOptions(det_err_px=det_err_px, principal_px=principal_px)  # (frozen: one for all tiers)
     for k, (n_det, n_cat, margin_deg) in enumerate(config.triangle_tiers):
         if margin_deg is None:
             if field_rad is None:
@@ -703,9 +721,9 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
         return IdentificationFailure(start.reason, stats)
     coarse = max(COARSE_RADIUS_FACTOR * config.match_radius_px, MIN_COARSE_RADIUS_PX)
     # (RefineOptions written out: dataclasses.replace's generic machinery costs several times more)
-    options = RefineOptions(coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons),
-                            recenter=refine.recenter, box=refine.box, det_tree=refine.det_tree,
-                            det_err_px=refine.det_err_px, n_given=3, principal_px=refine.principal_px)
+    options = frozen_instance(RefineOptions, coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons),
+                              recenter=refine.recenter, box=refine.box, det_tree=refine.det_tree,
+                              det_err_px=refine.det_err_px, n_given=3, principal_px=refine.principal_px)
     return refine_solution(start, det_xy, field, shape_px, config, options, stats=stats, det_flux=det_flux)
 
 
@@ -798,7 +816,8 @@ def _voted_pairs(det_ids: np.ndarray, cat_ids: np.ndarray, n_cat: int) -> tuple[
     ends[-1:] = len(keys)
     det, cat = np.divmod(keys.take(starts), n_cat)
     order = (starts - ends).argsort(kind="stable")  # most votes first
-    if np.maximum.reduce(np.bincount(det)) == 1 and np.maximum.reduce(np.bincount(cat)) == 1:
+    # (each detection and star once: as many of them as pairs; counts, cheaper than the bincounts' maxima)
+    if np.count_nonzero(np.bincount(det)) == len(det) and np.count_nonzero(np.bincount(cat)) == len(cat):
         return det.take(order), cat.take(order)  # one star per detection already (all hypotheses agree): all kept
     used_d, used_c, keep = set(), set(), []
     for k, d, c in zip(order.tolist(), det.take(order).tolist(), cat.take(order).tolist()):  # Python ints
@@ -835,7 +854,8 @@ def _cluster_table(a: np.ndarray, b: np.ndarray, feats: np.ndarray, parity: int,
     np.subtract(tx, b * y2, out=feats[2])
     np.add(b * x1, ty, out=feats[4])
     np.add(a * y2, ty, out=feats[5])
-    if (np.maximum.reduce(feats, axis=1) - np.minimum.reduce(feats, axis=1)).max() <= CLUSTER_RADIUS_PX:
+    extent = np.maximum.reduce(feats, axis=1) - np.minimum.reduce(feats, axis=1)
+    if extent[extent.argmax()] <= CLUSTER_RADIUS_PX:  # (the largest by argmax: cheaper than a reduction)
         return n, np.arange(n)  # all agree (the usual case: every surviving hypothesis is the true one)
     found = _cluster_about_core(feats) if CLUSTER_CORE_MIN < n <= CLUSTER_BRUTE_MAX else None
     if found is not None:

@@ -13,6 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+try:  # np.einsum's kernel itself: its Python wrapper costs as much again on these small arrays
+    from numpy._core._multiarray_umath import c_einsum as _einsum
+except ImportError:  # pragma: no cover (another numpy layout: the wrapper)
+    _einsum = np.einsum
+
 
 @dataclass(frozen=True)
 class FitFailure:
@@ -112,6 +117,20 @@ SIMILARITY_PARAMS = 4
 COLLINEAR_TOLERANCE = 1e-9
 
 
+def frozen_instance(cls, **values):
+    """``cls(**values)`` of a frozen dataclass given every one of its fields (by name): what its
+    ``__init__`` does (one ``object.__setattr__`` per field; no ``__post_init__``), by one update of the
+    new instance's dict, a third of the cost. For the few built on every frame (fits, options, results)."""
+    obj = object.__new__(cls)
+    obj.__dict__.update(values)
+    return obj
+
+
+def _affine(matrix: np.ndarray, offset: np.ndarray, rms: float, n: int) -> AffineTransform:
+    """``AffineTransform(matrix, offset, rms, n)`` (:func:`frozen_instance`: the fits, several a frame)."""
+    return frozen_instance(AffineTransform, matrix=matrix, offset=offset, rms_px=rms, n_points=n)
+
+
 def residual_rms(sum_sq, n, n_params: int = 0):
     """The one residual rms of dzc: 2-D rms per star, the fitted parameters' degrees of freedom taken out.
 
@@ -129,7 +148,7 @@ def rms_px(residual: np.ndarray, n_params: int = 0) -> float:
     if len(r) == 0:
         return float("nan")
     # residual_rms of one scalar, in Python floats (the same IEEE operations, a fifth of the cost)
-    return math.sqrt(float(np.einsum("ij,ij->", r, r)) / max(len(r) - n_params / 2, 1.0))
+    return math.sqrt(float(_einsum("ij,ij->", r, r)) / max(len(r) - n_params / 2, 1.0))
 
 
 def affine_batch(XY: np.ndarray, xy: np.ndarray, w: np.ndarray):
@@ -227,8 +246,8 @@ def fit_affine_residuals(XY: np.ndarray, xy: np.ndarray) -> tuple[AffineTransfor
     offset = np.add.reduce(xy, axis=0) / n - np.dot(matrix, center)
     resid = xy - (np.dot(XY, matrix.T) + offset)
     # residual_rms in Python floats (the same IEEE operations)
-    rms = math.sqrt(float(np.einsum("ij,ij->", resid, resid)) / max(n - AFFINE_PARAMS / 2, 1.0))
-    return AffineTransform(matrix, offset, rms, n), resid
+    rms = math.sqrt(float(_einsum("ij,ij->", resid, resid)) / max(n - AFFINE_PARAMS / 2, 1.0))
+    return _affine(matrix, offset, rms, n), resid
 
 
 def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int, with_rms: bool = True) -> AffineTransform | FitFailure:
@@ -242,7 +261,7 @@ def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int, with_rms: bool =
     n = len(XY)
     if n < 2:
         return FitFailure(f"a similarity fit needs 2 stars, got {n}", n)
-    if not (XY != XY[0]).any():
+    if not np.count_nonzero(XY != XY[0]):  # (count_nonzero: any() without its Python layer)
         return FitFailure("the stars of the similarity fit coincide", n)
     # :func:`similarity_batch` of one set, written out (a third of the numpy calls)
     if parity != 1:  # (times 1: the same numbers, skipped)
@@ -261,7 +280,7 @@ def fit_similarity(XY: np.ndarray, xy: np.ndarray, parity: int, with_rms: bool =
             if n > 2 else 0.0
     tx, ty = (mx - np.dot(rot, mX)).tolist()
     matrix = rot if parity == 1 else rot * np.array([1.0, float(parity)])
-    return AffineTransform(matrix, np.array([tx, ty]), rms, n)
+    return _affine(matrix, np.array([tx, ty]), rms, n)
 
 
 def similarity_batch(XY: np.ndarray, xy: np.ndarray, parity: int) -> tuple[np.ndarray, np.ndarray]:

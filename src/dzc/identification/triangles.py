@@ -20,6 +20,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from .transform import frozen_instance
+
 
 @lru_cache(maxsize=64)
 def triple_indices(n: int) -> np.ndarray:
@@ -79,6 +81,8 @@ class TriangleSides:
     excluded : rows of the triangles outside the side range, left in the arrays (:func:`triangle_sides`
         with ``compact=False``: no copies of the others), or None; not counted by ``len``, and never
         a candidate of a :class:`TriangleIndex` (which gives them no shape)
+    positive : ``sides[:, 0].min() > 0`` (no zero side: every triangle has a shape) when known, else None
+        (:func:`triangle_sides` tests it; the index and its search need not test it again)
     """
 
     sides: np.ndarray
@@ -86,6 +90,7 @@ class TriangleSides:
     opposite: np.ndarray
     log_sides: np.ndarray | None = None
     excluded: np.ndarray | None = None
+    positive: bool | None = None
 
     def __len__(self) -> int:
         return len(self.sides) - (0 if self.excluded is None else len(self.excluded))
@@ -179,7 +184,8 @@ def triangle_sides(xy: np.ndarray, min_side: float, max_side: float, logs: bool 
     opposite = dist.take(index)
     sides, (shortest, longest) = _sorted3(*opposite)
     inside = (shortest >= min_side) & (longest <= max_side)
-    keep = None if inside.all() else inside.nonzero()[0]  # (often all: the takes cost more than the test)
+    # (often all: the takes cost more than the test; a count, all() without its Python layer)
+    keep = None if np.count_nonzero(inside) == len(inside) else inside.nonzero()[0]
     excluded = None
     if keep is not None and not compact:
         keep, excluded = None, (~inside).nonzero()[0]
@@ -190,10 +196,15 @@ def triangle_sides(xy: np.ndarray, min_side: float, max_side: float, logs: bool 
         # logarithms of the distances are the logarithms of the sorted sides)
         if keep is not None:
             sides, tri, opposite = _side_rows(sides, keep).T, tri.take(keep, axis=0), opposite.take(keep, axis=1)
-        if not len(sides) or sides[:, 0].min() > 0:
+        if not len(sides):
             return TriangleSides(sides, tri, opposite, np.log(sides), excluded)
+        s0 = sides[:, 0]
+        # every triangle left passed shortest >= min_side: positive when that is (a frame's, compact); else
+        # the smallest side by argmin (the reduction's value, cheaper than min())
+        if (excluded is None and min_side > 0) or s0[s0.argmin()] > 0:
+            return _sides(sides, tri, opposite, np.log(sides), excluded, True)
         with np.errstate(divide="ignore"):  # a zero side (coincident points): log -inf
-            return TriangleSides(sides, tri, opposite, np.log(sides), excluded)
+            return _sides(sides, tri, opposite, np.log(sides), excluded, False)
     if logs:
         with np.errstate(divide="ignore"):  # the zero diagonal; a zero side (coincident points): log -inf
             log_dist = np.log(dist)
@@ -203,6 +214,12 @@ def triangle_sides(xy: np.ndarray, min_side: float, max_side: float, logs: bool 
         return TriangleSides(sides, tri, opposite, log_sides, excluded)
     return TriangleSides(_side_rows(sides, keep).T, tri.take(keep, axis=0), opposite.take(keep, axis=1),
                          None if log_sides is None else _side_rows(log_sides, keep).T)
+
+
+def _sides(sides, triples, opposite, log_sides, excluded, positive) -> TriangleSides:
+    """``TriangleSides(...)`` given every field (:func:`dzc.identification.transform.frozen_instance`: two a frame)."""
+    return frozen_instance(TriangleSides, sides=sides, triples=triples, opposite=opposite, log_sides=log_sides,
+                           excluded=excluded, positive=positive)
 
 
 def build_triangles(xy: np.ndarray, min_side: float, max_side: float) -> Triangles:
@@ -237,7 +254,8 @@ class TriangleIndex:
         if log_sides is None:
             with np.errstate(divide="ignore"):  # a zero side (coincident points): log -inf
                 log_sides = np.log(triangles.sides)
-        if triangles.sides[:, 0].min() > 0:
+        positive = getattr(triangles, "positive", None)  # (known: not tested again)
+        if positive if positive is not None else triangles.sides[:, 0].min() > 0:
             shape = np.empty((2, len(log_sides)))  # (row by row: np.stack's Python layers cost more)
             longest = log_sides[:, 2]
             np.subtract(log_sides[:, 0], longest, out=shape[0])
@@ -249,7 +267,7 @@ class TriangleIndex:
         excluded = getattr(triangles, "excluded", None)
         if excluded is not None and len(excluded):
             shape[:, excluded] = np.inf  # (left in place: beyond every search range, like a degenerate one)
-        return cls(triangles, log_sides, shape)
+        return frozen_instance(cls, triangles=triangles, log_sides=log_sides, shape=shape)
 
     def candidates(self, observed: Triangles | TriangleSides, scale_tolerance: float,
                    eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -263,7 +281,8 @@ class TriangleIndex:
         if len(observed) == 0 or len(self.triangles) == 0:
             return empty
         sides, rows, log_obs = observed.sides, None, getattr(observed, "log_sides", None)
-        if not sides[:, 0].min() > 0:  # a zero side (coincident points) has no shape: matches nothing
+        positive = getattr(observed, "positive", None)  # (known: not tested again)
+        if not (positive if positive is not None else sides[:, 0].min() > 0):  # a zero side has no shape: no match
             rows = np.flatnonzero(sides[:, 0] > 0)
             sides = sides[rows]
             log_obs = None if log_obs is None else log_obs[rows]
@@ -323,6 +342,9 @@ class TriangleIndex:
         return obs_idx, cat_idx
 
 
+#: up to this many keys :func:`_sorted_keys` is numpy's argsort (a first tier's 560 triangles; at a second
+#: tier's 2024 the two cost about the same), beyond, the integer sort
+ARGSORT_MAX_KEYS = 1500
 #: the 63 value bits of a float64 seen as an int64: flipped for a negative number, its order as an integer
 _VALUE_BITS = np.int64(0x7FFFFFFFFFFFFFFF)
 
@@ -330,13 +352,17 @@ _VALUE_BITS = np.int64(0x7FFFFFFFFFFFFFFF)
 def _sorted_keys(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(order, key[order])`` with ``order = key.argsort()``: the same numbers where the finite keys
     differ (their sorting order is unique; the +inf ones, last in any order, lie beyond every search
-    range), by a sort of integers instead of an index sort (several times cheaper: vectorised).
+    range); beyond ``ARGSORT_MAX_KEYS`` keys by a sort of integers instead of an index sort (twice
+    cheaper at 40 000 keys; up to a thousand or so numpy's vectorised argsort is the cheaper).
 
     Each key's order-preserving int64 image carries its index in its lowest ``bits``; the keys in
     that order are checked to rise strictly up to the +inf ones, and where two finite keys are equal
     or closer than the dropped bits resolve (a few 1e-12 relative), the argsort itself is taken.
     """
     n = len(key)
+    if n <= ARGSORT_MAX_KEYS:
+        order = key.argsort()
+        return order, key.take(order)
     bits = max(1, (n - 1).bit_length())
     packed = key.view(np.int64)
     packed = packed ^ ((packed >> 63) & _VALUE_BITS)  # (IEEE order read as integers: negatives mirrored)
@@ -353,10 +379,23 @@ def _sorted_keys(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return order, sorted_key
 
 
+#: up to this many values :func:`_median` sorts a copy (a first tier's 120 triangles: half the cost of a
+#: partition), beyond, one partition
+MEDIAN_SORT_MAX = 600
+
+
 def _median(x: np.ndarray) -> float:
-    """``np.median`` of a 1-D array by one partition (its general machinery costs several times more)."""
+    """``np.median`` of a 1-D array by a sort of a copy or one partition (its general machinery costs
+    several times more); the same middle values either way, averaged in Python floats."""
     n = len(x)
     k = n // 2
+    if n <= MEDIAN_SORT_MAX:
+        s = x.copy()
+        s.sort()
+        if n % 2:
+            return float(s[k])
+        lo, hi = s[k - 1:k + 1].tolist()
+        return (lo + hi) / 2.0
     if n % 2:
         return float(np.partition(x, k)[k])
     part = np.partition(x, (k - 1, k))

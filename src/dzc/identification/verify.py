@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.special import betainc
 
@@ -32,5 +34,5 @@ def log10_false_alarm(n_matched: int, n_predicted: int, n_detections: int, radiu
         log_tail = (lgamma(n + 1) - lgamma(n_matched + 1) - lgamma(n - n_matched + 1)
                     + n_matched * log(p) + (n - n_matched) * np.log1p(-p)) / np.log(10)
     else:
-        log_tail = np.log10(tail)
-    return float(min(0.0, log_tail + np.log10(max(1, n_trials))))
+        log_tail = math.log10(tail)  # (Python floats: math.log10, without numpy's scalar machinery)
+    return float(min(0.0, log_tail + math.log10(max(1, n_trials))))
