@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from .field import FieldStars, tangent_basis
 from .matching import (TABLE_MAX_PAIRS, NearPairs, distance_table, match_in_pairs, match_in_pairs_since,
                        match_in_table, match_unique, near_pairs, pairs_moved)
-from .transform import (AffineTransform, FitFailure, _einsum, fit_affine, fit_affine_residuals, fit_similarity,
+from .transform import (AffineTransform, FitFailure, fit_affine, fit_affine_residuals, fit_similarity,
                         frozen_instance, rms_px, similarity_rows_passing_bound, similarity_rows_rms,
                         similarity_rows_shared, similarity_rows_shifts, solve_2x2)
 from .triangles import TriangleIndex, paired_vertices, triangle_sides
@@ -459,8 +459,7 @@ def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, opti
     (x0, y0), (x1, y1) = box[0].tolist(), box[1].tolist()
     area = max(x1 - x0, 1.0) * max(y1 - y0, 1.0)  # (np.maximum's numbers in Python floats; NaN stays NaN)
     lfa = log10_false_alarm(n, n_pred, len(det_xy), radius, area, options.n_trials, options.n_given)
-    # rms_px of the (n, 2) residuals, in Python floats (NaN for none)
-    rms = math.sqrt(float(_einsum("ij,ij->", residual, residual)) / max(n, 1.0)) if n else float("nan")
+    rms = rms_px(residual)
     diag = {"n_matched": n, "n_predicted": n_pred, "rms_px": rms, "log10_false_alarm": lfa,
             "sigma_px": sigma_used, "match_radius_px": radius}
     failure = verdict(n, rms, sigma_used, lfa, config, stats, diag)
