@@ -547,3 +547,20 @@ def test_first_of_each_row_is_what_unique_rows_give():
             keys[0] = np.iinfo(np.int64).min  # (a NaN centroid, cast)
         _, first = np.unique(keys, axis=0, return_index=True)
         _same(psf._first_of_each(keys), np.sort(first))
+
+
+def test_grid_levels_and_sigmas_of_many_are_those_one_by_one():
+    """FullResolutionGrid.levels / sigma_at (every stamp's background and every pixel's noise at once, as
+    the stamp cutters use them) against level / sigma_point one by one, on a non-square frame, stamps at
+    the borders and non-integer pixel positions."""
+    rng = np.random.default_rng(8)
+    ctx, _ = _context(rng, (96, 150))
+    grid, (h, w) = ctx.grid, ctx.image.shape
+    y0, x0 = rng.integers(0, h - 9, 20), rng.integers(0, w - 13, 20)
+    rows, cols = y0[:, None] + np.arange(9), x0[:, None] + np.arange(13)
+    many = grid.levels(rows, cols)
+    for k in range(20):
+        _blas_same(many[k], grid.level(y0[k], y0[k] + 9, x0[k], x0[k] + 13))
+    xs, ys = rng.uniform(0, w - 1, 50), rng.uniform(0, h - 1, 50)
+    xs[:3], ys[:3] = (0.0, w - 1.0, 71.5), (h - 1.0, 0.0, 31.5)
+    np.testing.assert_allclose(grid.sigma_at(xs, ys), [grid.sigma_point(x, y) for x, y in zip(xs, ys)], rtol=1e-13)

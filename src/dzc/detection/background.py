@@ -326,6 +326,17 @@ class FullResolutionGrid:
         ix = min(max(int(x_px + 0.5), 0), self.wx.shape[0] - 1)
         return float(self.wy[iy] @ self.sigma_px @ self.wx[ix])
 
+    def levels(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Background (ADU) of many stamps at once, (K, h, w): stamp ``k`` the rows ``rows[k]`` (K, h)
+        and columns ``cols[k]`` (K, w) of the frame; :meth:`level`'s two products, stacked."""
+        return (self.wy[rows] @ self.level_px) @ self.wx[cols].transpose(0, 2, 1)
+
+    def sigma_at(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+        """:meth:`sigma_point` of many pixels (x_px, y_px >= 0) at once: its products, stacked."""
+        iy = np.minimum((np.asarray(y_px, float) + 0.5).astype(np.int64), self.wy.shape[0] - 1)
+        ix = np.minimum((np.asarray(x_px, float) + 0.5).astype(np.int64), self.wx.shape[0] - 1)
+        return ((self.wy[iy][:, None, :] @ self.sigma_px) @ self.wx[ix][:, :, None])[:, 0, 0]
+
     def level_points(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
         """Background at integer pixels ``(x_px[i], y_px[i])``."""
         return np.einsum("ij,jk,ik->i", self.wy[y_px], self.level_px, self.wx[x_px])

@@ -272,9 +272,9 @@ def _cut_stamps(ctx: FitContext, seeds: _Seeds, shape: tuple[int, int, int], sta
     raw[~inside] = np.nan
     # each stamp's background from the grid's row and column weights, in one stacked product (the
     # products FullResolutionGrid.level makes per stamp; the padding rows and columns are ignored)
-    bk = (ctx.grid.wy[rows] @ ctx.grid.level_px) @ ctx.grid.wx[cols].transpose(0, 2, 1)
+    bk = ctx.grid.levels(rows, cols)
     bks = [bk[b, : b_y1 - b_y0, : b_x1 - b_x0] for b, (b_x0, b_x1, b_y0, b_y1) in enumerate(box.tolist())]
-    sig_pix = _sigma_at_pixels(ctx.grid, 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
+    sig_pix = ctx.grid.sigma_at(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
     d = raw - bk
     with np.errstate(invalid="ignore"):
         good = np.isfinite(raw) & (raw < sat_level) & (d > (-_DEAD_SIGMA * sig_pix)[:, None, None])
@@ -290,14 +290,6 @@ def _cut_stamps(ctx: FitContext, seeds: _Seeds, shape: tuple[int, int, int], sta
         bt.bkg_med[b] = float(np.median(bks[b]))
     _initial_guesses(ctx, seeds, bt, (bks, d, good))
     return bt
-
-
-def _sigma_at_pixels(grid: FullResolutionGrid, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
-    """:meth:`FullResolutionGrid.sigma_point` of every (x, y) (>= 0) at once: each is the same
-    vector-matrix then vector-vector product, stacked."""
-    iy = np.minimum((np.asarray(y_px) + 0.5).astype(np.int64), grid.wy.shape[0] - 1)
-    ix = np.minimum((np.asarray(x_px) + 0.5).astype(np.int64), grid.wx.shape[0] - 1)
-    return ((grid.wy[iy][:, None, :] @ grid.sigma_px) @ grid.wx[ix][:, :, None])[:, 0, 0]
 
 
 def _initial_guesses(ctx, seeds: _Seeds, bt: _Batch, cut) -> None:

@@ -349,7 +349,7 @@ def _stamps(img, grid, xs, ys, half, saturation_adu):
     rows = (ys - half)[:, None] + np.arange(size)
     cols = (xs - half)[:, None] + np.arange(size)
     raw = stamps_at(img, xs - half, ys - half, (size, size)).astype(float)
-    d = raw - (grid.wy[rows] @ grid.level_px) @ grid.wx[cols].transpose(0, 2, 1)
+    d = raw - grid.levels(rows, cols)
     with np.errstate(invalid="ignore"):
         good = np.isfinite(raw) & (raw < saturation_adu)
     return d, good, origin

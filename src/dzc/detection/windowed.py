@@ -79,10 +79,8 @@ def _stamps(ctx, cands: Candidates, half: int):
     inside = ((rows >= 0) & (rows < h_img))[:, :, None] & ((cols >= 0) & (cols < w_img))[:, None, :]
     rows, cols = np.clip(rows, 0, h_img - 1), np.clip(cols, 0, w_img - 1)
     raw = stamps_at(img, origin[:, 0], origin[:, 1], (size, size)).astype(float)
-    dd = raw - (grid.wy[rows] @ grid.level_px) @ grid.wx[cols].transpose(0, 2, 1)
-    iy = np.minimum((cands.y_px.astype(float) + 0.5).astype(np.int64), grid.wy.shape[0] - 1)
-    ix = np.minimum((cands.x_px.astype(float) + 0.5).astype(np.int64), grid.wx.shape[0] - 1)
-    noise = ((grid.wy[iy][:, None, :] @ grid.sigma_px) @ grid.wx[ix][:, :, None])[:, 0, 0]
+    dd = raw - grid.levels(rows, cols)
+    noise = grid.sigma_at(cands.x_px, cands.y_px)
     with np.errstate(invalid="ignore"):
         good = np.isfinite(raw) & (raw < ctx.saturation_adu) & (dd > (-_DEAD_SIGMA * noise)[:, None, None])
         sat = (raw >= ctx.saturation_adu) & inside
