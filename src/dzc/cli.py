@@ -280,11 +280,10 @@ def _manifest_paths(items: list[str]) -> list[Path]:
 
 @functools.lru_cache(maxsize=1)
 def _shipped_profile_names() -> str:
-    """The shipped profiles' names for the help texts, listed without importing dzc.io.instrument."""
-    from importlib import resources
+    """The shipped profiles' names for the help texts (dzc.io.profiles: without importing dzc.io.instrument)."""
+    from .io.profiles import shipped_profiles
 
-    folder = resources.files("dzc").joinpath("data/instruments")
-    return ", ".join(sorted(Path(p.name).stem for p in folder.iterdir() if p.name.endswith(".toml"))) or "none"
+    return ", ".join(sorted(shipped_profiles())) or "none"
 
 
 def _instrument_paths(args) -> list[Path]:

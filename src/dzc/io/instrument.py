@@ -31,13 +31,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 from ..camera import CameraError, CameraModel
 from ..catalog import CATALOG_NAMES
 from ..detection.settings import DetectionSettings
 from .errors import InputError
+from .profiles import shipped_profiles
 from .manifest import _load_document, _short, detection_section
 
 __all__ = ["InstrumentProfile", "HeaderKeywords", "TiltLogFormat", "CycleRule", "load_profile", "resolve_profile",
@@ -121,12 +121,6 @@ class InstrumentProfile:
     cycles: CycleRule
     globs: tuple[str, ...] = ("*.fits", "*.fit", "*.fts")
     hdu: int | str | None = None
-
-
-def shipped_profiles() -> dict[str, Path]:
-    """Name -> path of the profiles shipped with dzc."""
-    folder = resources.files("dzc").joinpath("data/instruments")
-    return {Path(p.name).stem: Path(str(p)) for p in folder.iterdir() if p.name.endswith(".toml")}
 
 
 def resolve_profile(name_or_path: str | Path) -> InstrumentProfile:
