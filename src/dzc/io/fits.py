@@ -662,13 +662,18 @@ def _convert(raw: np.ndarray, header: Mapping[str, Any], out, keep_integers: boo
     dtype = _integer_dtype(raw, header) if keep_integers and raw.ndim == 2 else None
     if dtype is None:
         return _scale(raw, header, None if out is None else out(raw.shape, np.dtype(np.float32)))
-    data = None if out is None else out(raw.shape, dtype)
-    if data is None or data.shape != raw.shape or data.dtype != dtype or not data.flags.c_contiguous:
-        data = np.empty(raw.shape, dtype=dtype)
+    data = _target(None if out is None else out(raw.shape, dtype), raw.shape, dtype)
     if dtype == np.uint16:  # the sign bit flipped: 32768 + raw, with the byte swap in the same pass
         np.bitwise_xor(raw.view(">u2"), np.uint16(0x8000), out=data)
     else:
         np.copyto(data, raw)
+    return data
+
+
+def _target(data: np.ndarray | None, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+    """``data`` when it is a C-contiguous array of ``shape`` and ``dtype`` (a caller's buffer), else a new one."""
+    if data is None or data.shape != shape or data.dtype != dtype or not data.flags.c_contiguous:
+        return np.empty(shape, dtype=dtype)
     return data
 
 
@@ -683,8 +688,7 @@ def _scale(raw: np.ndarray, header: Mapping[str, Any], data: np.ndarray | None =
     bscale = np.float32(float(header.get("BSCALE", 1.0)))
     bzero = np.float32(float(header.get("BZERO", 0.0)))
     blank = header.get("BLANK") if raw.dtype.kind in "iu" else None
-    if data is None or data.shape != raw.shape or data.dtype != np.float32 or not data.flags.c_contiguous:
-        data = np.empty(raw.shape, dtype=np.float32)  # the one copy out of the memory map
+    data = _target(data, raw.shape, np.dtype(np.float32))  # the one copy out of the memory map
     if bscale == 1.0 and bzero == 32768.0 and raw.dtype == np.dtype(">i2") and raw.ndim == 2:
         _unsigned16(raw, data)
     elif bscale == 1.0:
