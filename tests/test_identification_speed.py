@@ -22,8 +22,8 @@ from dzc.identification.field import sky_patch
 from dzc.identification.matching import (distance_table, match_in_pairs, match_in_table, match_unique, near_pairs,
                                          pairs_moved)
 from dzc.identification.solve import CLUSTER_BRUTE_MAX, _cluster
-from dzc.identification.transform import (similarity_batch, similarity_from_params, similarity_parities_by_rows,
-                                          similarity_rows_passing_bound, similarity_rows_rms, similarity_rows_shared,
+from dzc.identification.transform import (similarity_batch, similarity_from_params, similarity_rows_passing_bound,
+                                          similarity_rows_rms, similarity_rows_shared, similarity_rows_shifts,
                                           solve_2x2)
 from dzc.identification.triangles import triangle_sides
 from dzc.positioning import position_cycle
@@ -249,10 +249,12 @@ def test_single_set_fits_equal_the_batch_fits(seed):
         for parity in (1, -1):
             sim = fit_similarity(XY, xy, parity)
             params, rms = similarity_batch(XY[None], xy[None], parity)
-            if n == 3:  # the triangles' fits, by rows: the same numbers
-                rows = similarity_parities_by_rows(XY.T[:, :, None].copy(), xy.T[:, :, None].copy())
-                assert np.array_equal(rows[0 if parity == 1 else 1][0], params)
-                assert np.array_equal(rows[0 if parity == 1 else 1][1], rms)
+            if n == 3:  # the triangles' fits, by rows (as _vote runs them): the same numbers
+                shared = similarity_rows_shared(XY.T[:, :, None].copy(), xy.T[:, :, None].copy())
+                a, b, rows_rms = similarity_rows_rms(shared, parity)
+                shifts = similarity_rows_shifts(shared, parity, a, b, np.arange(1), np.empty((2, 1)))
+                assert np.array_equal(np.column_stack([a, b, shifts[0], shifts[1]]), params)
+                assert np.array_equal(rows_rms, rms)
             ref = similarity_from_params(params[0], parity)
             assert np.allclose(sim.apply(XY), ref.apply(XY), rtol=0, atol=1e-9 * PX)
             assert sim.rms_px == pytest.approx(float(rms[0]), abs=1e-9)

@@ -314,33 +314,15 @@ def similarity_batch(XY: np.ndarray, xy: np.ndarray, parity: int) -> tuple[np.nd
     return np.column_stack([a, b, tx, ty]), rms
 
 
-def similarity_batch_parities(XY: np.ndarray, xy: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """:func:`similarity_batch` for parity +1 and -1 at once, ``[(params, rms_px) for parity in (1, -1)]``.
-
-    The means, the centred points and their products are shared: a mirrored ``Y`` only flips the
-    signs of the terms it enters, so the two fits are those of two calls, for little more than one.
-    """
-    XY = np.asarray(XY, float)
-    xy = np.asarray(xy, float)
-    return similarity_parities_by_rows(np.ascontiguousarray(XY.transpose(2, 1, 0)),
-                                       np.ascontiguousarray(xy.transpose(2, 1, 0)))
-
-
-def similarity_parities_by_rows(XY: np.ndarray, xy: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """:func:`similarity_batch_parities` of point sets laid out ``(2, N, K)`` (coordinate, point, set).
+def similarity_rows_shared(XY: np.ndarray, xy: np.ndarray) -> tuple:
+    """What the two parities' similarity fits of point sets laid out ``(2, N, K)`` (coordinate, point,
+    set) share: means, centred points, their products (for :func:`similarity_rows_rms`).
 
     Every operation runs on rows of the ``K`` sets: numpy's reductions along a short last axis (the
     3 points of a triangle) cost several times more than the arithmetic. The sums are taken point by
     point, x before y: for up to 3 points the order numpy's reductions take (the same numbers as
     :func:`similarity_batch`); for more, numpy may pair the terms otherwise (the same to rounding).
     """
-    shared = similarity_rows_shared(XY, xy)
-    return [similarity_rows_fit(shared, parity) for parity in (1, -1)]
-
-
-def similarity_rows_shared(XY: np.ndarray, xy: np.ndarray) -> tuple:
-    """What the two parities' fits of :func:`similarity_parities_by_rows` share (means, centred
-    points, their products), for :func:`similarity_rows_fit`."""
     n = XY.shape[1]
     mX = np.add.reduce(XY, axis=1) / n
     mx = np.add.reduce(xy, axis=1) / n
@@ -353,17 +335,10 @@ def similarity_rows_shared(XY: np.ndarray, xy: np.ndarray) -> tuple:
     return (mX, mx, P, p, denom, (Px * px, Py * py, Px * py, Py * px))
 
 
-def similarity_rows_fit(shared: tuple, parity: int) -> tuple[np.ndarray, np.ndarray]:
-    """One parity's ``(params, rms_px)`` of :func:`similarity_parities_by_rows` from
-    :func:`similarity_rows_shared`."""
-    a, b, rms = similarity_rows_rms(shared, parity)
-    return similarity_rows_params(shared, parity, a, b), rms
-
-
 def similarity_rows_rms(shared: tuple, parity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(a, b, rms_px)`` of :func:`similarity_rows_fit`: the rotation-scale and the residual rms of
-    every set, without the shifts (a caller that keeps few of the sets asks them of those only,
-    :func:`similarity_rows_params`)."""
+    """``(a, b, rms_px)`` of one parity's similarity fits from :func:`similarity_rows_shared`: the
+    rotation-scale and the residual rms of every set, without the shifts (a caller that keeps few of
+    the sets asks them of those only, :func:`similarity_rows_shifts`)."""
     mX, mx, (Px, Py), (px, py), denom, (xx, yy, xy_, yx) = shared
     dof = max(Px.shape[0] - SIMILARITY_PARAMS / 2, 1.0)
     P1 = Py if parity == 1 else -Py
@@ -388,26 +363,11 @@ def similarity_rows_passing_bound(shared: tuple, parity: int, rms_max: float) ->
     return int(np.count_nonzero(ss <= rms_max * rms_max * dof * (1.0 + 1e-9) + 1e-9 * p2))
 
 
-def similarity_rows_params(shared: tuple, parity: int, a: np.ndarray, b: np.ndarray,
-                           rows: np.ndarray | None = None) -> np.ndarray:
-    """The ``(k, 4)`` params ``[a, b, tx, ty]`` of :func:`similarity_rows_fit` from
-    :func:`similarity_rows_rms`'s ``a, b``; of the sets ``rows`` only when given (``a``, ``b``
-    then of those rows too): the same numbers."""
-    mX, mx = shared[0], shared[1]
-    if rows is not None:
-        mX, mx = mX.take(rows, axis=1), mx.take(rows, axis=1)
-    mY = mX[1] if parity == 1 else -mX[1]
-    params = np.empty((len(a), 4))
-    params[:, 0], params[:, 1] = a, b
-    params[:, 2] = mx[0] - (a * mX[0] - b * mY)
-    params[:, 3] = mx[1] - (b * mX[0] + a * mY)
-    return params
-
-
 def similarity_rows_shifts(shared: tuple, parity: int, a: np.ndarray, b: np.ndarray, rows: np.ndarray,
                            out: np.ndarray) -> np.ndarray:
-    """The shifts ``tx, ty`` of :func:`similarity_rows_params` (the same numbers) of the sets ``rows``,
-    written into the two rows of ``out`` (a caller laying out its own table: no (k, 4) params)."""
+    """The shifts ``tx, ty`` of the sets ``rows`` (``a``, ``b`` of those rows, from
+    :func:`similarity_rows_rms`; :func:`similarity_batch`'s ``tx, ty``), written into the two rows of
+    ``out`` (a caller laying out its own table: no (k, 4) params)."""
     mX, mx = shared[0].take(rows, axis=1), shared[1].take(rows, axis=1)
     mY = mX[1] if parity == 1 else -mX[1]
     np.subtract(mx[0], a * mX[0] - b * mY, out=out[0])
