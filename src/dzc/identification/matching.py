@@ -76,27 +76,40 @@ def match_in_table(d2: np.ndarray, radius_px: float) -> tuple[np.ndarray, np.nda
         return _unique_in_table(d2 <= radius_px * radius_px)
     within = d2 < radius_px * radius_px  # the tree's distance_upper_bound is exclusive
     # on the pairs within (a few per prediction): counts by bincount, not reductions over the table
-    n_det = d2.shape[1]
-    rows, cols = np.divmod(within.ravel().nonzero()[0], n_det)
-    per_pred = np.bincount(rows, minlength=d2.shape[0])
+    rows, cols = np.divmod(within.ravel().nonzero()[0], d2.shape[1])
+    # (argmin: the first of equals)
+    return _tree_rule(rows, cols, d2.shape, lambda multi: d2.take(multi, axis=0).argmin(axis=1))
+
+
+def _unique_rule(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The unambiguous ones of the pairs within (``rows``, ``cols`` of a (predictions, detections) table of
+    ``shape``): one detection for the prediction, one prediction for it (counts by bincount: reductions
+    over the whole table cost several times more)."""
+    one = (np.bincount(rows, minlength=shape[0]).take(rows) == 1) \
+        & (np.bincount(cols, minlength=shape[1]).take(cols) == 1)
+    return rows[one], cols[one]
+
+
+def _tree_rule(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], nearest_of) -> tuple[np.ndarray, np.ndarray]:
+    """The k-d tree's decision (:func:`match_unique` beyond the brute-force size) on the pairs strictly
+    within (``rows``, ``cols`` of a table of ``shape``): a prediction with one detection within takes it,
+    unless another prediction claims that detection too; a prediction with several within claims its
+    nearest (``nearest_of(multi)``: their detection indices) and takes none."""
+    n_pred, n_det = shape
+    per_pred = np.bincount(rows, minlength=n_pred)
     one = per_pred.take(rows) == 1
     pred_index, det_index = rows[one], cols[one]  # (the one detection within: the nearest)
     claimed = np.bincount(det_index, minlength=n_det)
     multi = (per_pred > 1).nonzero()[0]
-    if len(multi):  # predictions with several within claim their nearest (argmin: the first of equals)
-        claimed += np.bincount(d2.take(multi, axis=0).argmin(axis=1), minlength=n_det)
+    if len(multi):
+        claimed += np.bincount(nearest_of(multi), minlength=n_det)
     single = claimed.take(det_index) == 1
     return pred_index[single], det_index[single]
 
 
 def _unique_in_table(within: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The unambiguous pairs of a boolean table: one detection for the prediction, one prediction for it."""
-    # the pairs within (a few per prediction) and their counts by bincount: reductions over the whole
-    # table cost several times more
-    rows, cols = np.divmod(within.ravel().nonzero()[0], within.shape[1])
-    one = (np.bincount(rows, minlength=within.shape[0]).take(rows) == 1) \
-        & (np.bincount(cols, minlength=within.shape[1]).take(cols) == 1)
-    return rows[one], cols[one]
+    return _unique_rule(*np.divmod(within.ravel().nonzero()[0], within.shape[1]), within.shape)
 
 
 def _match_brute(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float):
@@ -161,11 +174,8 @@ def pairs_moved(near: NearPairs, pred_xy: np.ndarray, det_xy: np.ndarray) -> Nea
 
 def _unique_of_pairs(near: NearPairs, within: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The unambiguous pairs among those of ``near`` marked ``within`` (:func:`_unique_in_table`'s rule)."""
-    n_pred, n_det = near.shape
     w = within.nonzero()[0]
-    pr, dc = near.rows.take(w), near.cols.take(w)
-    one = (np.bincount(pr, minlength=n_pred).take(pr) == 1) & (np.bincount(dc, minlength=n_det).take(dc) == 1)
-    return pr[one], dc[one]
+    return _unique_rule(near.rows.take(w), near.cols.take(w), near.shape)
 
 
 def match_in_pairs_since(near: NearPairs, radius_px: float, previous: tuple | None = None):
@@ -207,14 +217,9 @@ def match_in_pairs(near: NearPairs, radius_px: float, rows: np.ndarray | None = 
         w &= sel
     w = w.nonzero()[0]
     pr, dc = near.rows.take(w), near.cols.take(w)
-    per_pred = np.bincount(pr, minlength=n_pred)
-    one = per_pred.take(pr) == 1
-    pred_index, det_index = pr[one], dc[one]
-    claimed = np.bincount(det_index, minlength=n_det)
-    multi = (per_pred > 1).nonzero()[0]
-    if len(multi):  # each claims its nearest (within: the nearest of its row; the first of equals)
+
+    def nearest_of(multi):  # within: the nearest of its row (the first of equals)
         d2 = near.d2.take(w)
-        nearest = [int(dc[k][int(np.argmin(d2[k]))]) for k in (pr == m for m in multi.tolist())]
-        claimed += np.bincount(nearest, minlength=n_det)
-    single = claimed.take(det_index) == 1
-    return pred_index[single], det_index[single]
+        return [int(dc[k][int(np.argmin(d2[k]))]) for k in (pr == m for m in multi.tolist())]
+
+    return _tree_rule(pr, dc, near.shape, nearest_of)
