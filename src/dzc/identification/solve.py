@@ -465,7 +465,7 @@ def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, opti
     failure = verdict(n, rms, sigma_used, lfa, config, stats, diag)
     if failure is not None:
         return failure
-    oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius, table)
+    oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius, table, options.det_tree)
     return frozen_instance(FrameSolution, transform=transform, field=field, det_index=di, field_index=pi,
                            residual_px=residual, n_predicted=n_pred, log10_false_alarm=lfa, stats=stats,
                            outlier_det_index=od, outlier_field_index=oi, outlier_residual_px=ores,
@@ -477,29 +477,29 @@ OUTLIER_RADIUS_FACTOR = 3.0
 
 
 def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.ndarray, inside: np.ndarray,
-                radius_px: float, table: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                radius_px: float, table: NearPairs | None = None,
+                det_tree=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Predicted field stars left unmatched whose one detection within ``radius_px`` is unambiguous.
 
     A star of a double, or one whose catalog motion is poor, sits beyond the eq. 7 radius or the
     screen (a real frame: 2 px off while the rest fit at 0.2 px). When it is the only detection
     within ``radius_px`` of its prediction, that detection is near no other prediction, and it is
     not already matched, it is the star: reported (with its id) instead of dropped without a word,
-    and kept out of the fits. ``table``: the :func:`distance_table` of ``pred_xy`` when the caller
-    has it, or its :class:`~dzc.identification.matching.NearPairs`. Returns ``(field_index, det_index, residual_px)``.
+    and kept out of the fits. ``table``: the :class:`~dzc.identification.matching.NearPairs` of
+    ``pred_xy`` when the caller has them; ``det_tree``: a k-d tree of ``det_xy`` when the caller has
+    one (beyond the brute-force size). Returns ``(field_index, det_index, residual_px)``.
     """
     cand = inside.nonzero()[0]
     if len(cand) == 0 or len(det_xy) == 0:
         return np.empty(0, np.intp), np.empty(0, np.intp), np.empty((0, 2))
     # every prediction on the sensor takes part, so a detection near a matched star is ambiguous
-    if isinstance(table, NearPairs) and radius_px <= table.reach_px:
+    if table is not None and radius_px <= table.reach_px:
         fa, b = match_in_pairs(table, radius_px, inside)  # (the table's field indices)
     else:
         if table is None:
-            a, b, _d = match_unique(pred_xy.take(cand, axis=0), det_xy, radius_px)
-        else:
-            if isinstance(table, NearPairs):  # (the pairs do not reach that far: the whole table)
-                table = distance_table(pred_xy, det_xy)
-            a, b = match_in_table(table.take(cand, axis=0), radius_px)
+            a, b, _d = match_unique(pred_xy.take(cand, axis=0), det_xy, radius_px, det_tree)
+        else:  # the pairs do not reach that far: the table of the predictions on the sensor
+            a, b = match_in_table(distance_table(pred_xy.take(cand, axis=0), det_xy), radius_px)
         fa = cand[a]
     matched_field = np.zeros(len(pred_xy), bool)
     matched_field[pi] = True

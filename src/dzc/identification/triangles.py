@@ -98,11 +98,9 @@ class TriangleSides:
     def vertices(self, rows: np.ndarray | None = None) -> np.ndarray:
         """(len(rows), 3) point indices of triangles ``rows`` (all by default), vertex k opposite
         ``sides[:, k]`` (ties in the order of the triple, as a stable sort leaves them)."""
-        a, b, c = self.opposite if rows is None else self.opposite.take(rows, axis=1)
-        t = self.triples if rows is None else self.triples.take(rows, axis=0)
-        order = _STABLE_ORDER.take((a > b) * 4 + (b > c) * 2 + (a > c), axis=0)
-        order += _row_offsets(len(t))  # (take_along_axis, without its Python layers)
-        return t.take(order)
+        if rows is None:
+            return _in_side_order(self.opposite, self.triples)
+        return _in_side_order(self.opposite.take(rows, axis=1), self.triples.take(rows, axis=0))
 
     def triangles(self) -> Triangles:
         if self.excluded is not None and len(self.excluded):
@@ -118,13 +116,19 @@ def paired_vertices(first: TriangleSides, first_rows: np.ndarray, second: Triang
     """``(first.vertices(first_rows), second.vertices(second_rows))`` in one pass over both (the
     observed and catalog triangles of the candidate pairs): the same numbers, in half the calls."""
     k = len(first_rows)
-    a, b, c = np.concatenate((first.opposite.take(first_rows, axis=1), second.opposite.take(second_rows, axis=1)),
-                             axis=1)
-    t = np.concatenate((first.triples.take(first_rows, axis=0), second.triples.take(second_rows, axis=0)))
-    order = _STABLE_ORDER.take((a > b) * 4 + (b > c) * 2 + (a > c), axis=0)
-    order += _row_offsets(len(t))
-    vertices = t.take(order)
+    vertices = _in_side_order(
+        np.concatenate((first.opposite.take(first_rows, axis=1), second.opposite.take(second_rows, axis=1)), axis=1),
+        np.concatenate((first.triples.take(first_rows, axis=0), second.triples.take(second_rows, axis=0))))
     return vertices[:k], vertices[k:]
+
+
+def _in_side_order(opposite: np.ndarray, triples: np.ndarray) -> np.ndarray:
+    """The (n, 3) point indices of ``triples`` reordered so that vertex k is opposite side k (the
+    ``opposite`` (3, n) sides of each), ties in the order of the triple, as a stable sort leaves them."""
+    a, b, c = opposite
+    order = _STABLE_ORDER.take((a > b) * 4 + (b > c) * 2 + (a > c), axis=0)
+    order += _row_offsets(len(triples))  # (take_along_axis, without its Python layers)
+    return triples.take(order)
 
 
 @lru_cache(maxsize=64)
