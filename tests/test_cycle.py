@@ -457,13 +457,26 @@ def test_row_pick_is_fancy_indexing_row_by_row():
 
 
 def test_patch_propagation_is_propagate_bit_for_bit():
-    """sky_patch's space motion (erfa.ufunc.pmsafe's status read by dzc) is astrometry.propagate's, parallax-0
+    """astrometry.propagate (erfa.ufunc.pmsafe's status read by dzc) gives erfa.pmsafe's own numbers, parallax-0
     stars included."""
+    import warnings
+
+    import erfa
+
     from dzc.astrometry import propagate
-    from dzc.identification.field import _propagated
+    from dzc.units import MAS
 
     cat = load_catalog("hip2")
     stars = cat.stars[cat.cone(np.array([0.0, 0.6, 0.8]), 0.1)]
     assert np.any(stars["parallax_mas"] <= 0)
-    for got, ref in zip(_propagated(stars, cat.epoch_jyear, 2025.7), propagate(stars, cat.epoch_jyear, 2025.7)):
+    dec = np.asarray(stars["dec_rad"], float)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", erfa.ErfaWarning)
+        ra2, dec2, _pmr2, _pmd2, px2, _rv2 = erfa.pmsafe(
+            np.asarray(stars["ra_rad"], float), dec,
+            np.asarray(stars["pm_ra_cosdec_mas_yr"], float) * MAS / np.cos(dec),
+            np.asarray(stars["pm_dec_mas_yr"], float) * MAS,
+            np.clip(np.asarray(stars["parallax_mas"], float), 0.0, None) / 1000.0, 0.0,
+            *erfa.epj2jd(cat.epoch_jyear), *erfa.epj2jd(2025.7))
+    for got, ref in zip(propagate(stars, cat.epoch_jyear, 2025.7), (ra2, dec2, px2)):
         assert np.array_equal(got, ref)

@@ -266,7 +266,7 @@ def test_batched_prediction_equals_one_frame_at_a_time():
         model = ReductionModel(9100.0, np.array([2010.0, 2075.0]), 0.61, parity)
         xy = rng.uniform(0, 4096, (25, 2))
         dt, turn = rng.uniform(-500, 500, 7), rng.uniform(-360, 360, 7)
-        many = model.predict_many(xy, 0.4, dt, turn)
+        many = model.predict_sources([xy], np.array([0.4]), dt[:, None], turn[:, None])[:, 0]
         for k in range(7):
             assert np.allclose(many[k], model.predict(xy, 0.4, dt[k], turn[k]), rtol=0, atol=1e-9 * PX)
 

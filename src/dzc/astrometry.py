@@ -303,16 +303,22 @@ def propagate(stars: np.ndarray, epoch_jyear: float, to_jyear: float) -> tuple[n
 
     Returns ICRS ``ra_rad``, ``dec_rad`` at the new epoch and the parallax (arcsec).
     """
-    ra = np.asarray(stars["ra_rad"], float)
     dec = np.asarray(stars["dec_rad"], float)
     pmr = np.asarray(stars["pm_ra_cosdec_mas_yr"], float) * MAS / np.cos(dec)
     pmd = np.asarray(stars["pm_dec_mas_yr"], float) * MAS
-    px_arcsec = np.clip(np.asarray(stars["parallax_mas"], float), 0.0, None) / 1000.0
+    px_arcsec = np.maximum(np.asarray(stars["parallax_mas"], float), 0.0) / 1000.0  # (np.clip's numbers)
     ep1a, ep1b = erfa.epj2jd(epoch_jyear)
     ep2a, ep2b = erfa.epj2jd(to_jyear)
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", erfa.ErfaWarning)  # "distance overridden" for parallax 0
-        ra2, dec2, _pmr2, _pmd2, px2, _rv2 = erfa.pmsafe(ra, dec, pmr, pmd, px_arcsec, 0.0, ep1a, ep1b, ep2a, ep2b)
+    # erfa.ufunc.pmsafe with its status read here: erfa.pmsafe's wrapper decodes the status and formats a
+    # warning for every parallax-0 row ("distance overridden"), which is dropped anyway: a third of the call
+    with np.errstate(all="ignore"):
+        ra2, dec2, _pmr2, _pmd2, px2, _rv2, status = erfa.ufunc.pmsafe(
+            np.asarray(stars["ra_rad"], float), dec, pmr, pmd, px_arcsec, 0.0, ep1a, ep1b, ep2a, ep2b)
+    if np.any(status < 0):  # what the wrapper raises on; let it (its warnings, status > 0, are ignored)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", erfa.ErfaWarning)
+            ra2, dec2, _pmr2, _pmd2, px2, _rv2 = erfa.pmsafe(np.asarray(stars["ra_rad"], float), dec, pmr, pmd,
+                                                            px_arcsec, 0.0, ep1a, ep1b, ep2a, ep2b)
     return ra2, dec2, px2
 
 

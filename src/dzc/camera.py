@@ -194,10 +194,17 @@ def inclinometer_to_tilt(m_arcsec, n_arcsec, inclinometer_angle_deg: float) -> t
 
     ``theta1 = m cos(phi) + n sin(phi)``, ``theta2 = m sin(phi) - n cos(phi)``.
     """
+    theta1, theta2 = inclinometer_to_tilt_many(m_arcsec, n_arcsec, inclinometer_angle_deg)
+    return float(theta1), float(theta2)
+
+
+def inclinometer_to_tilt_many(m_arcsec, n_arcsec, inclinometer_angle_deg: float) -> tuple:
+    """:func:`inclinometer_to_tilt` of arrays of inclinometer outputs (numpy arrays or scalars, the same
+    shape), element by element: ``(theta1, theta2)`` arrays in radians."""
     phi = np.deg2rad(inclinometer_angle_deg)
     theta1 = m_arcsec * np.cos(phi) + n_arcsec * np.sin(phi)
     theta2 = m_arcsec * np.sin(phi) - n_arcsec * np.cos(phi)
-    return float(theta1 * ARCSEC), float(theta2 * ARCSEC)
+    return theta1 * ARCSEC, theta2 * ARCSEC
 
 
 def tilt_to_inclinometer(theta1_rad: float, theta2_rad: float, inclinometer_angle_deg: float) -> tuple[float, float]:

@@ -14,8 +14,8 @@ import erfa
 import numpy as np
 
 from .astrometry import Corrections, Site, instant_from_iso
-from .camera import CameraModel, inclinometer_to_tilt, level_pixels_many, undistort_pixels
-from .catalog import Catalog, load_catalog
+from .camera import CameraModel, inclinometer_to_tilt, inclinometer_to_tilt_many, level_pixels_many, undistort_pixels
+from .catalog import Catalog, load_catalog, rows_of_ids
 from .identification import (
     FrameSolution,
     IdentifyConfig,
@@ -24,12 +24,12 @@ from .identification import (
     fit_affine,
     identify_frame,
     refine_solution,
+    residual_rms,
 )
 from .identification.batch import FrameDetections, fit_affine_many, refine_many
 from .identification.field import sky_patch
 from .reduction import (ReductionModel, common_stars_direct_many, match_common_stars, psi_from_matrix,
                         rotation_pixel_from_anchors)
-from .units import ARCSEC
 
 MODES = ("common", "independent")
 
@@ -353,9 +353,7 @@ def _level_pixels(frames: list[FrameInput], camera: CameraModel) -> list[np.ndar
     rows = [k for k, f in enumerate(frames) if f.tilt_arcsec is not None]
     if rows:
         m, n = np.array([frames[k].tilt_arcsec for k in rows], float).T
-        phi = np.deg2rad(camera.inclinometer_angle_deg)  # inclinometer_to_tilt (seed eq. 8)
-        tilt[rows, 0] = (m * np.cos(phi) + n * np.sin(phi)) * ARCSEC
-        tilt[rows, 1] = (m * np.sin(phi) - n * np.cos(phi)) * ARCSEC
+        tilt[rows, 0], tilt[rows, 1] = inclinometer_to_tilt_many(m, n, camera.inclinometer_angle_deg)
     if camera.distortion:
         xy = [undistort_pixels(f.xy_px, camera.distortion, camera.focal_length_px, camera.principal_px)
               for f in frames]
@@ -585,7 +583,9 @@ class _CycleSolver:
     def _direct_starts(self, frames: list[FrameInput]) -> dict:
         """:meth:`_common_start` of frames whose first anchor passed the batched common-star test, all at
         once: their common stars looked up in their catalog fields together and the frame transforms
-        refitted from them in one batch (:func:`_common_star_fits`)."""
+        refitted from them in one batch (:func:`_common_star_fits`). A frame with too few of them in its field,
+        or whose batched fit is degenerate, is left out: :meth:`_common_start` (the same prediction, the same
+        common stars) says why or refits it on its own."""
         if not frames:
             return {}
         preds = [self.predict(f, self._first_anchor[f.position]) for f in frames]
@@ -596,17 +596,9 @@ class _CycleSolver:
                                        [di for _pi, di in found])
         out = {}
         for f, pred, (pi, di), fld, n, fit in zip(frames, preds, found, fields, n_in, fits):
-            stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
-            if n < self.config.min_common:
-                out[f.position] = self.independent(f, "independent",
-                                                   f"only {n} common stars are in the frame's catalog field")
+            if n < self.config.min_common or fit is None:
                 continue
-            if fit is None:  # degenerate: the one-frame fit says why
-                rows = fld.index_of_id(pred.src_ids[pi])
-                fit = fit_affine(fld.XY[rows[rows >= 0]], self.levels[f.position][di[rows >= 0]])
-                if not fit:
-                    out[f.position] = self.independent(f, "independent", f"common stars: {fit.reason}")
-                    continue
+            stats = {"triangles_built": 0, "triangle_comparisons": 0, "hypotheses": 0}
             out[f.position] = (pred, pi, di, stats, fld, fit)
         return out
 
@@ -871,7 +863,7 @@ def _per_frame_max_rms(residuals: list, frame_of: np.ndarray, n_per_frame: np.nd
             top[some] = np.maximum.reduceat(np.maximum(np.abs(x), np.abs(y)), start)
         ss = np.bincount(frame_of, weights=x * x + y * y, minlength=K)
         worst.append(top.tolist())
-        rms.append(np.where(some, np.sqrt(ss / np.maximum(n_per_frame, 1)), np.nan).tolist())
+        rms.append(np.where(some, residual_rms(ss, n_per_frame), np.nan).tolist())
     return worst, rms
 
 
@@ -895,10 +887,7 @@ def _rows_in_fields(fields: list, ids: np.ndarray, frame_of: np.ndarray) -> np.n
         return rows
     f_key = (np.arange(len(fields)) * width).repeat([len(f) for f in fields]) + (f_ids - lo)
     order = f_key.argsort(kind="stable")
-    # rows_of_ids's lookup, step for step (searchsorted never returns below 0: the clip is its upper bound)
-    sorted_key, query = f_key.take(order), frame_of * width + (ids - lo)
-    pos = np.minimum(sorted_key.searchsorted(query), len(order) - 1)
-    return np.where(sorted_key.take(pos) == query, order.take(pos), -1)
+    return rows_of_ids(order, f_key.take(order), frame_of * width + (ids - lo))
 
 
 def _common_star_fits(fields: list, dets: list, ids: list, det_index: list) -> tuple[list, list]:

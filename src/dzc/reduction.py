@@ -60,27 +60,9 @@ class ReductionModel:
         out = -self.focal_length_px * rp[:, :2] / rp[:, 2:3]
         return out * flip + self.rotation_pixel_px
 
-    def predict_many(self, xy_px: np.ndarray, psi_source_rad: float, dt_s: np.ndarray,
-                     d_rotation_deg: np.ndarray) -> np.ndarray:
-        """:meth:`predict` of one source frame's stars into ``K`` target frames at once, ``(K, N, 2)``.
-
-        ``dt_s`` and ``d_rotation_deg`` are ``(K,)``: one matrix product for every frame of a cycle
-        instead of a dozen small numpy calls per frame.
-        """
-        flip = np.array([1.0, float(self.parity)])
-        d = (np.asarray(xy_px, float) - self.rotation_pixel_px) * flip
-        r = np.column_stack([d, np.full(len(d), -self.focal_length_px)])
-        psi_target = psi_source_rad - self.parity * np.asarray(d_rotation_deg, float) * DEG
-        axis = np.array([0.0, np.cos(self.lat_rad), np.sin(self.lat_rad)])
-        earth = rotations_about(axis, -EARTH_ROTATION_RAD_S * np.asarray(dt_s, float))
-        total = np.swapaxes(_rz_many(psi_target), 1, 2) @ earth @ _rz(psi_source_rad)
-        rp = r @ np.swapaxes(total, 1, 2)
-        out = -self.focal_length_px * rp[..., :2] / rp[..., 2:3]
-        return out * flip + self.rotation_pixel_px
-
     def predict_sources(self, xy_px: list[np.ndarray], psi_source_rad: np.ndarray, dt_s: np.ndarray,
                         d_rotation_deg: np.ndarray) -> np.ndarray:
-        """:meth:`predict_many` of ``A`` source frames (a cycle's anchors) into ``K`` target frames at once.
+        """:meth:`predict` of ``A`` source frames (a cycle's anchors) into ``K`` target frames at once.
 
         ``xy_px`` holds each source's stars, ``psi_source_rad`` is ``(A,)``, ``dt_s`` and ``d_rotation_deg``
         ``(K, A)``. Returns ``(K, A, N, 2)``, each source's stars padded with NaN to the longest list:
@@ -277,7 +259,7 @@ def common_stars_direct_many(preds: np.ndarray, dets: list[np.ndarray], boxes: l
     """Step 1 of :func:`match_common_stars` (eq. 25 on the prediction as it stands) for many frames at once.
 
     ``preds`` ``(K, N, 2)`` are one anchor's stars predicted into ``K`` frames
-    (:meth:`ReductionModel.predict_many`; NaN rows: no star), ``dets`` and ``boxes`` those frames' level
+    (:meth:`ReductionModel.predict_sources` of that anchor; NaN rows: no star), ``dets`` and ``boxes`` those frames' level
     detections (a :class:`dzc.identification.batch.FrameDetections` is used as it is, its sorted
     detections then shared with the caller's later batches) and detection boxes. The pairs within the
     radius are found for all frames at once (:class:`dzc.identification.batch.SortedDetections`). Returns per frame

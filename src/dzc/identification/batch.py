@@ -24,7 +24,7 @@ from .matching import _BRUTE_FORCE_PAIRS
 from .solve import (EXTRA_PASS_GROWTH, OUTLIER_RADIUS_FACTOR, SCREEN_FLOOR_PX, SCREEN_MAG_FLOOR, SCREEN_SIGMAS,
                     FrameSolution, IdentificationFailure, IdentifyConfig, IdentifyStats, RefineOptions, refine_solution,
                     verdict)
-from .transform import AFFINE_PARAMS, COLLINEAR_TOLERANCE, AffineTransform
+from .transform import AFFINE_PARAMS, COLLINEAR_TOLERANCE, AffineTransform, residual_rms
 from .verify import log10_false_alarm
 
 
@@ -208,8 +208,8 @@ class _Batch:
             b.err = _scattered(err.max(axis=1)[None], (K, N), (d_flat,))
         else:
             b.err = _scattered((), (K, N), ())
-        b.starts, b.dets, b.fields, b.boxes = starts, dets, fields, boxes
-        b.n_det = np.array(n_det)
+        b.starts, b.fields, b.boxes = starts, fields, boxes
+        b.n_det = dets.n_det
         b.index = dets.sorted()
         return b
 
@@ -284,7 +284,7 @@ def _fit(XY: np.ndarray, xy: np.ndarray, m: np.ndarray):
     offset = q.sum(axis=2) / nf - (matrix @ center[:, :, None])[:, :, 0]
     resid = xy - _apply(matrix, offset, XY)
     ss = np.where(m, (resid * resid).sum(axis=1), 0.0).sum(axis=1)
-    rms = np.sqrt(ss / np.maximum(n - AFFINE_PARAMS / 2, 1.0))
+    rms = residual_rms(ss, n, AFFINE_PARAMS)
     return matrix, offset, rms, ok, resid
 
 
@@ -415,7 +415,7 @@ def _verify_batch(b: _Batch, config: IdentifyConfig, state, failures: list) -> l
     n_pred = inside.sum(axis=1)
     resid = b.matched_xy(frames, di) - pred
     n = m.sum(axis=1)
-    rms = np.sqrt(np.where(m, (resid * resid).sum(axis=1), 0.0).sum(axis=1) / np.maximum(n, 1.0))
+    rms = residual_rms(np.where(m, (resid * resid).sum(axis=1), 0.0).sum(axis=1), n)
     sigma_used = _clipped_sigma(sigma, config)
     # far matches: every prediction on the sensor takes part, matched stars and detections excluded after
     fm, fd = b.index.unique(pred[:, 0], pred[:, 1], frames, OUTLIER_RADIUS_FACTOR * radius, inside)

@@ -12,7 +12,7 @@ from ..astrometry import (CONE_MARGIN_RAD, Corrections, Instant, Site, astrom_fo
                           zenith_icrs)
 from ..camera import CameraModel, rotation_about, rotations_about
 from ..catalog import Catalog, rows_of_ids
-from ..units import DEG, EARTH_ROTATION_RAD_S, MAS
+from ..units import DEG, EARTH_ROTATION_RAD_S
 from .transform import frozen_instance
 
 
@@ -199,28 +199,10 @@ def sky_patch(
     stars = catalog.stars[idx]
     # np.mean's numbers (its sum, then divided by the count) without its Python layers
     jyear = float(np.add.reduce(np.array([i.jyear for i in instants], float)) / len(instants))
-    ra, dec, px = _propagated(stars, catalog.epoch_jyear, jyear)
+    ra, dec, px = propagate(stars, catalog.epoch_jyear, jyear)
     enu_mid = observed_enu_propagated(ra, dec, px, middle, site, corrections, astrom)
     return SkyPatch(idx, np.asarray(stars["id"], np.int64), np.asarray(stars["mag"], float), ra, dec, px, site,
                     radius, corrections, astrom, enu_mid)
-
-
-def _propagated(stars: np.ndarray, epoch_jyear: float, to_jyear: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`dzc.astrometry.propagate`: the same ERFA call on the same numbers, with ``erfa.ufunc.pmsafe``'s
-    status read here. Its wrapper decodes the status and formats a warning for the patch's parallax-0
-    stars ("distance overridden"), which propagate then drops: a third of the call."""
-    dec = np.asarray(stars["dec_rad"], float)
-    pmr = np.asarray(stars["pm_ra_cosdec_mas_yr"], float) * MAS / np.cos(dec)
-    px_arcsec = np.maximum(np.asarray(stars["parallax_mas"], float), 0.0) / 1000.0  # (np.clip's numbers)
-    ep1a, ep1b = erfa.epj2jd(epoch_jyear)
-    ep2a, ep2b = erfa.epj2jd(to_jyear)
-    with np.errstate(all="ignore"):
-        ra2, dec2, _pmr2, _pmd2, px2, _rv2, status = erfa.ufunc.pmsafe(
-            np.asarray(stars["ra_rad"], float), dec, pmr, np.asarray(stars["pm_dec_mas_yr"], float) * MAS, px_arcsec,
-            0.0, ep1a, ep1b, ep2a, ep2b)
-    if (status < 0).any():  # what the wrapper raises; its warnings (status > 0) propagate ignores
-        return propagate(stars, epoch_jyear, to_jyear)
-    return ra2, dec2, px2
 
 
 def field_stars(

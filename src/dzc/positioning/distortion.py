@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..camera import Distortion, distortion_basis, leveling_rotation, undistort_pixels
+from ..camera import Distortion, _turn_rays, distortion_basis, leveling_rotation, undistort_pixels
 from ..units import ARCSEC
 
 NAMES = Distortion.NAMES
@@ -160,12 +160,7 @@ def _level(stars: _Stars, coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(level pixels, ideal pixels)`` of the stars undistorted with ``coef`` (:func:`dzc.camera.level_pixels`,
     all frames at once)."""
     ideal = undistort_pixels(stars.xy, Distortion(*coef), stars.focal_length_px, stars.principal_px)
-    pp, f, r = stars.principal_px, stars.level_focal_px, stars.rotation
-    dx, dy = pp[0] - ideal[:, 0], pp[1] - ideal[:, 1]  # ray = (-(x - x0), -(y - y0), f)
-    rx = r[:, 0, 0] * dx + r[:, 0, 1] * dy + r[:, 0, 2] * f
-    ry = r[:, 1, 0] * dx + r[:, 1, 1] * dy + r[:, 1, 2] * f
-    rz = r[:, 2, 0] * dx + r[:, 2, 1] * dy + r[:, 2, 2] * f
-    return np.column_stack([pp[0] - f * rx / rz, pp[1] - f * ry / rz]), ideal
+    return _turn_rays(ideal, stars.rotation, stars.level_focal_px, stars.principal_px), ideal
 
 
 @dataclass(frozen=True, eq=False, repr=False)  # private, never compared or shown: half the methods to make at import
