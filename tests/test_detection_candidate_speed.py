@@ -438,6 +438,30 @@ def test_psf_stamps_are_those_cut_one_by_one():
         _blas_same(origin[i], np.array([x - half, y - half]))
 
 
+# The (..., 2, 2) matrix forms of psf's closed forms on :func:`psf._sym` rows, kept here as the
+# references the tests compare against (the detector itself works on the rows).
+def _eig_clip(c, lo, hi):
+    """Symmetric (..., 2, 2) matrices with eigenvalues clipped to [lo, hi]: :func:`psf._eig_clip_sym` on the rows."""
+    return psf._mat(psf._eig_clip_sym(psf._sym(np.asarray(c, dtype=np.result_type(c, float))), lo, hi))
+
+
+def _inv2(m):
+    """Inverse of (..., 2, 2) matrices in closed form."""
+    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty(m.shape, dtype=np.result_type(m, float))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
+
+
+def _windowed(dg, xs, ys, xy, m):
+    """One windowed-moment step with a (B, 2, 2) window ``m``: :func:`psf._windowed_sym` on the rows,
+    the moments back as (B, 2, 2)."""
+    s = psf._sym(np.asarray(m, float))
+    wgt, wc, s0, new = psf._windowed_sym(dg, xs, ys, xy, s, psf._inv_sym(s))
+    return wgt, psf._mat(wc), s0, new
+
+
 def _eig_clip_former(c, lo, hi):
     a, b, d = c[..., 0, 0], c[..., 1, 0], c[..., 1, 1]
     half_tr = 0.5 * (a + d)
@@ -455,7 +479,7 @@ def _eig_clip_former(c, lo, hi):
 
 def _windowed_former(dg, xs, ys, xy, m):
     """The former windowed step on (B, 2, 2) matrices."""
-    inv = psf._inv2(m)
+    inv = _inv2(m)
     dx, dy = xs - xy[:, 0:1], ys - xy[:, 1:2]
     e = (-inv[:, 0, 1, None] * dx)[:, None, :] * dy[:, :, None]
     e += (-0.5 * inv[:, 0, 0, None] * dx**2)[:, None, :]
@@ -482,17 +506,17 @@ def test_eig_clip_inverse_and_windowed_step_on_element_rows_are_the_former_ones(
     c[:30] = np.eye(2) * 2.0  # equal eigenvalues: disc == 0
     c[30:40] = np.nan
     for lo, hi in ((0.05, 100.0), (1.0, 4.0)):
-        _same(psf._eig_clip(c, lo, hi), _eig_clip_former(c, lo, hi))
+        _same(_eig_clip(c, lo, hi), _eig_clip_former(c, lo, hi))
         _same(psf._mat(psf._eig_clip_sym(psf._sym(c), lo, hi)), _eig_clip_former(c, lo, hi))
-    m = psf._eig_clip(c[40:70], 1.0, 25.0)
-    _same(psf._mat(psf._inv_sym(psf._sym(m))), psf._inv2(m))
+    m = _eig_clip(c[40:70], 1.0, 25.0)
+    _same(psf._mat(psf._inv_sym(psf._sym(m))), _inv2(m))
     # one step of the windowed moments
     dg = rng.normal(0.0, 5.0, (30, 21, 23)) + 300.0 * np.exp(-0.5 * ((np.arange(23) - 11.0) ** 2)[None, None, :] / 4.0)
     dg[3] = 0.0  # no light: the window stays
     origin = rng.integers(0, 1000, (30, 2))
     xs, ys = origin[:, 0:1] + np.arange(23), origin[:, 1:2] + np.arange(21)
     xy = origin + rng.uniform(9, 12, (30, 2))
-    for got, want in zip(psf._windowed(dg, xs, ys, xy, m), _windowed_former(dg, xs, ys, xy, m)):
+    for got, want in zip(_windowed(dg, xs, ys, xy, m), _windowed_former(dg, xs, ys, xy, m)):
         _same(got, want)
     # the cropped step, with one group or two (gathered, or slices when consecutive), is each group's
     # step on its crop

@@ -14,6 +14,38 @@ import pytest
 from dzc.detection import background, psf
 
 
+# The (..., 2, 2) matrix forms of psf's closed forms on :func:`psf._sym` rows, kept here as the
+# references the tests compare against (the detector itself works on the rows).
+def _eig_clip(c, lo, hi):
+    """Symmetric (..., 2, 2) matrices with eigenvalues clipped to [lo, hi]: :func:`psf._eig_clip_sym` on the rows."""
+    return psf._mat(psf._eig_clip_sym(psf._sym(np.asarray(c, dtype=np.result_type(c, float))), lo, hi))
+
+
+def _inv2(m):
+    """Inverse of (..., 2, 2) matrices in closed form."""
+    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty(m.shape, dtype=np.result_type(m, float))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
+
+
+def _windowed(dg, xs, ys, xy, m):
+    """One windowed-moment step with a (B, 2, 2) window ``m``: :func:`psf._windowed_sym` on the rows,
+    the moments back as (B, 2, 2)."""
+    s = psf._sym(np.asarray(m, float))
+    wgt, wc, s0, new = psf._windowed_sym(dg, xs, ys, xy, s, psf._inv_sym(s))
+    return wgt, psf._mat(wc), s0, new
+
+
+def _agree(major, minor, theta, i):
+    """Which moments agree with candidate ``i``'s, one at a time (the reference of :func:`psf._agree_matrix`)."""
+    dtheta = np.abs(np.angle(np.exp(2j * (theta - theta[i])))) / 2.0
+    round_i = major[i] / max(minor[i], 1e-6) < psf.ELONGATED_RATIO
+    return (np.abs(major / major[i] - 1.0) < psf.CONSENSUS_TOL) & (np.abs(minor / minor[i] - 1.0) < psf.CONSENSUS_TOL) & (
+        round_i | (dtheta < psf.MAX_ANGLE_OFF_RAD))
+
+
 def _eig_clip_eigh(c, lo, hi):
     """The former implementation: ``np.linalg.eigh``, eigenvalues clipped, matrix rebuilt."""
     w, v = np.linalg.eigh(c)
@@ -29,13 +61,13 @@ def test_closed_form_eig_clip_and_inverse_match_linalg():
     c[50:100, 0, 1] = c[50:100, 1, 0] = 1e-12  # nearly isotropic
     c[50:100, 1, 1] = c[50:100, 0, 0]
     for lo, hi in ((0.05, 100.0), (1.0, 4.0), (0.5, 0.6)):
-        got, want = psf._eig_clip(c, lo, hi), _eig_clip_eigh(c, lo, hi)
+        got, want = _eig_clip(c, lo, hi), _eig_clip_eigh(c, lo, hi)
         assert np.allclose(got, want, rtol=1e-10, atol=1e-12 * hi)
         assert np.array_equal(got, np.swapaxes(got, 1, 2))
-    m = psf._eig_clip(c, 0.1, 50.0)
-    assert np.allclose(psf._inv2(m), np.linalg.inv(m), rtol=1e-10)
+    m = _eig_clip(c, 0.1, 50.0)
+    assert np.allclose(_inv2(m), np.linalg.inv(m), rtol=1e-10)
     nan = np.full((1, 2, 2), np.nan)  # a NaN matrix stays NaN (its eigenvalues count as lo)
-    assert np.isnan(psf._eig_clip(nan, 0.1, 1.0)).all()
+    assert np.isnan(_eig_clip(nan, 0.1, 1.0)).all()
 
 
 def _moments_full(d, good, origin, xy0, cov0, n_iter=psf.ADAPTIVE_ITERATIONS):
@@ -45,16 +77,16 @@ def _moments_full(d, good, origin, xy0, cov0, n_iter=psf.ADAPTIVE_ITERATIONS):
     ys = origin[:, 1:2] + np.arange(h)[None, :]
     xy = np.asarray(xy0, float).copy()
     lim = (0.25 * min(h, w)) ** 2
-    m = psf._eig_clip(np.broadcast_to(np.asarray(cov0, float), (b, 2, 2)).copy(), psf.MIN_WINDOW_PX2, lim)
+    m = _eig_clip(np.broadcast_to(np.asarray(cov0, float), (b, 2, 2)).copy(), psf.MIN_WINDOW_PX2, lim)
     c = m
     dg = np.where(good, d, 0.0)
     for _ in range(n_iter):
-        _, wc, s0, xy = psf._windowed(dg, xs, ys, xy, m)
+        _, wc, s0, xy = _windowed(dg, xs, ys, xy, m)
         with np.errstate(invalid="ignore", divide="ignore"):
-            prec = psf._inv2(psf._eig_clip(wc, psf._MIN_EIG_PX2 * 0.5, lim)) - psf._inv2(m)
-            c = psf._inv2(psf._eig_clip(prec, 1.0 / lim, 1.0 / (psf._MIN_EIG_PX2 * 0.5)))
-        c = psf._eig_clip(c, psf._MIN_EIG_PX2, lim)
-        m = psf._eig_clip(c, psf.MIN_WINDOW_PX2, lim)
+            prec = _inv2(_eig_clip(wc, psf._MIN_EIG_PX2 * 0.5, lim)) - _inv2(m)
+            c = _inv2(_eig_clip(prec, 1.0 / lim, 1.0 / (psf._MIN_EIG_PX2 * 0.5)))
+        c = _eig_clip(c, psf._MIN_EIG_PX2, lim)
+        m = _eig_clip(c, psf.MIN_WINDOW_PX2, lim)
     return xy, c, s0
 
 
@@ -84,7 +116,7 @@ def test_agreement_matrix_is_the_rows_of_agree():
         minor = major * rng.uniform(0.4, 1.0, n)
         theta = rng.uniform(-np.pi, np.pi, n)
         a = psf._agree_matrix(major, minor, theta)
-        assert all(np.array_equal(a[i], psf._agree(major, minor, theta, i)) for i in range(n))
+        assert all(np.array_equal(a[i], _agree(major, minor, theta, i)) for i in range(n))
 
 
 @pytest.mark.parametrize("shape", [(7, 9), (64, 64), (512, 333)])

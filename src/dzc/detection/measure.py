@@ -273,13 +273,11 @@ def _cut_stamps(ctx: FitContext, seeds: _Seeds, shape: tuple[int, int, int], sta
     # each stamp's background from the grid's row and column weights, in one stacked product (the
     # products FullResolutionGrid.level makes per stamp; the padding rows and columns are ignored)
     bk = ctx.grid.levels(rows, cols)
-    bks = [bk[b, : b_y1 - b_y0, : b_x1 - b_x0] for b, (b_x0, b_x1, b_y0, b_y1) in enumerate(box.tolist())]
     sig_pix = ctx.grid.sigma_at(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
     d = raw - bk
     with np.errstate(invalid="ignore"):
         good = np.isfinite(raw) & (raw < sat_level) & (d > (-_DEAD_SIGMA * sig_pix)[:, None, None])
-    good &= ~stamps_at(ctx.artefact_mask, x0, y0, (hh, ww))
-    good &= inside
+    good &= ~stamps_at(ctx.artefact_mask, x0, y0, (hh, ww))  # (outside a stamp raw is NaN: good is False)
     mem = np.array([s[0] for s in stamps], dtype=np.int64).reshape(nb, k)
     bt = _Batch(
         data=np.where(good, d, 0.0), weight=good.astype(float), raw=raw, badpix=~good & ~(raw >= sat_level) & inside,
@@ -287,24 +285,24 @@ def _cut_stamps(ctx: FitContext, seeds: _Seeds, shape: tuple[int, int, int], sta
         bkg_med=np.zeros(nb), mem=mem,
     )
     for b in np.flatnonzero(seeds.sat_peak[mem].any(axis=1)):  # read only for saturated cores (_store_saturated_cores)
-        bt.bkg_med[b] = float(np.median(bks[b]))
-    _initial_guesses(ctx, seeds, bt, (bks, d, good))
+        bt.bkg_med[b] = float(np.median(bk[b, : y1[b] - y0[b], : x1[b] - x0[b]]))
+    _initial_guesses(ctx, seeds, bt, (box, bk, d, good))
     return bt
 
 
 def _initial_guesses(ctx, seeds: _Seeds, bt: _Batch, cut) -> None:
     """:func:`_initial_guess` of every star of the batch into ``bt.init_xy`` / ``bt.init_f``; ``cut``
-    is (per-stamp backgrounds, padded background-subtracted stamps, usable-pixel masks).
+    is (the (B, 4) stamp boxes x0, x1, y0, y1, and the padded backgrounds, background-subtracted
+    stamps and usable-pixel masks: stamp ``b``'s own pixels are ``[b, : y1 - y0, : x1 - x0]``).
 
     An unsaturated star whose 3x3 box lies inside its stamp (nearly all) is done for all at once: the
     (n, 3, 3) sums over the last two axes add the 9 values in the order one box's ``sum()`` does."""
-    bks, d, good = cut
+    stamp_box, bk, d, good = cut
     cands = seeds.cands
     nb, k = bt.mem.shape
     cx = cands.x_px[bt.mem] - bt.origin[:, 0:1]  # (B, K) in stamp pixels
     cy = cands.y_px[bt.mem] - bt.origin[:, 1:2]
-    hs = np.array([lvl.shape[0] for lvl in bks])[:, None]
-    ws = np.array([lvl.shape[1] for lvl in bks])[:, None]
+    hs, ws = (stamp_box[:, 3] - stamp_box[:, 2])[:, None], (stamp_box[:, 1] - stamp_box[:, 0])[:, None]  # own sizes
     fast = ~seeds.sat_peak[bt.mem] & (cx >= 1) & (cy >= 1) & (cx + 2 <= ws) & (cy + 2 <= hs)
     bb, jj = np.nonzero(fast)
     if bb.size:
@@ -323,9 +321,9 @@ def _initial_guesses(ctx, seeds: _Seeds, bt: _Batch, cut) -> None:
         bt.init_xy[bb, jj, 1] = np.where(lit, gy, cands.y_px[i])
         bt.init_f[bb, jj] = np.maximum(cands.height_adu[i].astype(float), bt.noise[bb]) / seeds.peak_fraction
     for b, j in zip(*np.nonzero(~fast)):
-        sh = bks[b].shape
-        bt.init_xy[b, j], bt.init_f[b, j] = _initial_guess(ctx, seeds, bt.mem[b, j], bt.origin[b], bks[b],
-                                                           d[b, : sh[0], : sh[1]], good[b, : sh[0], : sh[1]], bt.noise[b])
+        h, w = int(hs[b, 0]), int(ws[b, 0])
+        bt.init_xy[b, j], bt.init_f[b, j] = _initial_guess(ctx, seeds, bt.mem[b, j], bt.origin[b], bk[b, :h, :w],
+                                                           d[b, :h, :w], good[b, :h, :w], bt.noise[b])
 
 
 def _initial_guess(ctx, seeds: _Seeds, i, origin, bk, d, good, sig_pix):

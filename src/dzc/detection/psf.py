@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .shapes import pair_neighbour_level, ring_sum, stamps_at
+from .shapes import BOX_OFFSETS, pair_neighbour_level, ring_sum, stamps_at
 
 __all__ = ["DEFAULT_SIGMA_PX", "PsfModel", "adaptive_moments", "measure_psf"]
 
@@ -138,24 +138,20 @@ def _mat(s: np.ndarray) -> np.ndarray:
     return out
 
 
-def _eig_clip(c: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Symmetric (..., 2, 2) matrices with eigenvalues clipped to [lo, hi] (a NaN eigenvalue as ``lo``).
+_PLUS_MINUS = np.array([1.0, -1.0])
+
+
+def _eig_clip_sym(s: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Symmetric 2x2 matrices given as :func:`_sym` rows (the form the moment loop keeps: each step
+    is one numpy call for all three elements) with eigenvalues clipped to [lo, hi] (a NaN eigenvalue
+    as ``lo``).
 
     In closed form (``np.linalg.eigh`` per batch of 2x2 matrices costs mostly its call): with the
     eigenvalues ``w1 >= w2`` and their clipped ``v1, v2``, the result is ``k C + (v2 - k w2) I`` with
     ``k = (v1 - v2) / (w1 - w2)``, the same projectors; ``k`` lies in [0, 1] (the clip is monotone and
     shrinks differences), so near-equal eigenvalues are stable, and ``C = w I`` when they are equal.
-    The lower off-diagonal element is used, as ``eigh`` does.  (:func:`_eig_clip_sym` on the rows.)
+    The lower off-diagonal element is used, as ``eigh`` does.
     """
-    return _mat(_eig_clip_sym(_sym(np.asarray(c, dtype=np.result_type(c, float))), lo, hi))
-
-
-_PLUS_MINUS = np.array([1.0, -1.0])
-
-
-def _eig_clip_sym(s: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """:func:`_eig_clip` of matrices given as :func:`_sym` rows (the form the moment loop keeps: each
-    step is one numpy call for all three elements)."""
     a, b, d = s
     half_tr = 0.5 * (a + d)
     disc = np.hypot(0.5 * (a - d), b)
@@ -171,19 +167,9 @@ def _eig_clip_sym(s: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return out
 
 
-def _inv2(m: np.ndarray) -> np.ndarray:
-    """Inverse of (..., 2, 2) matrices in closed form (those of :func:`adaptive_moments` are clipped
-    positive definite)."""
-    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
-    det = a * d - b * c
-    out = np.empty(m.shape, dtype=np.result_type(m, float))
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
-    return out
-
-
 def _inv_sym(s: np.ndarray) -> np.ndarray:
-    """:func:`_inv2` of symmetric matrices given as :func:`_sym` rows (``-b / det`` is ``-(b / det)``
-    exactly)."""
+    """Inverse in closed form of symmetric 2x2 matrices given as :func:`_sym` rows (those of
+    :func:`adaptive_moments` are clipped positive definite; ``-b / det`` is ``-(b / det)`` exactly)."""
     out = s[::-1] / (s[0] * s[2] - s[1] * s[1])
     np.negative(out[1], out=out[1])
     return out
@@ -235,7 +221,7 @@ def adaptive_moments(
     return xy, _mat(c), s0
 
 
-#: Window exponents are clipped at this (:func:`_windowed`): beyond it a pixel's weight is a constant 1e-11.
+#: Window exponents are clipped at this (:func:`_windowed_sym`): beyond it a pixel's weight is a constant 1e-11.
 _MAX_WINDOW_Q = 50.0
 
 
@@ -267,7 +253,7 @@ def _window_boxes(xs, ys, xy, m) -> np.ndarray:
 
 
 def _windowed_cropped(dg, xs, ys, xy, m, inv_m):
-    """:func:`_windowed`'s ``(wc, s0, new xy)`` on the part of the stamps that the windows reach
+    """:func:`_windowed_sym`'s ``(wc, s0, new xy)`` on the part of the stamps that the windows reach
     (:func:`_window_boxes`), and the group of each star (True: the smaller windows).
 
     The pixels beyond the crop, weighted by exp(-25) ~ 1e-11, change the moments by less than that
@@ -296,16 +282,9 @@ def _windowed_cropped(dg, xs, ys, xy, m, inv_m):
     return wc, s0, new, small
 
 
-def _windowed(dg, xs, ys, xy, m):
-    """One windowed-moment step: window of covariance m (B, 2, 2) at xy; returns the weighted
-    stamps, the moments (B, 2, 2), the windowed sums and the new centroids (:func:`_windowed_sym`)."""
-    s = _sym(np.asarray(m, float))
-    wgt, wc, s0, new = _windowed_sym(dg, xs, ys, xy, s, _inv_sym(s))
-    return wgt, _mat(wc), s0, new
-
-
 def _windowed_sym(dg, xs, ys, xy, m, inv):
-    """:func:`_windowed` with the window ``m``, its inverse ``inv`` and the moments as :func:`_sym` rows."""
+    """One windowed-moment step: window ``m`` (:func:`_sym` rows, inverse ``inv``) at xy; returns the
+    weighted stamps, the moments (:func:`_sym` rows), the windowed sums and the new centroids."""
     dx = xs - xy[:, 0:1]
     dy = ys - xy[:, 1:2]
     # the exponent -q/2 from its (B, 1, W) and (B, H, 1) parts (the factor 1/2 is exact in binary), so
@@ -373,14 +352,10 @@ def _select(img, grid, cands, saturation_adu, half):
 
 def _brightest_near(img, xs, ys):
     """Brightest pixel of the 3x3 box around each (xs, ys) (all inside the frame)."""
-    off = _BOX_OFFSETS
+    off = BOX_OFFSETS  # row by row: argmax takes the first brightest
     vals = img[ys[:, None] + off[:, 0], xs[:, None] + off[:, 1]]  # (N, 9) in one gather
     best = np.argmax(np.nan_to_num(vals, nan=-np.inf), axis=1)
     return xs + off[best, 1], ys + off[best, 0]
-
-
-#: The 3x3 box's (dy, dx), row by row (:func:`_brightest_near` takes the first brightest).
-_BOX_OFFSETS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
 
 
 def _axes(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -396,16 +371,9 @@ def _from_axes(major: float, minor: float, theta: float) -> np.ndarray:
     return rot @ np.diag([major**2, minor**2]) @ rot.T
 
 
-def _agree(major, minor, theta, i) -> np.ndarray:
-    """Which moments agree with candidate ``i``'s (axes within CONSENSUS_TOL, direction when elongated)."""
-    dtheta = np.abs(np.angle(np.exp(2j * (theta - theta[i])))) / 2.0
-    round_i = major[i] / max(minor[i], 1e-6) < ELONGATED_RATIO
-    return (np.abs(major / major[i] - 1.0) < CONSENSUS_TOL) & (np.abs(minor / minor[i] - 1.0) < CONSENSUS_TOL) & (
-        round_i | (dtheta < MAX_ANGLE_OFF_RAD))
-
-
 def _agree_matrix(major, minor, theta) -> np.ndarray:
-    """``[_agree(major, minor, theta, i) for i in ...]`` as one (N, N) array (the same operations)."""
+    """Row i: which moments agree with candidate ``i``'s (axes within CONSENSUS_TOL, direction when
+    elongated), as one (N, N) array."""
     dtheta = np.abs(np.angle(np.exp(2j * (theta[None, :] - theta[:, None])))) / 2.0
     round_i = (major / np.maximum(minor, 1e-6) < ELONGATED_RATIO)[:, None]
     return ((np.abs(major[None, :] / major[:, None] - 1.0) < CONSENSUS_TOL)
@@ -424,9 +392,9 @@ def _consensus(cov: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     keep = np.zeros(len(cov), dtype=bool)
     if star.size < MIN_PSF_STARS:
         return None, keep
-    votes = _agree_matrix(major[star], minor[star], theta[star]).sum(axis=1)
-    best = int(np.argmax(votes))  # first of the most agreed: the brightest (candidates come brightest first)
-    keep[star[_agree(major[star], minor[star], theta[star], best)]] = True
+    agree = _agree_matrix(major[star], minor[star], theta[star])
+    best = int(np.argmax(agree.sum(axis=1)))  # first of the most agreed: the brightest (candidates come brightest first)
+    keep[star[agree[best]]] = True
     med = np.median(cov[keep], axis=0)
     ma, mb, _ = _axes(med[None])
     if ma[0] < ELONGATED_RATIO * mb[0]:  # round: the pixel-phase scatter of the axes averages out

@@ -61,6 +61,11 @@ def _clip_index(a, lo, hi):
     return np.minimum(np.maximum(a, lo), hi)
 
 
+#: The 3x3 box's (dy, dx), row by row (:func:`sharp_peaks` and the PSF's brightest-pixel search take
+#: the first brightest of them).
+BOX_OFFSETS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+
+
 #: A peak is sharper than the PSF when a neighbour level is below this fraction of the PSF's.
 PSF_SHORTFALL = 0.5
 #: ... and below it by more than this many noise sigmas of a neighbour-pair mean.
@@ -87,8 +92,8 @@ def stamps_at(image: np.ndarray, x0_px: np.ndarray, y0_px: np.ndarray, shape: tu
     if within.any():
         out[within] = sliding_window_view(image, (hh, ww))[y0[within], x0[within]]
     rest = ~within
-    rows = np.minimum(np.maximum(y0[rest, None] + np.arange(hh), 0), h - 1)
-    cols = np.minimum(np.maximum(x0[rest, None] + np.arange(ww), 0), w - 1)
+    rows = _clip_index(y0[rest, None] + np.arange(hh), 0, h - 1)
+    cols = _clip_index(x0[rest, None] + np.arange(ww), 0, w - 1)
     out[rest] = image[rows[:, :, None], cols[:, None, :]]
     return out
 
@@ -286,7 +291,7 @@ def sharp_peaks(
         Boolean array and the (int) brightest-pixel positions.
     """
     h, w = image.shape
-    offs = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+    offs = BOX_OFFSETS
     yy = _clip_index(y_px[:, None] + offs[None, :, 0], 0, h - 1)
     xx = _clip_index(x_px[:, None] + offs[None, :, 1], 0, w - 1)
     vals = image[yy, xx]
