@@ -103,9 +103,7 @@ def test_blocked_smoothing_and_fused_threshold_are_the_whole_image_ones(shape):
     smoothed = segment.smooth121(img, normalise=False)
     for threshold_sigma in (1.0, 3.0):
         expected = segment.label_regions(smoothed, mesh, threshold_sigma)
-        for keep in (True, False):
-            sm, above = segment.smooth_and_threshold(img, mesh, threshold_sigma, keep=keep)
-            assert (sm is None) == (not keep and shape[0] % 4 == 0 and shape[1] % 4 == 0)
-            regions = segment.label_regions(img, mesh, threshold_sigma, above=above)
-            assert [r.slices for r in regions] == [r.slices for r in expected]
-            assert all(np.array_equal(a.mask, b.mask) for a, b in zip(regions, expected))
+        above = segment.smooth_and_threshold(img, mesh, threshold_sigma)
+        regions = segment.label_regions(img, mesh, threshold_sigma, above=above)
+        assert [r.slices for r in regions] == [r.slices for r in expected]
+        assert all(np.array_equal(a.mask, b.mask) for a, b in zip(regions, expected))

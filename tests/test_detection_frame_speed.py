@@ -14,12 +14,36 @@ import pytest
 from dzc.detection import background, detect_stars, segment
 
 
+def _threshold_mask_reference(sm, mesh, thr_mesh, k16):
+    """``sm > threshold`` as segment._threshold_mask computed it on its own (frozen here): the block
+    thresholds at the blocks' centres, the outer rows and columns compared exactly."""
+    hb, wb = sm.shape
+    b = segment.THRESHOLD_BLOCK
+    if hb % b or wb % b or hb < 2 * b or wb < 2 * b:
+        thr = mesh.map_binned(thr_mesh)
+        segment._raise_border_threshold(thr, mesh, k16)
+        return np.greater(sm, thr)
+    thr_c = background.bilinear_map(thr_mesh, np.arange(hb // b) * b + 0.5 * (b - 1), mesh.centres_v,
+                                    np.arange(wb // b) * b + 0.5 * (b - 1), mesh.centres_u).astype(np.float32)
+    mask = np.greater(sm.reshape(hb // b, b, wb), np.repeat(thr_c, b, axis=1)[:, None, :]).reshape(hb, wb)
+    ends_y, ends_x = np.array([0, hb - 1]), np.array([0, wb - 1])
+    rows = background.bilinear_map(thr_mesh, ends_y, mesh.centres_v, np.arange(wb), mesh.centres_u)  # (2, wb)
+    cols = background.bilinear_map(thr_mesh, np.arange(hb), mesh.centres_v, ends_x, mesh.centres_u)  # (hb, 2)
+    extra_rows, extra_cols = segment._border_extras(mesh, hb, wb, k16)
+    mask[[0, -1], :] = sm[[0, -1], :] > rows + extra_rows
+    mask[1:-1, [0, -1]] = sm[1:-1][:, [0, -1]] > (cols + extra_cols)[1:-1]
+    return mask
+
+
 def _whole_image_above(binned, mesh, threshold_sigma):
-    """The flat indices of the fully smoothed image above the threshold (the reference)."""
+    """The flat indices of the fully smoothed image above the threshold (the reference), checking
+    segment._threshold_mask (through segment._BorderThresholds) against the frozen reference."""
     sm = segment.smooth121(binned, normalise=False)
     thr_mesh = 16.0 * (mesh.level_binned + threshold_sigma * segment.SMOOTH_NOISE_FACTOR * mesh.sigma_binned)
     k16 = 16.0 * threshold_sigma * segment.SMOOTH_NOISE_FACTOR
-    return np.flatnonzero(segment._threshold_mask(sm, mesh, thr_mesh, k16))
+    expected = _threshold_mask_reference(sm, mesh, thr_mesh, k16)
+    np.testing.assert_array_equal(segment._threshold_mask(sm, mesh, thr_mesh, k16), expected)
+    return np.flatnonzero(expected)
 
 
 def _sky(rng, shape, gradient=0.0, integer=False):
@@ -43,7 +67,7 @@ def test_threshold_from_the_vertical_pass_is_the_whole_image_one(shape, gradient
         binned = _sky(rng, shape, gradient, integer)
         mesh = background.estimate_background(binned, box_px=32)
         for threshold_sigma in (0.3, 1.5, 5.0):  # 0.3: most pixels near the threshold (the dense fallback)
-            sm, above = segment.smooth_and_threshold(binned, mesh, threshold_sigma, keep=False)
+            above = segment.smooth_and_threshold(binned, mesh, threshold_sigma)
             np.testing.assert_array_equal(above, _whole_image_above(binned, mesh, threshold_sigma))
             assert above.dtype == np.int64
     if gradient != -3.0 and min(shape) >= 64:  # the sparse path was taken (a steep sky: blocks smoothed whole)
@@ -62,13 +86,13 @@ def test_threshold_from_the_vertical_pass_with_odd_values():
     binned[130, 0] = np.inf
     with np.errstate(over="ignore", invalid="ignore"):  # the sums of the infinities, as in the reference
         for threshold_sigma in (1.0, 5.0):
-            _, above = segment.smooth_and_threshold(binned, mesh, threshold_sigma, keep=False)
+            above = segment.smooth_and_threshold(binned, mesh, threshold_sigma)
             np.testing.assert_array_equal(above, _whole_image_above(binned, mesh, threshold_sigma))
         # a mesh with an infinite threshold box: its rows are smoothed whole
         sigma = mesh.sigma_binned.copy()
         sigma[1, 2] = np.inf
         odd = background.BackgroundMesh(mesh.level_binned, sigma, mesh.centres_u, mesh.centres_v, mesh.shape_binned)
-        _, above = segment.smooth_and_threshold(binned, odd, 5.0, keep=False)
+        above = segment.smooth_and_threshold(binned, odd, 5.0)
         np.testing.assert_array_equal(above, _whole_image_above(binned, odd, 5.0))
 
 
@@ -194,6 +218,20 @@ def _regions_of(rng, image_shape):
                                  threshold_sigma=1.0, noise_factor=1.0)
 
 
+def _brightest_pixel_reference(image, reg):
+    """[(x, y)] of the region's brightest finite raw pixel (empty if none); one region at a time (the
+    reference of segment._brightest_pixels, frozen here)."""
+    height, width = image.shape
+    sl, sub_mask = reg.slices, reg.mask
+    y0, x0 = 2 * sl[0].start, 2 * sl[1].start
+    raw = image[y0 : min(2 * sl[0].stop, height), x0 : min(2 * sl[1].stop, width)]
+    up = np.repeat(np.repeat(sub_mask, 2, axis=0), 2, axis=1)[: raw.shape[0], : raw.shape[1]]
+    with np.errstate(invalid="ignore"):
+        vals = np.where(up & np.isfinite(raw), raw, -np.inf)
+    y, x = np.unravel_index(int(np.argmax(vals)), vals.shape)
+    return [(x + x0, y + y0)] if np.isfinite(vals[y, x]) else []
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.uint16, np.float64])
 def test_brightest_pixels_at_once_are_each_regions_own(dtype):
     rng = np.random.default_rng(14)
@@ -207,7 +245,7 @@ def test_brightest_pixels_at_once_are_each_regions_own(dtype):
         assert regions
         pairs = list(enumerate(regions))
         ours = segment._brightest_pixels(img, pairs)
-        expected = {i: p[0] for i, r in pairs for p in [segment._brightest_pixel(img, r)] if p}
+        expected = {i: p[0] for i, r in pairs for p in [_brightest_pixel_reference(img, r)] if p}
         assert ours == expected
     assert segment._brightest_pixels(img, []) == {}
 
@@ -276,9 +314,9 @@ def test_threshold_of_a_frame_with_nothing_near_it():
     binned = rng.normal(1000.0, 1.0, (256, 256)).astype(np.float32)
     mesh = background.estimate_background(binned, box_px=32)
     for threshold_sigma in (50.0, 5.0):
-        _, above = segment.smooth_and_threshold(binned, mesh, threshold_sigma, keep=False)
+        above = segment.smooth_and_threshold(binned, mesh, threshold_sigma)
         np.testing.assert_array_equal(above, _whole_image_above(binned, mesh, threshold_sigma))
-    assert segment.smooth_and_threshold(binned, mesh, 50.0, keep=False)[1].size == 0
+    assert segment.smooth_and_threshold(binned, mesh, 50.0).size == 0
 
 
 def _crowded_frame(rng, shape, integer):

@@ -97,10 +97,7 @@ def interpolation_matrix(coord: np.ndarray, centres: np.ndarray) -> np.ndarray:
 def _interpolation_weights(coord: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The two non-zero weights of each row of :func:`interpolation_matrix`: ``1 - f`` at ``i0``
     and ``f`` at ``i0 + 1`` (for a single centre: ``i0 = 0``, ``f = 0``, and ``i0 + 1`` is clipped)."""
-    return _weights_of(np.asarray(coord, dtype=float), np.asarray(centres, dtype=float))
-
-
-def _weights_of(coord: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    coord, centres = np.asarray(coord, dtype=float), np.asarray(centres, dtype=float)
     n = len(centres)
     if n == 1:
         return np.zeros(coord.size, dtype=int), np.zeros(coord.size)

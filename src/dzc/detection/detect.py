@@ -205,7 +205,7 @@ def detect_stars(
         raise DetectionError(f"background estimate failed: {exc}") from exc
     mesh = _floor_noise(mesh, spread)
     diag = dict(background_adu=mesh.level_adu, noise_adu=mesh.noise_adu, image_shape=img.shape)
-    _, above = smooth_and_threshold(binned, mesh, threshold_sigma, keep=False)
+    above = smooth_and_threshold(binned, mesh, threshold_sigma)
     grid, psf, cands = _segment(img, (binned, above), mesh, threshold_sigma, float(saturation_adu), psf_sigma_px,
                                 deblend)
     del binned

@@ -49,7 +49,7 @@ _SMALL_AREA = 9
 _SMOOTH_BLOCK_ROWS = 64
 
 
-def smooth121(a: np.ndarray, normalise: bool = True, work=None, on_block=None) -> np.ndarray:
+def smooth121(a: np.ndarray, normalise: bool = True, work=None) -> np.ndarray:
     """3x3 binomial smoothing ([1,2,1] along each axis), edges replicated.
 
     Done as two pair sums per axis ([1,1] * [1,1] = [1,2,1]), by blocks of rows: the pair sums of
@@ -57,8 +57,7 @@ def smooth121(a: np.ndarray, normalise: bool = True, work=None, on_block=None) -
     sums as a pass over the whole image would give.  With ``normalise=False`` the result is 16 times
     the normalised one (saves a pass over large images).  ``work``: a callable ``(name, shape) ->
     float32 array`` giving the result array to fill, such as :func:`.scratch.scratch`; default: a
-    new array.  ``on_block(r0, r1, rows)``, if given, is called with each block of rows of the
-    unnormalised result as soon as it is done (while it is in the cache).
+    new array.
     """
     a = np.asarray(a, dtype=np.float32)
     h, w = a.shape
@@ -71,8 +70,6 @@ def smooth121(a: np.ndarray, normalise: bool = True, work=None, on_block=None) -
     for r0 in range(0, h, n):
         r1 = min(r0 + n, h)
         _smooth_block(a, r0, r1, t_buf[: r1 - r0 + 1], u_buf[: r1 - r0], v[r0:r1])
-        if on_block is not None:
-            on_block(r0, r1, v[r0:r1])
     if normalise:
         v *= np.float32(1.0 / 16.0)
     return v
@@ -264,32 +261,24 @@ def label_regions(
     return regions
 
 
-def smooth_and_threshold(binned: np.ndarray, mesh: BackgroundMesh, threshold_sigma: float, work=None,
-                         keep: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
-    """:func:`smooth121` of the binned image (``normalise=False``) and the sorted flat indices of its
-    pixels above the threshold of :func:`label_regions` (its ``above``), the comparison made block by
-    block as the smoothing produces them (the same comparisons as :func:`_threshold_mask`).
+def smooth_and_threshold(binned: np.ndarray, mesh: BackgroundMesh, threshold_sigma: float) -> np.ndarray:
+    """The sorted flat indices of the pixels of :func:`smooth121` of the binned image
+    (``normalise=False``) above the threshold of :func:`label_regions` (its ``above``).
 
-    ``keep=False``: the smoothed image is not made (None is returned for it): a frame's regions need
-    only the indices, and the 16 MB of a 4096 x 4096 frame's smoothed image are written and read
-    again for nothing; the vertical pass and the horizontal pair sums are made by blocks of rows, the
-    last sums only beside the pixels that could pass (:func:`_above_by_blocks`: the same indices).
+    The smoothed image is not made where the image is made of whole threshold blocks: a frame's
+    regions need only the indices, and the 16 MB of a 4096 x 4096 frame's smoothed image would be
+    written and read again for nothing; the vertical pass and the horizontal pair sums are made by
+    blocks of rows, the last sums only beside the pixels that could pass (:func:`_above_by_blocks`:
+    the same indices as :func:`_threshold_mask` of the smoothed image).
     """
     binned = np.asarray(binned, dtype=np.float32)
     hb, wb = binned.shape
     b = THRESHOLD_BLOCK
     thr_mesh = 16.0 * (mesh.level_binned + threshold_sigma * SMOOTH_NOISE_FACTOR * mesh.sigma_binned)
     k16 = 16.0 * threshold_sigma * SMOOTH_NOISE_FACTOR
-    if hb % b or wb % b or hb < 2 * b or wb < 2 * b or _SMOOTH_BLOCK_ROWS % b:
-        sm = smooth121(binned, normalise=False, work=work)
-        return sm, np.flatnonzero(_threshold_mask(sm, mesh, thr_mesh, k16))
-    thr = _BorderThresholds.of(mesh, thr_mesh, k16, hb, wb)
-    parts: list[np.ndarray] = []
-    if keep:
-        sm = smooth121(binned, normalise=False, work=work,
-                       on_block=lambda r0, r1, rows: parts.append(thr.above(r0, r1, rows)))
-        return sm, np.concatenate(parts)
-    return None, _above_by_blocks(binned, thr)
+    if hb % b or wb % b or hb < 2 * b or wb < 2 * b:
+        return np.flatnonzero(_threshold_mask(smooth121(binned, normalise=False), mesh, thr_mesh, k16))
+    return _above_by_blocks(binned, _BorderThresholds.of(mesh, thr_mesh, k16, hb, wb))
 
 
 @dataclass(frozen=True)
@@ -314,13 +303,15 @@ class _BorderThresholds:
         extra_rows, extra_cols = _border_extras(mesh, hb, wb, k16)
         return cls(block, rows + extra_rows, cols + extra_cols)
 
-    def above(self, r0: int, r1: int, sm_rows: np.ndarray, block32: np.ndarray | None = None) -> np.ndarray:
+    def above(self, r0: int, r1: int, sm_rows: np.ndarray, block32: np.ndarray) -> np.ndarray:
         """Flat indices of the pixels of rows ``r0:r1`` (``sm_rows``, ``r0`` and ``r1`` multiples of the
-        block) above their threshold (``block32``: the float32 block thresholds of these rows, if made)."""
+        block) above their threshold (``block32``: the float32 block thresholds of these rows)."""
+        return np.flatnonzero(self.mask(r0, r1, sm_rows, block32)) + r0 * sm_rows.shape[1]
+
+    def mask(self, r0: int, r1: int, sm_rows: np.ndarray, block32: np.ndarray) -> np.ndarray:
+        """The boolean mask (r1 - r0, wb) of :meth:`above`."""
         b = THRESHOLD_BLOCK
         hb, wb = self.cols.shape[0], sm_rows.shape[1]
-        if block32 is None:
-            block32 = self.block.slab(r0 // b, r1 // b).astype(np.float32)
         rep = np.repeat(block32, b, axis=1)[:, None, :]
         mask = np.greater(sm_rows.reshape((r1 - r0) // b, b, wb), rep).reshape(r1 - r0, wb)
         lo, hi = max(r0, 1), min(r1, hb - 1)  # the outer columns of the inner rows, then the outer rows
@@ -329,7 +320,7 @@ class _BorderThresholds:
             mask[0] = sm_rows[0] > self.rows[0]
         if r1 == hb:
             mask[-1] = sm_rows[-1] > self.rows[1]
-        return np.flatnonzero(mask) + r0 * wb
+        return mask
 
     def block_map(self, hb: int, wb: int) -> np.ndarray:
         """The float32 thresholds of every block, (hb / b, wb / b), made by slabs of rows into a reused
@@ -454,7 +445,8 @@ def _threshold_mask(sm: np.ndarray, mesh: BackgroundMesh, thr_mesh: np.ndarray, 
     The mesh boxes are ~64 binned px, so inside blocks of ``THRESHOLD_BLOCK``
     binned px the threshold is taken at the block centre (a full-resolution
     map costs more than the comparison); the outer rows and columns, whose
-    threshold is raised (:func:`_raise_border_threshold`), are compared exactly.
+    threshold is raised (:func:`_raise_border_threshold`), are compared exactly
+    (:class:`_BorderThresholds`).
     """
     hb, wb = sm.shape
     b = THRESHOLD_BLOCK
@@ -462,17 +454,8 @@ def _threshold_mask(sm: np.ndarray, mesh: BackgroundMesh, thr_mesh: np.ndarray, 
         thr = mesh.map_binned(thr_mesh)
         _raise_border_threshold(thr, mesh, k16)
         return np.greater(sm, thr)
-    thr_c = bilinear_map(thr_mesh, np.arange(hb // b) * b + 0.5 * (b - 1), mesh.centres_v,
-                         np.arange(wb // b) * b + 0.5 * (b - 1), mesh.centres_u).astype(np.float32)
-    # each block's threshold repeated along its row of blocks: the comparison runs over whole rows
-    mask = np.greater(sm.reshape(hb // b, b, wb), np.repeat(thr_c, b, axis=1)[:, None, :]).reshape(hb, wb)
-    ends_y, ends_x = np.array([0, hb - 1]), np.array([0, wb - 1])
-    rows = bilinear_map(thr_mesh, ends_y, mesh.centres_v, np.arange(wb), mesh.centres_u)  # (2, wb)
-    cols = bilinear_map(thr_mesh, np.arange(hb), mesh.centres_v, ends_x, mesh.centres_u)  # (hb, 2)
-    extra_rows, extra_cols = _border_extras(mesh, hb, wb, k16)
-    mask[[0, -1], :] = sm[[0, -1], :] > rows + extra_rows
-    mask[1:-1, [0, -1]] = sm[1:-1][:, [0, -1]] > (cols + extra_cols)[1:-1]
-    return mask
+    thr_b = _BorderThresholds.of(mesh, thr_mesh, k16, hb, wb)
+    return thr_b.mask(0, hb, sm, thr_b.block.slab(0, hb // b).astype(np.float32))
 
 
 def _border_extras(mesh: BackgroundMesh, h: int, w: int, k16: float) -> tuple[np.ndarray, np.ndarray]:
@@ -753,8 +736,8 @@ def _region_kind(reg: Region, search: PeakSearch) -> str:
 
 
 def _brightest_pixels(image: np.ndarray, regions: list[tuple[int, Region]]) -> dict[int, tuple[int, int]]:
-    """``{index: (x, y)}`` of :func:`_brightest_pixel` for the (index, region) pairs, all at once (a
-    frame's few hundred regions cost ~20 numpy calls, not ~20 each): the first (in raster order) of
+    """``{index: (x, y)}`` of each region's brightest finite raw pixel, for the (index, region) pairs all
+    at once (a frame's few hundred regions cost ~20 numpy calls, not ~20 each): the first (in raster order) of
     the highest finite raw pixels under each region's mask; regions without one are left out.  The
     indices are distinct."""
     if not regions:
@@ -789,20 +772,6 @@ def _brightest_pixels(image: np.ndarray, regions: list[tuple[int, Region]]) -> d
                                 starts)
     found = np.isfinite(best)
     return {int(i): (int(f % width), int(f // width)) for i, f in zip(ids[k[starts]][found], first[found])}
-
-
-def _brightest_pixel(image: np.ndarray, reg: Region) -> list[tuple[int, int]]:
-    """[(x, y)] of the region's brightest finite raw pixel (empty if none); one region at a time, the
-    reference of :func:`_brightest_pixels` (tests)."""
-    height, width = image.shape
-    sl, sub_mask = reg.slices, reg.mask
-    y0, x0 = 2 * sl[0].start, 2 * sl[1].start
-    raw = image[y0 : min(2 * sl[0].stop, height), x0 : min(2 * sl[1].stop, width)]
-    up = np.repeat(np.repeat(sub_mask, 2, axis=0), 2, axis=1)[: raw.shape[0], : raw.shape[1]]
-    with np.errstate(invalid="ignore"):
-        vals = np.where(up & np.isfinite(raw), raw, -np.inf)
-    y, x = np.unravel_index(int(np.argmax(vals)), vals.shape)
-    return [(x + x0, y + y0)] if np.isfinite(vals[y, x]) else []
 
 
 def _region_peaks(image, reg: Region, grid, threshold_sigma: float, search: PeakSearch) -> list[tuple[int, int]]:
@@ -950,14 +919,13 @@ def _stacked_own(regions: list[Region], st: _StampStack) -> np.ndarray:
 
 
 def _smooth_stack(a: np.ndarray) -> np.ndarray:
-    """:func:`smooth121` of the canvas ``a`` away from its outer rows and columns (left 0 there): the same
-    float32 sums, ``(a[k - 1] + a[k]) + (a[k] + a[k + 1])`` along each axis, in one pass over a canvas of
-    a few thousand pixels (not by blocks of rows)."""
-    t = a[:-1] + a[1:]
-    v = t[:-1] + t[1:]
-    u = v[:, :-1] + v[:, 1:]
-    out = np.zeros(a.shape, dtype=np.float32)
-    np.add(u[:, :-1], u[:, 1:], out=out[1:-1, 1:-1])
+    """:func:`smooth121` of the canvas ``a`` (float32, normalised) in one pass (:func:`_smooth_block`
+    over all its rows: a canvas of a few thousand pixels, not by blocks of rows).  Away from the
+    outer rows and columns these are the float32 sums of each stamp's own smoothing (the frame of
+    repeated edges around each stamp); the outer ones (edges replicated) are never read."""
+    h, w = a.shape
+    out = np.empty((h, w), dtype=np.float32)
+    _smooth_block(a, 0, h, np.empty((h + 1, w), dtype=np.float32), np.empty((h, w + 1), dtype=np.float32), out)
     out *= np.float32(1.0 / 16.0)
     return out
 
@@ -1026,8 +994,7 @@ def _stacked_peaks(image, regions: list[Region], grid, threshold_sigma: float,
     kept = [[yx] for yx in zip(p0[0].tolist(), p0[1].tolist())]
     y0s, y1s, x0s, x1s, row0s = st.y0.tolist(), st.y1.tolist(), st.x0.tolist(), st.x1.tolist(), st.row0.tolist()
     if search.max_peaks_per_region > 1:
-        noise = [SMOOTH_NOISE_FACTOR * grid.sigma_point(0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
-                 for y0, y1, x0, x1 in zip(y0s, y1s, x0s, x1s)]
+        noise = (SMOOTH_NOISE_FACTOR * grid.sigma_at(0.5 * (st.x0 + st.x1 - 1), 0.5 * (st.y0 + st.y1 - 1))).tolist()
         maxima = _stacked_maxima(masked, st, [threshold_sigma * n for n in noise], p0, search.min_separation_px)
         for k, mk in maxima.items():
             r0 = row0s[k]
