@@ -59,27 +59,34 @@ def test_identification_from_images_matches_true_star_lists(rendered):
 
 @pytest.mark.parametrize("threads", ["1", "0"], ids=["threads", "forked-processes"])
 def test_frames_detected_in_parallel_equal_the_serial_loop(rendered, monkeypatch, threads):
-    """Frames read and detected on several threads or forked processes (each into its reused frame
-    buffer) give what one worker and a direct ``detect_stars`` on a fresh read give, bit for bit and
-    in order."""
+    """Frames read and detected on several threads, or on forked processes and this one (each into
+    its reused frame buffer) give what one worker and a direct ``detect_stars`` on a fresh read give,
+    bit for bit and in order."""
     from dzc.detection import detect_stars
     from dzc.io.fits import read_fits_image
-    from dzc.io.load import THREADS_ENV, WORKERS_ENV, _detection_pool
+    from dzc.io.load import THREADS_ENV, WORKERS_ENV, ImageReading
 
     monkeypatch.setenv(THREADS_ENV, threads)
     # a thread an earlier test left running would turn the fork off; this test is about the results
     monkeypatch.setattr("dzc.io.load.threading.active_count", lambda: 1)
-    pool = _detection_pool(2)
-    kind = type(pool).__name__
-    pool.shutdown()
-    assert kind == ("ThreadPoolExecutor" if threads == "1" else "ProcessPoolExecutor")
     _sim, manifest = rendered
-    runs = {}
+    from dzc.io.manifest import load_manifest
+
+    m = load_manifest(manifest)
+    monkeypatch.setenv(WORKERS_ENV, "3")
+    reading = ImageReading(m)
+    kinds = (reading._threads is not None, reading._forked is not None)
+    reading.close()
+    assert kinds == ((True, False) if threads == "1" else (False, True))
+    runs, notes = {}, {}
     for workers in ("1", "3"):
         monkeypatch.setenv(WORKERS_ENV, workers)
-        cycle, _m, stats = load_cycle(manifest)
+        notes[workers] = []
+        cycle, _m, stats = load_cycle(manifest, progress=notes[workers].append)
         assert stats["detect_workers"] == int(workers)
         runs[workers] = cycle.frames
+    # every frame's note once (in the order they were done)
+    assert sorted(notes["3"]) == sorted(notes["1"]) == sorted(f"frame {f.position}" for f in _m.frames)
     for one, many in zip(runs["1"], runs["3"], strict=True):
         assert (one.position, one.failure, one.time_utc) == (many.position, many.failure, many.time_utc)
         np.testing.assert_array_equal(one.xy_px, many.xy_px, strict=True)

@@ -227,14 +227,22 @@ def solve(manifest: "str | os.PathLike | Mapping | Manifest", *, mode: str = "co
     dzc.SolveError
         An internal failure of dzc (not the input's fault).
     """
-    from .io.load import load_cycle
+    from .io.load import load_cycle, start_reading
 
     if mode not in ("common", "independent"):
         raise ValueError(f"mode must be 'common' or 'independent', got {mode!r}")
     t0 = time.perf_counter()
     loaded = _manifest(manifest, base_dir)
-    cycle, loaded, io_stats = load_cycle(loaded, progress=progress)
-    cat = _catalog(catalog, cycle.catalog)
+    # the images are read on worker processes meanwhile: the catalog and the identification's modules
+    # (scipy's ~0.3 s import) load while they work, then this process reads the images left
+    reading = start_reading(loaded)
+    try:
+        cat = _catalog(catalog, loaded.catalog)
+        from . import cycle as _cycle, positioning as _positioning  # noqa: F401
+    except BaseException:
+        reading.close()
+        raise
+    cycle, loaded, io_stats = load_cycle(loaded, progress=progress, reading=reading)
     if cat.name != cycle.catalog:
         cycle = replace(cycle, catalog=cat.name)
     extra = {"load_ms": (time.perf_counter() - t0) * 1000}

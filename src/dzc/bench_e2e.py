@@ -19,7 +19,10 @@ the reading workers (forked processes), and their wall time together), identific
 outputs (the cycle's files, then its report). The floor for the images: reading their bytes (page cache) and one numpy pass over the
 pixels; and sep's ``Background`` + ``extract`` on the same frames where sep is installed.  Where a frame's
 time goes: the CPU time per frame of the FITS reader (and of its header parse) and of each stage of the
-detector, in this process on one thread.
+detector, in this process on one thread.  And the schedule of a real ``dzc solve`` of the FITS cycle, where
+those stages overlap: when the image workers are forked (after numpy, the manifest and the detector), when
+the solving process, having imported the identification (scipy) and loaded the catalog meanwhile, joins
+them, when the last frame is read and when the solve ends.
 """
 
 from __future__ import annotations
@@ -152,6 +155,56 @@ def stages(manifest_path: str) -> dict:
         out["outputs: files + full report (matplotlib loaded)"] = (time.perf_counter() - t0) * 1000
     out["n_identified"] = int(doc["stats"].get("n_identified_stars", 0))
     return out
+
+
+#: the moments of ``dzc solve``'s schedule of a FITS cycle (:func:`schedule`), in their order
+SCHEDULE = ("workers forked (numpy, manifest, detector loaded)", "this process joins the reading (scipy, "
+            "identification, catalog loaded)", "all frames read", "end (identified, positioned, printed)")
+
+
+def schedule(manifest_path: str) -> dict:
+    """``dzc solve MANIFEST --quiet`` in this (new) process: the moments (ms since its start) at which the
+    image workers are forked, this process joins the reading, all frames are read, and the solve ends;
+    and the images this process read itself."""
+    import contextlib
+    import io
+    import time
+
+    t0 = time.perf_counter()
+    import dzc.io.workers as workers
+    from dzc.cli import main
+
+    marks: dict = {}
+    init, outcomes = workers.ForkedReading.__init__, workers.ForkedReading.outcomes
+
+    def timed_init(self, work, n, n_workers):
+        marks[SCHEDULE[0]] = (time.perf_counter() - t0) * 1000
+        init(self, work, n, n_workers)
+
+    def timed_outcomes(self, on_done=None):
+        marks[SCHEDULE[1]] = (time.perf_counter() - t0) * 1000
+        try:
+            out = outcomes(self, on_done)
+        finally:
+            marks[SCHEDULE[2]] = (time.perf_counter() - t0) * 1000
+        # the workers claim from the front: what is left at the back when they are done was read here
+        marks["images read by this process"] = self._n - int(self._claims.front_taken())
+        return out
+
+    workers.ForkedReading.__init__, workers.ForkedReading.outcomes = timed_init, timed_outcomes
+    with contextlib.redirect_stdout(io.StringIO()):
+        main(["solve", manifest_path, "--quiet"])
+    marks[SCHEDULE[3]] = (time.perf_counter() - t0) * 1000
+    return marks
+
+
+def _schedule_runs(manifest: Path, n: int) -> list[dict]:
+    code = f"import json; from dzc.bench_e2e import schedule; print(json.dumps(schedule({str(manifest)!r})))"
+    runs = []
+    for _ in range(n):
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=_ENV)
+        runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    return runs
 
 
 def _stage_runs(manifest: Path, n: int) -> list[dict]:
@@ -351,6 +404,11 @@ def _images_part(n: int) -> None:
         _print_stages(runs)
         walls = [_wall_s([sys.executable, "-c", _DZC, "solve", str(manifest), "--quiet"]) * 1000 for _ in range(n)]
         print(f"    {'dzc solve wall (new process)':40s} {_fmt_ms(walls)}")
+        sched = _schedule_runs(manifest, n)
+        if all(SCHEDULE[0] in r for r in sched):  # forked workers (not on every platform)
+            print("    dzc solve's schedule, ms since its start (the stages above overlap in it):")
+            for key in (*SCHEDULE, "images read by this process"):
+                print(f"      {key:72s} {_fmt_ms([r[key] for r in sched])}")
         print("    floor, the same frames in this process:")
         for key, samples in _floor(frames, max(3, n)).items():
             print(f"      {key:44s} {_fmt_ms(samples)}")

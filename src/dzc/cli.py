@@ -468,16 +468,23 @@ def _write_cycle_output(args, out: Path, cycle, result, doc: dict, manifest, sta
 
 
 def _solve_cycles(args, paths: list[Path], state: _OutputState) -> int:
-    from . import api, cycle, positioning  # noqa: F401  (imported before the freeze below)
+    from . import api  # noqa: F401  (imported before the freeze below)
     from .io import load  # noqa: F401
     from .progress import Progress
 
     # numpy's, scipy's and dzc's module objects are never garbage: a full collection during the
-    # solve would walk them all (~15-30 ms per run); they go back to the collector afterwards
+    # solve would walk them all (~15-30 ms per run); they go back to the collector afterwards.  One
+    # cycle's own garbage is small: its solve runs without the collector, which would otherwise walk
+    # the identification's modules as they are imported while the images are read (~20-40 ms)
     gc.freeze()
+    collecting = gc.isenabled()
+    if len(paths) == 1:
+        gc.disable()
     try:
         return _solve_cycles_frozen(args, paths, state, Progress)
     finally:
+        if collecting:
+            gc.enable()
         gc.unfreeze()
 
 

@@ -28,8 +28,12 @@ from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from scipy.spatial import cKDTree
+
+if TYPE_CHECKING:  # scipy.spatial (~0.3 s to import) loads with the first catalog, not with the manifest's check
+    from scipy.spatial import cKDTree
 
 CATALOG_NAMES = ("hip2", "gaia-dr3")
 
@@ -58,7 +62,6 @@ from ..errors import CatalogError  # noqa: E402  (defined with the other errors;
 #: ``flags`` bits of ``STAR_DTYPE``.
 NO_PM = 1  # proper motion unknown (stored as 0): the position stays at the catalog epoch
 NO_PARALLAX = 2  # parallax unknown (stored as 0)
-from .tree import cached_tree  # noqa: E402
 
 
 def cache_dir() -> Path:
@@ -329,6 +332,8 @@ def load_catalog(name: str = "hip2") -> Catalog:
     source = _source_path(name)
     if not source.exists():
         raise CatalogError(f"{source}: catalog file of {name!r} is missing")
+    from .tree import cached_tree
+
     stars, stem = _load_cached(name, source)
     # the tree a build gives, from its cache: building it is most of a new process's catalog load
     tree = cached_tree(cache_dir(), stem,

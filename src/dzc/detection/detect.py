@@ -15,11 +15,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .background import BackgroundMesh, bin2x2, bin2x2_checked, estimate_background
 from .fitted import CandidateFits
 from .measure import FitContext, measure_candidates, psf_sigma_from_fits, split_blends
+from .neighbours import any_within, pairs_within
 from .psf import MIN_PSF_STARS, PsfModel, measure_psf
 from .result import BLENDED, EDGE, SATURATED, DetectionError, Detections
 from .scratch import scratch
@@ -367,10 +367,9 @@ def _screen_artefacts(img: np.ndarray, grid, cands: Candidates, psf: PsfModel) -
     x_new[sel[under]], y_new[sel[under]] = xu[under], yu[under]
     if under.any() and (~pre_sharp).any():
         # a rescued peak next to another candidate is that candidate's light
-        near, _ = cKDTree(np.column_stack([cands.x_px, cands.y_px])[~pre_sharp]).query(
-            np.column_stack([xu[under], yu[under]]), distance_upper_bound=_RESCUE_NEIGHBOUR_PX
-        )
-        keep[sel[under][np.isfinite(near)]] = False
+        near = any_within(np.column_stack([cands.x_px, cands.y_px])[~pre_sharp], np.column_stack([xu[under], yu[under]]),
+                          _RESCUE_NEIGHBOUR_PX)
+        keep[sel[under][near]] = False
     # peaks lying on another candidate's artefact pixels are part of that artefact
     on_art = art[cands.y_px, cands.x_px] & ~pre_sharp
     n_rejected += int(on_art.sum())
@@ -390,7 +389,7 @@ def _assemble(out: CandidateFits, idx: np.ndarray, shape: tuple[int, int], count
     at_edge = (xy[:, 0] - margin < -0.5) | (xy[:, 0] + margin > w - 0.5) | (xy[:, 1] - margin < -0.5) | (xy[:, 1] + margin > h - 0.5)
     flags |= np.where(at_edge | out.masked_core[idx], EDGE, 0)
     if len(idx) > 1:
-        pairs = cKDTree(xy).query_pairs(_BLEND_RADIUS_SIGMA * float(np.median(sig)), output_type="ndarray")
+        pairs = pairs_within(xy, _BLEND_RADIUS_SIGMA * float(np.median(sig)))
         blended = np.zeros(len(idx), dtype=bool)
         blended[pairs.ravel()] = True
         flags |= np.where(blended, BLENDED, 0)
@@ -452,7 +451,7 @@ def _dedupe(x: np.ndarray, y: np.ndarray, idx: np.ndarray, min_dist_px: float) -
     """Drop fainter duplicates (``idx`` sorted brightest first) closer than ``min_dist_px``."""
     if idx.size < 2:
         return idx
-    pairs = cKDTree(np.column_stack([x, y])).query_pairs(min_dist_px, output_type="ndarray")
+    pairs = pairs_within(np.column_stack([x, y]), min_dist_px)
     if pairs.size == 0:
         return idx
     drop = np.zeros(idx.size, dtype=bool)

@@ -21,14 +21,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
-from scipy.special import erf
 
 from .background import FullResolutionGrid
 from .centroid import NPAR_STAR, fit_gaussians
 from .fitted import CandidateFits, SplitPairs
+from .neighbours import pairs_within
 from .segment import Candidates, connected_labels
 from .shapes import saturated_core, saturated_core_shape, stamps_at, windowed_moments
+from .special import erf
 
 __all__ = ["DEFAULT_SIGMA_PX", "FitContext", "measure_candidates", "psf_sigma_from_fits", "split_blends"]
 
@@ -104,7 +104,7 @@ def _groups(cands: Candidates, radius_px: float) -> np.ndarray:
     same = cands.region[order][1:] == cands.region[order][:-1]
     rows = [np.arange(n), order[1:][same]]
     cols = [np.arange(n), order[:-1][same]]
-    pairs = cKDTree(np.column_stack([cands.x_px, cands.y_px])).query_pairs(radius_px, output_type="ndarray")
+    pairs = pairs_within(np.column_stack([cands.x_px, cands.y_px]), radius_px)
     if pairs.size:
         rows.append(pairs[:, 0])
         cols.append(pairs[:, 1])

@@ -89,7 +89,7 @@ class PsfModel:
     @classmethod
     def circular(cls, sigma_px: float) -> "PsfModel":
         """A circular Gaussian of ``sigma_px`` (neighbour ratios of a centred pixel-integrated one)."""
-        from scipy.special import erf
+        from .special import erf
 
         var = sigma_px**2 + 1.0 / 12.0
         c = lambda a, b: 0.5 * (erf(b / (np.sqrt(2) * sigma_px)) - erf(a / (np.sqrt(2) * sigma_px)))  # noqa: E731

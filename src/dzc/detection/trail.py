@@ -26,7 +26,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import erf
+
+from .special import erf
 
 __all__ = ["TrailModel", "fit_trails", "trail_model_for"]
 

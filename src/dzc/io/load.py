@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
-import functools
 import os
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..cycle import CycleInput, FrameInput
 from .errors import InputError
 from .manifest import FrameEntry, Manifest, load_manifest
 from .starlist import read_star_csv
+
+if TYPE_CHECKING:  # dzc.cycle (and scipy under it) loads after the images' workers have started
+    from ..cycle import CycleInput, FrameInput
 
 
 #: Environment variable: the number of threads that read and detect the images of a cycle (default: the cores).
@@ -55,33 +57,60 @@ def _can_fork() -> bool:
             and threading.active_count() == 1 and os.environ.get(THREADS_ENV, "") != "1")
 
 
-def _detection_pool(n_workers: int):
-    """The pool that reads and detects a cycle's images: forked processes where possible, else threads.
+def _thread_pool(n_workers: int):
+    """Threads that read and detect a cycle's images where no process can be forked.
 
     Threads share the GIL, which the detector's per-region Python work holds: on 2 cores 16 frames of
     4096 x 4096 took 1.23-1.33 s on two threads vs 1.46-1.51 s serial, 0.75-0.80 s on two forked
-    processes. A forked worker starts in milliseconds with everything already imported; only each
-    frame's star list (and header) comes back.
+    processes (:class:`ImageReading`).
     """
-    if _can_fork():
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        from ..detection import detect_stars  # noqa: F401  (imported once here, not in every worker)
-        from .fits import read_fits_image  # noqa: F401
-
-        return ProcessPoolExecutor(max_workers=n_workers, mp_context=multiprocessing.get_context("fork"))
     from concurrent.futures import ThreadPoolExecutor
 
     return ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="dzc-detect")
 
 
-def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, float, Any]:
-    """Detect the stars of a FITS frame; a frame that cannot be read or has no stars is a failed frame.
+@dataclass(frozen=True)
+class DetectedImage:
+    """One image read and detected: plain arrays and strings, what a worker process sends back.
 
-    Returns the frame, the milliseconds of reading and detection, and the image's header (None when
-    the file could not be read).  The pixels go into this thread's reused frame buffer; nothing
-    returned refers to them.
+    ``time_utc``: the manifest's time, else the header's DATE-OBS ("" when the file could not be
+    read); ``failure``: why the frame has no stars (None when it has); ``ms``: the milliseconds of
+    reading and detection; ``header``: the image's header (None when it could not be read).
+    """
+
+    time_utc: str
+    xy_px: np.ndarray
+    flux: np.ndarray
+    xy_err_px: np.ndarray | None
+    failure: str | None
+    ms: float
+    header: Any
+
+    def frame(self, entry: FrameEntry) -> "FrameInput":
+        """The frame of the cycle (:class:`dzc.cycle.FrameInput`) at ``entry``."""
+        from ..cycle import FrameInput
+
+        if self.failure is not None:
+            return FrameInput(entry.position, self.time_utc, entry.rotation_deg, np.empty((0, 2)), np.empty(0),
+                              entry.tilt_arcsec, failure=self.failure)
+        return FrameInput(entry.position, self.time_utc, entry.rotation_deg, self.xy_px, self.flux,
+                          entry.tilt_arcsec, xy_err_px=self.xy_err_px)
+
+
+def _failed(time_utc: str, failure: str, t0: float, header) -> DetectedImage:
+    return DetectedImage(time_utc, np.empty((0, 2)), np.empty(0), None, failure, (time.perf_counter() - t0) * 1000,
+                         header)
+
+
+def detect_image(entry: FrameEntry, manifest: Manifest) -> DetectedImage:
+    """Read a FITS frame and detect its stars; a frame that cannot be read or has no stars is a failed
+    frame.  The pixels go into this thread's reused frame buffer; nothing returned refers to them.
+
+    Raises
+    ------
+    InputError
+        A corrupt header, no time (neither the manifest's nor DATE-OBS), or an image whose size is
+        not the camera's.
     """
     from ..detection import DetectionError, detect_stars
     from .fits import FitsError, FitsHeaderError, read_fits_image
@@ -94,8 +123,7 @@ def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, flo
     except FitsHeaderError as exc:  # a corrupt header is bad input (exit 2), not a cloudy frame
         raise InputError(exc.path, exc.problem) from None
     except FitsError as exc:
-        return FrameInput(entry.position, entry.time_utc or "", entry.rotation_deg, np.empty((0, 2)), np.empty(0),
-                          entry.tilt_arcsec, failure=str(exc)), (time.perf_counter() - t0) * 1000, None
+        return _failed(entry.time_utc or "", str(exc), t0, None)
     time_utc = entry.time_utc or img.time_utc
     if time_utc is None:
         raise InputError(manifest.path, f"no time_utc and no DATE-OBS in {entry.image_path}",
@@ -106,17 +134,99 @@ def _image_frame(entry: FrameEntry, manifest: Manifest) -> tuple[FrameInput, flo
     try:
         det = detect_stars(img.data, **manifest.detection.detect_kwargs())
     except DetectionError as exc:
-        return FrameInput(entry.position, time_utc, entry.rotation_deg, np.empty((0, 2)), np.empty(0),
-                          entry.tilt_arcsec, failure=f"{entry.image_path}: {exc}"), (time.perf_counter() - t0) * 1000, \
-            img.header
+        return _failed(time_utc, f"{entry.image_path}: {exc}", t0, img.header)
     ms = (time.perf_counter() - t0) * 1000
     rel = det.reliable() if hasattr(det, "reliable") else det
     xy, flux = np.asarray(rel.xy_px, float), np.asarray(rel.flux, float)
     if len(xy) == 0:
-        return FrameInput(entry.position, time_utc, entry.rotation_deg, xy.reshape(0, 2), flux, entry.tilt_arcsec,
-                          failure=f"{entry.image_path}: no stars detected"), ms, img.header
-    return FrameInput(entry.position, time_utc, entry.rotation_deg, xy, flux, entry.tilt_arcsec,
-                      xy_err_px=np.asarray(rel.xy_err_px, float)), ms, img.header
+        return DetectedImage(time_utc, xy.reshape(0, 2), flux, None, f"{entry.image_path}: no stars detected", ms,
+                             img.header)
+    return DetectedImage(time_utc, xy, flux, np.asarray(rel.xy_err_px, float), None, ms, img.header)
+
+
+class ImageReading:
+    """The images of a manifest being read and detected, started at once and collected by :meth:`outcomes`.
+
+    Where worker processes can be forked, ``detect_workers - 1`` of them start on the images from
+    the first on while this process goes on with other work (``dzc solve`` imports the identification
+    and loads the catalog meanwhile: ~0.3 s of a cycle's ~1 s); :meth:`outcomes` then reads the
+    images no worker has begun, from the last one back, in this process (:mod:`dzc.io.workers`).
+    Elsewhere (threads, one worker) the images are read when :meth:`outcomes` is called.  Either way
+    the results are those of the serial loop, in order.
+
+    Parameters
+    ----------
+    manifest : dzc.io.manifest.Manifest
+    """
+
+    def __init__(self, manifest: Manifest):
+        self.manifest = manifest
+        self.images = [e for e in manifest.frames if e.image_path is not None]
+        self.n_workers = detect_workers(len(self.images))
+        self._t0 = time.perf_counter()
+        self._forked = self._threads = None
+        if self.n_workers > 1 and _can_fork():
+            from ..detection import detect_stars  # noqa: F401  (imported before the fork, not in every worker)
+            from .fits import read_fits_image  # noqa: F401
+            from .workers import ForkedReading
+
+            # this process is one of the workers, once it has done its other work
+            self._forked = ForkedReading(self._read, len(self.images), self.n_workers - 1)
+        elif self.n_workers > 1:
+            self._threads = _thread_pool(self.n_workers)
+
+    def _read(self, i: int) -> DetectedImage:
+        return detect_image(self.images[i], self.manifest)
+
+    def results(self, progress=None) -> list[DetectedImage]:
+        """Every image's :class:`DetectedImage`, in the manifest's order; ``progress`` is called with a
+        note as each is done.  Raises the first error in that order."""
+        return [f.result() for f in self.outcomes(progress)]
+
+    def outcomes(self, progress=None) -> list:
+        """Every image's outcome, in the manifest's order: done futures whose ``result()`` gives its
+        :class:`DetectedImage` or raises its error; the workers are stopped after."""
+        from concurrent.futures import wait
+
+        from .workers import run_here
+
+        def done(i: int) -> None:
+            if progress is not None:
+                progress(f"frame {self.images[i].position}")
+
+        try:
+            if self._forked is not None:
+                return self._forked.outcomes(done)
+            if self._threads is not None:
+                futures = [self._threads.submit(self._read, i) for i in range(len(self.images))]
+            else:
+                futures = [run_here(self._read, i) for i in range(len(self.images))]
+            for i, fut in enumerate(futures):
+                wait([fut])
+                if fut.exception() is None:
+                    done(i)
+            return futures
+        finally:
+            self.close()
+
+    @property
+    def wall_ms(self) -> float:
+        """Milliseconds since the reading started."""
+        return (time.perf_counter() - self._t0) * 1000
+
+    def close(self) -> None:
+        """Stop the workers (images not begun are not read); idempotent."""
+        if self._forked is not None:
+            self._forked.close()
+        if self._threads is not None:
+            self._threads.shutdown(wait=True, cancel_futures=True)
+            self._threads = None
+
+
+def start_reading(manifest: Manifest) -> ImageReading:
+    """Start reading and detecting the images of ``manifest`` (see :class:`ImageReading`): the work
+    the caller does before :func:`load_cycle` overlaps with it."""
+    return ImageReading(manifest)
 
 
 def _exposure_s(entry: FrameEntry, header=None) -> float | None:
@@ -163,7 +273,8 @@ def frame_times(cycle: CycleInput, manifest: Manifest, headers: dict | None = No
     return out
 
 
-def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[CycleInput, Manifest, dict]:
+def load_cycle(path_or_manifest: str | Path | Manifest, progress=None,
+               reading: ImageReading | None = None) -> tuple["CycleInput", Manifest, dict]:
     """Read a manifest and its frames: star lists read, the stars of images detected.
 
     Parameters
@@ -172,6 +283,9 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[
         A manifest file (JSON or TOML) or one already loaded.
     progress : callable, optional
         Called with a note after each frame is read.
+    reading : ImageReading, optional
+        The images' reading, already started (:func:`start_reading`) for this manifest (loaded);
+        by default it starts here.
 
     Returns
     -------
@@ -179,8 +293,9 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[
         The measurements (a frame that could not be read or has no stars carries its ``failure``).
     manifest : dzc.io.manifest.Manifest
     io_stats : dict
-        ``detect_ms`` (reading and detection, summed over the images), ``frames_ms`` (the wall time of
-        reading all frames, the images on ``detect_workers`` processes or threads), ``n_images``, ``frame_times``
+        ``detect_ms`` (reading and detection, summed over the images), ``frames_ms`` (the wall time from the
+        start of the images' reading to all frames read, the images on ``detect_workers`` processes or
+        threads, this process one of them where they are forked), ``n_images``, ``frame_times``
         (per position: ``mid_utc``, ``start_utc``, ``exposure_s`` where known).
 
     Raises
@@ -188,35 +303,34 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None) -> tuple[
     InputError
         For a malformed manifest or star list (one line, naming file and field).
     """
+    from ..cycle import CycleInput, FrameInput
+
     manifest = path_or_manifest if isinstance(path_or_manifest, Manifest) else load_manifest(path_or_manifest)
-    t0 = time.perf_counter()
-    images = [e for e in manifest.frames if e.image_path is not None]
-    n_workers = detect_workers(len(images))
+    if reading is None:
+        reading = ImageReading(manifest)
+    elif reading.manifest is not manifest:
+        reading.close()
+        raise ValueError("load_cycle: reading was started for another manifest")
     frames, headers = [], {}
     detect_ms = 0.0
-    # images only: a star list's cycle does without the pool's import
-    pool = _detection_pool(n_workers) if n_workers > 1 else None
-    # the frames are read and detected concurrently, each on its own; the results are those of the
-    # serial loop, in order
-    detected = (pool.map if pool is not None else map)(functools.partial(_image_frame, manifest=manifest), images)
     try:
+        detected = iter(reading.outcomes(progress))
         for entry in manifest.frames:
             if entry.stars_path is not None:
                 xy, flux = read_star_csv(entry.stars_path)
                 frames.append(FrameInput(entry.position, entry.time_utc, entry.rotation_deg, xy, flux, entry.tilt_arcsec))
+                if progress is not None:
+                    progress(f"frame {entry.position}")
             else:
-                frame, ms, headers[entry.position] = next(detected)
-                detect_ms += ms
-                frames.append(frame)
-            if progress is not None:
-                progress(f"frame {entry.position}")
+                det = next(detected).result()  # the first error in the manifest's order is raised
+                detect_ms += det.ms
+                headers[entry.position] = det.header
+                frames.append(det.frame(entry))
     finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
-    images_ms = (time.perf_counter() - t0) * 1000
+        reading.close()
     cycle = CycleInput(manifest.site, manifest.camera, tuple(frames), manifest.catalog, manifest.anchors,
                        manifest.mag_limit, tilt_mode=manifest.tilt_mode,
                        inclinometer_sigma_arcsec=manifest.inclinometer_sigma_arcsec, parity=manifest.parity,
                        quality=manifest.quality)
-    return cycle, manifest, {"detect_ms": detect_ms, "frames_ms": images_ms, "detect_workers": n_workers,
-                             "n_images": len(images), "frame_times": frame_times(cycle, manifest, headers)}
+    return cycle, manifest, {"detect_ms": detect_ms, "frames_ms": reading.wall_ms, "detect_workers": reading.n_workers,
+                             "n_images": len(reading.images), "frame_times": frame_times(cycle, manifest, headers)}
