@@ -40,9 +40,9 @@ def _assert_same_bits(x):
     expected = scipy.special.erf(x)
     n_small = special._ALL_BRANCHES_MAX
     with np.errstate(**_FP_RAISE):
-        results = [np.concatenate([special.erf(x[i : i + n_small]) for i in range(0, x.size, n_small)] or [np.zeros(0)])]
+        results = [np.concatenate([special.numpy_erf(x[i : i + n_small]) for i in range(0, x.size, n_small)] or [np.zeros(0)])]
         if x.size > n_small:
-            results.append(special.erf(x))
+            results.append(special.numpy_erf(x))
     for got in results:
         assert got.dtype == np.float64 and got.shape == x.shape
         nan = np.isnan(expected)
@@ -87,7 +87,7 @@ def test_random_values_at_every_scale():
 
 def test_float32_input_is_computed_in_float64():
     x32 = np.random.default_rng(3).normal(0.0, 3.0, 20_000).astype(np.float32)
-    got = special.erf(x32)
+    got = special.numpy_erf(x32)
     assert got.dtype == np.float64
     np.testing.assert_array_equal(_bits(got), _bits(scipy.special.erf(x32.astype(np.float64))))
     # scipy's float32 loop rounds the double result: the same float32 values
@@ -96,42 +96,42 @@ def test_float32_input_is_computed_in_float64():
 
 def test_special_values():
     x = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, -np.nan, 5e-324, -5e-324, 1.0, -1.0, 1e300, -1e300])
-    got = special.erf(x)
+    got = special.numpy_erf(x)
     np.testing.assert_array_equal(np.signbit(got[:2]), [False, True])  # the sign of zero kept
     np.testing.assert_array_equal(got[2:4], [1.0, -1.0])
     assert np.isnan(got[4:6]).all()
     _assert_same_bits(x)
     for v in x:  # the scalar path: the same
-        assert _bits(special.erf(v)) == _bits(scipy.special.erf(v)) or np.isnan(v)
-        assert np.isnan(special.erf(v)) == np.isnan(v)
+        assert _bits(special.numpy_erf(v)) == _bits(scipy.special.erf(v)) or np.isnan(v)
+        assert np.isnan(special.numpy_erf(v)) == np.isnan(v)
 
 
 def test_scalars_and_zero_d_arrays_give_numpy_scalars():
     for v in (0.3, -0.7, 1.0, 1.2345, -2.5, 5.95, 7.9, 9.0, 30.0, 1e-310, 3, np.float64(0.1), np.float32(1.5), np.array(2.0)):
-        got = special.erf(v)
+        got = special.numpy_erf(v)
         assert type(got) is np.float64
         assert _bits(got) == _bits(scipy.special.erf(np.float64(v)))
     xs = np.random.default_rng(8).normal(0.0, 2.5, 2000)
-    np.testing.assert_array_equal(_bits([special.erf(float(v)) for v in xs]), _bits(scipy.special.erf(xs)))
+    np.testing.assert_array_equal(_bits([special.numpy_erf(float(v)) for v in xs]), _bits(scipy.special.erf(xs)))
 
 
 @pytest.mark.parametrize("shape", [(0,), (3, 0), (1,), (2, 3), (2, 5, 1, 32), (4, 3, 2, 700)])
 def test_shapes_and_strides(shape):
     rng = np.random.default_rng(len(shape))
     x = rng.normal(0.0, 2.0, shape)
-    got = special.erf(x)
+    got = special.numpy_erf(x)
     assert got.shape == shape and got.dtype == np.float64
     np.testing.assert_array_equal(_bits(got), _bits(scipy.special.erf(x)))
     if x.ndim >= 2:  # non-contiguous views
         for view in (x.T, x[..., ::2], x[::-1]):
-            np.testing.assert_array_equal(_bits(special.erf(view)), _bits(scipy.special.erf(view)))
+            np.testing.assert_array_equal(_bits(special.numpy_erf(view)), _bits(scipy.special.erf(view)))
 
 
 def test_the_input_is_left_alone():
     x = np.random.default_rng(1).normal(0.0, 3.0, 5000)
     for part in (x, x[:100]):
         keep = part.copy()
-        special.erf(part)
+        special.numpy_erf(part)
         np.testing.assert_array_equal(part, keep)
 
 
@@ -195,7 +195,7 @@ def test_detector_finds_the_same_stars_with_either_erf(monkeypatch, frames, name
     a host whose numpy ``exp`` is not the C library's (a unit in the last place of exp, seldom of
     erf, carried through the iterative fits), and is still 1e-7 of the 0.01 px centroid accuracy."""
     image, caller = frames[name]
-    ours, calls_ours = _detect(monkeypatch, image, special.erf)
+    ours, calls_ours = _detect(monkeypatch, image, special.numpy_erf)
     monkeypatch.undo()
     theirs, calls_theirs = _detect(monkeypatch, image, scipy.special.erf)
     assert calls_ours == calls_theirs
@@ -204,3 +204,18 @@ def test_detector_finds_the_same_stars_with_either_erf(monkeypatch, frames, name
     np.testing.assert_array_equal(ours.flags, theirs.flags)
     np.testing.assert_allclose(ours.xy_px, theirs.xy_px, rtol=0, atol=1e-9)
     np.testing.assert_allclose(ours.flux, theirs.flux, rtol=1e-9, atol=0)
+
+
+def test_erf_takes_scipys_ufunc_only_where_scipy_special_is_loaded(monkeypatch):
+    """``erf`` never imports scipy; with ``scipy.special`` loaded it is scipy's (the same values)."""
+    import sys
+
+    x = np.linspace(-7.0, 7.0, 301)
+    calls = []
+    monkeypatch.setattr(special, "numpy_erf", lambda v: calls.append(1) or scipy.special.erf(v))
+    np.testing.assert_array_equal(special.erf(x), scipy.special.erf(x))
+    assert calls == []  # scipy.special is loaded in this process: its ufunc
+    monkeypatch.delitem(sys.modules, "scipy.special")
+    special.erf(x)
+    assert calls == [1]
+    assert "scipy.special" not in sys.modules  # not imported by erf

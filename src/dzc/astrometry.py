@@ -298,8 +298,10 @@ def _without_diurnal_aberration(astrom, instant: Instant, site: Site, xp: float,
     return out
 
 
-def propagate(stars: np.ndarray, epoch_jyear: float, to_jyear: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Space motion of catalog rows (``catalog.STAR_DTYPE``) from ``epoch_jyear`` to ``to_jyear``.
+def propagate(stars: np.ndarray, epoch_jyear: float, to_jyear: "float | np.ndarray") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Space motion of catalog rows (``catalog.STAR_DTYPE``) from ``epoch_jyear`` to ``to_jyear``
+    (one epoch, or one per row: ERFA works element by element, so the rows of several frames move
+    in one call with the numbers of one call per frame).
 
     Returns ICRS ``ra_rad``, ``dec_rad`` at the new epoch and the parallax (arcsec).
     """

@@ -198,17 +198,9 @@ def schedule(manifest_path: str) -> dict:
     return marks
 
 
-def _schedule_runs(manifest: Path, n: int) -> list[dict]:
-    code = f"import json; from dzc.bench_e2e import schedule; print(json.dumps(schedule({str(manifest)!r})))"
-    runs = []
-    for _ in range(n):
-        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=_ENV)
-        runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
-    return runs
-
-
-def _stage_runs(manifest: Path, n: int) -> list[dict]:
-    code = f"import json; from dzc.bench_e2e import stages; print(json.dumps(stages({str(manifest)!r})))"
+def _stage_runs(manifest: Path, n: int, what: str = "stages") -> list[dict]:
+    """``n`` runs of this module's ``what`` (:func:`stages` or :func:`schedule`), each in a new process."""
+    code = f"import json; from dzc.bench_e2e import {what}; print(json.dumps({what}({str(manifest)!r})))"
     runs = []
     for _ in range(n):
         res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=_ENV)
@@ -404,7 +396,7 @@ def _images_part(n: int) -> None:
         _print_stages(runs)
         walls = [_wall_s([sys.executable, "-c", _DZC, "solve", str(manifest), "--quiet"]) * 1000 for _ in range(n)]
         print(f"    {'dzc solve wall (new process)':40s} {_fmt_ms(walls)}")
-        sched = _schedule_runs(manifest, n)
+        sched = _stage_runs(manifest, n, "schedule")
         if all(SCHEDULE[0] in r for r in sched):  # forked workers (not on every platform)
             print("    dzc solve's schedule, ms since its start (the stages above overlap in it):")
             for key in (*SCHEDULE, "images read by this process"):

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .scratch import scratch
+from .stats import median, unique
 
 __all__ = ["BackgroundMesh", "BilinearRows", "FullResolutionGrid", "bilinear_map", "bin2x2", "bin2x2_checked", "estimate_background",
            "interpolation_matrix"]
@@ -179,7 +180,7 @@ def _bilinear_geometry(coord_v, centres_v, coord_u, centres_u, shape: tuple[int,
     iy1, ix1 = np.minimum(iy + 1, shape[0] - 1), np.minimum(ix + 1, shape[1] - 1)
     used = None
     if ix.size < shape[1]:  # a few columns (the frame's outer ones): only the mesh columns they use
-        used = np.unique(np.concatenate([ix, ix1]))
+        used = unique(np.concatenate([ix, ix1]))
         ix, ix1 = np.searchsorted(used, ix), np.searchsorted(used, ix1)
     got = (iy, iy1, (1.0 - fy)[:, None], fy[:, None], used, _Columns.of(ix), _Columns.of(ix1), 1.0 - fx, fx)
     for a in got:
@@ -272,12 +273,12 @@ class BackgroundMesh:
     @property
     def level_adu(self) -> float:
         """Median per-pixel background over the mesh, ADU."""
-        return float(np.median(self.level_binned) * 0.25)
+        return float(median(self.level_binned) * 0.25)
 
     @property
     def noise_adu(self) -> float:
         """Median per-pixel noise over the mesh, ADU rms."""
-        return float(np.median(self.sigma_binned) * 0.5)
+        return float(median(self.sigma_binned) * 0.5)
 
 
 #: :func:`_full_resolution_weights` of the frame sizes seen last.
@@ -483,7 +484,7 @@ def _median_window(p: np.ndarray, size: int) -> np.ndarray:
     shifted = [q[dy : dy + h, dx : dx + w] for dy in range(size) for dx in range(size)]
     if size == 3:
         return _median9(shifted)
-    return np.median(np.stack(shifted), axis=0)
+    return median(np.stack(shifted), axis=0)
 
 
 #: The exchanges of a median-of-9 network (Paeth; Devillard's ``opt_med9``): element 4 ends as the median.

@@ -26,6 +26,7 @@ from .scratch import scratch
 from .segment import (Candidates, PeakSearch, find_candidates, label_regions, smooth121, smooth_and_threshold,
                       trail_regions)
 from .shapes import SaturatedCores, ShapeLimits, artefact_mask, classify_shapes, light_beside_artefacts, sharp_peaks
+from .stats import median
 from .windowed import in_saturated_wings, measure_windowed, shape_tests_windowed
 
 __all__ = ["detect_stars"]
@@ -273,7 +274,7 @@ def _as_frame(image) -> tuple[np.ndarray, np.ndarray, float]:
         finite = np.isfinite(img)
         if not finite.any():
             raise DetectionError("image is all NaN (or infinite)")
-        fill = np.float32(np.median(img[finite][:: max(1, int(finite.sum()) // 100000)]))
+        fill = np.float32(median(img[finite][:: max(1, int(finite.sum()) // 100000)]))
         binned = bin2x2(np.where(finite, img, fill))
         del finite
     probe = binned[::CONSTANT_PROBE_STEP, ::CONSTANT_PROBE_STEP]
@@ -389,7 +390,7 @@ def _assemble(out: CandidateFits, idx: np.ndarray, shape: tuple[int, int], count
     at_edge = (xy[:, 0] - margin < -0.5) | (xy[:, 0] + margin > w - 0.5) | (xy[:, 1] - margin < -0.5) | (xy[:, 1] + margin > h - 0.5)
     flags |= np.where(at_edge | out.masked_core[idx], EDGE, 0)
     if len(idx) > 1:
-        pairs = pairs_within(xy, _BLEND_RADIUS_SIGMA * float(np.median(sig)))
+        pairs = pairs_within(xy, _BLEND_RADIUS_SIGMA * float(median(sig)))
         blended = np.zeros(len(idx), dtype=bool)
         blended[pairs.ravel()] = True
         flags |= np.where(blended, BLENDED, 0)

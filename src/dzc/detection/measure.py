@@ -29,6 +29,7 @@ from .neighbours import pairs_within
 from .segment import Candidates, connected_labels
 from .shapes import saturated_core, saturated_core_shape, stamps_at, windowed_moments
 from .special import erf
+from .stats import median, nanmedian
 
 __all__ = ["DEFAULT_SIGMA_PX", "FitContext", "measure_candidates", "psf_sigma_from_fits", "split_blends"]
 
@@ -120,7 +121,7 @@ def psf_sigma_from_fits(res: CandidateFits, min_count: int = 1) -> float | None:
     good = res.ok & ~res.saturated & (res.snr > _PSF_FIT_MIN_SNR) & (res.sigma > lo) & (res.sigma < hi)
     if good.sum() < max(min_count, 1):
         return None
-    return float(np.median(res.sigma[good]))
+    return float(median(res.sigma[good]))
 
 
 def measure_candidates(
@@ -285,7 +286,7 @@ def _cut_stamps(ctx: FitContext, seeds: _Seeds, shape: tuple[int, int, int], sta
         bkg_med=np.zeros(nb), mem=mem,
     )
     for b in np.flatnonzero(seeds.sat_peak[mem].any(axis=1)):  # read only for saturated cores (_store_saturated_cores)
-        bt.bkg_med[b] = float(np.median(bk[b, : y1[b] - y0[b], : x1[b] - x0[b]]))
+        bt.bkg_med[b] = float(median(bk[b, : y1[b] - y0[b], : x1[b] - x0[b]]))
     _initial_guesses(ctx, seeds, bt, (box, bk, d, good))
     return bt
 
@@ -503,7 +504,7 @@ def split_blends(
     keys = ("index", "x", "y", "flux", "snr", "ex", "ey", "sigma")
     if candidates.size == 0:
         return SplitPairs(**{key: np.asarray([]) for key in keys})
-    half = max(_MIN_HALF_PX, int(np.ceil(_HALF_SIGMAS * np.nanmedian(res.sigma[candidates])))) + _SPLIT_HALF_EXTRA_PX
+    half = max(_MIN_HALF_PX, int(np.ceil(_HALF_SIGMAS * nanmedian(res.sigma[candidates])))) + _SPLIT_HALF_EXTRA_PX
     data, weight, origin, noise = _split_stamps(ctx, res, candidates, half)
     xy1 = np.stack([res.x[candidates], res.y[candidates]], axis=-1)[:, None, :]
     f1 = res.flux[candidates][:, None]

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .shapes import BOX_OFFSETS, pair_neighbour_level, ring_sum, stamps_at
+from .stats import median, nanpercentile
 
 __all__ = ["DEFAULT_SIGMA_PX", "PsfModel", "adaptive_moments", "measure_psf"]
 
@@ -395,12 +396,12 @@ def _consensus(cov: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     agree = _agree_matrix(major[star], minor[star], theta[star])
     best = int(np.argmax(agree.sum(axis=1)))  # first of the most agreed: the brightest (candidates come brightest first)
     keep[star[agree[best]]] = True
-    med = np.median(cov[keep], axis=0)
+    med = median(cov[keep], axis=0)
     ma, mb, _ = _axes(med[None])
     if ma[0] < ELONGATED_RATIO * mb[0]:  # round: the pixel-phase scatter of the axes averages out
         return med, keep
-    a, b = float(np.median(major[keep])), float(np.median(minor[keep]))
-    t = 0.5 * float(np.arctan2(np.median(np.sin(2 * theta[keep])), np.median(np.cos(2 * theta[keep]))))
+    a, b = float(median(major[keep])), float(median(minor[keep]))
+    t = 0.5 * float(np.arctan2(median(np.sin(2 * theta[keep])), median(np.cos(2 * theta[keep]))))
     return _from_axes(a, b, t), keep
 
 
@@ -447,7 +448,7 @@ def measure_psf(img, grid, cands, saturation_adu: float, hint_sigma_px: float | 
         minor_px=float(np.sqrt(max(ev[0], _MIN_EIG_PX2))),
         theta_rad=float(np.arctan2(vec[1, 1], vec[0, 1])),
         n_stars=int(keep.sum()),
-        orth_ratio=float(np.nanpercentile(orth / peak, RATIO_PERCENTILE)),
-        diag_ratio=float(np.nanpercentile(diag / peak, RATIO_PERCENTILE)),
-        ring_ratio=float(np.nanpercentile(ring / peak, RATIO_PERCENTILE)),
+        orth_ratio=float(nanpercentile(orth / peak, RATIO_PERCENTILE)),
+        diag_ratio=float(nanpercentile(diag / peak, RATIO_PERCENTILE)),
+        ring_ratio=float(nanpercentile(ring / peak, RATIO_PERCENTILE)),
     )

@@ -30,6 +30,7 @@ import numpy as np
 
 from .background import BackgroundMesh, BilinearRows, FullResolutionGrid, bilinear_map
 from .scratch import scratch
+from .stats import unique
 
 __all__ = ["SMOOTH_NOISE_FACTOR", "Candidates", "PeakSearch", "Region", "find_candidates", "label_regions", "smooth121", "trail_filter",
            "trail_noise_factor", "trail_regions"]
@@ -157,7 +158,7 @@ def _trail_offsets(psf) -> np.ndarray:
     n = max(int(round(length_c)) + 1, 1)
     t = (np.arange(n) - 0.5 * (n - 1)) * (length_c / max(n - 1, 1))
     off = np.rint(np.column_stack([t * np.cos(psf.theta_rad), t * np.sin(psf.theta_rad)])).astype(int)
-    return np.unique(off, axis=0)
+    return unique(off, axis=0)
 
 
 def trail_filter(coarse: np.ndarray, psf) -> np.ndarray:

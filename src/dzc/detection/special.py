@@ -27,9 +27,11 @@ from __future__ import annotations
 import functools
 import math
 
+import sys
+
 import numpy as np
 
-__all__ = ["erf"]
+__all__ = ["erf", "numpy_erf"]
 
 #: Cephes ndtr.h: erf(x) = x T(x^2) / U(x^2) for |x| <= 1 (U monic, its leading 1 not stored).
 _T = (9.60497373987051638749e0, 9.00260197203842689217e1, 2.23200534594684319226e3, 7.00332514112805075473e3,
@@ -142,7 +144,17 @@ def _erf_float(x: float) -> float:
 
 
 def erf(x) -> np.ndarray:
-    """Error function, the values of ``scipy.special.erf`` on float64 (module docstring).
+    """:func:`numpy_erf`, or scipy's ufunc where this process has imported ``scipy.special`` already
+    (the solving process, once its identification is loaded: ~10x faster on the fits' arrays of
+    64-256 values); the same values, the same parameters (module docstring)."""
+    loaded = sys.modules.get("scipy.special")
+    if loaded is not None:
+        return loaded.erf(x, dtype=np.float64)
+    return numpy_erf(x)
+
+
+def numpy_erf(x) -> np.ndarray:
+    """Error function, the values of ``scipy.special.erf`` on float64 (module docstring), in numpy.
 
     Parameters
     ----------

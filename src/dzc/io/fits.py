@@ -6,11 +6,10 @@ pixel (1, 1) (``NAXIS1`` counts x) is our (0, 0); WCS keywords in the header
 (CRPIX etc.) stay 1-based and must be converted where they are used, once
 (subtract 1).
 
-Data are read memory-mapped with the raw values and scaled here
-(``value = BZERO + BSCALE * raw``, integer ``BLANK`` -> NaN), so only the
-selected image (or cube plane) is read and converted, once, to float32; with ``keep_integers``
-unsigned 16-bit, signed 16-bit and 8-bit frames without scaling or BLANK stay integers (native
-byte order, exact values, half the memory of float32).
+Data are read with the raw values and scaled here (``value = BZERO + BSCALE * raw``, integer
+``BLANK`` -> NaN), so only the selected image (or cube plane) is read and converted, once, to
+float32; with ``keep_integers`` unsigned 16-bit, signed 16-bit and 8-bit frames without scaling or
+BLANK stay integers (native byte order, exact values, half the memory of float32).
 
 Time: ``time_utc`` is ISO 8601 UTC at mid-exposure (``YYYY-MM-DDThh:mm:ss.ssssss``).
 Priority: ``DATE-MID`` (ISO), then ``MJD-MID``, then ``DATE-OBS`` (or
@@ -27,9 +26,11 @@ forms are astropy.time's.
 Plain files (the primary HDU or the first image extension, BITPIX 8/16/32/64/-32/-64, no
 compression, no groups, every card a standard ``KEYWORD = value``, COMMENT or HISTORY card) are read
 here without astropy (its import costs ~0.25 s, once per process): the 2880-byte header blocks are
-parsed as astropy parses them and the pixels memory-mapped with numpy.  Anything else (compressed
-images, other HDUs, HIERARCH or CONTINUE cards, a repeated keyword, a card astropy would have to
-repair or reject, a truncated file) goes to ``astropy.io.fits``, which gives the values or the error.
+parsed as astropy parses them; unsigned 16-bit pixels are read by blocks of 1 MiB into a small scratch
+buffer, each block converted into its place in the frame while it is in the CPU cache (one pass over
+memory), other layouts memory-mapped with numpy.  Anything else (compressed images, other HDUs, HIERARCH or CONTINUE cards, a repeated keyword, a card
+astropy would have to repair or reject, a truncated file) goes to ``astropy.io.fits``, which gives the
+values or the error.
 
 Errors: every problem is a :class:`FitsError` naming the file, on one line.
 A corrupt header card (astropy's ``VerifyError``, raised lazily when a value
@@ -200,8 +201,12 @@ def read_fits_image(path: str | os.PathLike, hdu: int | str | None = None, plane
     plain = _plain_image(name, hdu)
     if plain is not None:
         header, raw = plain
-        data = _convert(_plane(raw, plane, name), header, out, keep_integers)
-        del raw  # the memory map closes with its last reference
+        try:
+            data = _convert(_plane(raw, plane, name), header, out, keep_integers)
+        finally:
+            if isinstance(raw, _FilePixels):
+                raw.file.close()
+            del raw  # a memory map closes with its last reference
         _check_not_empty(data, name)
         time_utc, note = frame_time_utc(header)
         return FitsFrame(data=data, header=header, time_utc=time_utc, time_note=note)
@@ -392,18 +397,102 @@ def _complete(found: tuple[FitsHeader, int, int, tuple[int, ...]] | None, name: 
     return found if size >= offset + abs(bitpix) // 8 * int(np.prod(axes, dtype=np.int64)) else None
 
 
-def _plain_image(name: str, hdu: int | str | None) -> tuple[FitsHeader, np.ndarray] | None:
-    """The header and the memory-mapped raw pixels (``[..., y, x]``, FITS byte order) of a plain file;
-    None where astropy must read it (a truncated file among them: astropy words the error)."""
+def _plain_image(name: str, hdu: int | str | None) -> tuple[FitsHeader, np.ndarray | _FilePixels] | None:
+    """The header and the raw pixels (``[..., y, x]``, FITS byte order) of a plain file: unsigned 16-bit
+    ones to be read by blocks (:class:`_FilePixels`, the file open, nothing read yet), the others
+    memory-mapped; None where astropy must read it (a truncated file among them: astropy words the error)."""
     found = _complete(_plain_header(name, hdu), name)
     if found is None:
         return None
     header, offset, bitpix, axes = found
+    dtype, shape = np.dtype(_DTYPES[bitpix]), tuple(reversed(axes))
     try:
-        raw = np.memmap(name, dtype=np.dtype(_DTYPES[bitpix]), mode="r", offset=offset, shape=tuple(reversed(axes)))
+        if _unsigned16_layout(header, bitpix):
+            file = open(name, "rb", buffering=0)  # read_fits_image closes it
+            return header, _FilePixels(file, name, offset, dtype, shape)
+        return header, np.asarray(np.memmap(name, dtype=dtype, mode="r", offset=offset, shape=shape))
     except (OSError, ValueError):
         return None
-    return header, np.asarray(raw)
+
+
+def _unsigned16_layout(header: FitsHeader, bitpix: int) -> bool:
+    """Whether the pixels are unsigned 16-bit (BITPIX 16, BZERO 32768, BSCALE 1), read by blocks.
+
+    Only there is reading by blocks a win (its sign flip is done in place in the cached block); the
+    copies and casts of other layouts take as long or longer than from a memory map, once the file's
+    pages are mapped by 2 MiB folios or runs of them (a file written in large writes): measured
+    20-45 % longer for int16, uint8, float32 and float64 frames of 16-64 MB.
+    """
+    try:
+        return bitpix == 16 and float(header.get("BSCALE", 1.0)) == 1.0 and float(header.get("BZERO", 0.0)) == 32768.0
+    except (TypeError, ValueError):
+        return False
+
+
+#: Bytes of a plain file's pixels read per block (:meth:`_FilePixels.blocks`): a block is converted into
+#: its place in the frame while it is still in the CPU cache, so a frame costs one pass over memory (the
+#: page cache read, the frame written) and no page faults (a memory map of a file cached in small pages
+#: costs ~500 per 32 MB frame).  Measured on 4096 x 4096 uint16 frames, 128 KiB - 4 MiB: 1 MiB and more
+#: the fastest (fewer system calls), 20-25 % less than the xor from a memory map, one or two processes.
+_READ_BLOCK_BYTES = 1 << 20
+
+
+class _FilePixels:
+    """The raw pixels of a plain file (FITS byte order, ``[..., y, x]``), read block by block as they are
+    converted.
+
+    ``dtype``, ``shape``, ``ndim`` and ``[i]`` (plane ``i``, not read either) are those of the array a memory
+    map of the pixels would be; ``file`` is the open file (unbuffered), ``offset`` the pixels' first byte.
+    """
+
+    def __init__(self, file, name: str, offset: int, dtype: np.dtype, shape: tuple[int, ...]):
+        self.file, self.name, self.offset, self.dtype, self.shape = file, name, offset, dtype, shape
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def __getitem__(self, index: int) -> _FilePixels:
+        plane_bytes = self.dtype.itemsize * int(np.prod(self.shape[1:], dtype=np.int64))
+        return _FilePixels(self.file, self.name, self.offset + int(index) * plane_bytes, self.dtype, self.shape[1:])
+
+    def blocks(self, data: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(raw block, its place in ``data``) pairs, in order, covering the pixels: 1-D arrays, the raw
+        block a scratch array reused from block to block (the consumer may overwrite it); ``data`` is
+        C-contiguous, of ``shape``."""
+        flat = data.reshape(-1)
+        step = max(1, _READ_BLOCK_BYTES // self.dtype.itemsize)
+        scratch = np.empty(min(step, flat.size), dtype=self.dtype)
+        self.file.seek(self.offset)
+        for start in range(0, flat.size, step):
+            block = scratch[: min(step, flat.size - start)]
+            self._fill(block)
+            yield block, flat[start : start + block.size]
+
+    def _fill(self, block: np.ndarray) -> None:
+        """``block`` read from the file's current position: FitsError when the file ends first (it was
+        cut short since its size was checked) or cannot be read."""
+        view, done = memoryview(block).cast("B"), 0
+        try:
+            while done < len(view):
+                n = self.file.readinto(view[done:])
+                if not n:
+                    raise FitsError(f"{self.name}: not a readable FITS image (truncated or corrupt?): the file "
+                                    "ends within its pixel data")
+                done += n
+        except OSError as exc:
+            raise FitsError(f"{self.name}: not a readable FITS image (truncated or corrupt?): {exc}") from exc
+
+
+def _blocks(raw: np.ndarray | _FilePixels, data: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray, bool]]:
+    """(raw block, its place in ``data``, whether the block is a scratch copy the consumer may overwrite):
+    the blocks of a plain file as they are read, or the whole of an array (a memory map, astropy's
+    array; left as it is)."""
+    if isinstance(raw, _FilePixels):
+        for block, place in raw.blocks(data):
+            yield block, place, True
+    else:
+        yield raw, data, False
 
 
 @contextlib.contextmanager
@@ -631,11 +720,13 @@ def _plane(raw: np.ndarray, plane: int | None, name: str) -> np.ndarray:
     raise FitsError(f"{name}: data has {raw.ndim} dimensions {raw.shape}; expected 2-D or a 3-D cube")
 
 
-#: Rows converted per block in :func:`_scale` (a block of a 4096-px frame stays in the CPU cache
-#: between the multiply and the add).
-_SCALE_BLOCK_ROWS = 32
-#: Pixels per block of :func:`_unsigned16` (its uint16 buffer stays in the CPU cache).
+#: Pixels converted per step in :func:`_scaled` (whole rows: 32 of a 4096-px frame; a step stays in the
+#: CPU cache between the multiply and the add).
+_SCALE_BLOCK_PIXELS = 1 << 17
+#: Pixels per step of :func:`_unsigned16` (its uint16 buffer stays in the CPU cache).
 _U16_BLOCK_PIXELS = 1 << 18
+#: The sign bit of a big-endian 16-bit pixel as the native uint16 with the same bytes.
+_RAW_SIGN_BIT = np.array(0x8000, dtype=">u2").view(np.uint16)[()]
 #: Stride of the rows that show a frame is neither all NaN nor all zero (every pixel is looked at only
 #: when those rows are): whole rows are contiguous, a strided subsample of columns touches a cache line
 #: per value.
@@ -656,17 +747,18 @@ def _integer_dtype(raw: np.ndarray, header: Mapping[str, Any]) -> np.dtype | Non
 
 
 def _convert(raw: np.ndarray, header: Mapping[str, Any], out, keep_integers: bool) -> np.ndarray:
-    """The physical pixel values of ``raw`` (memory-mapped, FITS byte order) in ``out(shape, dtype)``
-    (or a new array): float32 (:func:`_scale`), or the exact native integers of :func:`_integer_dtype`
-    with ``keep_integers``."""
+    """The physical pixel values of ``raw`` (FITS byte order: a plain file's pixels or astropy's array) in
+    ``out(shape, dtype)`` (or a new array): float32 (:func:`_scale`), or the exact native integers of
+    :func:`_integer_dtype` with ``keep_integers``."""
     dtype = _integer_dtype(raw, header) if keep_integers and raw.ndim == 2 else None
     if dtype is None:
         return _scale(raw, header, None if out is None else out(raw.shape, np.dtype(np.float32)))
     data = _target(None if out is None else out(raw.shape, dtype), raw.shape, dtype)
-    if dtype == np.uint16:  # the sign bit flipped: 32768 + raw, with the byte swap in the same pass
-        np.bitwise_xor(raw.view(">u2"), np.uint16(0x8000), out=data)
-    else:
-        np.copyto(data, raw)
+    for block, place, scratch in _blocks(raw, data):
+        if dtype == np.uint16:
+            _unsigned16(block, place, scratch)
+        else:
+            np.copyto(place, block)
     return data
 
 
@@ -678,42 +770,64 @@ def _target(data: np.ndarray | None, shape: tuple[int, ...], dtype: np.dtype) ->
 
 
 def _scale(raw: np.ndarray, header: Mapping[str, Any], data: np.ndarray | None = None) -> np.ndarray:
-    """``BZERO + BSCALE * raw`` as float32, in one pass from the memory map (integer ``BLANK`` -> NaN).
+    """``BZERO + BSCALE * raw`` as float32, in one pass over the pixels (integer ``BLANK`` -> NaN).
 
     The byte swap of big-endian FITS data, the conversion and the scaling are one ufunc call per
-    block of rows (numpy casts the raw values in its own small buffers), so the frame is read once
-    and written once; the arithmetic is float32, as ``raw.astype(float32) * BSCALE + BZERO`` would be.
+    block (numpy casts the raw values in its own small buffers), so the frame is written once; the
+    arithmetic is float32, as ``raw.astype(float32) * BSCALE + BZERO`` would be.
     ``data``: a float32 array of ``raw``'s shape to write into (default: a new one).
     """
     bscale = np.float32(float(header.get("BSCALE", 1.0)))
     bzero = np.float32(float(header.get("BZERO", 0.0)))
     blank = header.get("BLANK") if raw.dtype.kind in "iu" else None
-    data = _target(data, raw.shape, np.dtype(np.float32))  # the one copy out of the memory map
-    if bscale == 1.0 and bzero == 32768.0 and raw.dtype == np.dtype(">i2") and raw.ndim == 2:
-        _unsigned16(raw, data)
-    elif bscale == 1.0:
-        if bzero == 0.0:
-            np.copyto(data, raw, casting="unsafe")
+    data = _target(data, raw.shape, np.dtype(np.float32))
+    unsigned = bscale == 1.0 and bzero == 32768.0 and raw.dtype == np.dtype(">i2") and raw.ndim == 2
+    for block, place, scratch in _blocks(raw, data):
+        blanks = None if blank is None else block == int(blank)  # before a scratch block is overwritten
+        if unsigned:
+            _unsigned16(block, place, scratch)
+        elif bscale == 1.0:
+            if bzero == 0.0:
+                np.copyto(place, block, casting="unsafe")
+            else:
+                np.add(block, bzero, out=place, dtype=np.float32, casting="unsafe")
         else:
-            np.add(raw, bzero, out=data, dtype=np.float32, casting="unsafe")
-    else:
-        for r0 in range(0, raw.shape[0], _SCALE_BLOCK_ROWS):
-            block = data[r0 : r0 + _SCALE_BLOCK_ROWS]
-            np.multiply(raw[r0 : r0 + _SCALE_BLOCK_ROWS], bscale, out=block, dtype=np.float32, casting="unsafe")
-            if bzero != 0.0:
-                block += bzero
-    if blank is not None:
-        data[raw == int(blank)] = np.nan
+            _scaled(block, place, bscale, bzero)
+        if blanks is not None:
+            place[blanks] = np.nan
     return data
 
 
-def _unsigned16(raw: np.ndarray, data: np.ndarray) -> None:
-    """``32768 + raw`` of big-endian int16 pixels (the FITS form of unsigned 16-bit) into float32 ``data``:
-    by blocks of rows, the sign bit flipped (the unsigned value, exact) into a small native uint16
-    buffer, then converted; ~15 % less than numpy's cast and add of the swapped int16."""
-    rows = max(1, _U16_BLOCK_PIXELS // max(raw.shape[1], 1))
+def _scaled(raw: np.ndarray, data: np.ndarray, bscale: np.float32, bzero: np.float32) -> None:
+    """``bzero + bscale * raw`` into float32 ``data`` (same shape) by steps of whole rows along the first axis."""
+    step = max(1, _SCALE_BLOCK_PIXELS // max(int(np.prod(raw.shape[1:], dtype=np.int64)), 1))
+    for r0 in range(0, raw.shape[0], step):
+        block = data[r0 : r0 + step]
+        np.multiply(raw[r0 : r0 + step], bscale, out=block, dtype=np.float32, casting="unsafe")
+        if bzero != 0.0:
+            block += bzero
+
+
+def _unsigned16(raw: np.ndarray, data: np.ndarray, scratch: bool) -> None:
+    """``32768 + raw`` of big-endian int16 pixels (the FITS form of unsigned 16-bit), exact, into ``data``
+    (native uint16 or float32, same shape): the sign bit flipped, the bytes swapped.
+
+    A ``scratch`` block (ours to overwrite) has its sign bits flipped in place, then numpy's byte-swapping
+    copy (vectorised) writes ``data``: ~25 % less than an xor reading the big-endian values through numpy's
+    cast buffers.  Another array (astropy's) is left as it is: by steps of rows, the sign bit flipped into a
+    small native uint16 buffer, then copied (~15 % less than numpy's cast and add of the swapped int16).
+    """
+    if scratch:
+        native = raw.view(np.uint16)
+        np.bitwise_xor(native, _RAW_SIGN_BIT, out=native)
+        np.copyto(data, raw.view(">u2"))
+        return
     unsigned = raw.view(">u2")
-    buf = np.empty((min(rows, raw.shape[0]), raw.shape[1]), dtype=np.uint16)
+    if data.dtype == np.uint16:
+        np.bitwise_xor(unsigned, np.uint16(0x8000), out=data)
+        return
+    rows = max(1, _U16_BLOCK_PIXELS // max(int(np.prod(raw.shape[1:], dtype=np.int64)), 1))
+    buf = np.empty((min(rows, raw.shape[0]), *raw.shape[1:]), dtype=np.uint16)
     for r0 in range(0, raw.shape[0], rows):
         block = unsigned[r0 : r0 + rows]
         np.bitwise_xor(block, np.uint16(0x8000), out=buf[: block.shape[0]])

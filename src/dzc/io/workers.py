@@ -62,6 +62,8 @@ def _worker(work: Callable[[int], Any], claims: _Claims, conn) -> None:
                 msg = (i, False, exc)
             if not _send(conn, msg):
                 return
+    except KeyboardInterrupt:  # Ctrl-C reaches the whole process group: the reading process reports it
+        return
     finally:
         conn.close()
 

@@ -200,28 +200,60 @@ class _Projector:
         return values - np.einsum("fsi,fi...->fs...", self.q, coef)[self.frame, self.slot]
 
 
-def _solve(stars: _Stars, use: np.ndarray, terms: np.ndarray, config: DistortionConfig):
-    """Gauss-Newton fit of the coefficients ``terms`` (indices into NAMES) on the stars ``use``.
+@dataclass(frozen=True, eq=False, repr=False)  # private, never compared or shown: half the methods to make at import
+class _Start:
+    """What every fit of one set of stars starts from (no distortion): the same for every set of terms.
 
-    Returns ``(coef (4,), cov (p, p), residual (N, 2) of every star, rss, dof)``.
+    The no-term fit's residuals are the first Gauss-Newton step's right-hand side, so a set's fits share
+    the subset, its projector, and the distortion basis and projected residuals of the levelled pixels at
+    zero distortion.
     """
-    coef = np.zeros(4)
+
+    sub: _Stars
+    project: _Projector
+    basis: np.ndarray  # (n, 2, 4) distortion_basis of the pixels (coef 0: as measured)
+    resid: np.ndarray  # (n, 2) project(level pixels)
+
+
+def _start(stars: _Stars, use: np.ndarray, memo: dict | None) -> _Start:
+    """The :class:`_Start` of the stars ``use``, made once per set when ``memo`` (a dict) is given."""
+    key = use.tobytes()
+    if memo is not None and key in memo:
+        return memo[key]
     sub = _subset(stars, use)
     project = _Projector.of(sub)
+    level, ideal = _level(sub, np.zeros(4))
+    start = _Start(sub, project, distortion_basis(ideal, sub.focal_length_px, sub.principal_px), project(level))
+    if memo is not None:
+        memo[key] = start
+    return start
+
+
+def _solve(stars: _Stars, use: np.ndarray, terms: np.ndarray, config: DistortionConfig, memo: dict | None = None):
+    """Gauss-Newton fit of the coefficients ``terms`` (indices into NAMES) on the stars ``use``.
+
+    Returns ``(coef (4,), cov (p, p), residual (N, 2) of every star, rss, dof)``. ``memo`` (a dict, one per
+    :func:`fit_distortion` call) shares each set's :class:`_Start` between its fits.
+    """
+    coef = np.zeros(4)
+    start = _start(stars, use, memo)
+    sub, project = start.sub, start.project
     n_frames = project.q.shape[0]
     cov = np.zeros((len(terms), len(terms)))
-    level, ideal = _level(sub, coef)
+    ideal, resid = None, start.resid  # resid: project(level), the right-hand side and the residuals
     for _ in range(max(1, config.iterations) if len(terms) else 0):
-        A = project(distortion_basis(ideal, sub.focal_length_px, sub.principal_px)[:, :, terms]).reshape(-1, len(terms))
+        basis = start.basis if ideal is None else distortion_basis(ideal, sub.focal_length_px, sub.principal_px)
+        A = project(basis[:, :, terms]).reshape(-1, len(terms))
         norm = np.maximum(np.linalg.norm(A, axis=0), 1e-300)  # columns scaled to 1: k1 and k2 differ by r^2
-        normal = (A / norm).T @ (A / norm)
-        step = np.linalg.solve(normal, (A / norm).T @ project(level).reshape(-1)) / norm
+        An = A / norm
+        normal = An.T @ (A / norm)  # two buffers: numpy's matmul takes X.T @ X of one buffer to syrk (other rounding)
+        step = np.linalg.solve(normal, An.T @ resid.reshape(-1)) / norm
         coef[terms] += step
         level, ideal = _level(sub, coef)
+        resid = project(level)
         cov = np.linalg.inv(normal) / np.outer(norm, norm)
-        if np.all(np.abs(step) < 1e-6 * np.sqrt(np.diag(cov)) * np.sqrt(np.mean(project(level) ** 2))):
+        if np.all(np.abs(step) < 1e-6 * np.sqrt(np.diag(cov)) * np.sqrt(np.mean(resid ** 2))):
             break  # steps far below the sigma: converged
-    resid = project(level)
     rss = float(np.sum(resid**2))
     dof = 2 * len(sub.xy) - 6 * n_frames - len(terms)
     cov = cov * rss / max(dof, 1)
@@ -234,12 +266,12 @@ def _subset(stars: _Stars, use: np.ndarray) -> _Stars:
     return replace(stars, xy=stars.xy[use], XY=stars.XY[use], frame=stars.frame[use], rotation=stars.rotation[use])
 
 
-def _clip(stars: _Stars, config: DistortionConfig):
+def _clip(stars: _Stars, config: DistortionConfig, memo: dict | None = None):
     """Stars kept after clipping on the full four-term fit (two rounds, robust per-axis scale), and that fit on
     them where the last round made it (None where the second round still changed the set)."""
     use = np.ones(len(stars.xy), bool)
     for _ in range(2):
-        fit = _solve(stars, use, np.arange(4), config)
+        fit = _solve(stars, use, np.arange(4), config, memo)
         r2 = np.sum(fit[2]**2, axis=1)
         sig2 = float(np.median(r2[use])) / (2.0 * np.log(2.0))
         new = r2 <= config.clip_sigma**2 * max(sig2, 1e-8)
@@ -269,7 +301,7 @@ def _none_can_pass(rss0: float, rss: float, dof: int, config: DistortionConfig) 
     return max(rss0 - rss, 0.0) * (dof + 3) / rss < (_BOUND_MARGIN * config.min_significance) ** 2
 
 
-def _eliminate(stars: _Stars, use: np.ndarray, fit, config: DistortionConfig):
+def _eliminate(stars: _Stars, use: np.ndarray, fit, config: DistortionConfig, memo: dict | None = None):
     """Backward elimination from the four-term ``fit``: ``(terms left, coef, cov, rss, dof)`` of the last fit."""
     coef, cov, _r, rss, dof = fit
     terms = list(range(4))
@@ -278,7 +310,7 @@ def _eliminate(stars: _Stars, use: np.ndarray, fit, config: DistortionConfig):
         if z.min() >= config.min_significance:
             break
         terms.pop(int(np.argmin(z)))
-        coef, cov, _r, rss, dof = _solve(stars, use, np.array(terms, int), config)
+        coef, cov, _r, rss, dof = _solve(stars, use, np.array(terms, int), config, memo)
     return terms, coef, cov, rss, dof
 
 
@@ -319,17 +351,18 @@ def fit_distortion(XY: np.ndarray, xy_px: np.ndarray, keep: np.ndarray, tilts_ar
     if len(frame) < config.min_stars or 2 * len(frame) - 6 * n_frames - 4 < 10:
         return DistortionFit(None, "none", reason=f"too few stars to fit it ({len(frame)} in {n_frames} frames)",
                              n_stars=len(frame), n_frames=n_frames)
-    use, full = _clip(stars, config)
+    memo: dict = {}  # the fits of one set of stars share its start (the no-term fit is the first step's)
+    use, full = _clip(stars, config, memo)
     n_use = int(use.sum())
-    _c0, _cv0, _r0, rss0, dof0 = _solve(stars, use, np.arange(0), config)
-    full = full if full is not None else _solve(stars, use, np.arange(4), config)
+    _c0, _cv0, _r0, rss0, dof0 = _solve(stars, use, np.arange(0), config, memo)
+    full = full if full is not None else _solve(stars, use, np.arange(4), config, memo)
     coef, cov, _r, rss, dof = full
     values = {n: float(coef[i]) for i, n in enumerate(NAMES)}
     sigmas = {n: float(np.sqrt(cov[i, i])) for i, n in enumerate(NAMES)}
     if _none_can_pass(rss0, rss, dof, config):
         terms = []  # what the elimination would end with (and its rms_after is rms0 either way)
     else:
-        terms, coef, cov, rss, dof = _eliminate(stars, use, full, config)
+        terms, coef, cov, rss, dof = _eliminate(stars, use, full, config, memo)
     rms0, rms1 = np.sqrt(rss0 / (2 * n_use)), np.sqrt(rss / (2 * n_use))
     common = dict(values=values, sigmas=sigmas, rms_before_px=float(rms0), n_stars=n_use, n_frames=n_frames)
     if not terms:

@@ -19,6 +19,7 @@ from .results import FramePosition, PositioningConfig
 
 _LN4 = 2.0 * np.log(2.0)  # median of a chi-square with 2 degrees of freedom
 _MIN_SIGMA_PX = 1e-3  # floor of the robust clipping scale: noise-free data are not clipped on rounding
+_MAX_FLOAT = float(np.finfo(float).max)  # where np.nan_to_num puts an infinity
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,17 @@ class PreparedFrames:
     def __len__(self) -> int:
         return len(self.positions)
 
+    def _tilted(self) -> list:
+        """``(frame, theta1, theta2)`` (radians) of the frames with a nonzero tilt (a zero tilt: the pixels as
+        they are)."""
+        tilts = [(k, t[0] * ARCSEC, t[1] * ARCSEC) for k, t in enumerate(self.tilt_arcsec) if t is not None]
+        return [(k, t1, t2) for k, t1, t2 in tilts if t1 != 0.0 or t2 != 0.0]
+
+    @property
+    def is_level(self) -> bool:
+        """Whether no frame has a tilt to correct: :meth:`level_px` is then a copy of ``xy_px``."""
+        return not self._tilted()
+
     def level_px(self, focal_length_px: float, principal_px: np.ndarray) -> np.ndarray:
         """Level pixels (F, S, 2): :func:`dzc.camera.level_pixels` with each frame's tilt.
 
@@ -62,8 +74,7 @@ class PreparedFrames:
         nominal focal length would leave 1 % of each frame's tilt in its zenith.
         """
         out = self.xy_px.copy()
-        tilts = [(k, t[0] * ARCSEC, t[1] * ARCSEC) for k, t in enumerate(self.tilt_arcsec) if t is not None]
-        tilted = [(k, t1, t2) for k, t1, t2 in tilts if t1 != 0.0 or t2 != 0.0]  # a zero tilt: the pixels as they are
+        tilted = self._tilted()
         if tilted:  # all frames at once (a frame's stars are the first valid[k].sum() of its row)
             rows = np.array([k for k, _t1, _t2 in tilted])
             level = level_pixels_frames(self.xy_px[rows], [(t1, t2) for _k, t1, t2 in tilted], focal_length_px,
@@ -114,34 +125,50 @@ def prepare_frames(cycle, result, catalog: Catalog, config: PositioningConfig):
         if config.use_tilt and frame.tilt_arcsec is not None:
             t1, t2 = inclinometer_to_tilt(frame.tilt_arcsec[0], frame.tilt_arcsec[1], camera.inclinometer_angle_deg)
             tilt = (t1 / ARCSEC, t2 / ARCSEC)
-        ra, dec, px = propagate(catalog.stars[cat], catalog.epoch_jyear, instant.jyear)
-        years = abs(instant.jyear - catalog.epoch_jyear)
-        ep_sig = np.where(catalog.pm_known(cat), 0.0, config.quality.pm_sigma_mas_yr * years * MAS)
-        rows.append((frame.position, instant, xy, ra, dec, px, tilt, ids[det], ep_sig))
+        rows.append((frame.position, instant, xy, tilt, ids[det], cat))
+    return _padded(rows, catalog, config), skipped
+
+
+def _padded(rows: list, catalog: Catalog, config: PositioningConfig) -> PreparedFrames:
+    """The :class:`PreparedFrames` of the frames' ``(position, instant, xy, tilt, ids, catalog rows)``.
+
+    The space motion of every frame's stars is one call (each star to its frame's instant:
+    :func:`dzc.astrometry.propagate` is element-wise and broadcasts the epoch), not one per frame: the
+    same numbers.
+    """
     n_frames = len(rows)
-    n_max = max((len(r[2]) for r in rows), default=0)
-    valid = np.zeros((n_frames, n_max), bool)
+    counts = np.array([len(r[2]) for r in rows], int)
+    n_max = int(counts.max()) if n_frames else 0
+    valid = np.arange(n_max) < counts[:, None]
     xy_px = np.zeros((n_frames, n_max, 2))
     ra = np.zeros((n_frames, n_max))
     dec = np.zeros((n_frames, n_max))
     px = np.zeros((n_frames, n_max))
     star_ids = np.zeros((n_frames, n_max), np.int64)
     ep_sigma = np.zeros((n_frames, n_max))
-    for k, (_p, _i, xy, r, d, p, _t, sid, es) in enumerate(rows):
-        n = len(xy)
-        valid[k, :n] = True
-        xy_px[k, :n], ra[k, :n], dec[k, :n], px[k, :n], star_ids[k, :n], ep_sigma[k, :n] = xy, r, d, p, sid, es
+    if n_frames:
+        cat = np.concatenate([r[5] for r in rows])
+        jyear = np.repeat(np.array([r[1].jyear for r in rows], float), counts)
+        ra[valid], dec[valid], px[valid] = propagate(catalog.stars[cat], catalog.epoch_jyear, jyear)
+        years = np.abs(jyear - catalog.epoch_jyear)
+        ep_sigma[valid] = np.where(catalog.pm_known(cat), 0.0, config.quality.pm_sigma_mas_yr * years * MAS)
+        xy_px[valid] = np.concatenate([r[2] for r in rows])
+        star_ids[valid] = np.concatenate([r[4] for r in rows])
     star_frame, star_slot = np.nonzero(valid)
-    prepared = PreparedFrames(
+    return PreparedFrames(
         positions=np.array([r[0] for r in rows], int), instants=tuple(r[1] for r in rows), valid=valid,
-        xy_px=xy_px, ra_rad=ra, dec_rad=dec, parallax_arcsec=px, tilt_arcsec=tuple(r[6] for r in rows),
+        xy_px=xy_px, ra_rad=ra, dec_rad=dec, parallax_arcsec=px, tilt_arcsec=tuple(r[3] for r in rows),
         star_frame=star_frame, star_slot=star_slot, ids=star_ids, epoch_sigma_rad=ep_sigma)
-    return prepared, skipped
 
 
 def observed_tangent(prep: PreparedFrames, trial: Site, corrections: Corrections, focal_length_px: float) -> np.ndarray:
     """Tangent-plane coordinates (F, S, 2) about the trial zenith of every star, times the focal length."""
-    astroms = np.stack([astrom_for(i, trial, corrections) for i in prep.instants])
+    astroms = None
+    for k, instant in enumerate(prep.instants):  # filled in place: np.stack of structured scalars costs 0.3 ms
+        one = astrom_for(instant, trial, corrections)
+        if astroms is None:
+            astroms = np.empty(len(prep.instants), one.dtype)
+        astroms[k] = one
     per_star = astroms[prep.star_frame]
     ra = prep.ra_rad[prep.star_frame, prep.star_slot]
     dec = prep.dec_rad[prep.star_frame, prep.star_slot]
@@ -198,7 +225,7 @@ def _epoch_variance_px2(prep: PreparedFrames, focal_length_px: float) -> np.ndar
 def _row_nanmedian(a: np.ndarray) -> np.ndarray:
     """``np.nanmedian(a, axis=1)`` of a 2-D array (NaN for a row of NaNs), without the masked arrays numpy takes
     for small arrays (~10 times slower): the same values, the mean of the two middle ones of an even count."""
-    n = np.count_nonzero(~np.isnan(a), axis=1)
+    n = (~np.isnan(a)).sum(axis=1)  # (np.count_nonzero with an axis is this sum, with Python around it)
     if a.shape[1] == 0:
         return np.full(len(a), np.nan)
     s = np.sort(a, axis=1)  # NaNs last
@@ -213,7 +240,9 @@ def _robust_sigma2(r2: np.ndarray, use: np.ndarray) -> np.ndarray:
     n = use.sum(axis=1)
     med = _row_nanmedian(np.where(use, r2, np.nan))  # a frame with no star kept: NaN, handled below
     # residuals of kept stars shrink by 1 - 3/n on average
-    sig2 = np.nan_to_num(med) / _LN4 / np.clip(1.0 - 3.0 / np.maximum(n, 4), 0.25, 1.0)
+    # np.nan_to_num and np.clip written as the ufuncs they come to (each several times the cost for 16 frames)
+    med = np.where(np.isnan(med), 0.0, np.minimum(np.maximum(med, -_MAX_FLOAT), _MAX_FLOAT))
+    sig2 = med / _LN4 / np.minimum(np.maximum(1.0 - 3.0 / np.maximum(n, 4), 0.25), 1.0)
     return np.maximum(sig2, _MIN_SIGMA_PX**2)
 
 

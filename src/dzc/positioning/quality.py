@@ -106,6 +106,7 @@ class CycleDiagnostics:
     u : (F, 2) the tilt correction applied to each frame as a camera-fixed shift (``M_k`` times its zenith shift)
     with_offset : whether the cycle fit estimated the offset
     offset_prior : (2, 2) prior precision of the offset (arcsec^-2), zeros for none
+    consensus : ``(consistent_set(self),)`` where the cycle fit's robust start already found it, else ``()``
     """
 
     positions: np.ndarray
@@ -117,6 +118,7 @@ class CycleDiagnostics:
     u: np.ndarray
     with_offset: bool
     offset_prior: np.ndarray
+    consensus: tuple = ()
 
 
 def _wls(y, W, A, prior=None):
@@ -165,14 +167,19 @@ def _extension_test(diag: CycleDiagnostics, extra: np.ndarray, mask: np.ndarray)
     return ratio, x[-q:], inv[-q:, -q:] * scale, chi_ext / dof
 
 
-def _gate_drift(diag: CycleDiagnostics, mask: np.ndarray, max_reduced_chi2: float = np.inf) -> list[QualityWarning]:
-    """The drift test on the frames in ``mask``; with ``max_reduced_chi2`` only a drift that explains them all."""
+def _drift_test(diag: CycleDiagnostics, mask: np.ndarray):
+    """``(extension test, span s)`` of a drift on the frames in ``mask``; None without a time span."""
     t = diag.times_s - np.mean(diag.times_s[mask]) if mask.any() else diag.times_s
     span = float(np.ptp(diag.times_s[mask])) if mask.sum() >= 2 else 0.0
     if span <= 0:
-        return []
+        return None
     extra = t[:, None, None] * np.eye(2)[None]
-    test = _extension_test(diag, extra, mask)
+    return _extension_test(diag, extra, mask), span
+
+
+def _gate_drift(found, max_reduced_chi2: float = np.inf) -> list[QualityWarning]:
+    """The drift warning of a :func:`_drift_test`; with ``max_reduced_chi2`` only a drift that explains them all."""
+    test, span = found if found is not None else (None, 0.0)
     if test is None or test[0] <= 1.0 or test[3] > max_reduced_chi2:
         return []
     v = test[1]
@@ -252,7 +259,7 @@ def consistent_set(diag: CycleDiagnostics) -> tuple[np.ndarray, float] | None:
 
 
 def _gate_groups(diag: CycleDiagnostics, limits: QualityLimits) -> list[QualityWarning]:
-    found = consistent_set(diag)
+    found = diag.consensus[0] if diag.consensus else consistent_set(diag)
     if found is None:
         return []
     inl, s2 = found
@@ -391,8 +398,11 @@ def sort_warnings(warnings: list[QualityWarning]) -> tuple[QualityWarning, ...]:
 def model_gates(diag: CycleDiagnostics, limits: QualityLimits, tilt_mode: str) -> list[QualityWarning]:
     """The gates that test the cycle fit's model: drift, tilt consistency, consistent groups."""
     # a drift that explains every frame (frames the cycle fit left out too) is the cause, not two groups
-    explained = _gate_drift(diag, np.ones(len(diag.y), bool), limits.max_reduced_chi2)
-    out = explained or _gate_drift(diag, diag.used)
+    every = np.ones(len(diag.y), bool)
+    drift = _drift_test(diag, every)
+    explained = _gate_drift(drift, limits.max_reduced_chi2)
+    # with every frame used, the drift test of the used frames is that same test
+    out = explained or _gate_drift(drift if diag.used.all() else _drift_test(diag, diag.used))
     if tilt_mode != "none":
         out += _gate_tilt(diag)
     return out + ([] if explained else _gate_groups(diag, limits))

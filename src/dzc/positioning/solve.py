@@ -46,6 +46,9 @@ class CycleFit:
     scale2: float
     sigma_basis: str
     offset: OffsetEstimate
+    #: ``(with_offset, consistent_set)`` of the robust start (None where it was not looked for): the groups
+    #: gate asks the same of the same frames
+    consensus: tuple | None = None
 
 
 def _spread(G: np.ndarray) -> float:
@@ -99,7 +102,8 @@ def combine_frames(fits: FrameFits, focal_length_px: float, config: PositioningC
     # a robust start: with more than a quarter of the frames bad (frames of another night) the
     # least-squares fit is pulled so far that no single frame stands out; start from the largest
     # consistent set instead and let the frames outside it back in where they fit after all
-    start = _robust_start(y, C, G, config, prior)
+    consensus = _robust_start(y, C, G, config, prior)
+    start = _start_set(consensus, len(y))
     if start is not None:
         for k in np.nonzero(~start)[0]:
             used[k] = False
@@ -158,19 +162,24 @@ def combine_frames(fits: FrameFits, focal_length_px: float, config: PositioningC
 
     return CycleFit(x=x, cov=cov, design=full(design, np.nan), residual=full(resid, np.nan),
                     normalised=full(nz, np.nan), used=full(used, False), rejected=tuple(rejected), chi2=chi2,
-                    dof=dof, scale2=scale2, sigma_basis=basis, offset=offset)
+                    dof=dof, scale2=scale2, sigma_basis=basis, offset=offset, consensus=consensus)
 
 
-def _robust_start(y, C, G, config: PositioningConfig, prior) -> np.ndarray | None:
-    """Frames of the largest consistent set (least median of squares over pairs of frames), or None."""
+def _robust_start(y, C, G, config: PositioningConfig, prior) -> tuple | None:
+    """``(with_offset, consistent_set)`` of the frames (least median of squares over pairs), or None."""
     if len(y) < 4 or not config.estimate_offset:
         return None
     with_offset = _spread(G) >= config.min_rotation_spread
     diag = CycleDiagnostics(positions=np.arange(len(y)), y=y, C=C, G=G, used=np.ones(len(y), bool),
                             times_s=np.zeros(len(y)), u=np.zeros((len(y), 2)), with_offset=with_offset,
                             offset_prior=prior if with_offset else np.zeros((2, 2)))
-    found = Q.consistent_set(diag)
-    if found is None or found[0].all() or found[0].sum() < max(2, len(y) // 2):
+    return with_offset, Q.consistent_set(diag)
+
+
+def _start_set(consensus: tuple | None, n: int) -> np.ndarray | None:
+    """The frames the fit starts from: the largest consistent set where it leaves some out, else None."""
+    found = None if consensus is None else consensus[1]
+    if found is None or found[0].all() or found[0].sum() < max(2, n // 2):
         return None
     return found[0]
 
@@ -249,7 +258,9 @@ def position_cycle(cycle: "CycleInput", result: "CycleResult", config: Positioni
                 return failure(f"only {len(prep) - len(done)} frames could be fitted (need {config.min_frames})",
                                done)
     fits, cfit, XY, run = done
-    diag = _diagnostics(prep, fits, cfit, fit_frames(XY, prep.xy_px, prep, pp, f, config), f, config)
+    # the frames fitted without their tilt correction; where no frame has one, the fits already made are those
+    raw = fits if prep.is_level else fit_frames(XY, prep.xy_px, prep, pp, f, config)
+    diag = _diagnostics(prep, fits, cfit, raw, f, config)
     cov_offset, cov_epoch, extra_warnings = _extra_covariance(cycle, catalog, prep, diag, f, config)
     station = _station(cycle, config, prep, skipped, fits, cfit, run, cov_offset + cov_epoch)
     station = replace(station, distortion=lens)
@@ -312,10 +323,13 @@ def _diagnostics(prep, fits: FrameFits, cfit: CycleFit, raw: FrameFits, f: float
     M = fits.matrix[idx]
     delta = np.where((raw.ok[idx])[:, None], (fits.zenith_rad[idx] - raw.zenith_rad[idx]) / ARCSEC, 0.0)
     prior = offset_prior_precision(f, config) if cfit.offset.estimated else np.zeros((2, 2))
+    # consistent_set reads y, C, G and with_offset alone: the robust start's answer where with_offset agrees
+    same = cfit.consensus is not None and cfit.consensus[0] == cfit.offset.estimated
     return CycleDiagnostics(
         positions=prep.positions[idx], y=fits.zenith_rad[idx] / ARCSEC, C=fits.cov_rad2[idx] / ARCSEC**2,
         G=-np.linalg.inv(M), used=cfit.used[idx], times_s=_elapsed_s(prep.instants)[idx],
-        u=np.einsum("kij,kj->ki", M, delta), with_offset=cfit.offset.estimated, offset_prior=prior)
+        u=np.einsum("kij,kj->ki", M, delta), with_offset=cfit.offset.estimated, offset_prior=prior,
+        consensus=(cfit.consensus[1],) if same else ())
 
 
 def _epoch_sigma_arcsec(catalog, prep, limits) -> tuple[float, float]:
@@ -375,6 +389,54 @@ class _Iteration:
     f_fit: float
 
 
+def _frame_positions(cycle, prep, fits: FrameFits, cfit: CycleFit, basis: np.ndarray) -> dict:
+    """Position -> FramePosition of the prepared frames: the numbers of all frames at once, then one object each.
+
+    Raw zeniths, and corrected ones with the fitted offset taken out; the arithmetic of each number is
+    the former frame-by-frame one (the affine rotation's ``arctan2`` is still taken per frame).
+    """
+    geo = cycle.site
+    raw = fits.zenith_rad
+    corr = raw.copy()
+    if cfit.offset.estimated:
+        corr = raw - np.einsum("kij,j->ki", np.nan_to_num(cfit.design[:, :, 2:]), cfit.x[2:]) * ARCSEC
+    raw_lat, raw_lon = tangent_to_latlon(raw, basis)
+    cor_lat, cor_lon = tangent_to_latlon(corr, basis)
+    rejected = dict(cfit.rejected)
+    ok = fits.ok
+    # the fitted frames' matrices with the y column times the sign of the determinant (M @ diag(1, sign))
+    m = fits.matrix[ok] * np.stack([np.ones(int(ok.sum())), np.sign(np.linalg.det(fits.matrix[ok]))], -1)[:, None]
+    turn_y, turn_x = (m[:, 1, 0] - m[:, 0, 1]), (m[:, 0, 0] + m[:, 1, 1])
+    sig = np.sqrt(np.diagonal(fits.cov_rad2[ok], axis1=1, axis2=2)) / ARCSEC
+    corr_en = fits.cov_rad2[ok, 0, 1] / ARCSEC**2 / (sig[:, 0] * sig[:, 1])
+    n_valid, n_keep = prep.valid.sum(axis=1).tolist(), fits.keep.sum(axis=1).tolist()
+    rows = zip(sig[:, 0].tolist(), sig[:, 1].tolist(), corr_en.tolist(), fits.rms_px[ok].tolist(),
+               np.rad2deg(raw_lat[ok]).tolist(),
+               (geo.lon_deg + wrap_deg(np.rad2deg(raw_lon[ok]) - geo.lon_deg)).tolist(),
+               np.rad2deg(cor_lat[ok]).tolist(),
+               (geo.lon_deg + wrap_deg(np.rad2deg(cor_lon[ok]) - geo.lon_deg)).tolist(),
+               cfit.residual[ok, 0].tolist(), cfit.residual[ok, 1].tolist(), cfit.normalised[ok].tolist(),
+               turn_y, turn_x)
+    readings = {fr.position: tuple(fr.tilt_arcsec) if fr.tilt_arcsec is not None else None for fr in cycle.frames}
+    frames = {}
+    for k, pos in enumerate(prep.positions.tolist()):
+        if not ok[k]:
+            frames[pos] = FramePosition(pos, "skipped", fits.reason[k])
+            continue
+        s_east, s_north, r_en, rms, z_lat, z_lon, c_lat, c_lon, res_e, res_n, nz, t_y, t_x = next(rows)
+        frames[pos] = FramePosition(
+            position=pos, status="used" if cfit.used[k] else "outlier", reason=rejected.get(k),
+            n_stars=n_keep[k], n_clipped=n_valid[k] - n_keep[k], rms_px=rms, zenith_lat_deg=z_lat,
+            zenith_lon_deg=z_lon, corrected_lat_deg=c_lat, corrected_lon_deg=c_lon, east_sigma_arcsec=s_east,
+            north_sigma_arcsec=s_north, east_north_correlation=r_en, residual_east_arcsec=res_e,
+            residual_north_arcsec=res_n, normalised_residual=nz,
+            tilt_arcsec=readings[pos] if prep.tilt_arcsec[k] is not None else None,
+            ccd_tilt_arcsec=prep.tilt_arcsec[k],
+            affine_rotation_deg=float(np.rad2deg(np.arctan2(t_y, t_x))),
+            clipped_ids=tuple(prep.ids[k][prep.valid[k] & ~fits.keep[k]].tolist()))
+    return frames
+
+
 def _station(cycle, config, prep, skipped, fits, cfit, run: _Iteration, cov_extra) -> StationResult:
     """The StationResult of the converged fit (``cov_extra``: east-north covariance the fit does not see)."""
     basis, station = run.basis, run.station
@@ -385,41 +447,7 @@ def _station(cycle, config, prep, skipped, fits, cfit, run: _Iteration, cov_extr
     cov = cfit.cov[:2, :2] + cov_extra
     east_sigma, north_sigma = np.sqrt(np.diag(cov))
     cos_lat = np.cos(station.lat_rad)
-    # the frames: raw zeniths, and corrected ones with the fitted offset taken out
-    raw = fits.zenith_rad
-    corr = raw.copy()
-    if cfit.offset.estimated:
-        corr = raw - np.einsum("kij,j->ki", np.nan_to_num(cfit.design[:, :, 2:]), cfit.x[2:]) * ARCSEC
-    raw_lat, raw_lon = tangent_to_latlon(raw, basis)
-    cor_lat, cor_lon = tangent_to_latlon(corr, basis)
-    rejected = dict(cfit.rejected)
-    det = np.linalg.det(fits.matrix)
-    readings = {fr.position: tuple(fr.tilt_arcsec) if fr.tilt_arcsec is not None else None for fr in cycle.frames}
-    frames = {}
-    for k, pos in enumerate(prep.positions):
-        pos = int(pos)
-        if not fits.ok[k]:
-            frames[pos] = FramePosition(pos, "skipped", fits.reason[k])
-            continue
-        m = fits.matrix[k] @ np.diag([1.0, float(np.sign(det[k]))])
-        sig = np.sqrt(np.diag(fits.cov_rad2[k])) / ARCSEC
-        n_valid = int(prep.valid[k].sum())
-        n_keep = int(fits.keep[k].sum())
-        frames[pos] = FramePosition(
-            position=pos, status="used" if cfit.used[k] else "outlier", reason=rejected.get(k),
-            n_stars=n_keep, n_clipped=n_valid - n_keep, rms_px=float(fits.rms_px[k]),
-            zenith_lat_deg=float(np.rad2deg(raw_lat[k])),
-            zenith_lon_deg=geo.lon_deg + float(wrap_deg(np.rad2deg(raw_lon[k]) - geo.lon_deg)),
-            corrected_lat_deg=float(np.rad2deg(cor_lat[k])),
-            corrected_lon_deg=geo.lon_deg + float(wrap_deg(np.rad2deg(cor_lon[k]) - geo.lon_deg)),
-            east_sigma_arcsec=float(sig[0]), north_sigma_arcsec=float(sig[1]),
-            east_north_correlation=float(fits.cov_rad2[k, 0, 1] / ARCSEC**2 / (sig[0] * sig[1])),
-            residual_east_arcsec=float(cfit.residual[k, 0]), residual_north_arcsec=float(cfit.residual[k, 1]),
-            normalised_residual=float(cfit.normalised[k]),
-            tilt_arcsec=readings[pos] if prep.tilt_arcsec[k] is not None else None,
-            ccd_tilt_arcsec=prep.tilt_arcsec[k],
-            affine_rotation_deg=float(np.rad2deg(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))),
-            clipped_ids=tuple(int(i) for i in prep.ids[k][prep.valid[k] & ~fits.keep[k]]))
+    frames = _frame_positions(cycle, prep, fits, cfit, basis)
     frames.update(skipped)
     ordered = tuple(frames[fr.position] for fr in cycle.frames if fr.position in frames)
     used = cfit.used & fits.ok
