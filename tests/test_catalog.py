@@ -24,15 +24,6 @@ def hip2():
     return load_catalog("hip2")
 
 
-@pytest.fixture
-def fresh_cache(tmp_path, monkeypatch):
-    """An empty cache directory and an empty in-memory cache; restored afterwards."""
-    monkeypatch.setenv("DZC_CACHE_DIR", str(tmp_path / "cache"))
-    load_catalog.cache_clear()
-    yield tmp_path / "cache"
-    load_catalog.cache_clear()  # later tests must not hold a catalog memory-mapped from tmp_path
-
-
 def _row(cat, hip_id):
     i = int(cat.index_of_id(np.array([hip_id]))[0])
     assert i >= 0, f"HIP {hip_id} not found"
@@ -172,77 +163,7 @@ def test_unwritable_cache_dir_still_loads(tmp_path, monkeypatch):
         load_catalog.cache_clear()
 
 
-# --------------------------------------------------------------------------- k-d tree cache
-def _tree_state(tree):
-    """A cKDTree's state without the node pointers (addresses of this process's copy)."""
-    from dzc.catalog.tree import _NODE
-
-    nodes, *rest = tree.__getstate__()
-    nodes = nodes.view(_NODE).copy()
-    nodes["less"] = nodes["greater"] = 0
-    return [nodes.tobytes()] + [np.asarray(r).tobytes() if isinstance(r, np.ndarray) else r for r in rest]
-
-
-def _cones(cat, seed=4, n=60):
-    rng = np.random.default_rng(seed)
-    centers = rng.normal(size=(n, 3))
-    centers /= np.linalg.norm(centers, axis=1, keepdims=True)
-    return [cat.cone(c, r * DEG).tolist() for c, r in zip(centers, rng.uniform(0.5, 8.0, n))]
-
-
-def test_tree_cache_is_the_built_tree(fresh_cache, monkeypatch):
-    """The cached tree is the one a build gives (nodes, points, index, bounds): the same stars in the same order
-    (ties in magnitude too); a second load maps it without building."""
-    from scipy.spatial import cKDTree
-
-    from dzc.catalog import tree as tree_mod
-
-    first = load_catalog("hip2")
-    assert len(list(fresh_cache.glob("hip2-*.kdtree-*.bin"))) == 1 and not list(fresh_cache.glob("*.tmp"))
-    built = cKDTree(radec_to_unit(np.asarray(first.stars["ra_rad"]), np.asarray(first.stars["dec_rad"])))
-
-    class NoBuild(cKDTree):
-        def __init__(self, *args, **kwargs):
-            raise AssertionError("k-d tree built although its cache is valid")
-
-    monkeypatch.setattr(tree_mod, "cKDTree", NoBuild)
-    load_catalog.cache_clear()
-    second = load_catalog("hip2")
-    assert _tree_state(second._tree) == _tree_state(built) == _tree_state(first._tree)
-    assert _cones(second) == _cones(first)
-
-
-@pytest.mark.parametrize("damage", ["garbage", "truncated", "empty", "bad_node"])
-def test_damaged_tree_cache_is_rebuilt(fresh_cache, damage):
-    """A tree cache whose bytes do not match its CRC, or whose nodes do not form a tree (even with a matching
-    CRC: scipy's traversal would crash on them), is rebuilt: the cone searches come out as before."""
-    import zlib
-
-    from dzc.catalog.tree import _HEAD, _NODE
-
-    want = _cones(load_catalog("hip2"))
-    (cached,) = fresh_cache.glob("hip2-*.kdtree-*.bin")
-    raw = bytearray(cached.read_bytes())
-    if damage == "garbage":
-        cached.write_bytes(b"not a tree" * 1000)
-    elif damage == "truncated":
-        cached.write_bytes(raw[: len(raw) // 2])
-    elif damage == "empty":
-        cached.write_bytes(b"")
-    else:
-        n, m, n_nodes = (int(v) for v in np.frombuffer(raw, "<i8", 5)[[1, 2, 4]])
-        start = 8 * _HEAD + 8 * n * m + 8 * n + 16 * m
-        nodes = np.frombuffer(raw, _NODE, n_nodes, start).copy()
-        nodes["_less"][0] = 0  # the root its own child: a traversal without end
-        raw[start:] = nodes.tobytes()
-        cached.unlink()
-        cached = cached.with_name(f"{cached.name.rsplit('-', 1)[0]}-{zlib.crc32(bytes(raw)):08x}.bin")
-        cached.write_bytes(bytes(raw))
-    load_catalog.cache_clear()
-    assert _cones(load_catalog("hip2")) == want
-    (again,) = fresh_cache.glob("hip2-*.kdtree-*.bin")
-    load_catalog.cache_clear()
-    assert _cones(load_catalog("hip2")) == want and again.exists()
+# The cone-search index's cache (what the k-d tree cache was): tests/test_catalog_zones.py.
 
 
 # --------------------------------------------------------------------------- cone search

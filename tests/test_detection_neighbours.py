@@ -1,6 +1,7 @@
-"""dzc.detection.neighbours against scipy.spatial.cKDTree (the outside authority it replaces in the detector):
-the same pairs as ``query_pairs`` and the same answers as ``query(..., distance_upper_bound=r)``, ties
-at exactly ``r`` included, on every path (all pairs tested, one strip, strips, chunked expansion)."""
+"""dzc.detection.neighbours against scipy.spatial.cKDTree (the outside authority it replaces in the detector
+and the identification): the same pairs as ``query_pairs``, the same answers as ``query(...,
+distance_upper_bound=r)`` and the same neighbours and distances as ``query(..., k, distance_upper_bound=r)``,
+ties at exactly ``r`` included, on every path (all pairs tested, one strip, strips, chunked expansion)."""
 
 import subprocess
 import sys
@@ -27,6 +28,39 @@ def _ref_any(points, queries, r) -> np.ndarray:
     if len(points) == 0:
         return np.zeros(len(queries), dtype=bool)
     return np.isfinite(cKDTree(points).query(queries, distance_upper_bound=r)[0])
+
+
+def _ref_between(points, queries, r):
+    """cKDTree's neighbours strictly within ``r`` of each query, all of them: (query, point, distance)
+    ordered by query and point."""
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    queries = np.asarray(queries, dtype=float).reshape(-1, 2)
+    empty = np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
+    if len(points) == 0 or len(queries) == 0:
+        return empty
+    tree = cKDTree(points)
+    # (k: enough for all; the ball's count is inclusive, a superset of the strict bound's)
+    ball = 0 if np.isnan(r) else tree.query_ball_point(queries, abs(r), return_length=True)
+    k = int(np.max(ball, initial=0))
+    if k == 0:
+        return empty
+    dist, idx = tree.query(queries, k=k, distance_upper_bound=r)
+    dist, idx = dist.reshape(len(queries), k), idx.reshape(len(queries), k)
+    q, j = np.nonzero(np.isfinite(dist))
+    order = np.lexsort((idx[q, j], q))
+    return q[order], idx[q, j][order], dist[q, j][order]
+
+
+def _check_between(points, queries, r):
+    qi, pi, d2 = nb.pairs_between(points, queries, r)
+    assert qi.dtype == np.intp and pi.dtype == np.intp and d2.dtype == np.float64
+    assert np.all(np.diff(qi) >= 0)  # by ascending query
+    order = np.lexsort((pi, qi))
+    want_q, want_p, want_d = _ref_between(points, queries, r)
+    np.testing.assert_array_equal(qi[order], want_q)
+    np.testing.assert_array_equal(pi[order], want_p)
+    # the tree's distances are the square roots of these, bit for bit
+    assert np.sqrt(d2[order]).tobytes() == want_d.tobytes()
 
 
 #: Every path: all pairs tested (default for small n), one strip, strips, and a tiny chunk size.
@@ -56,6 +90,7 @@ def _check(xy, r, queries=None):
         near = nb.any_within(xy, queries, r)
         assert near.dtype == bool
         np.testing.assert_array_equal(near, _ref_any(xy, queries, r))
+        _check_between(xy, queries, r)
 
 
 def _layouts(rng, n):
@@ -86,6 +121,8 @@ def test_integer_ties_at_exactly_r_are_pairs_and_not_within_the_upper_bound(path
     assert [0, 1] in nb.pairs_within(np.array([[0, 0], [3, 4]]), 5.0).tolist()
     assert not nb.any_within(np.array([[0, 0]]), np.array([[3, 4]]), 5.0)[0]  # strict, as cKDTree's bound
     assert nb.any_within(np.array([[0, 0]]), np.array([[3, 4]]), np.nextafter(5.0, 6.0))[0]
+    assert nb.pairs_between(np.array([[0, 0]]), np.array([[3, 4]]), 5.0)[0].size == 0
+    assert nb.pairs_between(np.array([[0, 0]]), np.array([[3, 4]]), np.nextafter(5.0, 6.0))[2].tolist() == [25.0]
 
 
 def test_float_ties_follow_the_squared_distance_as_ckdtree_does(path):
@@ -144,6 +181,10 @@ def test_shapes_and_non_finite_input():
             nb.pairs_within(bad, 1.0)
         with pytest.raises(ValueError, match="finite"):
             nb.any_within(bad, np.zeros((1, 2)), 1.0)
+        with pytest.raises(ValueError, match="finite"):
+            nb.pairs_between(np.zeros((1, 2)), bad, 1.0)
+    assert [a.shape for a in nb.pairs_between(np.zeros((0, 2)), np.zeros((3, 2)), 1.0)] == [(0,)] * 3
+    assert [a.shape for a in nb.pairs_between(np.zeros((3, 2)), np.zeros((0, 2)), 1.0)] == [(0,)] * 3
     with pytest.raises(ValueError, match="shape"):
         nb.pairs_within(np.zeros((4, 3)), 1.0)
 

@@ -22,7 +22,7 @@ print(json.dumps({"code": code, "modules": sorted(sys.modules)}))
 """
 
 NOT_FOR_STAR_LISTS = ("matplotlib", "astropy.io.fits", "astropy.utils.iers", "astropy.time", "dask", "distributed", "jsonschema",
-                      "scipy.stats")
+                      "scipy")
 
 
 def _modules_after(*argv) -> tuple[int, list[str]]:
@@ -38,6 +38,21 @@ def test_solving_star_lists_imports_no_matplotlib_fits_dask_or_iers_parser():
     loaded = [m for m in modules if any(m == p or m.startswith(p + ".") for p in NOT_FOR_STAR_LISTS)]
     assert loaded == []
     assert "dzc.eop" in modules and "erfa" in modules
+
+
+def test_solving_fits_frames_imports_no_scipy(tmp_path):
+    """The detector, the catalog's cone search, the identification and the positioning of a cycle
+    without a fitted lens do without scipy (its import is ~0.3 s of a ~1 s FITS cycle)."""
+    from dzc.simulate import CycleSpec, simulate_cycle
+    from dzc.simulate.images import ImageSpec, write_images
+
+    sim = simulate_cycle(CycleSpec(n_frames=4, rotations_deg=(0.0, 90.0, 180.0, 270.0), seed=5))
+    manifest = write_images(sim, tmp_path, ImageSpec(seed=5))
+    eop.load_earth_orientation()
+    code, modules = _modules_after("solve", str(manifest), "--quiet")
+    assert code in (0, 3)
+    assert [m for m in modules if m == "scipy" or m.startswith("scipy.")] == []
+    assert "dzc.detection.detect" in modules and "dzc.identification.solve" in modules
 
 
 def test_the_help_imports_no_astropy():

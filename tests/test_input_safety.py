@@ -174,14 +174,6 @@ def test_process_environment_as_star_list_is_not_echoed(sim_cycle, tmp_path):
 
 
 # --------------------------------------------------------------------------- damaged catalog cache
-@pytest.fixture
-def fresh_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("DZC_CACHE_DIR", str(tmp_path / "cache"))
-    load_catalog.cache_clear()
-    yield tmp_path / "cache"
-    load_catalog.cache_clear()
-
-
 @pytest.mark.parametrize("damage", ["one bit in a position", "a zeroed block", "rows swapped", "last row"])
 def test_damaged_cache_data_are_detected_and_rebuilt(fresh_cache, damage):
     """Damage inside the data (header intact, size unchanged) is found by the CRC and the cache rebuilt."""

@@ -457,3 +457,27 @@ def test_consistent_set_equals_the_pairwise_loop(seed, with_offset):
     ref_mask, ref_s2 = _consistent_set_loop(diag)
     assert np.array_equal(mask, ref_mask)
     assert s2 == pytest.approx(ref_s2, rel=1e-9)
+
+
+@pytest.mark.parametrize("dof", [2, 4, 6, 8])
+def test_chi_square_quantile_is_scipys_without_importing_it(dof):
+    """The extension tests' chi-square quantile, from the closed form of the tail (no scipy.special
+    at start-up), against scipy.special.chdtri: to 1e-15 relative (the same bits at the gates' 5 sigma
+    for 2 and 4 degrees of freedom, measured)."""
+    from scipy.special import chdtri
+
+    from dzc.positioning.quality import _P_ALARM, _chdtri
+
+    for p in (_P_ALARM, 1e-300, 1e-15, 1e-6, 1e-3, 0.05, 0.5, 0.9, 0.999999):  # (above 0.5: scipy's)
+        assert _chdtri(dof, p) == pytest.approx(float(chdtri(dof, p)), rel=1e-15, abs=0)
+    assert _chdtri(3, 0.01) == float(chdtri(3, 0.01))  # odd: scipy's own
+
+
+def test_positioning_imports_no_scipy():
+    import subprocess
+    import sys
+
+    code = ("import sys, dzc.positioning, dzc.positioning.quality, dzc.positioning.distortion; "
+            "print([m for m in sys.modules if m.startswith('scipy')])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -4,8 +4,9 @@ The bundled text catalogs are parsed once and cached as a compact ``.npy``
 structured array under the user cache directory (``$DZC_CACHE_DIR`` or
 ``$XDG_CACHE_HOME/dzc`` or ``~/.cache/dzc``); later loads memory-map it and check its
 CRC-32 (a damaged cache is rebuilt).
-A cone search by unit vectors uses a :class:`scipy.spatial.cKDTree`, itself cached beside the stars
-(:mod:`dzc.catalog.tree`: a new process maps it in ~1 ms instead of building it in ~50 ms).
+A cone search by unit vectors uses an index of declination zones (:mod:`dzc.catalog.zones`, pure
+numpy: the stars a :class:`scipy.spatial.cKDTree` over the same unit vectors would give), itself cached
+beside the stars (a new process maps it instead of building it).
 
 Positions are ICRS at the catalog epoch, in radians; proper motions are in
 mas/yr (``pm_ra_cosdec_mas_yr`` includes the cos(dec) factor), parallax in mas.
@@ -28,12 +29,9 @@ from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 from pathlib import Path
 
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
-
-if TYPE_CHECKING:  # scipy.spatial (~0.3 s to import) loads with the first catalog, not with the manifest's check
-    from scipy.spatial import cKDTree
 
 CATALOG_NAMES = ("hip2", "gaia-dr3")
 
@@ -177,7 +175,7 @@ def _load_cached(name: str, source: Path) -> tuple[np.ndarray, str]:
     The cache file's name carries the source's size and mtime and the CRC-32 of the
     array (``NAME-vF-SIZE-MTIME-CRC.npy``); a file whose data do not match its CRC
     (damaged on disk, truncated, overwritten) is discarded and rebuilt. The stem names
-    the stars' k-d tree cache (:mod:`dzc.catalog.tree`).
+    the stars' cone-search index cache (:mod:`dzc.catalog.zones`).
     """
     stat = source.stat()
     stem = f"{name}-v{_CACHE_FORMAT}-{stat.st_size}-{int(stat.st_mtime)}"
@@ -246,7 +244,8 @@ class Catalog:
     name: str
     stars: np.ndarray
     epoch_jyear: float
-    _tree: cKDTree = field(repr=False, compare=False)  # or a cells.CellIndex: anything with query_ball_point
+    # zones.ZoneIndex, cells.CellIndex or a scipy cKDTree: anything with cKDTree's query_ball_point
+    _tree: Any = field(repr=False, compare=False)
     _id_sorted: np.ndarray | None = field(default=None, repr=False, compare=False)  # rows by id, if stored
 
     @property
@@ -254,11 +253,16 @@ class Catalog:
         return len(self.stars)
 
     def cone(self, center_unit: np.ndarray, radius_rad: float, mag_limit: float | None = None) -> np.ndarray:
-        """Indices of the stars within ``radius_rad`` of ``center_unit`` (ICRS), brightest first."""
+        """Indices of the stars within ``radius_rad`` of ``center_unit`` (ICRS), brightest first.
+
+        The stars are those whose unit vectors lie within the chord ``2 sin(radius_rad / 2)`` of
+        ``center_unit`` (squared chord, inclusive); stars of equal magnitude come in catalog row order.
+        """
         if not 0 < radius_rad < np.pi:
             raise ValueError(f"cone radius must be in (0, pi) rad, got {radius_rad!r}")
         chord = 2.0 * np.sin(radius_rad / 2.0)
-        idx = np.asarray(self._tree.query_ball_point(np.asarray(center_unit, float), chord), dtype=np.intp)
+        # in row order, so that the stable sort by magnitude breaks ties by row, whatever the index
+        idx = np.sort(np.asarray(self._tree.query_ball_point(np.asarray(center_unit, float), chord), dtype=np.intp))
         mags = self.stars["mag"][idx]
         if mag_limit is not None:
             keep = mags <= mag_limit
@@ -332,14 +336,14 @@ def load_catalog(name: str = "hip2") -> Catalog:
     source = _source_path(name)
     if not source.exists():
         raise CatalogError(f"{source}: catalog file of {name!r} is missing")
-    from .tree import cached_tree
+    from .zones import build_index, cached_index
 
     stars, stem = _load_cached(name, source)
-    # the tree a build gives, from its cache: building it is most of a new process's catalog load
-    tree = cached_tree(cache_dir(), stem,
-                       lambda: radec_to_unit(np.asarray(stars["ra_rad"]), np.asarray(stars["dec_rad"])))
+    ra, dec = np.asarray(stars["ra_rad"]), np.asarray(stars["dec_rad"])
+    # the index from its cache: building it (the unit vectors, the sort) is most of a new process's catalog load
+    index = cached_index(cache_dir(), stem, len(stars), lambda: build_index(ra, dec, radec_to_unit(ra, dec)))
     epoch = HIP2_EPOCH_JYEAR if name == "hip2" else GAIA_DR3_EPOCH_JYEAR
-    return Catalog(name=name, stars=stars, epoch_jyear=epoch, _tree=tree)
+    return Catalog(name=name, stars=stars, epoch_jyear=epoch, _tree=index)
 
 
 def _load_user(name: str) -> Catalog:

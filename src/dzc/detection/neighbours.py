@@ -3,7 +3,9 @@
 The detector only asks two questions of its candidates and detections (a few to several thousand
 pixel positions): which pairs lie within ``r`` of each other (:func:`pairs_within`, as
 ``cKDTree.query_pairs``), and whether any point lies within ``r`` of each query
-(:func:`any_within`, as ``cKDTree.query(..., distance_upper_bound=r)``).  Importing scipy.spatial
+(:func:`any_within`, as ``cKDTree.query(..., distance_upper_bound=r)``); the identification asks a
+third, which points lie within ``r`` of each query and how far (:func:`pairs_between`, what
+``cKDTree.query(..., k, distance_upper_bound=r)`` finds).  Importing scipy.spatial
 (with scipy) costs a few tenths of a second, which ``dzc solve`` would pay before it can fork its
 detection workers; this module needs numpy only.
 
@@ -28,7 +30,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-__all__ = ["any_within", "pairs_within"]
+__all__ = ["any_within", "pairs_between", "pairs_within"]
 
 #: Most candidate pairs expanded at once: arrays of 0.5 MB, small enough to reuse freed memory (fresh
 #: pages of larger temporaries cost more than the arithmetic: 2-3x slower for a million candidates).
@@ -60,7 +62,9 @@ def _points(xy, name: str) -> np.ndarray:
 
 def _span(*columns: np.ndarray) -> tuple[float, float]:
     """Smallest and largest value over the (non-empty) arrays ``columns``."""
-    return min(float(c.min()) for c in columns), max(float(c.max()) for c in columns)
+    # (one array: two reductions instead of two per array, each ~1.5 us of overhead for a few hundred values)
+    c = columns[0] if len(columns) == 1 else np.concatenate(columns)
+    return float(c.min()), float(c.max())
 
 
 @functools.lru_cache(maxsize=16)
@@ -239,3 +243,77 @@ def any_within(points, queries, r: float) -> np.ndarray:
         dx, dy = qx[qi] - xs[pos], qy[qi] - ys[pos]
         out[qi[dx * dx + dy * dy < r2]] = True
     return out
+
+
+def _query_windows(p: np.ndarray, q: np.ndarray, r: float):
+    """The sorted points and the candidate windows of the queries: ``(order, xs, ys, starts, lens, per)``,
+    query ``k``'s windows ``k * per .. k * per + per - 1`` (its strip and, unless flat, the strips
+    above and below, each within ``half`` in x), in query order."""
+    px, py, qx, qy = p[:, 0], p[:, 1], q[:, 0], q[:, 1]
+    # sorted by x first: the usual layout (flat) needs no other key, and the ends give the points' span in x
+    order = px.argsort()
+    xs = px.take(order)
+    lay = _Strips((xs[:1], xs[-1:], qx), (py, qy), r, px.size)
+    if lay.flat:
+        ks, centres, per = xs, qx, 1
+    else:
+        key = lay.keys(px, py)
+        order = key.argsort()
+        ks, xs = key.take(order), px.take(order)
+        centres = (lay.keys(qx, qy)[:, None] + np.array([-lay.width, 0.0, lay.width])).ravel()
+        per = 3
+    lo = ks.searchsorted(centres - lay.half, side="left")
+    hi = ks.searchsorted(centres + lay.half, side="right")
+    return order, xs, py.take(order), lo, hi - lo, per
+
+
+def pairs_between(points, queries, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every (query, point) pair strictly within ``r``, with its squared distance: the points that
+    ``scipy.spatial.cKDTree(points).query(queries, k, distance_upper_bound=r)`` can return (all of
+    them, not the ``k`` nearest), at the distances it computes before its square root.
+
+    Parameters
+    ----------
+    points : array_like, shape (n, 2)
+        Point coordinates (finite).
+    queries : array_like, shape (q, 2)
+        Query coordinates (finite).
+    r : float
+        Upper bound, strict as cKDTree's: a pair counts when ``dx * dx + dy * dy < r * r``.
+
+    Returns
+    -------
+    query_index, point_index : numpy.ndarray of intp, shape (m,)
+        The pairs, by ascending query (the points of one query in no particular order).
+    d2 : numpy.ndarray of float64, shape (m,)
+        ``dx * dx + dy * dy`` of each pair (``dx`` the difference of the float64 x: cKDTree's numbers).
+    """
+    p, q = _points(points, "points"), _points(queries, "queries")
+    r2 = float(r) * float(r)
+    if p.size == 0 or q.size == 0 or not r2 > 0.0:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
+    qx, qy = q[:, 0], q[:, 1]
+    if p.shape[0] * q.shape[0] <= _BRUTE_QUERY_MAX:
+        dx, dy = qx[:, None] - p[:, 0], qy[:, None] - p[:, 1]
+        d2 = (dx * dx + dy * dy).ravel()
+        flat = np.flatnonzero(d2 < r2)
+        qi, pi = np.divmod(flat, p.shape[0])
+        return qi, pi, d2.take(flat)
+    order, xs, ys, starts, lens, per = _query_windows(p, q, float(r))
+    found = []
+    for owner, pos in _segments(starts, lens):
+        qi = owner // per if per > 1 else owner
+        dx = qx.take(qi)
+        dx -= xs.take(pos)
+        dx *= dx
+        dy = qy.take(qi)
+        dy -= ys.take(pos)
+        dy *= dy
+        dx += dy
+        keep = np.flatnonzero(dx < r2)
+        found.append((qi.take(keep), order.take(pos.take(keep)), dx.take(keep)))
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0)
+    return tuple(np.concatenate(c) for c in zip(*found))

@@ -17,8 +17,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.special import betainc
 
+from .binomial import binomial_tail_many
 from .field import FieldStars
 from .matching import _BRUTE_FORCE_PAIRS
 from .solve import (EXTRA_PASS_GROWTH, OUTLIER_RADIUS_FACTOR, SCREEN_FLOOR_PX, SCREEN_MAG_FLOOR, SCREEN_SIGMAS,
@@ -428,12 +428,12 @@ def _verify_batch(b: _Batch, config: IdentifyConfig, state, failures: list) -> l
 
 
 def _log10_false_alarm_many(n_matched, n_predicted, n_det, radius_px, area_px2) -> np.ndarray:
-    """:func:`dzc.identification.verify.log10_false_alarm` of every frame (one trial, nothing given): one
-    ``betainc`` call; a frame whose tail underflows takes the scalar function's log form."""
+    """:func:`dzc.identification.verify.log10_false_alarm` of every frame (one trial, nothing given): the
+    binomial tails at once; a frame whose tail underflows takes the scalar function's log form."""
     p = np.minimum(1.0, n_det * np.pi * radius_px**2 / area_px2)
     n = np.maximum(n_predicted, n_matched)
     k = np.maximum(n_matched, 1)
-    tail = np.where(p < 1, betainc(k, np.maximum(n - k + 1, 1), np.where(p < 1, p, 0.0)), 1.0)
+    tail = binomial_tail_many(k, np.maximum(n, k), p)  # (1.0 where p >= 1)
     with np.errstate(divide="ignore"):
         out = np.minimum(0.0, np.log10(tail) + 0.0)
     for j in np.flatnonzero((tail <= 0.0) | (n_matched <= 0)):

@@ -24,9 +24,9 @@ import zipfile
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..astrometry import propagate
 from ..atomic import atomic_write_with
@@ -36,6 +36,9 @@ from .field import FieldStars, tangent_basis
 from .solve import IdentificationFailure, IdentifyConfig, IdentifyStats, RefineOptions, refine_solution
 from .verify import log10_false_alarm
 from .transform import fit_similarity, similarity_batch, similarity_from_params
+
+if TYPE_CHECKING:  # (scipy.spatial imported where used: the normal path does without it, ~0.3 s of start-up)
+    from scipy.spatial import cKDTree
 
 #: cell side over the sensor's short side (angle): a frame holds at least 2 x 2 whole cells
 CELL_OVER_SIDE = 0.5
@@ -117,6 +120,8 @@ class PatternIndex:
     @cached_property
     def tree(self) -> cKDTree:
         """A tree of the pattern stars (unit vectors), for the quick check of a proposal."""
+        from scipy.spatial import cKDTree
+
         return cKDTree(self.vec)
 
     def __repr__(self) -> str:
@@ -215,6 +220,8 @@ def _triples(n: int) -> np.ndarray:
 
 def four_star_cliques(vec: np.ndarray, span_rad: float, min_edge_rad: float, chunk: int = 2_000_000) -> np.ndarray:
     """Every four stars (P, 4), indices ascending, whose six separations lie in [min_edge_rad, span_rad]."""
+    from scipy.spatial import cKDTree
+
     n = len(vec)
     pairs = cKDTree(vec).query_pairs(2 * np.sin(span_rad / 2), output_type="ndarray")
     if len(pairs) == 0:
@@ -521,7 +528,7 @@ def _verify(catalog: Catalog, index: PatternIndex, frame: _Frame, proposal, n_tr
         return None
     shape = (camera.width_px, camera.height_px)
     refine = dict(coarse_radius_px=COARSE_RADIUS_PX, n_trials=max(1, n_trials), det_err_px=options.err_px,
-                  det_tree=frame.tree, principal_px=camera.principal_px)  # tangent plane on the optical axis
+                  principal_px=camera.principal_px)  # tangent plane on the optical axis
     if "n_given" in RefineOptions.__dataclass_fields__:
         refine["n_given"] = 4  # the pattern's four stars match by construction
     sol = refine_solution(start, frame.det, field, shape, options.config, RefineOptions(**refine),
@@ -574,6 +581,8 @@ def identify_lost(level_xy: np.ndarray, catalog: Catalog, camera: CameraModel, i
     det = np.asarray(level_xy, float)
     if len(det) < 4:
         return IdentificationFailure(f"{len(det)} detections are too few for a four-star pattern")
+    from scipy.spatial import cKDTree
+
     frame = _Frame(det, cKDTree(det), camera, options)
     counters = [0, 0, None]
     done = 0

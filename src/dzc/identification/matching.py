@@ -6,14 +6,21 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from ..detection.neighbours import pairs_between
 
 
-def match_unique(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float, det_tree: cKDTree | None = None):
+def match_unique(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float):
     """Pairs (prediction, detection) closer than ``radius_px`` that are unambiguous.
 
     A prediction with two detections inside the radius, or a detection claimed
     by two predictions, is left unmatched: no guess is better than a wrong id.
+
+    Up to ``_BRUTE_FORCE_PAIRS`` pairs by a distance matrix (within: ``<=``); beyond, the decision a
+    k-d tree's ``query(pred_xy, k=2, distance_upper_bound=radius_px)`` gave (within: ``<``, a prediction
+    with two detections within claims its nearest), on the pairs of
+    :func:`dzc.detection.neighbours.pairs_between` (numpy: no scipy.spatial to import). (Two detections
+    exactly as far from an ambiguous prediction: which of them it claims may differ from the tree's pick.)
 
     Returns
     -------
@@ -27,28 +34,39 @@ def match_unique(pred_xy: np.ndarray, det_xy: np.ndarray, radius_px: float, det_
         return empty
     if len(pred_xy) * len(det_xy) <= _BRUTE_FORCE_PAIRS:
         return _match_brute(pred_xy, det_xy, radius_px)
-    tree = det_tree if det_tree is not None else cKDTree(det_xy)
-    k = 2 if len(det_xy) > 1 else 1
-    dist, idx = tree.query(pred_xy, k=k, distance_upper_bound=radius_px)
-    if k == 1:
-        dist, idx = dist[:, None], idx[:, None]
-    hit = np.isfinite(dist[:, 0])
-    if k == 2:
-        hit &= ~np.isfinite(dist[:, 1])  # a second detection inside the radius: ambiguous
-    pred_index = np.nonzero(hit)[0]
-    det_index = idx[hit, 0]
-    d = dist[hit, 0]
-    # a detection within the radius of two predictions is ambiguous too
-    near_pred = dist[:, 0] <= radius_px
-    claimed = np.bincount(idx[near_pred, 0], minlength=len(det_xy) + 1)
-    single = claimed[det_index] == 1
-    return pred_index[single], det_index[single], d[single]
+    if not radius_px > 0:  # (nothing: at r < 0 the tree's rule claimed no detection, NaN finds none)
+        return empty
+    rows, cols, d2 = pairs_between(det_xy, pred_xy, radius_px)  # (by ascending prediction)
+
+    kept = _tree_kept(rows, cols, (len(pred_xy), len(det_xy)), lambda multi: _nearest_in_runs(rows, cols, d2, multi))
+    # the square root of the squared distance a tree computes: the distance it returns (the same bits)
+    return rows.take(kept), cols.take(kept), np.sqrt(d2.take(kept))
 
 
-#: Below this many pairs a distance matrix beats a k-d tree query.
+def _nearest_in_runs(rows: np.ndarray, cols: np.ndarray, d2: np.ndarray, multi: np.ndarray) -> np.ndarray:
+    """The nearest detection (``cols`` at the least ``d2``; the first detection of equals) of each prediction
+    ``multi`` (ascending) among the pairs ``rows``, ``cols`` (ascending ``rows``: a prediction's pairs one run)."""
+    lo = rows.searchsorted(multi)
+    n = rows.searchsorted(multi, side="right") - lo
+    ends = n.cumsum()
+    owner = np.arange(multi.size).repeat(n)
+    at = np.arange(ends[-1]) + (lo - ends + n).take(owner)  # the positions of their pairs
+    d2_at = d2.take(at)
+    best = d2_at == np.minimum.reduceat(d2_at, ends - n).take(owner)
+    near, who = at[best], owner[best]
+    if near.size > multi.size:  # equal nearest distances (rare): the first detection of them
+        order = np.lexsort((cols.take(near), who))
+        first = np.ones(order.size, bool)
+        first[1:] = who.take(order[1:]) != who.take(order[:-1])
+        near = near.take(order[first])
+    return cols.take(near)
+
+
+#: Below this many pairs a distance matrix beats a neighbour search (once a k-d tree query).
 _BRUTE_FORCE_PAIRS = 6000
 #: Up to this many pairs a refinement matches on one distance table (:func:`distance_table`), which
-#: also serves its last checks; beyond, a k-d tree of the detections (a deep field: hundreds by hundreds)
+#: also serves its last checks; beyond, :func:`match_unique`'s neighbour search of the detections (a deep
+#: field: hundreds by hundreds)
 TABLE_MAX_PAIRS = 24000
 
 
@@ -95,16 +113,20 @@ def _tree_rule(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], neare
     within (``rows``, ``cols`` of a table of ``shape``): a prediction with one detection within takes it,
     unless another prediction claims that detection too; a prediction with several within claims its
     nearest (``nearest_of(multi)``: their detection indices) and takes none."""
+    kept = _tree_kept(rows, cols, shape, nearest_of)
+    return rows.take(kept), cols.take(kept)
+
+
+def _tree_kept(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], nearest_of) -> np.ndarray:
+    """The positions in ``rows``, ``cols`` of the pairs :func:`_tree_rule` keeps (in their order)."""
     n_pred, n_det = shape
     per_pred = np.bincount(rows, minlength=n_pred)
-    one = per_pred.take(rows) == 1
-    pred_index, det_index = rows[one], cols[one]  # (the one detection within: the nearest)
+    one = (per_pred.take(rows) == 1).nonzero()[0]  # (the one detection within: the nearest)
+    det_index = cols.take(one)
     claimed = np.bincount(det_index, minlength=n_det)
-    multi = (per_pred > 1).nonzero()[0]
-    if len(multi):
-        claimed += np.bincount(nearest_of(multi), minlength=n_det)
-    single = claimed.take(det_index) == 1
-    return pred_index[single], det_index[single]
+    if one.size < rows.size:  # some prediction has several within
+        claimed += np.bincount(nearest_of((per_pred > 1).nonzero()[0]), minlength=n_det)
+    return one[claimed.take(det_index) == 1]
 
 
 def _unique_in_table(within: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .field import FieldStars, tangent_basis
 from .matching import (TABLE_MAX_PAIRS, NearPairs, distance_table, match_in_pairs, match_in_pairs_since,
@@ -204,8 +203,9 @@ class RefineOptions:
         without, one match-and-refit at the eq. 7 radius follows the given transform.
     box : (lo, hi) or None
         The frame's :func:`detection_box` when the caller has it.
-    det_tree : scipy.spatial.cKDTree or None
-        A tree of the detections, when the caller has one.
+    det_tree : object or None
+        Ignored (was a scipy.spatial.cKDTree of the detections; the matching now searches its neighbours
+        in numpy, :func:`dzc.detection.neighbours.pairs_between`): kept so callers that pass one still work.
     det_err_px : (N, 2) array or None
         The detections' 1-sigma centroid errors per axis (:attr:`dzc.detection.Detections.xy_err_px`),
         when measured: each match is then screened against its own error as well as the frame's scatter.
@@ -224,7 +224,7 @@ class RefineOptions:
     n_trials: int = 1
     recenter: bool = True
     box: tuple[np.ndarray, np.ndarray] | None = None
-    det_tree: cKDTree | None = None
+    det_tree: object | None = None
     det_err_px: np.ndarray | None = None
     n_given: int = 0
     principal_px: np.ndarray | None = None
@@ -276,9 +276,6 @@ def refine_solution(transform: AffineTransform, det_xy: np.ndarray, field: Field
     """
     stats = stats or IdentifyStats()
     det_xy = np.asarray(det_xy, float)
-    if options.det_tree is None and len(field) * len(det_xy) > TABLE_MAX_PAIRS:
-        # every match of the passes queries a tree of the detections: one, built once
-        options = replace(options, det_tree=cKDTree(det_xy))
     fitted = _match_and_refit(transform, det_xy, field, config, options, stats)
     if not isinstance(fitted, tuple):
         return fitted
@@ -320,17 +317,17 @@ def _scatter_px(residual_px: np.ndarray, n_params: int = 6) -> tuple[float, floa
     return rms_px(r, n_params) / np.sqrt(2.0), None
 
 
-def _match_pass(transform: AffineTransform, XY: np.ndarray, det_xy: np.ndarray, radius_px: float, det_tree,
+def _match_pass(transform: AffineTransform, XY: np.ndarray, det_xy: np.ndarray, radius_px: float,
                 near: NearPairs | None = None, last: tuple | None = None):
     """One match of the predicted field: ``(pred_xy, table, pred_index, det_index, decision)``, the
     pairs of :func:`match_unique`; ``table`` the :class:`NearPairs` of its :func:`distance_table` (None
-    beyond ``TABLE_MAX_PAIRS``: the tree). ``near``: those of an earlier match of the same stars at a
-    wider radius: when the predictions moved less than the difference, the pairs are among them (the
+    beyond ``TABLE_MAX_PAIRS``: :func:`match_unique`'s neighbour search). ``near``: those of an earlier
+    match of the same stars at a wider radius: when the predictions moved less than the difference, the pairs are among them (the
     same decision, on a few pairs instead of the table). ``last``: the previous pass's ``decision``
     (:func:`match_in_pairs_since`: the same pairs within the radius give its pairs unchanged)."""
     pred = transform.apply(XY)
     if len(pred) * len(det_xy) > TABLE_MAX_PAIRS:
-        pi, di, _d = match_unique(pred, det_xy, radius_px, det_tree)
+        pi, di, _d = match_unique(pred, det_xy, radius_px)
         return pred, None, pi, di, None
     if near is not None:
         moved = pairs_moved(near, pred, det_xy)
@@ -380,7 +377,7 @@ def _match_and_refit(transform, det_xy, field, config: IdentifyConfig, options: 
     decided = None  # what decided the last match's pairs (_match_pass)
     for step, r in enumerate(steps):
         r = config.radius_for_sigma(sigma) if r is None else r
-        pred, table, pi, di, decided = _match_pass(transform, current_field.XY, det_xy, r, options.det_tree, first,
+        pred, table, pi, di, decided = _match_pass(transform, current_field.XY, det_xy, r, first,
                                                    decided)
         if first is None:
             first = table
@@ -465,7 +462,7 @@ def _verify(transform, field, det_xy, matches, config: IdentifyConfig, box, opti
     failure = verdict(n, rms, sigma_used, lfa, config, stats, diag)
     if failure is not None:
         return failure
-    oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius, table, options.det_tree)
+    oi, od, ores = far_matches(pred, det_xy, pi, di, inside, OUTLIER_RADIUS_FACTOR * radius, table)
     return frozen_instance(FrameSolution, transform=transform, field=field, det_index=di, field_index=pi,
                            residual_px=residual, n_predicted=n_pred, log10_false_alarm=lfa, stats=stats,
                            outlier_det_index=od, outlier_field_index=oi, outlier_residual_px=ores,
@@ -477,8 +474,7 @@ OUTLIER_RADIUS_FACTOR = 3.0
 
 
 def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.ndarray, inside: np.ndarray,
-                radius_px: float, table: NearPairs | None = None,
-                det_tree=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                radius_px: float, table: NearPairs | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Predicted field stars left unmatched whose one detection within ``radius_px`` is unambiguous.
 
     A star of a double, or one whose catalog motion is poor, sits beyond the eq. 7 radius or the
@@ -486,8 +482,7 @@ def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.
     within ``radius_px`` of its prediction, that detection is near no other prediction, and it is
     not already matched, it is the star: reported (with its id) instead of dropped without a word,
     and kept out of the fits. ``table``: the :class:`~dzc.identification.matching.NearPairs` of
-    ``pred_xy`` when the caller has them; ``det_tree``: a k-d tree of ``det_xy`` when the caller has
-    one (beyond the brute-force size). Returns ``(field_index, det_index, residual_px)``.
+    ``pred_xy`` when the caller has them. Returns ``(field_index, det_index, residual_px)``.
     """
     cand = inside.nonzero()[0]
     if len(cand) == 0 or len(det_xy) == 0:
@@ -497,7 +492,7 @@ def far_matches(pred_xy: np.ndarray, det_xy: np.ndarray, pi: np.ndarray, di: np.
         fa, b = match_in_pairs(table, radius_px, inside)  # (the table's field indices)
     else:
         if table is None:
-            a, b, _d = match_unique(pred_xy.take(cand, axis=0), det_xy, radius_px, det_tree)
+            a, b, _d = match_unique(pred_xy.take(cand, axis=0), det_xy, radius_px)
         else:  # the pairs do not reach that far: the table of the predictions on the sensor
             a, b = match_in_table(distance_table(pred_xy.take(cand, axis=0), det_xy), radius_px)
         fa = cand[a]
@@ -721,7 +716,7 @@ def _identify_with(det_xy, field, shape_px, config, tier, stats, det_flux=None, 
     coarse = max(COARSE_RADIUS_FACTOR * config.match_radius_px, MIN_COARSE_RADIUS_PX)
     # (RefineOptions written out: dataclasses.replace's generic machinery costs several times more)
     options = frozen_instance(RefineOptions, coarse_radius_px=coarse, n_trials=max(1, stats.triangle_comparisons),
-                              recenter=refine.recenter, box=refine.box, det_tree=refine.det_tree,
+                              recenter=refine.recenter, box=refine.box, det_tree=None,
                               det_err_px=refine.det_err_px, n_given=3, principal_px=refine.principal_px)
     return refine_solution(start, det_xy, field, shape_px, config, options, stats=stats, det_flux=det_flux)
 

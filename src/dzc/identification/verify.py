@@ -5,7 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.special import betainc
+
+from .binomial import binomial_tail
 
 
 def log10_false_alarm(n_matched: int, n_predicted: int, n_detections: int, radius_px: float, area_px2: float,
@@ -26,7 +27,7 @@ def log10_false_alarm(n_matched: int, n_predicted: int, n_detections: int, radiu
         return 0.0
     p = min(1.0, n_detections * np.pi * radius_px**2 / area_px2)
     n = max(n_predicted, n_matched)
-    tail = float(betainc(n_matched, n - n_matched + 1, p)) if p < 1 else 1.0
+    tail = binomial_tail(n_matched, n, p)  # (scipy's betainc(n_matched, n - n_matched + 1, p))
     if tail <= 0.0:
         # underflow: use the leading binomial term in logs
         from math import lgamma, log

@@ -340,8 +340,6 @@ def fit_distortion(XY: np.ndarray, xy_px: np.ndarray, keep: np.ndarray, tilts_ar
     DistortionFit
         With ``distortion`` None when no term is significant (or too few stars).
     """
-    from scipy.special import fdtrc  # the F distribution's sf without importing scipy.stats (~0.5 s)
-
     f, pp = camera.focal_length_px, camera.principal_px
     frame, slot = np.nonzero(keep)
     rotations = np.stack([np.eye(3) if t is None else leveling_rotation(t[0] * ARCSEC, t[1] * ARCSEC)
@@ -368,6 +366,9 @@ def fit_distortion(XY: np.ndarray, xy_px: np.ndarray, keep: np.ndarray, tilts_ar
     if not terms:
         return DistortionFit(None, "none", reason=f"no coefficient above {config.min_significance:g} sigma",
                              rms_after_px=float(rms0), **common)
+    # only where a lens is fitted: scipy.special costs ~0.2 s of start-up (scipy.stats ~0.5 s)
+    from scipy.special import fdtrc  # the F distribution's sf
+
     p = len(terms)
     F = ((rss0 - rss) / p) / (rss / dof)
     p_value = float(fdtrc(p, dof, F))

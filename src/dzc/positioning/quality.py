@@ -34,12 +34,40 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import chdtri as _chdtri  # chi2.isf without importing scipy.stats (~0.3 s at start-up)
 
 from ..numbers import json_number as _num
 
 #: one-sided tail probability of 5 sigma: the extension tests' false-alarm rate per gate
 _P_ALARM = 2.9e-7
+
+
+def _chdtri(dof: int, p: float) -> float:
+    """``scipy.special.chdtri(dof, p)``: the chi-square value exceeded with probability ``p``.
+
+    For the extension tests' even degrees of freedom (2 and 4) from the closed form of the tail,
+    ``exp(-x/2) * sum_{i<dof/2} (x/2)**i / i!``, by Newton's method in Python floats (scipy's
+    values to ~1e-15, ``tests/test_quality.py``): ``scipy.special`` costs ~0.2 s of a cycle's
+    start-up, which no longer imports it; other degrees of freedom (the chi-square gate of a
+    cycle that fails it) import it here.
+    """
+    if dof % 2 or not 2 <= dof <= 8 or not 0 < p <= 0.5:  # (near 1 the log of the tail cancels)
+        from scipy.special import chdtri
+
+        return float(chdtri(dof, p))
+    m = dof // 2
+    log_p = math.log(p)
+    h = -log_p  # x/2 for dof 2 exactly; the start for larger dof (the tail only grows with the sum)
+    for _ in range(100):
+        terms = [1.0]
+        for i in range(1, m):
+            terms.append(terms[-1] * h / i)
+        total = math.fsum(terms)
+        # g(h) = log(tail at 2h) - log p and g'(h) = -(last term) / (sum): Newton's step
+        step = (-h + math.log(total) - log_p) / (-terms[-1] / total)
+        h -= step
+        if abs(step) <= 1e-16 * h:
+            break
+    return 2.0 * h
 _SIDEREAL_ARCSEC_PER_S = 15.0410686  # the Earth's rotation, arcsec of longitude per SI second
 
 
@@ -337,7 +365,8 @@ def _gate_chi2(chi2: float, dof: int, limits: QualityLimits, tilt_mode: str) -> 
     if dof < 2 or tilt_mode == "none":  # without inclinometer the tilt scatter is expected (and in the sigmas)
         return []
     red = chi2 / dof
-    if not red > max(limits.max_reduced_chi2, _chdtri(dof, _P_ALARM) / dof):
+    # the fixed limit first: the chi-square quantile is computed only for a cycle beyond it
+    if not red > limits.max_reduced_chi2 or not red > _chdtri(dof, _P_ALARM) / dof:
         return []
     return [QualityWarning(
         "chi2", f"reduced chi-square {red:.3g} > {limits.max_reduced_chi2:g}: the frames disagree far beyond their "
