@@ -180,3 +180,23 @@ def test_subprocess_error_and_help(tmp_path):
     r = subprocess.run([sys.executable, "-m", "dzc.cli", "simulate", "--help"], capture_output=True, text=True,
                        timeout=120, cwd=REPO)
     assert r.returncode == 0 and "examples" in r.stdout and r.stderr == ""
+
+
+@pytest.mark.parametrize("argv, code", [(["solve", "{demo}", "--json"], 0), (["solve", "{missing}"], 2), ([], 2)])
+def test_the_console_script_exits_quickly_with_everything_written(tmp_path, argv, code):
+    """``dzc`` (``dzc.cli.run``) ends with os._exit after main: the exit status is main's and what
+    was printed reaches a file whole (flushed first)."""
+    import dzc
+
+    demo = Path(dzc.__file__).parent / "data" / "demo-cycle"
+    argv = [a.format(demo=demo, missing=tmp_path / "none.json") for a in argv]
+    out = tmp_path / "out.txt"
+    with open(out, "w") as f:
+        proc = subprocess.run([sys.executable, "-c", "from dzc.cli import run; run()", *argv], stdout=f,
+                              stderr=subprocess.PIPE, text=True)
+    assert proc.returncode == code
+    if code == 0:
+        doc = json.loads(out.read_text())
+        assert doc["station"]["lat_deg"] and len(doc["frames"]) == 16
+    else:  # one line on stderr, or the help on stdout
+        assert proc.stderr.strip() or out.read_text().startswith("usage")

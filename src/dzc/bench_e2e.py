@@ -36,7 +36,7 @@ import tempfile
 from pathlib import Path
 
 IMAGES_ENV = "DZC_BENCH_E2E_IMAGES"
-_DZC = "import sys; from dzc.cli import main; sys.exit(main(sys.argv[1:]))"
+_DZC = "from dzc.cli import run; run()"  # what the dzc console script runs
 
 
 def _fmt_ms(samples: list[float]) -> str:

@@ -189,6 +189,33 @@ def _campaign_options(s: argparse.ArgumentParser) -> None:
                    "scheduler at ADDRESS (tcp://host:8786), or 'local': a LocalCluster of --jobs workers on 127.0.0.1")
 
 
+def run() -> None:
+    """The ``dzc`` console script: :func:`main`, then a quick exit.
+
+    By the time ``main`` returns every output is written and closed (outputs are written whole, by
+    atomic renames) and the image workers are joined; the interpreter's teardown that would follow,
+    freeing numpy's, the catalog's and the detector's objects one by one, took ~40-90 ms of a ~0.9 s
+    cycle.  Where another thread or a child process is still alive (a Dask cluster closing), the
+    usual exit runs instead.
+    """
+    code = main()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except OSError:  # stdout closed early (| head): nothing more to say
+        pass
+    if _nothing_left_running():
+        os._exit(code)
+    sys.exit(code)
+
+
+def _nothing_left_running() -> bool:
+    import threading
+
+    mp = sys.modules.get("multiprocessing")
+    return threading.active_count() == 1 and (mp is None or not mp.active_children())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
