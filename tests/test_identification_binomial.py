@@ -159,3 +159,13 @@ def test_batch_form_is_the_scalar_form():
                              for a, b, c, d, e in zip(n_matched, n_pred, n_det, radius, area)]
     # nothing matched; a tail that underflows (the log form); p >= 1
     assert many[0] == 0.0 and many[4] < -300 and many[5] == 0.0
+
+
+def test_a_nan_probability_gives_nan_as_scipy():
+    import math
+
+    from scipy.special import betainc
+
+    from dzc.identification.binomial import binomial_tail
+
+    assert math.isnan(binomial_tail(3, 10, float("nan"))) and math.isnan(float(betainc(3, 8, float("nan"))))

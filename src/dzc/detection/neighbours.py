@@ -229,17 +229,9 @@ def any_within(points, queries, r: float) -> np.ndarray:
     if px.size * qx.size <= _BRUTE_QUERY_MAX:
         dx, dy = qx[:, None] - px, qy[:, None] - py
         return (dx * dx + dy * dy < r2).any(axis=1)
-    lay = _Strips((px, qx), (py, qy), float(r), px.size)
-    key = lay.keys(px, py)
-    order = key.argsort()
-    ks, xs, ys = key[order], px[order], py[order]
-    # the query's strip and the strips above and below, each within `half` in x
-    offsets = np.array([0.0] if lay.flat else [-lay.width, 0.0, lay.width])
-    centres = (lay.keys(qx, qy)[:, None] + offsets).ravel()
-    lo = ks.searchsorted(centres - lay.half, side="left")
-    hi = ks.searchsorted(centres + lay.half, side="right")
-    for owner, pos in _segments(lo, hi - lo):
-        qi = owner // offsets.size
+    _order, xs, ys, starts, lens, per = _query_windows(p, q, float(r))
+    for owner, pos in _segments(starts, lens):
+        qi = owner // per
         dx, dy = qx[qi] - xs[pos], qy[qi] - ys[pos]
         out[qi[dx * dx + dy * dy < r2]] = True
     return out

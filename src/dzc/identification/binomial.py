@@ -131,6 +131,8 @@ def binomial_tail(k: int, n: int, p: float) -> float:
     and those terms fall from ``k - 1`` downward.
     """
     k, n, p = int(k), int(n), float(p)
+    if p != p:  # NaN, as scipy's betainc (a tail of 0 would say "cannot be chance")
+        return p
     if p <= 0.0:
         return 0.0
     if p >= 1.0:

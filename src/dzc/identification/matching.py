@@ -238,10 +238,5 @@ def match_in_pairs(near: NearPairs, radius_px: float, rows: np.ndarray | None = 
     if sel is not None:
         w &= sel
     w = w.nonzero()[0]
-    pr, dc = near.rows.take(w), near.cols.take(w)
-
-    def nearest_of(multi):  # within: the nearest of its row (the first of equals)
-        d2 = near.d2.take(w)
-        return [int(dc[k][int(np.argmin(d2[k]))]) for k in (pr == m for m in multi.tolist())]
-
-    return _tree_rule(pr, dc, near.shape, nearest_of)
+    pr, dc = near.rows.take(w), near.cols.take(w)  # (ascending rows: the table's pairs are row-major)
+    return _tree_rule(pr, dc, near.shape, lambda multi: _nearest_in_runs(pr, dc, near.d2.take(w), multi))

@@ -39,16 +39,18 @@ from ..numbers import json_number as _num
 
 #: one-sided tail probability of 5 sigma: the extension tests' false-alarm rate per gate
 _P_ALARM = 2.9e-7
+_SIDEREAL_ARCSEC_PER_S = 15.0410686  # the Earth's rotation, arcsec of longitude per SI second
 
 
 def _chdtri(dof: int, p: float) -> float:
     """``scipy.special.chdtri(dof, p)``: the chi-square value exceeded with probability ``p``.
 
-    For the extension tests' even degrees of freedom (2 and 4) from the closed form of the tail,
-    ``exp(-x/2) * sum_{i<dof/2} (x/2)**i / i!``, by Newton's method in Python floats (scipy's
-    values to ~1e-15, ``tests/test_quality.py``): ``scipy.special`` costs ~0.2 s of a cycle's
-    start-up, which no longer imports it; other degrees of freedom (the chi-square gate of a
-    cycle that fails it) import it here.
+    For even degrees of freedom 2-8 and ``p <= 0.5`` (the extension tests' 2 and 4, the chi-square
+    gate of a small cycle) from the closed form of the tail, ``exp(-x/2) * sum_{i<dof/2} (x/2)**i / i!``,
+    by Newton's method in Python floats (within 1 ulp of scipy's values, its bits at the gates'
+    probability for 2, 4 and 8; ``tests/test_quality.py``): ``scipy.special`` costs ~0.2 s of a
+    cycle's start-up, which no longer imports it; otherwise (the chi-square gate of a larger cycle
+    beyond its fixed limit) it is imported here.
     """
     if dof % 2 or not 2 <= dof <= 8 or not 0 < p <= 0.5:  # (near 1 the log of the tail cancels)
         from scipy.special import chdtri
@@ -68,7 +70,6 @@ def _chdtri(dof: int, p: float) -> float:
         if abs(step) <= 1e-16 * h:
             break
     return 2.0 * h
-_SIDEREAL_ARCSEC_PER_S = 15.0410686  # the Earth's rotation, arcsec of longitude per SI second
 
 
 @dataclass(frozen=True)
