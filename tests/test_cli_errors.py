@@ -200,3 +200,50 @@ def test_the_console_script_exits_quickly_with_everything_written(tmp_path, argv
         assert doc["station"]["lat_deg"] and len(doc["frames"]) == 16
     else:  # one line on stderr, or the help on stdout
         assert proc.stderr.strip() or out.read_text().startswith("usage")
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+@pytest.mark.parametrize("flag, said", [("--json", "dzc: error: No space left"), ("--quiet", "dzc: error: No space left")])
+def test_the_console_script_reports_a_full_disk_under_its_output(flag, said):
+    """`dzc solve > out` on a full disk: exit status 2 and one line, not 0."""
+    import dzc
+
+    demo = Path(dzc.__file__).parent / "data" / "demo-cycle"
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run([sys.executable, "-c", "from dzc.cli import run; run()", "solve", str(demo), flag],
+                              stdout=full, stderr=subprocess.PIPE, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith(said)
+
+
+def test_the_console_scripts_last_flush_failing_is_exit_status_2(monkeypatch, capfd):
+    """What ``main`` printed into the buffer and could not be written at the console script's last
+    flush (a full disk) is an error, exit status 2; a closed pipe (``| head``) is not."""
+    import errno
+    import io
+
+    import dzc.cli as cli
+
+    class Full(io.StringIO):
+        def __init__(self, exc):
+            super().__init__()
+            self.exc = exc
+
+        def flush(self):
+            raise self.exc
+
+    class Exited(Exception):
+        pass
+
+    def exit_now(code):
+        raise Exited(code)
+
+    monkeypatch.setattr(cli, "main", lambda: 0)
+    monkeypatch.setattr(cli, "_nothing_left_running", lambda: True)
+    monkeypatch.setattr(cli.os, "_exit", exit_now)
+    for exc, code in ((OSError(errno.ENOSPC, "No space left on device"), 2), (BrokenPipeError(), 0)):
+        monkeypatch.setattr(cli.sys, "stdout", Full(exc))
+        with pytest.raises(Exited) as out:
+            cli.run()
+        assert out.value.args == (code,)
+    assert "cannot write the output (No space left on device)" in capfd.readouterr().err

@@ -109,3 +109,47 @@ def test_run_here_gives_a_done_future():
     assert run_here(lambda i: i + 1, 4).result() == 5
     with pytest.raises(ValueError):
         run_here(_fails_on_odd, 1).result()
+
+
+_ORPHANS = r"""
+import os, sys, time
+from dzc.io.workers import ForkedReading
+
+def big(i):
+    time.sleep(0.05)
+    return b"x" * 200_000  # more than a pipe holds: a worker blocks on send until it is read
+
+reading = ForkedReading(big, 50, 2)
+print(" ".join(str(p.pid) for p in reading._procs), flush=True)
+time.sleep(60)  # killed before it reads anything
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "\nState:\tZ" not in f.read()
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
+def test_workers_end_when_the_reading_process_is_killed():
+    """A reading process killed (out of memory, kill -9) leaves no worker blocked on its pipe: the
+    workers hold no receiving end, so their next send fails and they end."""
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", _ORPHANS], stdout=subprocess.PIPE, text=True)
+    pids = [int(p) for p in proc.stdout.readline().split()]
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 20  # a hang guard: they end at their next send (~0.05 s)
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    left = [p for p in pids if _alive(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert left == []

@@ -234,7 +234,7 @@ def solve(manifest: "str | os.PathLike | Mapping | Manifest", *, mode: str = "co
     t0 = time.perf_counter()
     loaded = _manifest(manifest, base_dir)
     # the images are read on worker processes meanwhile: the catalog and the identification's modules
-    # (scipy's ~0.3 s import) load while they work, then this process reads the images left
+    # load while they work, then this process reads the images left
     reading = start_reading(loaded)
     try:
         cat = _catalog(catalog, loaded.catalog)

@@ -21,7 +21,7 @@ pixels; and sep's ``Background`` + ``extract`` on the same frames where sep is i
 time goes: the CPU time per frame of the FITS reader (and of its header parse) and of each stage of the
 detector, in this process on one thread.  And the schedule of a real ``dzc solve`` of the FITS cycle, where
 those stages overlap: when the image workers are forked (after numpy, the manifest and the detector), when
-the solving process, having imported the identification (scipy) and loaded the catalog meanwhile, joins
+the solving process, having imported the identification and loaded the catalog meanwhile, joins
 them, when the last frame is read and when the solve ends.
 """
 
@@ -158,8 +158,8 @@ def stages(manifest_path: str) -> dict:
 
 
 #: the moments of ``dzc solve``'s schedule of a FITS cycle (:func:`schedule`), in their order
-SCHEDULE = ("workers forked (numpy, manifest, detector loaded)", "this process joins the reading (scipy, "
-            "identification, catalog loaded)", "all frames read", "end (identified, positioned, printed)")
+SCHEDULE = ("workers forked (numpy, manifest, detector loaded)", "this process joins the reading "
+            "(identification, catalog loaded)", "all frames read", "end (identified, positioned, printed)")
 
 
 def schedule(manifest_path: str) -> dict:

@@ -202,8 +202,11 @@ def run() -> None:
     try:
         sys.stdout.flush()
         sys.stderr.flush()
-    except OSError:  # stdout closed early (| head): nothing more to say
+    except BrokenPipeError:  # stdout closed early (| head): nothing more to say
         pass
+    except OSError as exc:  # a full disk under `> out.json`: the output is cut short, not a success
+        os.write(2, f"dzc: error: cannot write the output ({exc.strerror or exc})\n".encode())
+        code = EXIT_BAD_INPUT
     if _nothing_left_running():
         os._exit(code)
     sys.exit(code)
@@ -499,7 +502,7 @@ def _solve_cycles(args, paths: list[Path], state: _OutputState) -> int:
     from .io import load  # noqa: F401
     from .progress import Progress
 
-    # numpy's, scipy's and dzc's module objects are never garbage: a full collection during the
+    # numpy's and dzc's module objects are never garbage: a full collection during the
     # solve would walk them all (~15-30 ms per run); they go back to the collector afterwards.  One
     # cycle's own garbage is small: its solve runs without the collector, which would otherwise walk
     # the identification's modules as they are imported while the images are read (~20-40 ms)

@@ -15,7 +15,7 @@ from .errors import InputError
 from .manifest import FrameEntry, Manifest, load_manifest
 from .starlist import read_star_csv
 
-if TYPE_CHECKING:  # dzc.cycle (and scipy under it) loads after the images' workers have started
+if TYPE_CHECKING:  # dzc.cycle loads after the images' workers have started
     from ..cycle import CycleInput, FrameInput
 
 
@@ -149,8 +149,8 @@ class ImageReading:
 
     Where worker processes can be forked, ``detect_workers - 1`` of them start on the images from
     the first on while this process goes on with other work (``dzc solve`` imports the identification
-    and loads the catalog meanwhile: ~0.3 s of a cycle's ~1 s); :meth:`outcomes` then reads the
-    images no worker has begun, from the last one back, in this process (:mod:`dzc.io.workers`).
+    and loads the catalog meanwhile, ~65 ms); :meth:`outcomes` then reads the images no worker has
+    begun, from the last one back, in this process (:mod:`dzc.io.workers`).
     Elsewhere (threads, one worker) the images are read when :meth:`outcomes` is called.  Either way
     the results are those of the serial loop, in order.
 
@@ -218,6 +218,7 @@ class ImageReading:
         """Stop the workers (images not begun are not read); idempotent."""
         if self._forked is not None:
             self._forked.close()
+            self._forked = None
         if self._threads is not None:
             self._threads.shutdown(wait=True, cancel_futures=True)
             self._threads = None
@@ -303,8 +304,6 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None,
     InputError
         For a malformed manifest or star list (one line, naming file and field).
     """
-    from ..cycle import CycleInput, FrameInput
-
     manifest = path_or_manifest if isinstance(path_or_manifest, Manifest) else load_manifest(path_or_manifest)
     if reading is None:
         reading = ImageReading(manifest)
@@ -314,6 +313,8 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None,
     frames, headers = [], {}
     detect_ms = 0.0
     try:
+        from ..cycle import CycleInput, FrameInput
+
         detected = iter(reading.outcomes(progress))
         for entry in manifest.frames:
             if entry.stars_path is not None:

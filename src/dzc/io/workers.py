@@ -52,14 +52,20 @@ class _Claims:
             self._ends[0] = self._ends[1]
 
 
-def _worker(work: Callable[[int], Any], claims: _Claims, conn) -> None:
-    """A forked worker: claim images from the front until none is left, sending ``(i, ok, value)``."""
+def _worker(work: Callable[[int], Any], claims: _Claims, conn, inherited: list) -> None:
+    """A forked worker: claim images from the front until none is left, sending ``(i, ok, value)``.
+
+    ``inherited``: the receiving ends of the pipes (its own and the earlier workers'), closed here
+    first: while a child holds none, a reading process that dies (killed, out of memory) breaks its
+    pipe, and the child ends at its next send instead of blocking on a full pipe forever."""
+    for end in inherited:
+        end.close()
     try:
         while (i := claims.take(front=True)) is not None:
             try:
                 msg = (i, True, work(i))
             except Exception as exc:  # the caller raises it in its turn
-                msg = (i, False, exc)
+                msg = _error_message(i, exc)
             if not _send(conn, msg):
                 return
     except KeyboardInterrupt:  # Ctrl-C reaches the whole process group: the reading process reports it
@@ -76,8 +82,25 @@ def _send(conn, msg: tuple) -> bool:
     except OSError:  # the pipe's other end is closed: the reading was stopped
         return False
     except Exception as exc:  # an unpicklable result or error: its text goes back instead
-        what = f"{type(msg[2]).__name__}: {msg[2]}"[:300]
-        return _send(conn, (msg[0], False, RuntimeError(f"image {msg[0]}: {what} (not sent back: {exc})")))
+        return _send(conn, _as_text(msg, exc))
+
+
+def _as_text(msg: tuple, exc: BaseException) -> tuple:
+    what = f"{type(msg[2]).__name__}: {msg[2]}"[:300]
+    return msg[0], False, RuntimeError(f"image {msg[0]}: {what} (not sent back: {exc})")
+
+
+def _error_message(i: int, exc: Exception) -> tuple:
+    """``(i, False, exc)``, or its text where ``exc`` would not come back whole (an exception whose
+    ``__init__`` takes other arguments than its ``args`` pickles but fails to unpickle)."""
+    import pickle
+
+    msg = (i, False, exc)
+    try:
+        pickle.loads(pickle.dumps(exc))
+    except Exception as problem:
+        return _as_text(msg, problem)
+    return msg
 
 
 class ForkedReading:
@@ -105,8 +128,8 @@ class ForkedReading:
         self._conns, self._procs = [], []
         for _ in range(n_workers):
             receiving, sending = ctx.Pipe(duplex=False)
-            proc = ctx.Process(target=_worker, args=(work, self._claims, sending), daemon=True,
-                               name="dzc-detect")
+            proc = ctx.Process(target=_worker, args=(work, self._claims, sending, [*self._conns, receiving]),
+                               daemon=True, name="dzc-detect")
             proc.start()
             sending.close()  # the child's end: closed here so that the child's exit ends the pipe
             self._conns.append(receiving)
@@ -153,6 +176,8 @@ class ForkedReading:
     def close(self) -> None:
         """Stop the workers (at once when their results are still to come: they are not wanted);
         idempotent."""
+        if not self._procs:
+            return
         self._claims.stop()
         for proc in self._procs:
             if self._conns and proc.is_alive():
