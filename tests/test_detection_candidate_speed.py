@@ -20,6 +20,7 @@ from dzc.detection import centroid, measure, psf, shapes, windowed
 from dzc.detection.background import bin2x2, estimate_background
 from dzc.detection.measure import FitContext
 from dzc.detection.segment import Candidates
+from psf_reference import eig_clip as _eig_clip, inv2 as _inv2, windowed as _windowed
 
 
 def _same(a, b):
@@ -436,30 +437,6 @@ def test_psf_stamps_are_those_cut_one_by_one():
         with np.errstate(invalid="ignore"):
             _blas_same(good[i], np.isfinite(raw) & (raw < ctx.saturation_adu))
         _blas_same(origin[i], np.array([x - half, y - half]))
-
-
-# The (..., 2, 2) matrix forms of psf's closed forms on :func:`psf._sym` rows, kept here as the
-# references the tests compare against (the detector itself works on the rows).
-def _eig_clip(c, lo, hi):
-    """Symmetric (..., 2, 2) matrices with eigenvalues clipped to [lo, hi]: :func:`psf._eig_clip_sym` on the rows."""
-    return psf._mat(psf._eig_clip_sym(psf._sym(np.asarray(c, dtype=np.result_type(c, float))), lo, hi))
-
-
-def _inv2(m):
-    """Inverse of (..., 2, 2) matrices in closed form."""
-    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
-    det = a * d - b * c
-    out = np.empty(m.shape, dtype=np.result_type(m, float))
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
-    return out
-
-
-def _windowed(dg, xs, ys, xy, m):
-    """One windowed-moment step with a (B, 2, 2) window ``m``: :func:`psf._windowed_sym` on the rows,
-    the moments back as (B, 2, 2)."""
-    s = psf._sym(np.asarray(m, float))
-    wgt, wc, s0, new = psf._windowed_sym(dg, xs, ys, xy, s, psf._inv_sym(s))
-    return wgt, psf._mat(wc), s0, new
 
 
 def _eig_clip_former(c, lo, hi):

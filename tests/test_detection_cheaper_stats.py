@@ -12,30 +12,7 @@ import numpy as np
 import pytest
 
 from dzc.detection import background, psf
-
-
-# The (..., 2, 2) matrix forms of psf's closed forms on :func:`psf._sym` rows, kept here as the
-# references the tests compare against (the detector itself works on the rows).
-def _eig_clip(c, lo, hi):
-    """Symmetric (..., 2, 2) matrices with eigenvalues clipped to [lo, hi]: :func:`psf._eig_clip_sym` on the rows."""
-    return psf._mat(psf._eig_clip_sym(psf._sym(np.asarray(c, dtype=np.result_type(c, float))), lo, hi))
-
-
-def _inv2(m):
-    """Inverse of (..., 2, 2) matrices in closed form."""
-    a, b, c, d = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
-    det = a * d - b * c
-    out = np.empty(m.shape, dtype=np.result_type(m, float))
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
-    return out
-
-
-def _windowed(dg, xs, ys, xy, m):
-    """One windowed-moment step with a (B, 2, 2) window ``m``: :func:`psf._windowed_sym` on the rows,
-    the moments back as (B, 2, 2)."""
-    s = psf._sym(np.asarray(m, float))
-    wgt, wc, s0, new = psf._windowed_sym(dg, xs, ys, xy, s, psf._inv_sym(s))
-    return wgt, psf._mat(wc), s0, new
+from psf_reference import eig_clip as _eig_clip, inv2 as _inv2, windowed as _windowed
 
 
 def _agree(major, minor, theta, i):

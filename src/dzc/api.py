@@ -227,7 +227,7 @@ def solve(manifest: "str | os.PathLike | Mapping | Manifest", *, mode: str = "co
     dzc.SolveError
         An internal failure of dzc (not the input's fault).
     """
-    from .io.load import load_cycle, start_reading
+    from .io.load import ImageReading, load_cycle
 
     if mode not in ("common", "independent"):
         raise ValueError(f"mode must be 'common' or 'independent', got {mode!r}")
@@ -235,7 +235,7 @@ def solve(manifest: "str | os.PathLike | Mapping | Manifest", *, mode: str = "co
     loaded = _manifest(manifest, base_dir)
     # the images are read on worker processes meanwhile: the catalog and the identification's modules
     # load while they work, then this process reads the images left
-    reading = start_reading(loaded)
+    reading = ImageReading(loaded)
     try:
         cat = _catalog(catalog, loaded.catalog)
         from . import cycle as _cycle, positioning as _positioning  # noqa: F401

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .shapes import BOX_OFFSETS, pair_neighbour_level, ring_sum, stamps_at
-from .stats import median, nanpercentile
+from .stats import median, nanpercentile, row_runs
 
 __all__ = ["DEFAULT_SIGMA_PX", "PsfModel", "adaptive_moments", "measure_psf"]
 
@@ -409,11 +409,8 @@ def _first_of_each(keys: np.ndarray) -> np.ndarray:
     """Sorted indices of the first of each distinct row of (N, 2) integer ``keys``: the indices
     ``np.unique(keys, axis=0, return_index=True)`` gives, sorted (a stable sort by both columns, the
     first of each run of equal rows)."""
-    order = np.lexsort((keys[:, 1], keys[:, 0]))
-    k = keys[order]
-    new = np.ones(len(k), dtype=bool)
-    new[1:] = (k[1:] != k[:-1]).any(axis=1)
-    return np.sort(order[new])
+    order, first = row_runs(keys)
+    return np.sort(order[first])
 
 
 def measure_psf(img, grid, cands, saturation_adu: float, hint_sigma_px: float | None) -> PsfModel:

@@ -23,7 +23,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["median", "nanmedian", "nanpercentile", "unique"]
+__all__ = ["median", "nanmedian", "nanpercentile", "row_runs", "unique"]
 
 
 def _mean_dtype(dtype: np.dtype) -> tuple[np.dtype, bool]:
@@ -173,8 +173,8 @@ def nanpercentile(a, q: float):
 
 def unique(a, axis: int | None = None) -> np.ndarray:
     """``np.unique(a)`` (sorted distinct values) or ``np.unique(a, axis=0)`` (sorted distinct rows of
-    a 2-D array) of integers (NaNs would not be merged into one), without the ``numpy.ma`` import a plain ``np.unique`` makes in numpy 2.4 (~16 ms
-    on a worker's first frame)."""
+    a 2-D array, :func:`row_runs`) of integers (NaNs would not be merged into one), without the
+    ``numpy.ma`` import a plain ``np.unique`` makes in numpy 2.4 (~16 ms on a worker's first frame)."""
     a = np.asarray(a)
     if axis is None:
         s = np.sort(a, axis=None)
@@ -183,9 +183,17 @@ def unique(a, axis: int | None = None) -> np.ndarray:
         return s[keep]
     if axis != 0 or a.ndim != 2:
         raise ValueError(f"unique: axis=0 of a 2-D array only, got axis={axis!r} of {a.ndim}-D")
-    rows = a[np.lexsort(a.T[::-1])] if len(a) else a
-    keep = np.ones(len(rows), dtype=bool)
-    if len(rows) > 1:
-        keep[1:] = (rows[1:] != rows[:-1]).any(axis=1)
-    return rows[keep]
+    order, new = row_runs(a)
+    return a[order][new]
 
+
+def row_runs(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(order, first)`` of the rows of a 2-D array: ``order`` sorts them lexicographically (first
+    column first; stable: equal rows keep their order), ``first`` marks the first row of each run of
+    equal rows in ``a[order]``."""
+    order = np.lexsort(a.T[::-1]) if len(a) else np.arange(0)
+    rows = a[order]
+    first = np.ones(len(rows), dtype=bool)
+    if len(rows) > 1:
+        first[1:] = (rows[1:] != rows[:-1]).any(axis=1)
+    return order, first

@@ -178,11 +178,6 @@ class ImageReading:
     def _read(self, i: int) -> DetectedImage:
         return detect_image(self.images[i], self.manifest)
 
-    def results(self, progress=None) -> list[DetectedImage]:
-        """Every image's :class:`DetectedImage`, in the manifest's order; ``progress`` is called with a
-        note as each is done.  Raises the first error in that order."""
-        return [f.result() for f in self.outcomes(progress)]
-
     def outcomes(self, progress=None) -> list:
         """Every image's outcome, in the manifest's order: done futures whose ``result()`` gives its
         :class:`DetectedImage` or raises its error; the workers are stopped after."""
@@ -222,12 +217,6 @@ class ImageReading:
         if self._threads is not None:
             self._threads.shutdown(wait=True, cancel_futures=True)
             self._threads = None
-
-
-def start_reading(manifest: Manifest) -> ImageReading:
-    """Start reading and detecting the images of ``manifest`` (see :class:`ImageReading`): the work
-    the caller does before :func:`load_cycle` overlaps with it."""
-    return ImageReading(manifest)
 
 
 def _exposure_s(entry: FrameEntry, header=None) -> float | None:
@@ -285,7 +274,7 @@ def load_cycle(path_or_manifest: str | Path | Manifest, progress=None,
     progress : callable, optional
         Called with a note after each frame is read.
     reading : ImageReading, optional
-        The images' reading, already started (:func:`start_reading`) for this manifest (loaded);
+        The images' reading, already started for this manifest (loaded);
         by default it starts here.
 
     Returns
